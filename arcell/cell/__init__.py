@@ -1,0 +1,1 @@
+"""The whole-cell scenario: collect, plan, fix, assemble, replan, report."""

@@ -1,0 +1,1 @@
+"""Fixing: which part the soft jig holds, in which posture (dissertation ch. 4)."""

@@ -1,0 +1,1 @@
+"""Learning: detector, orientation classifier and position regressor (torch)."""

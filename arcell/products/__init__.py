@@ -1,0 +1,1 @@
+"""Products: the product format and the built-in parametric products."""

@@ -1,0 +1,72 @@
+"""The product data model shared by planning, fixing, perception and the cell.
+
+Units inside the code are metres and kilograms. A part's mesh is in its own
+local frame; ``pose`` places it in the product frame at its assembled position.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+DEFORMABLE_KINDS = ("rigid", "ring", "string")
+
+
+@dataclass
+class Part:
+    """One part.
+
+    id : unique, stable identifier (used in sequences and messages)
+    mesh : trimesh.Trimesh in the part's local frame, metres
+    pose : (4, 4) float, assembled pose in the product frame, metres
+    deformable : 'rigid', 'ring' (belt, O-ring, chain) or 'string' (wire, cable)
+    density : kg/m^3 (used when mass is None)
+    mass : kg, overrides density
+    """
+
+    id: str
+    name: str
+    mesh: trimesh.Trimesh
+    pose: np.ndarray
+    deformable: str = "rigid"
+    density: float | None = 2700.0
+    mass: float | None = None
+    mesh_file: str | None = None
+
+    def mesh_in_product(self) -> trimesh.Trimesh:
+        """The mesh moved to its assembled pose (a copy)."""
+        m = self.mesh.copy()
+        m.apply_transform(self.pose)
+        return m
+
+    @property
+    def resolved_mass(self) -> float:
+        if self.mass is not None:
+            return float(self.mass)
+        return float(abs(self.mesh.volume) * (self.density or 0.0))
+
+
+@dataclass
+class Product:
+    """A product: parts in their assembled poses, plus the generator's ground truth when known.
+
+    truth['insertions'] : list of (male_id, female_id) pairs for built-in products.
+    """
+
+    name: str
+    parts: list[Part]
+    truth: dict = field(default_factory=dict)
+    source: Path | None = None
+
+    @property
+    def ids(self) -> list[str]:
+        return [p.id for p in self.parts]
+
+    def part(self, part_id: str) -> Part:
+        for p in self.parts:
+            if p.id == part_id:
+                return p
+        raise KeyError(f"product {self.name!r} has no part {part_id!r}")

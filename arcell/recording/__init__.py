@@ -1,0 +1,1 @@
+"""Recording: rosbag2 writing and reading, COCO dataset export."""

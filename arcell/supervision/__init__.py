@@ -1,0 +1,1 @@
+"""Supervision: starting, watching and restarting the cell's node processes (ROS-free core)."""

@@ -1,0 +1,1 @@
+"""PyBullet simulation of the cell: dual-arm robot, rotating stage, vacuum soft jig, cameras, parts."""
