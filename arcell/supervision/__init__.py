@@ -1,1 +1,21 @@
 """Supervision: starting, watching and restarting the cell's node processes (ROS-free core)."""
+
+from arcell.supervision.chaos import Chaos
+from arcell.supervision.events import Event, EventLog
+from arcell.supervision.spec import (
+    NodeSpec,
+    Readiness,
+    RestartPolicy,
+    SupervisorParams,
+    load_config,
+    missing_modules,
+    node_spec,
+    specs_from_config,
+)
+from arcell.supervision.supervisor import GraphProbe, StartError, Supervisor, terminate
+
+__all__ = [
+    "Chaos", "Event", "EventLog", "GraphProbe", "NodeSpec", "Readiness", "RestartPolicy", "StartError",
+    "Supervisor", "SupervisorParams", "load_config", "missing_modules", "node_spec", "specs_from_config",
+    "terminate",
+]

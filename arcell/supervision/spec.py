@@ -1,0 +1,241 @@
+"""What the supervisor runs: node process specs, readiness probes, restart policy, and their config file.
+
+``params/supervisor.yaml`` is in ROS 2 params form (section ``supervisor``). Top-level keys are the
+defaults for every node; ``node.<name>.<key>`` overrides one node (same keys, plus ``topics``,
+``services``, ``module``, ``params_file``, ``ros_args``, ``log_pattern``, ``settle_s``). ``nodes`` is the
+start order; shutdown runs in reverse.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from arcell.params import PARAMS_DIR, coerce, doc
+from arcell.params import load as load_params
+
+REPO = PARAMS_DIR.parent
+DEFAULT_CONFIG = PARAMS_DIR / "supervisor.yaml"
+
+
+@dataclass(frozen=True)
+class RestartPolicy:
+    """Bounded restarts with exponential backoff; a node up ``stable_after_s`` gets its budget back."""
+
+    max_restarts: int = 3
+    backoff_initial_s: float = 0.5
+    backoff_factor: float = 2.0
+    backoff_max_s: float = 10.0
+    stable_after_s: float = 30.0
+    start_retries: int = 0
+
+    def __post_init__(self):
+        if self.max_restarts < 0 or self.start_retries < 0:
+            raise ValueError("max_restarts and start_retries must be >= 0")
+        if self.backoff_initial_s < 0 or self.backoff_max_s < self.backoff_initial_s:
+            raise ValueError("need 0 <= backoff_initial_s <= backoff_max_s")
+        if self.backoff_factor < 1.0:
+            raise ValueError("backoff_factor must be >= 1")
+        if self.stable_after_s <= 0:
+            raise ValueError("stable_after_s must be > 0")
+
+    def delay(self, attempt: int) -> float:
+        """Seconds to wait before restart number ``attempt`` (1-based)."""
+        if attempt < 1:
+            raise ValueError("attempt is 1-based")
+        return min(self.backoff_max_s, self.backoff_initial_s * self.backoff_factor ** (attempt - 1))
+
+
+@dataclass(frozen=True)
+class Readiness:
+    """When a started node counts as ready.
+
+    ``topics``/``services`` must appear in the ROS graph for this node and, with ``ping``, the node
+    must answer its ``~/list_parameters`` service (this instance is alive, not a stale graph entry);
+    these need a graph probe. ``log_pattern`` (regex over this start's log) and ``settle_s`` (alive
+    that long) are checked without ROS. All given conditions must hold.
+    """
+
+    topics: tuple[str, ...] = ()
+    services: tuple[str, ...] = ()
+    ping: bool = False
+    log_pattern: str = ""
+    settle_s: float = 0.0
+    timeout_s: float = 60.0
+
+    def __post_init__(self):
+        if self.timeout_s <= 0:
+            raise ValueError("ready timeout_s must be > 0")
+        if self.settle_s < 0:
+            raise ValueError("settle_s must be >= 0")
+        for name in (*self.topics, *self.services):
+            if not name.startswith("/"):
+                raise ValueError(f"readiness names must be fully qualified, got {name!r}")
+
+    @property
+    def needs_graph(self) -> bool:
+        return bool(self.topics or self.services or self.ping)
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One supervised OS process.
+
+    With an empty ``cmd`` the command is
+    ``python -m <module> --ros-args --params-file <params_file> -r __node:=<name> <ros_args...>``.
+    """
+
+    name: str
+    cmd: tuple[str, ...] = ()
+    module: str = ""
+    params_file: str = ""
+    ros_args: tuple[str, ...] = ()
+    readiness: Readiness = field(default_factory=Readiness)
+    restart: RestartPolicy = field(default_factory=RestartPolicy)
+    grace_s: float = 5.0
+    env: Mapping[str, str] = field(default_factory=dict)
+
+    def __post_init__(self):
+        if not self.name or not self.name.replace("_", "").isalnum():
+            raise ValueError(f"node name must be an identifier, got {self.name!r}")
+        if self.grace_s < 0:
+            raise ValueError("grace_s must be >= 0")
+
+    @property
+    def module_name(self) -> str:
+        return self.module or f"arcell_nodes.{self.name}"
+
+    def command(self) -> list[str]:
+        if self.cmd:
+            return list(self.cmd)
+        out = [sys.executable, "-m", self.module_name, "--ros-args"]
+        if self.params_file:
+            out += ["--params-file", str(self.params_file)]
+        return out + ["-r", f"__node:={self.name}", *self.ros_args]
+
+
+@dataclass(frozen=True)
+class SupervisorParams:
+    """``params/supervisor.yaml``: which nodes, in which order, how to tell they are ready, restart policy."""
+
+    nodes: list[str] = doc("start order; shutdown runs in reverse",
+                           default_factory=lambda: ["cell_sim"])
+    ready_timeout_s: float = doc("seconds a starting node may take to become ready", default=60.0)
+    grace_s: float = doc("seconds after SIGINT before SIGTERM (then SIGKILL) at shutdown", default=5.0)
+    max_restarts: int = doc("restarts of a crashed node before the supervisor gives up", default=3)
+    backoff_initial_s: float = doc("delay before the first restart", default=0.5)
+    backoff_factor: float = doc("delay multiplier per further restart", default=2.0)
+    backoff_max_s: float = doc("upper bound of the restart delay", default=10.0)
+    stable_after_s: float = doc("a node up this long gets its restart budget back", default=30.0)
+    start_retries: int = doc("retries of a node that fails its very first start", default=0)
+    ping: bool = doc("ready only once the node answers ~/list_parameters", default=True)
+    poll_period_s: float = doc("how often processes and probes are checked", default=0.05)
+    chaos_targets: list[str] = doc("nodes --chaos SIGKILLs, once each", default_factory=list)
+    chaos_first_after_s: float = doc("seconds after bring-up of the first chaos kill", default=5.0)
+    chaos_interval_s: float = doc("seconds between chaos kills (after the last recovery)", default=5.0)
+    node: dict = doc("per-node overrides: node.<name>.<key> (topics, services, module, ...)",
+                     default_factory=dict)
+
+    def __post_init__(self):
+        if not self.nodes:
+            raise ValueError("nodes must list at least one node")
+        if len(set(self.nodes)) != len(self.nodes):
+            raise ValueError(f"nodes lists a node twice: {self.nodes}")
+        if self.poll_period_s <= 0:
+            raise ValueError("poll_period_s must be > 0")
+        if not isinstance(self.node, dict):
+            raise ValueError("node must be a mapping node name -> overrides")
+        for name, over in self.node.items():
+            if not isinstance(over, dict):
+                raise ValueError(f"node.{name} must be a mapping")
+            unknown = sorted(set(over) - set(_NODE_KEYS))
+            if unknown:
+                raise ValueError(f"node.{name}: unknown key(s) {unknown}; known: {sorted(_NODE_KEYS)}")
+            for key, value in over.items():
+                coerce(f"node.{name}.{key}", _NODE_KEYS[key], value)
+        # Build every spec once so a bad value fails here, at load, naming the node.
+        for name in set(self.nodes) | set(self.node):
+            node_spec(self, name)
+
+
+_NODE_KEYS: dict[str, type] = {
+    "topics": list[str], "services": list[str], "module": str, "params_file": str,
+    "ros_args": list[str], "log_pattern": str, "settle_s": float, "ping": bool,
+    "ready_timeout_s": float, "grace_s": float, "max_restarts": int, "backoff_initial_s": float,
+    "backoff_factor": float, "backoff_max_s": float, "stable_after_s": float, "start_retries": int,
+}
+
+
+def node_spec(cfg: SupervisorParams, name: str, params_dir: str | Path | None = None) -> NodeSpec:
+    """The NodeSpec of ``name``: top-level defaults, then ``node.<name>`` overrides.
+
+    The params file is ``<params_dir>/<name>.yaml`` (default ``params/``) unless overridden; a
+    relative override is taken from the repository root.
+    """
+    over = {k: coerce(f"node.{name}.{k}", _NODE_KEYS[k], v) for k, v in (cfg.node.get(name) or {}).items()}
+
+    def get(key):
+        return over.get(key, getattr(cfg, key, None))
+
+    params_dir = Path(params_dir) if params_dir is not None else PARAMS_DIR
+    if "params_file" in over:
+        pf = Path(over["params_file"])
+        pf = pf if pf.is_absolute() else REPO / pf
+    else:
+        pf = params_dir / f"{name}.yaml"
+    return NodeSpec(
+        name=name,
+        module=over.get("module", ""),
+        params_file=str(pf),
+        ros_args=tuple(over.get("ros_args", ())),
+        readiness=Readiness(
+            topics=tuple(over.get("topics", ())), services=tuple(over.get("services", ())),
+            ping=bool(get("ping")), log_pattern=over.get("log_pattern", ""),
+            settle_s=float(over.get("settle_s", 0.0)), timeout_s=float(get("ready_timeout_s")),
+        ),
+        restart=RestartPolicy(
+            max_restarts=get("max_restarts"), backoff_initial_s=get("backoff_initial_s"),
+            backoff_factor=get("backoff_factor"), backoff_max_s=get("backoff_max_s"),
+            stable_after_s=get("stable_after_s"), start_retries=get("start_retries"),
+        ),
+        grace_s=float(get("grace_s")),
+    )
+
+
+def load_config(path: str | Path | None = None) -> SupervisorParams:
+    """Read ``params/supervisor.yaml`` (or ``path``) into SupervisorParams; ValueError on bad content."""
+    return load_params(SupervisorParams, "supervisor", path if path is not None else DEFAULT_CONFIG)
+
+
+def specs_from_config(cfg: SupervisorParams, only: Sequence[str] | None = None,
+                      params_dir: str | Path | None = None) -> list[NodeSpec]:
+    """NodeSpecs in start order; ``only`` picks a subset (kept in config order, unknown names allowed)."""
+    names = list(cfg.nodes)
+    if only:
+        extra = [n for n in only if n not in names]
+        names = [n for n in names if n in only] + extra
+    return [node_spec(cfg, n, params_dir) for n in names]
+
+
+def missing_modules(specs: Sequence[NodeSpec]) -> list[str]:
+    """Names of nodes whose module cannot be imported here (custom ``cmd`` specs are not checked)."""
+    out = []
+    for s in specs:
+        if s.cmd:
+            continue
+        try:
+            found = importlib.util.find_spec(s.module_name) is not None
+        except (ImportError, ValueError):
+            found = False
+        if not found:
+            out.append(s.name)
+    return out
+
+
+def replace(spec: NodeSpec, **changes) -> NodeSpec:
+    """A copy of ``spec`` with fields changed (e.g. another params_file for a swapped product)."""
+    return dataclasses.replace(spec, **changes)

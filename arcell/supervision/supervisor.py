@@ -1,0 +1,492 @@
+"""Run node processes: start in order until each is ready, watch, restart with backoff, stop in reverse.
+
+ROS-free: readiness conditions that need the ROS graph are delegated to a ``GraphProbe`` (the rclpy
+one lives in ``arcell_nodes.supervisor``). One monitor thread drives every node's state machine::
+
+    PENDING -> STARTING -> READY -(exit)-> BACKOFF -> STARTING -> READY ...
+                  |                          (budget spent) -> FAILED
+                  +-(exit / not ready in time, first start)-> FAILED
+    any -> STOPPING -> STOPPED   (stop(): SIGINT, then SIGTERM, then SIGKILL, reverse start order)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Protocol
+
+from arcell.supervision import events as ev
+from arcell.supervision.spec import REPO, NodeSpec, missing_modules
+
+log = logging.getLogger(__name__)
+
+PENDING, STARTING, READY, BACKOFF, STOPPING, STOPPED, FAILED = (
+    "pending", "starting", "ready", "backoff", "stopping", "stopped", "failed")
+TERM_WAIT_S = 3.0  # after SIGTERM, before SIGKILL
+
+
+class GraphProbe(Protocol):
+    """Checks the ROS-graph part of a node's readiness."""
+
+    def begin(self, spec: NodeSpec) -> None:
+        """A new instance of ``spec`` was just spawned (forget what was seen of the last one)."""
+
+    def check(self, spec: NodeSpec) -> list[str]:
+        """Unmet conditions of ``spec.readiness`` (topics, services, ping); empty when ready."""
+
+
+class StartError(RuntimeError):
+    """A node could not be started; ``node`` names it, ``reason`` says why (with its log tail)."""
+
+    def __init__(self, node: str, reason: str):
+        super().__init__(f"node {node!r} could not start: {reason}")
+        self.node = node
+        self.reason = reason
+
+
+@dataclass
+class _Node:
+    spec: NodeSpec
+    state: str = PENDING
+    proc: subprocess.Popen | None = None
+    starts: int = 0
+    restarts: int = 0  # in the current budget window
+    total_restarts: int = 0
+    start_failures: int = 0
+    spawned_mono: float = 0.0
+    ready_mono: float = 0.0
+    next_start_mono: float = 0.0
+    log_offset: int = 0
+    log_matched: bool = False
+    initial: bool = True  # has never been ready
+    recovering: bool = False
+    fault_mono: float = 0.0
+    pending_fault_mono: float | None = None
+    last_rc: int | None = None
+    reason: str = ""
+
+
+def describe_returncode(rc: int | None) -> str:
+    if rc is None:
+        return "still running"
+    if rc < 0:
+        try:
+            return f"signal {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"signal {-rc}"
+    return f"exit code {rc}"
+
+
+class Supervisor:
+    """Supervise ``specs`` (in start order) with logs and events under ``run_dir``.
+
+    ``run_dir/logs/<node>.log`` gets each node's stdout+stderr (appended across restarts, one header
+    line per start); ``run_dir/events.jsonl`` every event; ``run_dir/summary.json`` is written by stop().
+    Use as a context manager or call start() / stop(). Thread-safe.
+    """
+
+    def __init__(self, specs: Sequence[NodeSpec], run_dir: str | Path, graph_probe: GraphProbe | None = None,
+                 env: dict[str, str] | None = None, cwd: str | Path = REPO, poll_period_s: float = 0.05):
+        names = [s.name for s in specs]
+        if not names:
+            raise ValueError("no nodes to supervise")
+        if len(set(names)) != len(names):
+            raise ValueError(f"node names must be unique: {names}")
+        needs = [s.name for s in specs if s.readiness.needs_graph]
+        if needs and graph_probe is None:
+            raise ValueError(f"nodes {needs} have topic/service/ping readiness checks: pass a graph_probe")
+        self.run_dir = Path(run_dir)
+        self.log_dir = self.run_dir / "logs"
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.events = ev.EventLog(self.run_dir / "events.jsonl")
+        self.probe = graph_probe
+        self.cwd = Path(cwd)
+        self.poll_period_s = float(poll_period_s)
+        base = dict(os.environ if env is None else env)  # whole env: the ROS wheels need LD_LIBRARY_PATH
+        base.setdefault("PYTHONUNBUFFERED", "1")
+        base.setdefault("RCUTILS_COLORIZED_OUTPUT", "0")
+        self._env = base
+        self._nodes = {s.name: _Node(s) for s in specs}
+        self._order = names
+        self._lock = threading.RLock()
+        self._cond = threading.Condition(self._lock)
+        self._halt = threading.Event()
+        self._stop_requested = threading.Event()
+        self._stopping = False
+        self._stopped = False
+        self._monitor: threading.Thread | None = None
+        self.failure: str | None = None
+
+    # ----- public API -----
+    @property
+    def nodes(self) -> list[str]:
+        return list(self._order)
+
+    def start(self) -> bool:
+        """Start every node in order, each once the previous is ready.
+
+        Returns False if request_stop() interrupted it (everything is stopped again). Raises StartError
+        naming the node that could not start (after stopping the ones already up) or whose module is
+        missing.
+        """
+        missing = missing_modules([n.spec for n in self._nodes.values()])
+        if missing:
+            mods = ", ".join(self._nodes[m].spec.module_name for m in missing)
+            raise StartError(missing[0] if len(missing) == 1 else ",".join(missing),
+                             f"module(s) not importable: {mods} (node(s) {', '.join(missing)} not written yet?)")
+        self._ensure_monitor()
+        for name in self._order:
+            with self._lock:
+                if self._stop_requested.is_set():
+                    break
+                self._spawn(self._nodes[name])
+            state = self._wait_states(name, {READY, FAILED})
+            if state == FAILED:
+                reason = self._nodes[name].reason
+                self.stop()
+                raise StartError(name, reason)
+            if state is None:  # stop requested
+                break
+        if self._stop_requested.is_set():
+            self.stop()
+            return False
+        return True
+
+    def wait_ready(self, node: str, timeout: float | None = None) -> bool:
+        """Block until ``node`` is ready (True) or failed / timed out / stop requested (False)."""
+        return self._wait_states(node, {READY, FAILED}, timeout) == READY
+
+    def kill(self, node: str, sig: int = signal.SIGKILL, cause: str = "injected", wait_s: float = 5.0) -> None:
+        """Inject a fault: send ``sig`` to the node's process group; the supervisor then restores it.
+
+        Waits up to ``wait_s`` for the process to exit, so a following wait_ready() waits for the
+        restarted instance. The recovery time is measured from this call.
+        """
+        sig = signal.Signals(sig)
+        with self._lock:
+            n = self._node(node)
+            if n.proc is None or n.state not in (READY, STARTING):
+                raise RuntimeError(f"node {node!r} is not running (state {n.state})")
+            fault = self.events.add(ev.FAULT, node, signal=sig.name, cause=cause, pid=n.proc.pid)
+            n.pending_fault_mono = fault.mono
+            log.warning("fault injected: %s %s (%s)", sig.name, node, cause)
+            _signal_group(n.proc, sig)
+            try:
+                rc = n.proc.wait(wait_s)
+            except subprocess.TimeoutExpired:
+                return  # the monitor handles the exit when it comes
+            self._on_exit(n, rc, time.monotonic())
+
+    def restart(self, node: str, spec: NodeSpec | None = None, timeout: float | None = None) -> bool:
+        """Stop ``node`` gracefully and start it again (optionally from a new spec, e.g. new params).
+
+        Not a fault: no restart budget is used. Returns wait_ready().
+        """
+        with self._lock:
+            n = self._node(node)
+            if spec is not None and spec.name != node:
+                raise ValueError(f"spec is for {spec.name!r}, not {node!r}")
+            proc, n.proc = n.proc, None
+            self._set(n, STOPPING)
+        if proc is not None:
+            self.events.add(ev.STOP, node, reason="restart")
+            rc, how = terminate(proc, n.spec.grace_s)
+            self.events.add(ev.STOPPED, node, returncode=rc, how=how)
+        with self._lock:
+            if spec is not None:
+                n.spec = spec
+            n.recovering = False
+            self._spawn(n)
+        return self.wait_ready(node, timeout)
+
+    def request_stop(self) -> None:
+        """Ask start()/wait() to return (safe from a signal handler); then call stop()."""
+        self._stop_requested.set()
+        with self._cond:
+            self._cond.notify_all()
+
+    def wait(self, timeout: float | None = None) -> str | None:
+        """Serve until request_stop(), a node failing for good, or ``timeout``; returns the failure or None."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            while not self._stop_requested.is_set() and self.failure is None:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    break
+                self._cond.wait(0.5 if left is None else min(left, 0.5))
+            return self.failure
+
+    def stop(self) -> dict[str, int | None]:
+        """Stop all nodes in reverse start order (SIGINT, grace, SIGTERM, SIGKILL); write summary.json.
+
+        Returns each node's last return code. Idempotent.
+        """
+        with self._lock:
+            if self._stopped:
+                return {name: self._nodes[name].last_rc for name in self._order}
+            self._stopping = True
+        self._stop_requested.set()
+        for name in reversed(self._order):
+            with self._lock:
+                n = self._nodes[name]
+                proc, n.proc = n.proc, None
+                was = n.state
+                if n.state != FAILED:
+                    self._set(n, STOPPING)
+            if proc is not None:
+                self.events.add(ev.STOP, name, reason="shutdown")
+                rc, how = terminate(proc, n.spec.grace_s)
+                n.last_rc = rc
+                self.events.add(ev.STOPPED, name, returncode=rc, how=how)
+                log.info("stopped %s (%s, %s)", name, describe_returncode(rc), how)
+            with self._lock:
+                if was != FAILED:
+                    self._set(n, STOPPED)
+        self._halt.set()
+        if self._monitor is not None and self._monitor is not threading.current_thread():
+            self._monitor.join(5.0)
+        with self._lock:
+            self._stopped = True
+        self._write_summary()
+        return {name: self._nodes[name].last_rc for name in self._order}
+
+    def state(self, node: str) -> str:
+        with self._lock:
+            return self._node(node).state
+
+    def pid(self, node: str) -> int | None:
+        with self._lock:
+            p = self._node(node).proc
+            return None if p is None else p.pid
+
+    def status(self) -> dict[str, dict]:
+        """Per node: state, pid, starts, restarts (total), last return code, last failure reason."""
+        with self._lock:
+            return {name: {"state": n.state, "pid": None if n.proc is None else n.proc.pid,
+                           "starts": n.starts, "restarts": n.total_restarts, "last_rc": n.last_rc,
+                           "reason": n.reason}
+                    for name, n in ((k, self._nodes[k]) for k in self._order)}
+
+    def log_path(self, node: str) -> Path:
+        return self.log_dir / f"{node}.log"
+
+    def __enter__(self) -> Supervisor:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ----- internals (called with the lock held unless noted) -----
+    def _node(self, name: str) -> _Node:
+        try:
+            return self._nodes[name]
+        except KeyError:
+            raise KeyError(f"unknown node {name!r}; supervised: {self._order}") from None
+
+    def _set(self, n: _Node, state: str) -> None:
+        n.state = state
+        self._cond.notify_all()
+
+    def _ensure_monitor(self) -> None:
+        if self._monitor is None:
+            self._monitor = threading.Thread(target=self._run_monitor, name="supervisor-monitor", daemon=True)
+            self._monitor.start()
+
+    def _wait_states(self, name: str, states: set[str], timeout: float | None = None) -> str | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            n = self._node(name)
+            while n.state not in states:
+                if self._stop_requested.is_set():
+                    return None
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return None
+                self._cond.wait(0.2 if left is None else min(left, 0.2))
+            return n.state
+
+    def _spawn(self, n: _Node) -> None:
+        spec = n.spec
+        path = self.log_path(spec.name)
+        n.starts += 1
+        with path.open("ab") as f:
+            n.log_offset = f.tell()
+            stamp = datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+            f.write(f"=== arcell supervisor: start #{n.starts} of {spec.name} at {stamp}: "
+                    f"{' '.join(spec.command())}\n".encode())
+            f.flush()
+            env = dict(self._env)
+            env.update(spec.env)
+            try:
+                n.proc = subprocess.Popen(spec.command(), stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                          env=env, cwd=self.cwd, start_new_session=True)
+            except OSError as exc:
+                n.proc = None
+                self._on_failure(n, f"could not be spawned: {exc}", time.monotonic())
+                return
+        n.spawned_mono = time.monotonic()
+        n.log_matched = False
+        if self.probe is not None and spec.readiness.needs_graph:
+            self.probe.begin(spec)
+        self.events.add(ev.SPAWN, spec.name, pid=n.proc.pid, start=n.starts)
+        log.info("started %s (pid %d, start #%d)", spec.name, n.proc.pid, n.starts)
+        self._set(n, STARTING)
+
+    def _run_monitor(self) -> None:
+        while not self._halt.is_set():
+            with self._lock:
+                now = time.monotonic()
+                for name in self._order:
+                    try:
+                        self._step(self._nodes[name], now)
+                    except Exception:  # a probe error must not kill the watchdog
+                        log.exception("supervising %s failed", name)
+            self._halt.wait(self.poll_period_s)
+
+    def _step(self, n: _Node, now: float) -> None:
+        if n.state == STARTING:
+            rc = n.proc.poll()
+            if rc is not None:
+                self._on_exit(n, rc, now)
+                return
+            unmet = self._unmet(n, now)
+            if not unmet:
+                n.ready_mono = now
+                n.initial = False
+                self.events.add(ev.READY, n.spec.name, startup_s=round(now - n.spawned_mono, 4))
+                log.info("%s ready after %.2f s", n.spec.name, now - n.spawned_mono)
+                if n.recovering:
+                    n.recovering = False
+                    self.events.add(ev.RECOVERED, n.spec.name, recovery_s=round(now - n.fault_mono, 4),
+                                    restarts=n.restarts)
+                self._set(n, READY)
+            elif now - n.spawned_mono > n.spec.readiness.timeout_s:
+                _signal_group(n.proc, signal.SIGKILL)
+                try:
+                    n.proc.wait(5.0)
+                except subprocess.TimeoutExpired:
+                    pass
+                n.proc = None
+                self._on_failure(n, f"not ready within {n.spec.readiness.timeout_s:g} s; "
+                                    f"missing: {'; '.join(unmet)}", now)
+        elif n.state == READY:
+            rc = n.proc.poll()
+            if rc is not None:
+                self._on_exit(n, rc, now)
+            elif n.restarts and now - n.ready_mono >= n.spec.restart.stable_after_s:
+                n.restarts = 0  # up long enough: the restart budget is back
+        elif n.state == BACKOFF and not self._stopping and now >= n.next_start_mono:
+            self._spawn(n)
+
+    def _unmet(self, n: _Node, now: float) -> list[str]:
+        r = n.spec.readiness
+        out = []
+        if r.settle_s and now - n.spawned_mono < r.settle_s:
+            out.append(f"alive for {r.settle_s:g} s")
+        if r.log_pattern and not n.log_matched:
+            if re.search(r.log_pattern, self._log_text(n)):
+                n.log_matched = True
+            else:
+                out.append(f"log line matching {r.log_pattern!r}")
+        if r.needs_graph and not out:
+            out += self.probe.check(n.spec)
+        return out
+
+    def _log_text(self, n: _Node) -> str:
+        try:
+            with self.log_path(n.spec.name).open("rb") as f:
+                f.seek(n.log_offset)
+                return f.read().decode(errors="replace")
+        except OSError:
+            return ""
+
+    def _log_tail(self, n: _Node, lines: int = 15) -> str:
+        text = self._log_text(n).splitlines()[1:]  # skip the header line
+        return "\n".join(text[-lines:])
+
+    def _on_exit(self, n: _Node, rc: int, now: float) -> None:
+        n.proc = None
+        n.last_rc = rc
+        if self._stopping:
+            self.events.add(ev.STOPPED, n.spec.name, returncode=rc, how="exited")
+            self._set(n, STOPPED)
+            return
+        during = "during start" if n.state == STARTING else "while running"
+        self._on_failure(n, f"exited {during} with {describe_returncode(rc)}", now, rc)
+
+    def _on_failure(self, n: _Node, reason: str, now: float, rc: int | None = None) -> None:
+        name, policy = n.spec.name, n.spec.restart
+        tail = self._log_tail(n)
+        full = f"{reason}; log {self.log_path(name)}" + (f", last lines:\n{tail}" if tail else "")
+        n.reason = full
+        if n.initial:
+            n.start_failures += 1
+            if n.start_failures <= policy.start_retries and not self._stopping:
+                delay = policy.delay(n.start_failures)
+                n.next_start_mono = now + delay
+                self.events.add(ev.RESTART, name, delay_s=delay, restart=n.start_failures, reason=reason)
+                self._set(n, BACKOFF)
+            else:
+                self.events.add(ev.START_FAILED, name, reason=reason, returncode=rc)
+                log.error("%s could not start: %s", name, full)
+                self._set(n, FAILED)
+            return
+        self.events.add(ev.CRASH, name, returncode=rc, reason=reason)
+        log.warning("%s %s", name, reason)
+        if not n.recovering:
+            n.recovering = True
+            n.fault_mono = n.pending_fault_mono if n.pending_fault_mono is not None else now
+        n.pending_fault_mono = None
+        if n.restarts >= policy.max_restarts:
+            self.events.add(ev.GAVE_UP, name, reason=reason, restarts=n.restarts)
+            self.failure = f"node {name!r} failed for good after {n.restarts} restart(s): {full}"
+            log.error("%s", self.failure)
+            self._set(n, FAILED)
+            return
+        n.restarts += 1
+        n.total_restarts += 1
+        delay = policy.delay(n.restarts)
+        n.next_start_mono = now + delay
+        self.events.add(ev.RESTART, name, delay_s=delay, restart=n.restarts, reason=reason)
+        self._set(n, BACKOFF)
+
+    def _write_summary(self) -> None:
+        summary = {"run_dir": str(self.run_dir), "failure": self.failure, "nodes": self.status(),
+                   "faults": self.events.faults()}
+        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    """Signal the node's process group (its own session), so helpers it forked go too."""
+    try:
+        os.killpg(proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        try:
+            proc.send_signal(sig)
+        except ProcessLookupError:
+            pass
+
+
+def terminate(proc: subprocess.Popen, grace_s: float) -> tuple[int | None, str]:
+    """SIGINT, wait ``grace_s``; SIGTERM, wait; SIGKILL. Returns (return code, what ended it). Unlocked."""
+    if proc.poll() is not None:
+        return proc.returncode, "exited"
+    for sig, wait_s, how in ((signal.SIGINT, grace_s, "sigint"), (signal.SIGTERM, TERM_WAIT_S, "sigterm"),
+                             (signal.SIGKILL, 10.0, "sigkill")):
+        _signal_group(proc, sig)
+        try:
+            return proc.wait(wait_s), how
+        except subprocess.TimeoutExpired:
+            continue
+    return proc.poll(), "unkillable"

@@ -1,0 +1,33 @@
+# arcell supervisor (`arcell up`): which nodes, in which order, how to tell each is ready, restart policy.
+# ROS 2 params form. Top-level keys are defaults for every node; node.<name>.<key> overrides one
+# (keys: topics, services, ping, log_pattern, settle_s, module, params_file, ros_args,
+#  ready_timeout_s, grace_s, max_restarts, backoff_initial_s, backoff_factor, backoff_max_s,
+#  stable_after_s, start_retries). Readiness = every listed topic/service is in the ROS graph for that
+# node and (ping) the node answers its ~/list_parameters service. Shutdown runs in reverse order.
+supervisor:
+  ros__parameters:
+    nodes: [cell_sim, annotator, recorder, detector, sequence_planner, jig_planner]
+    ready_timeout_s: 60.0
+    grace_s: 5.0
+    max_restarts: 3
+    backoff_initial_s: 0.5
+    backoff_factor: 2.0
+    backoff_max_s: 10.0
+    stable_after_s: 30.0
+    start_retries: 0
+    ping: true
+    poll_period_s: 0.05
+    chaos_targets: [detector, sequence_planner]
+    chaos_first_after_s: 5.0
+    chaos_interval_s: 5.0
+    node:
+      cell_sim:
+        ready_timeout_s: 120.0
+        topics:
+          - /cell/joint_states
+          - /cell/hand_eye/image_raw
+          - /cell/overhead/image_raw
+        services:
+          - /cell/jig/vacuum
+          - /cell/left_gripper/close
+          - /cell/right_gripper/close
