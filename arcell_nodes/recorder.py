@@ -1,0 +1,228 @@
+"""Recorder node: records topics as CDR bytes into a rosbag2 folder (rosbags; MCAP or sqlite3).
+
+Services ``~/start`` / ``~/stop`` (std_srvs/Trigger); ``~/start`` writes to the ``output``
+parameter (set it beforehand) or to runs/bags/session-<UTC time>. Subscriptions are raw
+(no deserialisation) with the type resolved from the graph. On SIGINT/SIGTERM the bag is
+closed; a SIGKILL loses at most ``flush_period_s``. Diagnostics on /diagnostics count,
+per topic, what was received, recorded and reported lost by the middleware.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+from collections import Counter
+from pathlib import Path
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile
+from std_srvs.srv import Trigger
+
+from arcell.recording.bag import BagWriter, known_type
+from arcell.recording.recorder import RecorderParams, default_output
+from arcell_msgs_py import names
+from arcell_msgs_py.diagnostics import WARN, Status, diagnostics_to_msg
+from arcell_msgs_py.params import ParamBinding
+from arcell_msgs_py.stamps import header
+
+PARAMS_CLASS = RecorderParams
+
+
+def message_class(msgtype: str):
+    """The rclpy message class of 'pkg/msg/Type'; ImportError/AttributeError if not installed."""
+    pkg, kind, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
+def rss_mb() -> float:
+    """Current resident set size of this process (MiB)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+class RecorderNode(Node):
+    def __init__(self):
+        super().__init__(names.RECORDER)
+        self.binding = ParamBinding(self, RecorderParams)
+        self._bag: BagWriter | None = None
+        self._subs: dict[str, tuple[object, str]] = {}  # topic -> (subscription, msgtype)
+        self._warned: set[str] = set()
+        self.received: Counter[str] = Counter()  # while recording
+        self.lost: Counter[str] = Counter()  # middleware-reported losses
+        self.failed: Counter[str] = Counter()  # bag write errors
+        self.create_service(Trigger, "~/start", self._on_start)
+        self.create_service(Trigger, "~/stop", self._on_stop)
+        self._diag_pub = self.create_publisher(DiagnosticArray, names.SIM_DIAGNOSTICS, 10)
+        p = self.binding.params
+        self.create_timer(p.discovery_period_s, self._discover)
+        self.create_timer(min(p.flush_period_s, 0.5), self._flush)
+        self.create_timer(p.diagnostics_period_s, self._publish_diagnostics)
+        self._discover()
+        if p.autostart:
+            ok, why = self.start()
+            if not ok:
+                raise RuntimeError(why)
+
+    # --- recording ---
+    def start(self, output: str | None = None) -> tuple[bool, str]:
+        if self._bag is not None:
+            return False, f"already recording to {self._bag.path}"
+        p = self.binding.params
+        path = Path(output or p.output) if (output or p.output) else default_output()
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            bag = BagWriter(path, p.storage, p.flush_period_s).open()
+        except Exception as exc:  # exists already, unwritable, ...
+            return False, f"cannot record to {path}: {exc}"
+        for topic, (_, msgtype) in self._subs.items():
+            bag.add_topic(topic, msgtype)
+        self.received.clear()
+        self.lost.clear()
+        self.failed.clear()
+        self._bag = bag
+        self.get_logger().info(f"recording {len(p.topics)} topic(s) to {path} ({p.storage})")
+        return True, str(path)
+
+    def stop(self) -> tuple[bool, str]:
+        bag, self._bag = self._bag, None
+        if bag is None:
+            return False, "not recording"
+        try:
+            bag.close()
+        except Exception as exc:
+            return False, f"closing {bag.path} failed: {exc}"
+        counts = ", ".join(f"{t}: {n}" for t, n in sorted(bag.counts.items()))
+        text = f"recorded {bag.message_count} message(s) to {bag.path} ({counts})"
+        self.get_logger().info(text)
+        return True, text
+
+    def _on_start(self, request, response):
+        response.success, response.message = self.start()
+        return response
+
+    def _on_stop(self, request, response):
+        response.success, response.message = self.stop()
+        return response
+
+    def _write(self, topic: str, msgtype: str, data: bytes) -> None:
+        bag = self._bag
+        if bag is None:
+            return
+        self.received[topic] += 1
+        try:
+            bag.write(topic, msgtype, self.get_clock().now().nanoseconds, data)
+        except Exception as exc:  # a bad write must not stop the recording
+            self.failed[topic] += 1
+            if self.failed[topic] == 1:
+                self.get_logger().error(f"writing {topic} failed: {exc}")
+
+    def _flush(self) -> None:
+        if self._bag is not None:
+            try:
+                self._bag.flush()
+            except Exception as exc:
+                self.get_logger().error(f"flushing {self._bag.path} failed: {exc}")
+
+    # --- generic subscriptions ---
+    def _discover(self) -> None:
+        wanted = set(self.binding.params.topics)
+        for topic in list(self._subs):
+            if topic not in wanted:
+                self.destroy_subscription(self._subs.pop(topic)[0])
+        graph = dict(self.get_topic_names_and_types())
+        for topic in sorted(wanted - set(self._subs)):
+            types = graph.get(topic)
+            if not types:
+                continue
+            msgtype = types[0]
+            if len(types) > 1 and topic not in self._warned:
+                self.get_logger().warning(f"{topic} has several types {types}; recording {msgtype}")
+            try:
+                cls = message_class(msgtype)
+                if not known_type(msgtype):
+                    raise ValueError("not in the ROS 2 Jazzy typestore")
+            except (ImportError, AttributeError, ValueError) as exc:
+                if topic not in self._warned:
+                    self._warned.add(topic)
+                    self.get_logger().warning(f"cannot record {topic} [{msgtype}]: {exc}")
+                continue
+            self._subs[topic] = (self._subscribe(topic, msgtype, cls), msgtype)
+            if self._bag is not None:
+                self._bag.add_topic(topic, msgtype)
+            self.get_logger().info(f"subscribed {topic} [{msgtype}]")
+
+    def _subscribe(self, topic: str, msgtype: str, cls):
+        qos = names.QOS_RECORD
+        # Latched publishers keep their last message for late joiners: ask for it.
+        infos = self.get_publishers_info_by_topic(topic)
+        if infos and all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos):
+            qos = QoSProfile(history=qos.history, depth=qos.depth, reliability=qos.reliability,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+        def on_lost(status, topic=topic):
+            self.lost[topic] += int(status.total_count_change)
+
+        def on_msg(data: bytes, topic=topic, msgtype=msgtype):
+            self._write(topic, msgtype, data)
+
+        events = SubscriptionEventCallbacks(message_lost=on_lost)
+        try:
+            return self.create_subscription(cls, topic, on_msg, qos, raw=True, event_callbacks=events)
+        except Exception:  # message_lost unsupported by this rmw
+            return self.create_subscription(cls, topic, on_msg, qos, raw=True)
+
+    # --- diagnostics ---
+    def _publish_diagnostics(self) -> None:
+        bag = self._bag
+        values = {"recording": str(bag is not None), "output": str(bag.path) if bag else "",
+                  "subscribed": str(len(self._subs)),
+                  "rss_mb": f"{rss_mb():.1f}"}
+        if bag is not None:
+            values["recorded_total"] = str(bag.message_count)
+            values["bytes"] = str(bag.bytes)
+        for topic in sorted(self._subs):
+            rec = bag.counts[topic] if bag else 0
+            values[f"{topic} received"] = str(self.received[topic])
+            values[f"{topic} recorded"] = str(rec)
+            values[f"{topic} lost"] = str(self.lost[topic])
+        missing = sorted(set(self.binding.params.topics) - set(self._subs))
+        values["not_yet_seen"] = " ".join(missing)
+        dropped = sum(self.lost.values()) + sum(self.failed.values())
+        level = WARN if dropped else 0
+        message = f"{dropped} message(s) dropped" if dropped else ("recording" if bag else "idle")
+        status = Status(names.RECORDER, level, message, hardware_id=names.RECORDER, values=values)
+        self._diag_pub.publish(diagnostics_to_msg([status], header("", self.get_clock().now().nanoseconds)))
+
+    def destroy_node(self):
+        if self._bag is not None:
+            ok, text = self.stop()
+            (self.get_logger().info if ok else self.get_logger().error)(text)
+        return super().destroy_node()
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    rc = 0
+    try:
+        node = RecorderNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, RuntimeError) as exc:  # invalid parameters, autostart failed
+        print(f"recorder: {exc}", file=sys.stderr)
+        rc = 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

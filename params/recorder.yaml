@@ -1,0 +1,22 @@
+recorder:
+  ros__parameters:
+    topics:
+      - /cell/overhead/image_raw
+      - /cell/overhead/camera_info
+      - /cell/hand_eye/image_raw
+      - /cell/hand_eye/camera_info
+      - /cell/joint_states
+      - /perception/annotations
+      - /perception/masked_image
+      - /cell/ground_truth/part_poses
+      - /cell/part_poses
+      - /cell/part_ids
+      - /clock
+      - /diagnostics
+      - /recording/progress
+    output: ""
+    storage: mcap
+    flush_period_s: 1.0
+    autostart: false
+    discovery_period_s: 0.5
+    diagnostics_period_s: 1.0
