@@ -1,1 +1,1 @@
-"""Fixing: which part the soft jig holds, in which posture (dissertation ch. 4)."""
+"""Parts-fixing on the soft jig: which part lies on the jig in which posture (dissertation ch. 4)."""
