@@ -178,24 +178,19 @@ def read_bag(path: str | Path, report: ReadReport | None = None,
     else:
         files = sorted([*path.glob("*.mcap"), *path.glob("*.db3")])
         path_is_file = False
-    done = 0
+    seen: set[tuple[str, int, int]] = set()
     if not path_is_file and (path / "metadata.yaml").exists():
         try:
             with Reader(path) as reader:
                 conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
                 for conn, t_ns, data in reader.messages(connections=conns):
-                    done += 1
+                    seen.add((conn.topic, t_ns, len(data)))
                     report.counts[conn.topic] += 1
                     yield BagMessage(conn.topic, conn.msgtype, t_ns, bytes(data))
             return
         except Exception as exc:  # rosbags raises many types on damaged files
-            if done:
-                # Restarting the scan would duplicate what was already yielded.
-                report.note(f"{path}: read stopped after {done} messages: {exc}")
-                report.skipped += 1
-                report.closed = False
-                return
-            report.note(f"{path}: not a closed bag ({exc}); scanning what is recoverable")
+            report.note(f"{path}: not a readable closed bag ({type(exc).__name__}: {exc}); "
+                        f"scanning what is recoverable")
     report.closed = False
     if not files:
         report.note(f"{path}: no .mcap or .db3 file")
@@ -203,6 +198,8 @@ def read_bag(path: str | Path, report: ReadReport | None = None,
     for f in files:
         scan = _scan_mcap if f.suffix == ".mcap" else _scan_sqlite
         for m in scan(f, report):
+            if (m.topic, m.t_ns, len(m.data)) in seen:
+                continue  # already yielded before the closed-bag read failed
             if wanted is None or m.topic in wanted:
                 report.counts[m.topic] += 1
                 yield m

@@ -1,0 +1,178 @@
+"""Bag writer/reader without a ROS graph: byte-exact round trips, truncation and corruption recovery."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import yaml
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+
+from arcell.recording.bag import (
+    BagMessage,
+    BagWriter,
+    ReadReport,
+    bag_is_closed,
+    read_bag,
+    repair_bag,
+    write_bag,
+)
+from arcell.recording.recorder import DEFAULT_TOPICS, RecorderParams
+from arcell_msgs_py.images import image_to_msg
+from arcell_msgs_py.stamps import header
+
+
+def _messages(n=20):
+    out = []
+    for i in range(n):
+        img = image_to_msg(np.full((12, 16, 3), i, np.uint8), "rgb8", header("cam", i))
+        out.append(BagMessage("/t/text", "std_msgs/msg/String", 1000 + 2 * i, serialize_message(String(data=f"m{i}"))))
+        out.append(BagMessage("/t/image", "sensor_msgs/msg/Image", 1001 + 2 * i, serialize_message(img)))
+    return out
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_round_trip_byte_exact_metadata_v9(tmp_path, storage):
+    msgs = _messages()
+    counts = write_bag(tmp_path / "b", msgs, storage)
+    assert counts == {"/t/text": 20, "/t/image": 20}
+    meta = yaml.safe_load((tmp_path / "b" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["version"] == 9 and meta["storage_identifier"] == storage and meta["message_count"] == 40
+    report = ReadReport()
+    back = list(read_bag(tmp_path / "b", report))
+    assert report.closed and not report.truncated and report.skipped == 0
+    assert back == msgs  # topic, type, time and bytes
+    assert deserialize_message(back[1].data, Image).data[0] == 0
+
+
+def test_mcap_reader_reads_it(tmp_path):
+    from mcap.reader import make_reader
+
+    msgs = _messages(5)
+    write_bag(tmp_path / "b", msgs)
+    with open(tmp_path / "b" / "b.mcap", "rb") as f:
+        r = make_reader(f)
+        got = [(ch.topic, sch.name, m.data) for sch, ch, m in r.iter_messages()]
+    assert got == [(m.topic, m.msgtype, m.data) for m in msgs]
+
+
+def test_topics_filter_and_unknown_type(tmp_path):
+    write_bag(tmp_path / "b", _messages(3))
+    assert {m.topic for m in read_bag(tmp_path / "b", topics=["/t/text"])} == {"/t/text"}
+    with BagWriter(tmp_path / "c") as w, pytest.raises(ValueError, match="typestore"):
+        w.write("/x", "nope_msgs/msg/Nope", 1, b"")
+    with pytest.raises(ValueError):
+        BagWriter(tmp_path / "d", storage="rosbag1")
+
+
+def test_truncated_mcap_keeps_complete_chunks(tmp_path):
+    path = tmp_path / "b"
+    with BagWriter(path, flush_period_s=100.0) as w:
+        for i, m in enumerate(_messages(30)):
+            w.write(m.topic, m.msgtype, m.t_ns, m.data)
+            if i % 10 == 9:
+                w.flush()  # a chunk every 10 messages
+    data = (path / "b.mcap").read_bytes()
+    (path / "metadata.yaml").unlink()
+    # Cut inside the summary and then inside the 4th chunk: what was flushed before survives.
+    for cut, at_least in ((len(data) - 50, 60), (len(data) // 2, 20)):
+        (path / "b.mcap").write_bytes(data[:cut])
+        report = ReadReport()
+        got = list(read_bag(path, report))
+        assert report.truncated and not report.closed
+        assert len(got) >= at_least and got == _messages(30)[: len(got)]
+        assert len(got) % 10 == 0  # whole chunks only
+
+
+def test_corrupt_chunk_skipped_and_counted(tmp_path):
+    path = tmp_path / "b"
+    with BagWriter(path, flush_period_s=100.0) as w:
+        for i, m in enumerate(_messages(30)):
+            w.write(m.topic, m.msgtype, m.t_ns, m.data)
+            if i % 20 == 19:
+                w.flush()
+    from mcap.reader import make_reader
+
+    with open(path / "b.mcap", "rb") as f:
+        chunks = sorted(c.chunk_start_offset for c in make_reader(f).get_summary().chunk_indexes)
+    assert len(chunks) == 3
+    raw = bytearray((path / "b.mcap").read_bytes())
+    # Overwrite the first inner record header of the 2nd chunk (records start 49 bytes in).
+    raw[chunks[1] + 49: chunks[1] + 49 + 9] = b"\xff" * 9
+    (path / "b.mcap").write_bytes(bytes(raw))
+    report = ReadReport()
+    got = list(read_bag(path, report))  # never raises
+    assert report.skipped == 1 and not report.closed and report.errors
+    everything = _messages(30)
+    assert got == everything[:20] + everything[40:]  # the 2nd chunk's 20 messages are gone
+
+
+def test_garbage_and_empty_bags_never_raise(tmp_path):
+    (tmp_path / "g").mkdir()
+    (tmp_path / "g" / "g.mcap").write_bytes(b"not an mcap at all" * 100)
+    report = ReadReport()
+    assert list(read_bag(tmp_path / "g", report)) == [] and report.errors
+    (tmp_path / "e").mkdir()
+    report = ReadReport()
+    assert list(read_bag(tmp_path / "e", report)) == [] and report.errors
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "s.db3").write_bytes(b"\0" * 4096)
+    report = ReadReport()
+    assert list(read_bag(tmp_path / "s", report)) == []
+    with pytest.raises(FileNotFoundError):
+        list(read_bag(tmp_path / "missing"))
+
+
+_KILLED_WRITER = """
+import sys, time
+from arcell.recording.bag import BagWriter
+from rclpy.serialization import serialize_message
+from std_msgs.msg import String
+w = BagWriter(sys.argv[1], sys.argv[2], flush_period_s=0.3).open()
+i = 0
+while True:
+    w.write('/t', 'std_msgs/msg/String', time.time_ns(), serialize_message(String(data=str(i))))
+    print(i, time.time_ns(), flush=True)
+    i += 1
+    time.sleep(0.005)
+"""
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_sigkill_loses_only_unflushed_tail_then_repair(tmp_path, storage):
+    path = tmp_path / "k"
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(path), storage],
+                            stdout=subprocess.PIPE, text=True)
+    time.sleep(2.0)
+    proc.kill()
+    proc.wait()
+    lines = proc.stdout.read().split()
+    written = {int(lines[k]): int(lines[k + 1]) for k in range(0, len(lines) - 1, 2)}
+    last_ns = max(written.values())
+    report = ReadReport()
+    got = {int(deserialize_message(m.data, String).data) for m in read_bag(path, report)}
+    assert not report.closed
+    older = [i for i, t in written.items() if t < last_ns - 600_000_000]  # 2 x flush period
+    assert older and set(older) <= got
+    rep = repair_bag(path)
+    assert bag_is_closed(path) and rep.counts["/t"] == len(got)
+    assert (tmp_path / "k.damaged").exists()
+    assert repair_bag(path).messages == 0  # closed: left alone
+
+
+def test_recorder_params_defaults_match_names():
+    from arcell_msgs_py import names
+
+    expected = {names.image_topic("overhead"), names.camera_info_topic("overhead"),
+                names.image_topic("hand_eye"), names.camera_info_topic("hand_eye"), names.JOINT_STATES,
+                names.ANNOTATIONS, names.MASKED_IMAGE, names.GT_PART_POSES, names.PART_POSES, names.PART_IDS,
+                names.CLOCK, names.SIM_DIAGNOSTICS, names.COLLECTION_PROGRESS}
+    assert set(DEFAULT_TOPICS) == expected
+    for bad in ({"storage": "bag1"}, {"flush_period_s": 0.0}, {"topics": ("relative",)}, {"topics": ("/a", "/a")}):
+        with pytest.raises(ValueError):
+            RecorderParams(**bad)
