@@ -1,0 +1,93 @@
+"""Built-in products: every one loads clean, contacts follow the convention, truths are present."""
+
+from __future__ import annotations
+
+import itertools
+
+import fcl
+import manifold3d as mf
+import numpy as np
+import pytest
+import trimesh
+
+from arcell.products import list_products, load_product
+from arcell.products.geometry import CONTACT_TOL_M, MIN_GAP_M
+
+SMALL = ["motor_plate_bolts", "case_study_1"]
+
+
+def _fcl(mesh: trimesh.Trimesh) -> fcl.CollisionObject:
+    bvh = fcl.BVHModel()
+    bvh.beginModel(len(mesh.vertices), len(mesh.faces))
+    bvh.addSubModel(mesh.vertices, mesh.faces)
+    bvh.endModel()
+    return fcl.CollisionObject(bvh, fcl.Transform())
+
+
+def _manifold(mesh: trimesh.Trimesh) -> mf.Manifold:
+    return mf.Manifold(mf.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
+                               tri_verts=np.asarray(mesh.faces, np.uint32)))
+
+
+def contacts_and_overlaps(product) -> tuple[set[frozenset], float, float]:
+    """(pairs within CONTACT_TOL, largest pairwise overlap m^3, smallest non-contact gap m)."""
+    meshes = {p.id: p.mesh_in_product() for p in product.parts}
+    objs = {k: _fcl(m) for k, m in meshes.items()}
+    solids = {k: _manifold(m) for k, m in meshes.items()}
+    contacts, worst, least_gap = set(), 0.0, np.inf
+    for a, b in itertools.combinations(meshes, 2):
+        if not meshes[a].bounds[0].__le__(meshes[b].bounds[1] + MIN_GAP_M).all() or \
+                not meshes[b].bounds[0].__le__(meshes[a].bounds[1] + MIN_GAP_M).all():
+            continue
+        d = fcl.distance(objs[a], objs[b], fcl.DistanceRequest(), fcl.DistanceResult())
+        if d <= CONTACT_TOL_M:
+            contacts.add(frozenset((a, b)))
+            worst = max(worst, (solids[a] ^ solids[b]).volume())
+        else:
+            least_gap = min(least_gap, d)
+    return contacts, worst, least_gap
+
+
+def test_registry_lists_required_products():
+    names = list_products()
+    for n in SMALL:
+        assert n in names
+
+
+@pytest.mark.parametrize("name", SMALL)
+def test_small_builtins_contacts_exact(name):
+    p = load_product(name)
+    ids = set(p.ids)
+    for part in p.parts:
+        assert part.mesh.is_watertight and np.isfinite(part.mesh.vertices).all()
+        assert part.mesh.volume > 0 and part.resolved_mass > 0
+    assert p.truth["insertions"] and all(m in ids and f in ids for m, f in p.truth["insertions"])
+    contacts, worst, gap = contacts_and_overlaps(p)
+    assert contacts == {frozenset(c) for c in p.truth["contacts"]}
+    assert worst < 1e-12  # 1 mm^3 = 1e-9 m^3
+    assert gap >= MIN_GAP_M
+
+
+def test_case_study_1_matches_fig_3_13():
+    p = load_product("case_study_1")
+    assert p.ids == ["p1", "p2", "p3", "p4", "p5"]
+    M = np.zeros((5, 5), int)
+    for m, f in p.truth["insertions"]:
+        M[int(m[1]) - 1, int(f[1]) - 1] = 1
+    np.testing.assert_array_equal(M, [[0, 1, 1, 0, 1], [0] * 5, [0] * 5, [1, 0, 0, 0, 1], [0] * 5])
+
+
+def test_motor_plate_bolts_fig_4_3():
+    p = load_product("motor_plate_bolts")
+    assert p.ids == ["motor", "plate", "bolts"]
+    motor, plate, bolts = (p.part(i).mesh_in_product() for i in p.ids)
+    assert motor.bounds[1][2] > plate.bounds[1][2]  # shaft sticks up through the plate
+    assert motor.bounds[0][2] < bolts.bounds[0][2] < plate.bounds[0][2] < plate.bounds[1][2] < bolts.bounds[1][2]
+
+
+def test_builtin_copies_are_independent():
+    a = load_product("case_study_1")
+    a.parts[0].mesh.apply_translation([1, 0, 0])
+    a.parts[0].pose[0, 3] = 5.0
+    b = load_product("case_study_1")
+    assert b.parts[0].pose[0, 3] == 0.0 and b.parts[0].mesh.bounds[1][0] < 0.1
