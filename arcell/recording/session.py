@@ -1,0 +1,100 @@
+"""Collection-session plan: objects over the table's 3 x 8 = 24 positions x 8 orientations (§2.3.1).
+
+A session is a list of scenes; each scene places every selected object at its own
+grid position with one of 8 azimuths (45° apart, 0° along the table's x axis,
+counter-clockwise as in Fig 2.7). The order is stratified: for each object the
+first 24 scenes visit every position once with every orientation 3 times, and
+24 x 8 scenes visit every (position, orientation) pair exactly once, so a short
+session (``frames``) is still spread over the table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from arcell.params import doc
+
+
+@dataclasses.dataclass(frozen=True)
+class GridParams:
+    rows: int = doc("grid rows (along the table's x axis)", default=3)
+    cols: int = doc("grid columns (along the table's y axis)", default=8)
+    n_orientations: int = doc("azimuth patterns, evenly spaced over 360°", default=8)
+    center_xy: tuple[float, ...] = doc("grid centre in the table frame (m)", default=(0.45, 0.0))
+    pitch_xy: tuple[float, ...] = doc("distance between neighbouring positions along x, y (m)",
+                                      default=(0.09, 0.07))
+
+    def __post_init__(self):
+        if self.rows < 1 or self.cols < 1 or self.n_orientations < 1:
+            raise ValueError("rows, cols and n_orientations must be >= 1")
+        if len(self.center_xy) != 2 or len(self.pitch_xy) != 2:
+            raise ValueError("center_xy and pitch_xy take two numbers")
+        if min(self.pitch_xy) <= 0:
+            raise ValueError(f"pitch_xy must be > 0, got {self.pitch_xy}")
+
+    @property
+    def n_positions(self) -> int:
+        return self.rows * self.cols
+
+
+@dataclasses.dataclass(frozen=True)
+class Placement:
+    """One object on its pedestal in one scene."""
+
+    scene: int
+    label: str
+    position: int  # 0 .. rows*cols-1, row-major
+    row: int
+    col: int
+    x: float  # table frame, m
+    y: float
+    orientation: int  # 0 .. n_orientations-1
+    yaw_deg: float
+
+
+def grid_positions(grid: GridParams = GridParams()) -> np.ndarray:
+    """(rows*cols, 2) float: table (x, y) of each position, row-major."""
+    cx, cy = grid.center_xy
+    px, py = grid.pitch_xy
+    xs = cx + (np.arange(grid.rows) - (grid.rows - 1) / 2) * px
+    ys = cy + (np.arange(grid.cols) - (grid.cols - 1) / 2) * py
+    return np.array([(x, y) for x in xs for y in ys], dtype=np.float64)
+
+
+def plan_session(labels: Sequence[str], grid: GridParams = GridParams(), scenes: int | None = None,
+                 ) -> list[list[Placement]]:
+    """Scenes of a session; all (position, orientation) pairs per object when ``scenes`` is None.
+
+    Objects of one scene sit on distinct positions (spread evenly round the grid).
+    """
+    labels = list(labels)
+    if not labels:
+        raise ValueError("a session needs at least one object")
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"duplicate object labels {labels}")
+    n_pos, n_ori = grid.n_positions, grid.n_orientations
+    if len(labels) > n_pos:
+        raise ValueError(f"{len(labels)} objects do not fit on {n_pos} positions")
+    total = n_pos * n_ori
+    n_scenes = total if scenes is None else int(scenes)
+    if n_scenes < 1:
+        raise ValueError(f"scenes must be >= 1, got {scenes}")
+    xy = grid_positions(grid)
+    out = []
+    for s in range(n_scenes):
+        i = s % total
+        k, p = divmod(i, n_pos)
+        scene = []
+        for j, label in enumerate(labels):
+            pos = (p + j * n_pos // len(labels)) % n_pos
+            # (k + p) mod n_ori over k = 0..n_ori-1 visits every orientation at each position;
+            # j shifts objects so they do not all face the same way.
+            ori = (k + p + j) % n_ori
+            row, col = divmod(pos, grid.cols)
+            scene.append(Placement(s, label, pos, row, col, float(xy[pos, 0]), float(xy[pos, 1]), ori,
+                                   360.0 * ori / n_ori))
+        out.append(scene)
+    return out

@@ -1,0 +1,48 @@
+"""Session plan: 24 positions x 8 orientations, stratified order, distinct positions per scene."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from arcell.recording.session import GridParams, grid_positions, plan_session
+
+
+def test_grid_is_3_by_8_centred():
+    g = GridParams()
+    xy = grid_positions(g)
+    assert xy.shape == (24, 2)
+    assert np.allclose(xy.mean(axis=0), g.center_xy)
+    assert len({tuple(p) for p in np.round(xy, 6)}) == 24
+
+
+def test_full_session_covers_every_pair_once_per_object():
+    scenes = plan_session(["a", "b", "c"])
+    assert len(scenes) == 24 * 8
+    for label in "abc":
+        pairs = Counter((p.position, p.orientation) for s in scenes for p in s if p.label == label)
+        assert len(pairs) == 192 and set(pairs.values()) == {1}
+    for s in scenes:
+        assert len({p.position for p in s}) == len(s)  # objects never share a position
+    assert {p.yaw_deg for s in scenes for p in s} == {45.0 * k for k in range(8)}
+
+
+def test_short_session_is_stratified():
+    scenes = plan_session(["a"], scenes=24)
+    assert Counter(s[0].position for s in scenes) == Counter(range(24))
+    assert set(Counter(s[0].orientation for s in scenes).values()) == {3}
+
+
+def test_bad_plans_rejected():
+    with pytest.raises(ValueError):
+        plan_session([])
+    with pytest.raises(ValueError):
+        plan_session(["a", "a"])
+    with pytest.raises(ValueError):
+        plan_session([str(i) for i in range(25)])
+    with pytest.raises(ValueError):
+        plan_session(["a"], scenes=0)
+    with pytest.raises(ValueError):
+        GridParams(pitch_xy=(0.0, 0.1))
