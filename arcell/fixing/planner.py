@@ -262,6 +262,33 @@ class FixingPlan:
             "steps": [s.to_dict() for s in self.steps],
         }
 
+    @staticmethod
+    def from_dict(data: Mapping) -> FixingPlan:
+        """Inverse of to_dict (of a schema-validated arcell.fixing_plan/1 payload)."""
+        steps = []
+        for n, s in enumerate(data["steps"]):
+            up = check_direction(s["up"])
+            reach = s.get("reachable", {})
+            steps.append(FixingStep(
+                index=int(s.get("index", n + 2)),
+                added_part=s.get("added_part", ""),
+                reachable=tuple(int(reach.get(d, 0)) for d in DIRECTIONS),
+                direction=check_direction(s["posture"]),
+                bottom_part=s["fixed_part"],
+                fixed_parts=tuple(s["fixed_parts"]),
+                moving_parts=tuple(s["moving_parts"]),
+                up=up,
+                cog_height=float(s.get("cog_height", float("nan"))),
+                rotation=np.asarray(s["rotation"], dtype=np.float64) if "rotation" in s else rotation_up(up),
+                candidates=tuple(
+                    Candidate(c["posture"], tuple(c["fixed_parts"]), (), c["up"], c["fixed_part"],
+                              float(c["cog_height"]))
+                    for c in s.get("candidates", [])
+                ),
+            ))
+        return FixingPlan(data.get("product", ""), tuple(data["sequence"]), tuple(steps),
+                          bool(data.get("complete", True)), data.get("stop_reason", ""))
+
 
 def check_sequence(sequence: Sequence[str], ids: Sequence[str]) -> tuple[str, ...]:
     """The sequence as a tuple; FixingError naming the problem if it is empty, repeats or names unknown parts."""

@@ -1,0 +1,59 @@
+"""`arcell fix PRODUCT [--sequence ID,ID,...] [--json FILE]`: which part the soft jig fixes, in which posture."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+HELP = "plan which part the soft jig fixes, in which posture (no ROS needed)"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("product", help="built-in product name, product folder or scene file")
+    p.add_argument("--sequence", help="assembly order as comma-separated part ids (default: plan it first)")
+    p.add_argument("--json", type=Path, help="write the fixing plan (arcell.fixing_plan/1 data) to FILE")
+    p.add_argument("--params", type=Path, help="jig_planner params file (default params/jig_planner.yaml)")
+
+
+def run(args) -> int:
+    from arcell import params as params_mod
+    from arcell.fixing.planner import FixingError
+    from arcell.fixing.service import NODE_NAME, JigPlanner, JigPlannerParams, planned_sequence
+
+    try:
+        p = params_mod.load(JigPlannerParams, NODE_NAME, args.params)
+    except (OSError, ValueError) as exc:
+        print(f"arcell fix: bad params: {exc}", file=sys.stderr)
+        return 2
+    planner = JigPlanner(JigPlannerParams(natural_up=p.natural_up, follow_plan_directions=p.follow_plan_directions,
+                                          cog_tolerance=p.cog_tolerance))
+    try:
+        product, _, _ = planner.product_data(args.product)
+        if args.sequence is not None:
+            seq = [s.strip() for s in args.sequence.split(",") if s.strip()]
+            removal = None
+            print(f"{args.product}: given sequence {', '.join(seq) or '(empty)'}")
+        else:
+            seq, removal = planned_sequence(product)
+            print(f"{args.product}: planned sequence {', '.join(seq)}")
+        plan = planner.plan(args.product, seq, removal)
+    except FixingError as exc:
+        print(f"arcell fix: {exc}", file=sys.stderr)
+        return 1
+    print(f"  step 1: {plan.sequence[0]} (first part)")
+    for s in plan.steps:
+        moving = "+".join(s.moving_parts)
+        fixed = "+".join(s.fixed_parts)
+        print(f"  step {s.index}: fixed part {s.bottom_part} (on the jig: {fixed}), posture {s.direction}, "
+              f"{s.up} up / {s.down} face down, CoG {s.cog_height * 1e3:.1f} mm; lower {moving} onto it")
+    if not plan.complete:
+        print(f"  stopped: {plan.stop_reason}")
+    if args.json is not None:
+        from arcell_msgs_py.fixing import plan_to_data
+
+        data = plan_to_data(plan)
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(data, indent=1) + "\n")
+        print(f"wrote {args.json}")
+    return 0 if plan.complete else 1

@@ -1,0 +1,222 @@
+"""The jig planner's ROS-free core: params, products and relations in, a fixing plan out.
+
+Used by the jig_planner node and the `arcell fix` command. Relations (C, M) come from the
+sequence planner's extraction (arcell.planning); they are computed once per product and cached.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from arcell.fixing.planner import (
+    DIRECTIONS,
+    FixingError,
+    FixingPlan,
+    MassProps,
+    Tolerances,
+    check_direction,
+    mass_props_from_product,
+    opposite,
+    plan_fixing,
+)
+from arcell.params import doc
+
+log = logging.getLogger(__name__)
+
+NODE_NAME = "jig_planner"
+
+
+@dataclass(frozen=True)
+class JigPlannerParams:
+    """Parameters of the jig_planner node (and the defaults of `arcell fix`)."""
+
+    product: str = doc("only accept assembly plans for this product (built-in name or folder); empty: any", default="")
+    natural_up: str = doc("product axis that is up as the product is modelled (Table 4.2 keeps it up); 'none': CoG picks both signs", default="+z")
+    follow_plan_directions: bool = doc("serve the assembly direction the sequence planner chose for each step", default=True)
+    cog_tolerance: float = doc("m: CoG heights closer than this tie (earlier candidate wins)", default=1e-6)
+
+    def __post_init__(self) -> None:
+        if self.natural_up != "none" and self.natural_up not in DIRECTIONS:
+            raise ValueError(f"natural_up must be one of {', '.join(DIRECTIONS)} or 'none', got {self.natural_up!r}")
+        if not (np.isfinite(self.cog_tolerance) and self.cog_tolerance >= 0):
+            raise ValueError(f"cog_tolerance must be >= 0, got {self.cog_tolerance}")
+
+    @property
+    def up(self) -> str | None:
+        return None if self.natural_up == "none" else self.natural_up
+
+
+@dataclass(frozen=True)
+class RelationArrays:
+    """What Algorithm 1 needs from relation extraction: ids, C (n, n), M direction -> (n, n)."""
+
+    ids: tuple[str, ...]
+    C: np.ndarray
+    M: Mapping[str, np.ndarray]
+
+
+def relation_arrays(rel) -> RelationArrays:
+    """Adapt the sequence planner's Relations object (ids, C, M per direction) to RelationArrays."""
+    ids = tuple(rel.ids)
+    C = np.asarray(rel.C)
+    M_raw = rel.M
+    M = {}
+    for d in DIRECTIONS:
+        M[d] = np.asarray(_direction_entry(M_raw, d))
+    return RelationArrays(ids, C, M)
+
+
+def _direction_entry(M_raw, d: str):
+    if isinstance(M_raw, Mapping):
+        for key in (d, d[1] + d[0], d.replace("+", "")):
+            if key in M_raw:
+                return M_raw[key]
+        raise FixingError(f"relations give no interference-free matrix for {d}: keys {sorted(M_raw)}")
+    arr = np.asarray(M_raw)  # (6, n, n) in DIRECTIONS order
+    if arr.ndim != 3 or arr.shape[0] != len(DIRECTIONS):
+        raise FixingError(f"relations M must map directions or be (6, n, n), got shape {arr.shape}")
+    return arr[DIRECTIONS.index(d)]
+
+
+def extract_relations(product) -> RelationArrays:
+    """C and M of a product from the sequence planner's extraction (falls back to the product's truth)."""
+    try:
+        from arcell.planning import extract_relations as _extract  # heavy (fcl); only when needed
+    except ImportError:
+        if product.truth.get("interference_free") is not None and product.truth.get("contacts") is not None:
+            log.warning("arcell.planning.extract_relations not available: using %s's ground-truth relations",
+                        product.name)
+            return relations_from_truth(product)
+        raise FixingError("relation extraction (arcell.planning.extract_relations) is not available") from None
+    return relation_arrays(_extract(product))
+
+
+def relations_from_truth(product) -> RelationArrays:
+    """C and M from a built-in product's truth['contacts'] and truth['interference_free'] (Fig 4.3 layout)."""
+    ids = tuple(product.ids)
+    index = {p: n for n, p in enumerate(ids)}
+    n = len(ids)
+    C = np.zeros((n, n), dtype=np.int8)
+    for a, b in product.truth["contacts"]:
+        C[index[a], index[b]] = 1
+    M = {d: np.zeros((n, n), dtype=np.int8) for d in DIRECTIONS}
+    for d, pairs in product.truth["interference_free"].items():
+        for a, b in pairs:
+            M[check_direction(d)][index[a], index[b]] = 1
+    return RelationArrays(ids, C, M)
+
+
+@dataclass(frozen=True)
+class AssemblyRequest:
+    """What a fixing plan is planned from: product, order and (optional) per-step removal directions."""
+
+    product: str
+    sequence: tuple[str, ...]
+    removal_directions: tuple[str | None, ...] | None = None
+
+
+def request_from_assembly_plan(data: Mapping) -> AssemblyRequest:
+    """Read an arcell.assembly_plan/1 payload ``data`` (already schema-validated by the sender's module).
+
+    Fields used: product, order (part ids in assembly order) and, when present, directions: one per
+    part of ``order``, the direction the part moves in when it is assembled (entry 0 may be None);
+    Algorithm 1 works with the opposite one, the direction it leaves the parts before it.
+    """
+    if not isinstance(data, Mapping):
+        raise FixingError("assembly plan payload is not an object")
+    product = data.get("product")
+    if not isinstance(product, str) or not product:
+        raise FixingError("assembly plan names no product")
+    order = data.get("order", data.get("sequence"))
+    if not isinstance(order, (list, tuple)) or not all(isinstance(p, str) for p in order):
+        raise FixingError("assembly plan has no order (list of part ids)")
+    dirs = data.get("directions")
+    removal = None
+    if dirs is not None:
+        if not isinstance(dirs, (list, tuple)) or len(dirs) != len(order):
+            raise FixingError(f"assembly plan has {len(dirs) if isinstance(dirs, (list, tuple)) else 'no list of'} "
+                              f"directions for {len(order)} parts")
+        removal = tuple(None if d in (None, "") else opposite(_direction(d)) for d in dirs)
+    return AssemblyRequest(product, tuple(order), removal)
+
+
+def _direction(d) -> str:
+    if isinstance(d, str):
+        try:
+            return check_direction(d)
+        except ValueError as exc:
+            raise FixingError(str(exc)) from None
+    v = np.asarray(d, dtype=float).reshape(-1)
+    if v.shape != (3,) or not np.all(np.isfinite(v)) or np.linalg.norm(v) == 0:
+        raise FixingError(f"direction must be a label or a 3-vector, got {d!r}")
+    k = int(np.argmax(np.abs(v)))
+    return ("+" if v[k] > 0 else "-") + "xyz"[k]
+
+
+class JigPlanner:
+    """Plans fixing for assembly sequences of products; caches products, relations, mass properties.
+
+    load_product(name) -> Product and relations(product) -> RelationArrays are injectable (tests).
+    """
+
+    def __init__(self, params: JigPlannerParams = JigPlannerParams(),
+                 load_product: Callable | None = None, relations: Callable | None = None):
+        self.params = params
+        self._load_product = load_product
+        self._relations = relations or extract_relations
+        self._cache: dict[str, tuple[object, RelationArrays, dict[str, MassProps]]] = {}
+
+    def with_params(self, params: JigPlannerParams) -> JigPlanner:
+        """A planner with other params sharing this one's caches (they do not depend on params)."""
+        other = JigPlanner(params, self._load_product, self._relations)
+        other._cache = self._cache
+        return other
+
+    def product_data(self, name: str):
+        """(product, relations, mass props) of a product, computed once."""
+        if name not in self._cache:
+            load = self._load_product
+            if load is None:
+                from arcell.products import load_product as load
+            try:
+                product = load(name)
+            except FileNotFoundError as exc:
+                raise FixingError(f"unknown product {name!r}: {exc}") from None
+            except (KeyError, ValueError) as exc:
+                raise FixingError(f"cannot load product {name!r}: {exc}") from None
+            rel = self._relations(product)
+            self._cache[name] = (product, rel, mass_props_from_product(product))
+        return self._cache[name]
+
+    def plan(self, product: str, sequence: Sequence[str],
+             removal_directions: Sequence[str | None] | None = None) -> FixingPlan:
+        """Algorithm 1 for ``sequence`` of ``product``; FixingError on bad input."""
+        if self.params.product and product != self.params.product:
+            raise FixingError(f"plan is for product {product!r}, this planner serves {self.params.product!r}")
+        _, rel, props = self.product_data(product)
+        dirs = removal_directions if self.params.follow_plan_directions else None
+        return plan_fixing(sequence, rel.ids, rel.C, rel.M, props, product=product, removal_directions=dirs,
+                           natural_up=self.params.up, tol=Tolerances(cog=self.params.cog_tolerance))
+
+    def plan_request(self, req: AssemblyRequest) -> FixingPlan:
+        return self.plan(req.product, req.sequence, req.removal_directions)
+
+
+def planned_sequence(product) -> tuple[list[str], list[str | None] | None]:
+    """An assembly order (and per-step removal directions) from the sequence planner (arcell.planning)."""
+    import arcell.planning as planning
+
+    fn = getattr(planning, "plan_sequence", None)
+    if fn is None:
+        raise FixingError("the sequence planner (arcell.planning.plan_sequence) is not available: pass --sequence")
+    result = fn(product)
+    data = result.to_dict() if hasattr(result, "to_dict") else result
+    if isinstance(data, Mapping):
+        data = {"product": product.name, **data}
+        req = request_from_assembly_plan(data)
+        return list(req.sequence), (list(req.removal_directions) if req.removal_directions else None)
+    return list(data), None

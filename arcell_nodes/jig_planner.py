@@ -1,0 +1,123 @@
+"""Jig planner node: assembly plan in (latched), fixing plan out (latched), ~/plan replans on demand.
+
+Every new assembly plan on names.ASSEMBLY_PLAN is planned at once (Algorithm 1, arcell.fixing).
+Bad input (unknown parts, empty sequence, a plan for another product, a payload that does not
+parse) is logged; the node keeps its last good fixing plan on names.FIXING_PLAN and keeps serving.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from arcell.fixing.planner import FixingError, FixingPlan
+from arcell.fixing.service import JigPlanner, JigPlannerParams, request_from_assembly_plan
+from arcell_msgs_py import names, schemas
+from arcell_msgs_py.fixing import plan_to_msg
+from arcell_msgs_py.params import ParamBinding
+
+PARAMS_CLASS = JigPlannerParams
+ASSEMBLY_SCHEMA_NAME = "arcell.assembly_plan"
+
+
+def assembly_plan_data(msg: String) -> dict:
+    """The ``data`` of an arcell.assembly_plan/1 message, validated by the sequence planner's schema."""
+    try:
+        from arcell_msgs_py.plan import ASSEMBLY_PLAN
+    except ImportError:
+        ASSEMBLY_PLAN = None
+    if ASSEMBLY_PLAN is not None:
+        return schemas.from_msg(ASSEMBLY_PLAN, msg)
+    try:  # the schema module is not there: check the envelope by hand
+        env = json.loads(msg.data)
+    except json.JSONDecodeError as exc:
+        raise schemas.SchemaError(f"assembly plan is not JSON: {exc}") from None
+    if not isinstance(env, dict) or not str(env.get("schema", "")).startswith(ASSEMBLY_SCHEMA_NAME + "/"):
+        raise schemas.SchemaError(f"expected schema {ASSEMBLY_SCHEMA_NAME}/1")
+    return env.get("data")
+
+
+def summary(plan: FixingPlan) -> str:
+    steps = "; ".join(f"{s.index}: {'+'.join(s.moving_parts)} onto {s.bottom_part} ({s.direction}, {s.up} up)"
+                      for s in plan.steps)
+    tail = "" if plan.complete else f" [stopped: {plan.stop_reason}]"
+    return f"{plan.product}: {len(plan.steps)} step(s) {steps}{tail}"
+
+
+class JigPlannerNode(Node):
+    def __init__(self):
+        super().__init__(names.JIG_PLANNER)
+        self.binding = ParamBinding(self, JigPlannerParams, on_change=self._on_params)
+        self.core = JigPlanner(self.binding.params)
+        self.assembly: dict | None = None  # the last assembly plan received (may be bad)
+        self.fixing: FixingPlan | None = None  # the last good fixing plan (published, latched)
+        self._pub = self.create_publisher(String, names.FIXING_PLAN, names.QOS_LATCHED)
+        self.create_subscription(String, names.ASSEMBLY_PLAN, self._on_assembly_plan, names.QOS_LATCHED)
+        self.create_service(Trigger, "~/plan", self._on_plan)
+        self.get_logger().info(f"waiting for assembly plans on {names.ASSEMBLY_PLAN}")
+
+    def _on_params(self, params: JigPlannerParams) -> None:
+        self.core = self.core.with_params(params)
+
+    def replan(self) -> tuple[bool, str]:
+        """Plan the last assembly plan; publish on success. (ok, message)."""
+        if self.assembly is None:
+            return False, f"no assembly plan received on {names.ASSEMBLY_PLAN} yet"
+        try:
+            req = request_from_assembly_plan(self.assembly)
+            plan = self.core.plan_request(req)
+            msg = plan_to_msg(plan, source={"assembly_plan": {"product": req.product, "order": list(req.sequence)}})
+        except (FixingError, schemas.SchemaError) as exc:
+            kept = f"; keeping the last good fixing plan ({self.fixing.product})" if self.fixing else ""
+            return False, f"cannot plan fixing: {exc}{kept}"
+        self._pub.publish(msg)
+        self.fixing = plan
+        return True, summary(plan)
+
+    def _on_assembly_plan(self, msg: String) -> None:
+        try:
+            self.assembly = assembly_plan_data(msg)
+        except schemas.SchemaError as exc:
+            self.assembly = None
+            self.get_logger().error(f"ignoring assembly plan: {exc}")
+            return
+        ok, text = self.replan()
+        if ok:
+            self.get_logger().info(f"fixing plan published: {text}")
+        else:
+            self.get_logger().error(text)
+
+    def _on_plan(self, request, response):
+        response.success, response.message = self.replan()
+        if not response.success:
+            self.get_logger().warning(response.message)
+        return response
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    rc = 0
+    try:
+        node = JigPlannerNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as exc:  # invalid parameters
+        print(f"{names.JIG_PLANNER}: {exc}", file=sys.stderr)
+        rc = 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())
