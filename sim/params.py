@@ -1,0 +1,120 @@
+"""Parameters of the simulated cell (the cell_sim node's parameters)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from arcell.params import doc
+
+RENDERERS = ("tiny", "egl")
+ROBOT_VISUALS = ("light", "full")
+
+
+def _vec(name: str, value, n: int) -> None:
+    if len(value) != n or not all(math.isfinite(float(v)) for v in value):
+        raise ValueError(f"{name} must be {n} finite numbers, got {list(value)}")
+
+
+@dataclass(frozen=True)
+class CellParams:
+    """Everything that shapes the simulated cell. Lengths in metres, angles in rad, masses in kg."""
+
+    physics_hz: int = doc("physics steps per simulated second", default=240)
+    real_time: bool = doc("node: pace the simulation to wall-clock time (false: as fast as possible)", default=True)
+    camera_rate_hz: float = doc("rendered frames per camera per simulated second", default=10.0)
+    joint_state_rate_hz: float = doc("node: JointState publish rate (sim time)", default=50.0)
+    part_pose_rate_hz: float = doc("node: part pose PoseArray publish rate (sim time)", default=10.0)
+    clock_rate_hz: float = doc("node: /clock publish rate (sim time)", default=100.0)
+    render_workers: bool = doc("node: render each camera in its own process mirroring the scene", default=True)
+    renderer: str = doc("'tiny' (TinyRenderer) or 'egl' (EGL plugin, software without a GPU)", default="egl")
+    robot_visual: str = doc("'light' renders the arms with their collision meshes (4x faster), 'full' with the visual meshes", default="light")
+    shadows: bool = doc("render shadows (about 2x slower)", default=False)
+    camera_near: float = doc("near clipping plane", default=0.02)
+    camera_far: float = doc("far clipping plane", default=4.0)
+    hand_eye_width: int = doc("hand-eye image width px", default=640)
+    hand_eye_height: int = doc("hand-eye image height px", default=480)
+    hand_eye_fx: float = doc("hand-eye focal length x px (RealSense D435 colour ~615)", default=615.0)
+    hand_eye_fy: float = doc("hand-eye focal length y px", default=615.0)
+    hand_eye_cx: float = doc("hand-eye principal point x px", default=320.0)
+    hand_eye_cy: float = doc("hand-eye principal point y px", default=240.0)
+    hand_eye_offset: list[float] = doc("hand-eye optical centre in the panda_hand frame (x, y, z); it looks along hand z",
+                                       default_factory=lambda: [0.065, 0.0, 0.02])
+    overhead_width: int = doc("overhead image width px", default=640)
+    overhead_height: int = doc("overhead image height px", default=480)
+    overhead_fx: float = doc("overhead focal length x px", default=554.0)
+    overhead_fy: float = doc("overhead focal length y px", default=554.0)
+    overhead_cx: float = doc("overhead principal point x px", default=320.0)
+    overhead_cy: float = doc("overhead principal point y px", default=240.0)
+    overhead_eye: list[float] = doc("overhead camera position (world)", default_factory=lambda: [0.5, 0.0, 1.3])
+    overhead_target: list[float] = doc("point the overhead camera looks at (world)", default_factory=lambda: [0.5, 0.0, 0.0])
+    arm_spacing: float = doc("distance between the two arm bases (on the shared base, along world y)", default=0.6)
+    arm_max_force: float = doc("joint motor force limit N*m (Panda: 87)", default=87.0)
+    arm_max_speed: float = doc("joint speed used for scripted moves rad/s", default=1.0)
+    arm_home: list[float] = doc("home joint positions of each arm (7)",
+                                default_factory=lambda: [0.0, -0.5, 0.0, -2.2, 0.0, 1.7, 0.785])
+    gripper_force: float = doc("finger motor force N", default=40.0)
+    stage_xy: list[float] = doc("rotating stage centre on the table (x, y)", default_factory=lambda: [0.55, -0.3])
+    stage_radius: float = doc("turntable radius", default=0.1)
+    stage_height: float = doc("turntable top height above the table", default=0.06)
+    stage_max_speed: float = doc("turntable speed limit rad/s", default=1.0)
+    jig_xy: list[float] = doc("soft jig centre on the table (x, y)", default_factory=lambda: [0.55, 0.0])
+    jig_radius: float = doc("soft jig membrane radius (dissertation: 160 mm diameter)", default=0.08)
+    jig_height: float = doc("soft jig bed top height above the table", default=0.06)
+    jig_bed_stiffness: float = doc("vented bed contact stiffness N/m per contact point (compliant)", default=150.0)
+    jig_bed_damping: float = doc("vented bed contact damping N*s/m", default=5.0)
+    jig_friction: float = doc("membrane friction coefficient (silicone, high)", default=1.0)
+    jig_vacuum_pressure: float = doc("confining pressure when evacuated Pa (dissertation: about 90 kPa)", default=90000.0)
+    jig_hold_efficiency: float = doc("fraction of the confining pressure that acts as holding stress on the footprint", default=0.2)
+    jig_conform_depth: float = doc("depth the membrane wraps up the part's sides when pressed in", default=0.006)
+    jig_filter_steps: int = doc("physics steps the external load is averaged over before a break-out is decided", default=12)
+    tray_xy: list[float] = doc("part tray centre on the table (x, y)", default_factory=lambda: [0.4, 0.4])
+    tray_rows: int = doc("tray slot rows", default=2)
+    tray_cols: int = doc("tray slot columns", default=3)
+    tray_pitch: float = doc("tray slot spacing", default=0.09)
+    part_density: float = doc("density used when a part has no mass kg/m^3", default=1200.0)
+    part_friction: float = doc("part lateral friction", default=0.8)
+    seed: int = doc("random seed", default=0)
+
+    def __post_init__(self) -> None:
+        if self.physics_hz < 30 or self.physics_hz > 2000:
+            raise ValueError(f"physics_hz must be in [30, 2000], got {self.physics_hz}")
+        for name in ("camera_rate_hz", "joint_state_rate_hz", "part_pose_rate_hz", "clock_rate_hz"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v <= self.physics_hz):
+                raise ValueError(f"{name} must be in [0, physics_hz], got {v}")
+        if self.renderer not in RENDERERS:
+            raise ValueError(f"renderer must be one of {RENDERERS}, got {self.renderer!r}")
+        if self.robot_visual not in ROBOT_VISUALS:
+            raise ValueError(f"robot_visual must be one of {ROBOT_VISUALS}, got {self.robot_visual!r}")
+        for cam in ("hand_eye", "overhead"):
+            w, h = getattr(self, f"{cam}_width"), getattr(self, f"{cam}_height")
+            if not (8 <= w <= 4096 and 8 <= h <= 4096):
+                raise ValueError(f"{cam} image size must be in [8, 4096], got {w}x{h}")
+            for k in ("fx", "fy"):
+                if not getattr(self, f"{cam}_{k}") > 0:
+                    raise ValueError(f"{cam}_{k} must be > 0")
+        if not 0 < self.camera_near < self.camera_far:
+            raise ValueError("need 0 < camera_near < camera_far")
+        _vec("hand_eye_offset", self.hand_eye_offset, 3)
+        _vec("overhead_eye", self.overhead_eye, 3)
+        _vec("overhead_target", self.overhead_target, 3)
+        _vec("arm_home", self.arm_home, 7)
+        for name in ("stage_xy", "jig_xy", "tray_xy"):
+            _vec(name, getattr(self, name), 2)
+        for name in ("arm_spacing", "arm_max_force", "arm_max_speed", "gripper_force", "stage_radius",
+                     "stage_height", "stage_max_speed", "jig_radius", "jig_height", "jig_bed_stiffness",
+                     "jig_bed_damping", "jig_friction", "tray_pitch", "part_density", "part_friction"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v}")
+        if not 0 <= self.jig_hold_efficiency <= 1:
+            raise ValueError(f"jig_hold_efficiency must be in [0, 1], got {self.jig_hold_efficiency}")
+        if not (self.jig_vacuum_pressure >= 0 and self.jig_conform_depth >= 0):
+            raise ValueError("jig_vacuum_pressure and jig_conform_depth must be >= 0")
+        if self.jig_filter_steps < 1 or self.tray_rows < 1 or self.tray_cols < 1:
+            raise ValueError("jig_filter_steps, tray_rows, tray_cols must be >= 1")
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.physics_hz

@@ -1,0 +1,82 @@
+"""The dual-arm robot: two pybullet_data Franka Pandas on a shared base, joint position control."""
+
+from __future__ import annotations
+
+import hashlib
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pybullet_data
+
+from sim.names import arm_joint_names, finger_joint_names
+
+FINGER_OPEN = 0.04
+EE_LINK = "panda_grasptarget"
+HAND_LINK = "panda_hand"
+
+
+def panda_urdf(visual: str = "light") -> str:
+    """Path of the Panda URDF; 'light' swaps the 10 MB visual meshes for the collision meshes.
+
+    The light variant renders ~4x faster (triangle count dominates TinyRenderer/EGL cost here). It is
+    written once per machine to the temp dir, pointing at pybullet_data by absolute path.
+    """
+    src = Path(pybullet_data.getDataPath()) / "franka_panda" / "panda.urdf"
+    if visual == "full":
+        return str(src)
+    text = src.read_text()
+    text = text.replace("package://meshes/visual/", "package://meshes/collision/")
+    text = text.replace("package://", f"{src.parent}/")
+    digest = hashlib.sha1(text.encode()).hexdigest()[:12]
+    out = Path(tempfile.gettempdir()) / f"arcell_panda_light_{digest}.urdf"
+    if not out.exists():
+        tmp = out.with_suffix(f".{np.random.randint(1 << 30)}.tmp")
+        tmp.write_text(text)
+        tmp.replace(out)  # atomic: parallel cells may race here
+    return str(out)
+
+
+@dataclass
+class Arm:
+    """Indices of one loaded Panda. joints: 7 arm joint indices; fingers: 2 finger joint indices."""
+
+    name: str
+    body: int
+    joints: list[int]
+    fingers: list[int]
+    ee_link: int
+    hand_link: int
+    finger_links: list[int]
+    lower: np.ndarray
+    upper: np.ndarray
+
+    @property
+    def joint_names(self) -> list[str]:
+        return arm_joint_names(self.name)
+
+    @property
+    def finger_names(self) -> list[str]:
+        return finger_joint_names(self.name)
+
+
+def load_arm(client, name: str, base_xyz, base_yaw: float, visual: str) -> Arm:
+    orn = client.getQuaternionFromEuler([0.0, 0.0, base_yaw])
+    body = client.loadURDF(panda_urdf(visual), list(base_xyz), orn, useFixedBase=True,
+                           flags=client.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT)
+    by_joint, by_link = {}, {}
+    for j in range(client.getNumJoints(body)):
+        info = client.getJointInfo(body, j)
+        by_joint[info[1].decode()] = j
+        by_link[info[12].decode()] = j
+    joints = [by_joint[f"panda_joint{i}"] for i in range(1, 8)]
+    fingers = [by_joint["panda_finger_joint1"], by_joint["panda_finger_joint2"]]
+    lower = np.array([client.getJointInfo(body, j)[8] for j in joints])
+    upper = np.array([client.getJointInfo(body, j)[9] for j in joints])
+    for j in range(client.getNumJoints(body)):
+        client.changeDynamics(body, j, linearDamping=0.0, angularDamping=0.0)
+    for f in fingers:
+        client.changeDynamics(body, f, lateralFriction=1.2, spinningFriction=0.01)
+    return Arm(name, body, joints, fingers, by_link[EE_LINK], by_link[HAND_LINK],
+               [by_link["panda_leftfinger"], by_link["panda_rightfinger"]], lower, upper)
