@@ -60,13 +60,17 @@ class RelationArrays:
 
 
 def relation_arrays(rel) -> RelationArrays:
-    """Adapt the sequence planner's Relations object (ids, C, M per direction) to RelationArrays."""
+    """Adapt the sequence planner's Relations (arcell.planning.relations) to RelationArrays.
+
+    Its ``contact`` (bool, symmetric) is the contact matrix of Eq 4.1 (its ``C`` is the degree of
+    constraint of Eq 3.1, non-zero only on contacts, used when ``contact`` is absent). Its
+    ``M[d][i, j]`` (i assembled along d with j in place) is Fig 4.3 (c)'s layout: j leaves i along d.
+    """
     ids = tuple(rel.ids)
-    C = np.asarray(rel.C)
-    M_raw = rel.M
-    M = {}
-    for d in DIRECTIONS:
-        M[d] = np.asarray(_direction_entry(M_raw, d))
+    contact = getattr(rel, "contact", None)
+    C = np.asarray(contact if contact is not None else rel.C)
+    C = (C > 0).astype(np.int8)
+    M = {d: (np.asarray(_direction_entry(rel.M, d)) > 0).astype(np.int8) for d in DIRECTIONS}
     return RelationArrays(ids, C, M)
 
 
@@ -85,7 +89,7 @@ def _direction_entry(M_raw, d: str):
 def extract_relations(product) -> RelationArrays:
     """C and M of a product from the sequence planner's extraction (falls back to the product's truth)."""
     try:
-        from arcell.planning import extract_relations as _extract  # heavy (fcl); only when needed
+        from arcell.planning.relations import extract_relations as _extract  # heavy; only when needed
     except ImportError:
         if product.truth.get("interference_free") is not None and product.truth.get("contacts") is not None:
             log.warning("arcell.planning.extract_relations not available: using %s's ground-truth relations",

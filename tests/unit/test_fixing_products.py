@@ -29,14 +29,15 @@ def _reorder(ids, A, order):
 
 
 def test_fig_4_3_matrices_from_relation_extraction():
-    planning = pytest.importorskip("arcell.planning")
-    if not hasattr(planning, "extract_relations"):
-        pytest.skip("arcell.planning.extract_relations not there yet")
-    rel = service.relation_arrays(planning.extract_relations(load_product("motor_plate_bolts")))
+    relations = pytest.importorskip("arcell.planning.relations")
+    rel = service.relation_arrays(relations.extract_relations(load_product("motor_plate_bolts")))
     assert sorted(rel.ids) == sorted(IDS)
-    C = (_reorder(rel.ids, rel.C, IDS) > 0).astype(int)
-    diffs = [f"C[{IDS[i]},{IDS[k]}] = {C[i, k]}, Fig 4.3 (b): {C_FIG[i, k]}"
-             for i in range(3) for k in range(3) if C[i, k] != C_FIG[i, k]]
+    # Fig 4.3 (b) lists each touching pair once; the extraction's contact is symmetric. Eq 4.1 only
+    # uses C + Cᵀ, so that is what must agree.
+    C = (_reorder(rel.ids, rel.C + rel.C.T, IDS) > 0).astype(int)
+    C_sym = ((C_FIG + C_FIG.T) > 0).astype(int)
+    diffs = [f"(C+Cᵀ)[{IDS[i]},{IDS[k]}] = {C[i, k]}, Fig 4.3 (b): {C_sym[i, k]}"
+             for i in range(3) for k in range(3) if C[i, k] != C_sym[i, k]]
     for d in fx.DIRECTIONS:
         M = (_reorder(rel.ids, rel.M[d], IDS) > 0).astype(int)
         diffs += [f"M[{d}][{IDS[i]},{IDS[k]}] = {M[i, k]}, Fig 4.3 (c): {M_FIG[d][i, k]}"
