@@ -1,0 +1,102 @@
+"""`arcell dataset BAG -o DIR`: replay a bag's images through the annotator into a COCO dataset."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+from pathlib import Path
+
+HELP = "replay a bag through the annotator into a COCO dataset"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("bag", type=Path, help="rosbag2 folder (mcap or sqlite3; a killed recording is fine)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="dataset folder to write")
+    p.add_argument("--camera", default=None, help="camera whose images are replayed (default: annotator's)")
+    p.add_argument("--method", choices=("multi", "single"), default=None, help="annotation method")
+    p.add_argument("--annotator-params", type=Path, default=None,
+                   help="annotator params file (default params/annotator.yaml when present)")
+    p.add_argument("--objects", type=Path, default=None, help="object database YAML (default params/objects.yaml)")
+    p.add_argument("--all", action="store_true",
+                   help="keep every annotated frame (default: only new viewpoints, appendix A.2)")
+    p.add_argument("--force", action="store_true", help="write into an existing non-empty output folder")
+
+
+def _annotator_params(args):
+    from arcell import params
+    from arcell.perception.annotator import AnnotatorParams
+
+    path = args.annotator_params
+    if path is None and (params.PARAMS_DIR / "annotator.yaml").exists():
+        path = params.PARAMS_DIR / "annotator.yaml"
+    p = params.load(AnnotatorParams, "annotator", path) if path is not None else AnnotatorParams()
+    changes = {}
+    if args.camera:
+        changes["camera"] = args.camera
+    if args.method:
+        changes["method"] = args.method
+    if args.objects:
+        changes["objects_file"] = str(args.objects)
+    return dataclasses.replace(p, **changes) if changes else p
+
+
+def novelty_filter():
+    """is_novel(detection) from the perception coverage filter (appendix A.2), or None if absent."""
+    try:
+        from arcell.perception import coverage
+    except ImportError:
+        return None
+    tracker = coverage.CoverageTracker() if hasattr(coverage, "CoverageTracker") else None
+    if tracker is None or not hasattr(tracker, "offer_detection"):
+        return None
+    return tracker.offer_detection
+
+
+def run(args) -> int:
+    logging.basicConfig(level=logging.ERROR)
+    from arcell.perception.annotator import Annotator
+    from arcell.perception.objects import load_db
+    from arcell.recording.replay import export_dataset
+
+    if not args.bag.exists():
+        print(f"arcell dataset: no bag at {args.bag}", file=sys.stderr)
+        return 2
+    if args.output.exists() and any(args.output.iterdir()) and not args.force:
+        print(f"arcell dataset: {args.output} is not empty (use --force)", file=sys.stderr)
+        return 2
+    try:
+        p = _annotator_params(args)
+        db = load_db(p.objects_file or None)
+    except (ValueError, OSError) as exc:
+        print(f"arcell dataset: {exc}", file=sys.stderr)
+        return 2
+    image_topic = f"/cell/{p.camera}/image_raw"
+    info_topic = f"/cell/{p.camera}/camera_info"
+    is_novel = None if args.all else novelty_filter()
+    if not args.all and is_novel is None:
+        print("arcell dataset: no coverage filter available; keeping every annotated frame", file=sys.stderr)
+
+    def progress(n: int) -> None:
+        if n % 10 == 0:
+            print(f"\r  {n} frame(s) replayed", end="", file=sys.stderr, flush=True)
+
+    report = export_dataset(args.bag, args.output, lambda intr: Annotator(db, intr, p),
+                            image_topic=image_topic, info_topic=info_topic, categories=db.labels,
+                            is_novel=is_novel, progress=progress)
+    print("", file=sys.stderr)
+    (args.output / "report.json").write_text(json.dumps(report.as_dict(), indent=1))
+    c = report.counts
+    print(f"{args.output}: {c['images']} image(s), {c['annotations']} annotation(s) from {c['frames']} frame(s) "
+          f"of {image_topic}")
+    skipped = {k: v for k, v in sorted(c.items()) if k not in ("images", "annotations", "frames") and v
+               and not k.startswith("annotator_")}
+    if skipped:
+        print("skipped: " + ", ".join(f"{k} {v}" for k, v in skipped.items()))
+    b = report.bag
+    if not b.closed or b.skipped:
+        print(f"bag: {'not closed, ' if not b.closed else ''}{'truncated, ' if b.truncated else ''}"
+              f"{b.skipped} unreadable part(s) skipped; {b.messages} message(s) recovered")
+    return 0
