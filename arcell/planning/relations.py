@@ -1,0 +1,679 @@
+"""Two-part relations from meshes (§3.4): interference-free (M), insertion (I) and degree-of-constraint (C).
+
+Everything is computed from rays cast along the three product axes on a regular grid
+(``Tolerances.grid`` apart): for each part and axis the rasteriser records every crossing of
+a ray with the part's surface (depth and outward normal), sorted per ray. From these layers:
+
+* M, the sweep: part i arrives along +a from -infinity; it collides with part j iff on some
+  ray shared by both, j has material below i's top, beyond their overlap in the assembled
+  pose (the adaptive baseline of §3.4.1) by more than ``tol.contact``. Footprints are eroded
+  by ``tol.lateral_cells`` so side-by-side contact and facet slivers are not blocks. Exact
+  for nonconvex parts (only each ray's min/max matter), and a part inside another is seen
+  (rays, unlike BVH collision, see volumes).
+* C, Eq 3.1: contact points are crossings of i and j at the same place with opposite
+  normals (gap <= ``tol.contact`` along the normal); the contact surface's centroid is the
+  rotation centre; each of the 12 infinitesimal displacements (±x, ±y, ±z, ±θx, ±θy, ±θz) of
+  i is blocked iff it drives a non-negligible share of the contact surface into j.
+* I: i is inserted in j iff a cross-section of i (perpendicular to some axis, at one of
+  j's section levels) fills at least ``tol.insert_fill`` of a hole of j's cross-section.
+
+Deformable parts (§3.4.4): a ``ring`` part's rows of M use its shape stretched radially (in
+its plane, about its centroid) by the first of ``tol.ring_scales`` that frees a direction
+(Fig 3.9); its insertion row and column are zero. A ``string`` part takes part in every
+relation through its rigid tips only (its mesh's connected components except the most
+elongated one, the wire).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+import trimesh
+from scipy import ndimage
+
+from arcell.products.model import DEFORMABLE_KINDS, Product
+
+log = logging.getLogger(__name__)
+
+DIRECTIONS: tuple[str, ...] = ("+x", "-x", "+y", "-y", "+z", "-z")
+"""Assembly directions: the axis along which a part moves while it is assembled ('-z' = down from above)."""
+
+_AXIS = {"x": 0, "y": 1, "z": 2}
+
+
+def direction_vector(d: str) -> np.ndarray:
+    """(3,) unit vector of direction ``d`` ('+x' ... '-z')."""
+    if d not in DIRECTIONS:
+        raise ValueError(f"unknown direction {d!r}; one of {DIRECTIONS}")
+    v = np.zeros(3)
+    v[_AXIS[d[1]]] = 1.0 if d[0] == "+" else -1.0
+    return v
+
+
+def opposite(d: str) -> str:
+    return ("-" if d[0] == "+" else "+") + d[1]
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """All tolerances of relation extraction (metres unless noted)."""
+
+    grid: float = 0.25e-3  # ray spacing; smaller than the smallest feature that must block
+    contact: float = 0.2e-3  # surfaces this close touch; a sweep colliding by less is touching
+    lateral_cells: int = 1  # footprint erosion in cells: side contacts / facet slivers do not block
+    normal_cos: float = 0.15  # a displacement is blocked by contact normals within acos(.) of it
+    block_area_frac: float = 0.02  # ... covering at least this share of the contact surface
+    min_contact_area: float = 0.5e-6  # m^2; less is no contact (C = 0)
+    insert_fill: float = 0.5  # share of a hole's section the male part must fill
+    level_step: float = 1.5e-3  # spacing of a female part's section levels
+    max_levels: int = 24
+    ring_scales: tuple[float, ...] = (1.02, 1.05, 1.1, 1.15, 1.2, 1.3, 1.5, 1.75, 2.0)
+    max_overlap_frac: float = 0.05  # assembled-pose overlap volume / smaller part volume beyond which input is bad
+
+    def key(self) -> str:
+        return repr(tuple(getattr(self, f.name) for f in fields(self)))
+
+
+class ProductError(ValueError):
+    """A product that relations cannot be extracted from; ``part`` names the culprit when known."""
+
+    def __init__(self, message: str, part: str | None = None):
+        super().__init__(message)
+        self.part = part
+
+
+@dataclass
+class Relations:
+    """Two-part relations of a product, rows and columns in ``ids`` order.
+
+    M[d] : (n, n) bool, interference-free matrix of direction d in DIRECTIONS. M[d][i, j] is
+        True iff part i, moved along d from outside to its assembled pose (d = '-z': it comes
+        down from above), does not collide with part j in its assembled pose. Touching is not
+        colliding. The diagonal is False (Fig 4.3 (c)). For rigid pairs M['-z'][i, j] ==
+        M['+z'][j, i] (moving i up past j is moving j down past i); ring rows use the stretched shape.
+    I : (n, n) bool, insertion matrix: I[i, j] iff male part i is inserted in female part j (Fig 3.13).
+    C : (n, n) int, degree of constraint, Eq 3.1: 12 - sum of the 12 constraint-free flags of
+        the pair's contact; 0 without contact; symmetric.
+    contact : (n, n) bool, the pair touches (C > 0 implies contact).
+    """
+
+    ids: list[str]
+    M: dict[str, np.ndarray]
+    I: np.ndarray  # noqa: E741 - the dissertation's name
+    C: np.ndarray
+    contact: np.ndarray
+    ring_scale: dict[str, float] = field(default_factory=dict)
+    stats: dict = field(default_factory=dict)
+
+    def index(self, part_id: str) -> int:
+        try:
+            return self.ids.index(part_id)
+        except ValueError:
+            raise KeyError(f"no part {part_id!r} in relations") from None
+
+    def free(self, d: str, moving: str, present: str) -> bool:
+        """Can ``moving`` be assembled along ``d`` with ``present`` in place?"""
+        return bool(self.M[d][self.index(moving), self.index(present)])
+
+    def stacked(self) -> np.ndarray:
+        """(6, n, n) bool, M in DIRECTIONS order."""
+        return np.stack([self.M[d] for d in DIRECTIONS])
+
+    def insertions(self) -> list[tuple[str, str]]:
+        """(male, female) pairs."""
+        return [(self.ids[i], self.ids[j]) for i, j in zip(*np.nonzero(self.I))]
+
+    def to_dict(self) -> dict:
+        return {
+            "ids": list(self.ids),
+            "M": {d: self.M[d].astype(int).tolist() for d in DIRECTIONS},
+            "I": self.I.astype(int).tolist(),
+            "C": self.C.astype(int).tolist(),
+            "ring_scale": dict(self.ring_scale),
+        }
+
+
+# ---------------------------------------------------------------------------------------------
+# per-part ray layers
+
+
+@dataclass
+class _Rays:
+    """One part's surface crossings along axis ``a``, on cells (iu, iv) of the global grid."""
+
+    a: int
+    iu0: int
+    iv0: int
+    shape: tuple[int, int]
+    layers: np.ndarray  # (nu, nv, L) float depths along a, sorted, +inf padded
+    normals: np.ndarray  # (nu, nv, L, 3) outward unit normals, 0 padded
+    count: np.ndarray  # (nu, nv) int
+    zmin: np.ndarray  # (nu, nv), +inf where empty
+    zmax: np.ndarray  # (nu, nv), -inf where empty
+    eroded: np.ndarray  # (nu, nv) bool
+    sections: dict = field(default_factory=dict)  # level -> (labels, areas) of holes
+
+
+@dataclass
+class _Geom:
+    key: str
+    mesh: trimesh.Trimesh  # in the product frame
+    bounds: np.ndarray  # (2, 3)
+    rays: list[_Rays]
+    levels: list[np.ndarray]  # per axis: section levels
+
+
+def _rasterise(V: np.ndarray, F: np.ndarray, N: np.ndarray, a: int, h: float):
+    """Crossings of rays along axis a (through cell centres) with triangles: (iu, iv, depth, tri)."""
+    ua, va = (a + 1) % 3, (a + 2) % 3
+    keep = np.flatnonzero(np.abs(N[:, a]) > 1e-12)
+    tri = V[F[keep]]
+    U = tri[:, :, ua] / h - 0.5  # cell centre k sits at value k
+    W = tri[:, :, va] / h - 0.5
+    j0 = np.ceil(W.min(1)).astype(np.int64)
+    j1 = np.ceil(W.max(1)).astype(np.int64)  # half-open rows: no crossing counted twice on shared edges
+    nr = np.maximum(j1 - j0, 0)
+    t = np.repeat(np.arange(len(tri)), nr)
+    if t.size == 0:
+        e = np.zeros(0, np.int64)
+        return e, e, np.zeros(0), e
+    offs = np.cumsum(nr) - nr
+    j = j0[t] + (np.arange(t.size) - offs[t])
+    vc = j.astype(np.float64)
+    lo = np.full(t.size, np.inf)
+    hi = np.full(t.size, -np.inf)
+    Ut, Wt = U[t], W[t]
+    for e0, e1 in ((0, 1), (1, 2), (2, 0)):
+        pu, pv, qu, qv = Ut[:, e0], Wt[:, e0], Ut[:, e1], Wt[:, e1]
+        ok = (vc >= np.minimum(pv, qv)) & (vc < np.maximum(pv, qv))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uu = pu + (vc - pv) * (qu - pu) / (qv - pv)
+        lo = np.where(ok, np.minimum(lo, uu), lo)
+        hi = np.where(ok, np.maximum(hi, uu), hi)
+    valid = np.isfinite(lo) & np.isfinite(hi)
+    i0 = np.where(valid, np.ceil(np.where(valid, lo, 0)), 0).astype(np.int64)
+    i1 = np.where(valid, np.ceil(np.where(valid, hi, 0)), 0).astype(np.int64)
+    nc = np.maximum(i1 - i0, 0)
+    r = np.repeat(np.arange(t.size), nc)
+    offs = np.cumsum(nc) - nc
+    iu = i0[r] + (np.arange(r.size) - offs[r])
+    iv = j[r]
+    tt = t[r]
+    fidx = keep[tt]
+    n = N[fidx]
+    p0 = V[F[fidx, 0]]
+    um = (iu + 0.5) * h
+    vm = (iv + 0.5) * h
+    depth = p0[:, a] - (n[:, ua] * (um - p0[:, ua]) + n[:, va] * (vm - p0[:, va])) / n[:, a]
+    return iu, iv, depth, fidx
+
+
+def _make_rays(mesh: trimesh.Trimesh, a: int, tol: Tolerances) -> _Rays:
+    V = np.asarray(mesh.vertices, dtype=np.float64)
+    F = np.asarray(mesh.faces, dtype=np.int64)
+    N = np.asarray(mesh.face_normals, dtype=np.float64)
+    iu, iv, depth, fidx = _rasterise(V, F, N, a, tol.grid)
+    pad = tol.lateral_cells + 1
+    if iu.size == 0:
+        shape = (1, 1)
+        return _Rays(a, 0, 0, shape, np.full(shape + (1,), np.inf), np.zeros(shape + (1, 3)),
+                     np.zeros(shape, int), np.full(shape, np.inf), np.full(shape, -np.inf),
+                     np.zeros(shape, bool))
+    iu0, iv0 = int(iu.min()) - pad, int(iv.min()) - pad
+    nu, nv = int(iu.max()) - iu0 + 1 + pad, int(iv.max()) - iv0 + 1 + pad
+    flat = (iu - iu0) * nv + (iv - iv0)
+    order = np.lexsort((depth, flat))
+    flat, depth, fidx = flat[order], depth[order], fidx[order]
+    count = np.bincount(flat, minlength=nu * nv)
+    starts = np.cumsum(count) - count
+    rank = np.arange(flat.size) - starts[flat]
+    L = int(count.max())
+    layers = np.full((nu * nv, L), np.inf)
+    layers[flat, rank] = depth
+    normals = np.zeros((nu * nv, L, 3))
+    normals[flat, rank] = N[fidx]
+    has = count > 0
+    zmin = np.where(has, layers[:, 0], np.inf)
+    zmax = np.full(nu * nv, -np.inf)
+    zmax[has] = layers[np.flatnonzero(has), count[has] - 1]
+    mask = has.reshape(nu, nv)
+    eroded = ndimage.binary_erosion(mask, structure=np.ones((3, 3), bool), iterations=tol.lateral_cells) \
+        if tol.lateral_cells > 0 else mask
+    return _Rays(a, iu0, iv0, (nu, nv), layers.reshape(nu, nv, L), normals.reshape(nu, nv, L, 3),
+                 count.reshape(nu, nv), zmin.reshape(nu, nv), zmax.reshape(nu, nv), eroded)
+
+
+def _levels(bounds: np.ndarray, a: int, tol: Tolerances) -> np.ndarray:
+    lo, hi = bounds[0, a], bounds[1, a]
+    k = int(np.clip(np.ceil((hi - lo) / tol.level_step), 4, tol.max_levels))
+    # an irrational nudge keeps levels off the round coordinates faces sit on
+    return lo + (np.arange(k) + 0.5 + 0.0137 * np.sqrt(2)) * (hi - lo) / k
+
+
+def mesh_key(mesh: trimesh.Trimesh, pose: np.ndarray, kind: str) -> str:
+    """Content hash of a part's geometry, pose and deformable kind (the relation cache key)."""
+    h = hashlib.sha1()
+    h.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
+    h.update(np.ascontiguousarray(pose, dtype=np.float64).tobytes())
+    h.update(kind.encode())
+    return h.hexdigest()
+
+
+def _make_geom(key: str, mesh: trimesh.Trimesh, tol: Tolerances) -> _Geom:
+    bounds = np.asarray(mesh.bounds, dtype=np.float64)
+    rays = [_make_rays(mesh, a, tol) for a in range(3)]
+    levels = [_levels(bounds, a, tol) for a in range(3)]
+    return _Geom(key, mesh, bounds, rays, levels)
+
+
+def string_tips(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """A string part's rigid tips: its connected components except the most elongated (the wire)."""
+    bodies = mesh.split(only_watertight=False)
+    if len(bodies) <= 1:
+        return mesh
+    elong = [float(np.max(b.extents)) / max(abs(float(b.volume)), 1e-18) ** (1 / 3) for b in bodies]
+    keep = [b for k, b in enumerate(bodies) if k != int(np.argmax(elong))]
+    return trimesh.util.concatenate(keep)
+
+
+def stretch_ring(mesh: trimesh.Trimesh, scale: float) -> trimesh.Trimesh:
+    """Ring mesh scaled by ``scale`` in its plane about its centroid (Fig 3.9); thickness unchanged."""
+    axis = np.asarray(mesh.principal_inertia_vectors)[int(np.argmax(mesh.principal_inertia_components))]
+    axis = axis / np.linalg.norm(axis)
+    c = mesh.centroid
+    S = scale * np.eye(3) + (1.0 - scale) * np.outer(axis, axis)
+    T = np.eye(4)
+    T[:3, :3] = S
+    T[:3, 3] = c - S @ c
+    m = mesh.copy()
+    m.apply_transform(T)
+    return m
+
+
+# ---------------------------------------------------------------------------------------------
+# pair tests
+
+
+def _window(ra: _Rays, rb: _Rays):
+    lu, hu = max(ra.iu0, rb.iu0), min(ra.iu0 + ra.shape[0], rb.iu0 + rb.shape[0])
+    lv, hv = max(ra.iv0, rb.iv0), min(ra.iv0 + ra.shape[1], rb.iv0 + rb.shape[1])
+    if lu >= hu or lv >= hv:
+        return None
+    sa = (slice(lu - ra.iu0, hu - ra.iu0), slice(lv - ra.iv0, hv - ra.iv0))
+    sb = (slice(lu - rb.iu0, hu - rb.iu0), slice(lv - rb.iv0, hv - rb.iv0))
+    return sa, sb, (lu, lv)
+
+
+def _sweep(ri: _Rays, rj: _Rays, tol: Tolerances) -> tuple[bool, bool]:
+    """(blocked moving along +a, blocked moving along -a) for part i with part j in place."""
+    w = _window(ri, rj)
+    if w is None:
+        return False, False
+    sa, sb, _ = w
+    shared = ri.eroded[sa] & rj.eroded[sb]
+    if not shared.any():
+        return False, False
+    ai, bi = ri.zmin[sa][shared], ri.zmax[sa][shared]
+    aj, bj = rj.zmin[sb][shared], rj.zmax[sb][shared]
+    base = np.maximum(0.0, np.minimum(bi, bj) - np.maximum(ai, aj))  # assembled-pose overlap
+    plus = bool(np.any((bi - aj) - base > tol.contact))
+    minus = bool(np.any((bj - ai) - base > tol.contact))
+    return plus, minus
+
+
+def _overlap_depth(ri: _Rays, rj: _Rays) -> float:
+    """Largest per-ray overlap of the two parts' extents along this axis (a cheap overlap screen)."""
+    w = _window(ri, rj)
+    if w is None:
+        return 0.0
+    sa, sb, _ = w
+    shared = ri.eroded[sa] & rj.eroded[sb]
+    if not shared.any():
+        return 0.0
+    ai, bi = ri.zmin[sa][shared], ri.zmax[sa][shared]
+    aj, bj = rj.zmin[sb][shared], rj.zmax[sb][shared]
+    return float(np.max(np.minimum(bi, bj) - np.maximum(ai, aj)))
+
+
+def _contact_points(ri: _Rays, rj: _Rays, tol: Tolerances):
+    """Points of i's surface touching j along this axis' rays: (points (m,3), normals (m,3), weights (m,))."""
+    w = _window(ri, rj)
+    empty = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+    if w is None:
+        return empty
+    sa, sb, (lu, lv) = w
+    shared = (ri.count[sa] > 0) & (rj.count[sb] > 0)
+    if not shared.any():
+        return empty
+    cu, cv = np.nonzero(shared)
+    Li = ri.layers[sa][cu, cv]  # (s, L1)
+    Lj = rj.layers[sb][cu, cv]  # (s, L2)
+    Ni = ri.normals[sa][cu, cv]  # (s, L1, 3)
+    Nj = rj.normals[sb][cu, cv]
+    a = ri.a
+    with np.errstate(invalid="ignore"):  # inf - inf on padded layers
+        d = np.abs(Li[:, :, None] - Lj[:, None, :])  # (s, L1, L2)
+        gap = d * np.abs(Ni[:, :, None, a])
+    facing = np.einsum("sik,sjk->sij", Ni, Nj) < -0.5
+    hit = (gap <= tol.contact) & facing & np.isfinite(d)
+    touch = hit.any(axis=2)  # (s, L1)
+    s_idx, l_idx = np.nonzero(touch)
+    if s_idx.size == 0:
+        return empty
+    h = tol.grid
+    pts = np.zeros((s_idx.size, 3))
+    pts[:, (a + 1) % 3] = (cu[s_idx] + lu + 0.5) * h
+    pts[:, (a + 2) % 3] = (cv[s_idx] + lv + 0.5) * h
+    pts[:, a] = Li[s_idx, l_idx]
+    nrm = Ni[s_idx, l_idx]
+    wts = h * h * np.abs(nrm[:, a])  # summed over three axes this is the surface area
+    return pts, nrm, wts
+
+
+_ROT_AXES = np.eye(3)
+
+
+def constraint_free(points: np.ndarray, normals: np.ndarray, weights: np.ndarray,
+                    tol: Tolerances) -> np.ndarray:
+    """(12,) int, F_j of Eq 3.1 for the contact surface given by points / i's outward normals / areas.
+
+    Order: +x, -x, +y, -y, +z, -z translations, then +θx, -θx, +θy, -θy, +θz, -θz rotations
+    about the contact surface's centroid. 1 = the infinitesimal displacement is free.
+    """
+    area = float(weights.sum())
+    F = np.ones(12, dtype=int)
+    if area <= 0:
+        return F
+    c = (points * weights[:, None]).sum(0) / area
+    thresh = tol.block_area_frac * area
+    for k in range(3):
+        for s, sign in enumerate((1.0, -1.0)):
+            d = sign * _ROT_AXES[k]
+            blocked = weights[normals @ d > tol.normal_cos].sum() > thresh
+            F[2 * k + s] = 0 if blocked else 1
+    r = points - c
+    for k in range(3):
+        v = np.cross(_ROT_AXES[k], r)  # velocity of each point under +θk
+        vl = np.linalg.norm(v, axis=1)
+        far = vl > 2 * tol.grid  # points on the rotation axis hardly move
+        vn = np.einsum("ij,ij->i", v, normals)
+        q = np.where(far, vn / np.where(far, vl, 1.0), 0.0)  # cosine between motion and normal
+        for s, sign in enumerate((1.0, -1.0)):
+            blocked = weights[sign * q > tol.normal_cos].sum() > thresh
+            F[6 + 2 * k + s] = 0 if blocked else 1
+    return F
+
+
+def _degree_of_constraint(gi: _Geom, gj: _Geom, tol: Tolerances) -> tuple[int, float]:
+    parts = [_contact_points(gi.rays[a], gj.rays[a], tol) for a in range(3)]
+    P = np.concatenate([p[0] for p in parts])
+    N = np.concatenate([p[1] for p in parts])
+    W = np.concatenate([p[2] for p in parts])
+    area = float(W.sum())
+    if area < tol.min_contact_area:
+        return 0, area
+    F = constraint_free(P, N, W, tol)
+    return int(12 - F.sum()), area
+
+
+def _holes(r: _Rays, level: float):
+    """Hole labels and areas (in cells) of the part's cross-section at ``level`` along r.a."""
+    got = r.sections.get(level)
+    if got is None:
+        inside = ((r.layers < level).sum(axis=2) % 2) == 1
+        holes = ndimage.binary_fill_holes(inside) & ~inside
+        labels, n = ndimage.label(holes)
+        areas = np.bincount(labels.ravel(), minlength=n + 1)
+        got = (labels, areas)
+        r.sections[level] = got
+    return got
+
+
+def _inserted(gi: _Geom, gj: _Geom, tol: Tolerances) -> bool:
+    """Is part i (male) inserted in part j (female)?"""
+    for a in range(3):
+        ri, rj = gi.rays[a], gj.rays[a]
+        w = _window(ri, rj)
+        if w is None:
+            continue
+        si, sj, _ = w
+        lo, hi = gi.bounds[0, a] + tol.contact, gi.bounds[1, a] - tol.contact
+        for level in gj.levels[a]:
+            if not lo < level < hi:
+                continue
+            labels, areas = _holes(rj, float(level))
+            if len(areas) <= 1:
+                continue
+            lab = labels[sj]
+            if not lab.any():
+                continue
+            inside_i = ((ri.layers[si] < level).sum(axis=2) % 2) == 1
+            filled = np.bincount(lab[inside_i & (lab > 0)], minlength=len(areas))
+            if np.any(filled[1:] >= tol.insert_fill * areas[1:]):
+                return True
+    return False
+
+
+def _aabb_overlap(bi: np.ndarray, bj: np.ndarray, pad: float) -> bool:
+    return bool(np.all(bi[0] - pad <= bj[1]) and np.all(bj[0] - pad <= bi[1]))
+
+
+def _overlap_volume(mi: trimesh.Trimesh, mj: trimesh.Trimesh) -> float:
+    import manifold3d as mf
+
+    def man(m):
+        return mf.Manifold(mf.Mesh(vert_properties=np.asarray(m.vertices, np.float32),
+                                   tri_verts=np.asarray(m.faces, np.uint32)))
+
+    try:
+        return float((man(mi) ^ man(mj)).volume())
+    except Exception:  # a mesh manifold cannot take: do not call it interpenetration
+        return 0.0
+
+
+# ---------------------------------------------------------------------------------------------
+# pair record, cache, extraction
+
+
+@dataclass
+class _Pair:
+    """Relations of an unordered pair (i, j) computed from geometry keys (ki, kj)."""
+
+    blocked_i: dict  # direction -> bool, i moving with j present
+    blocked_j: dict  # direction -> bool, j moving with i present
+    ins_ij: bool
+    ins_ji: bool
+    C: int
+    area: float
+
+
+class RelationCache:
+    """Per-part ray layers and per-pair relations keyed by mesh content hash + pose.
+
+    Re-extracting a product after a part swap recomputes only the swapped part's layers and
+    the pairs that touch it. Tolerances are part of the key.
+    """
+
+    def __init__(self, max_geoms: int = 2000):
+        self.geoms: dict[str, _Geom] = {}
+        self.pairs: dict[tuple[str, str], _Pair] = {}
+        self.rings: dict[tuple, tuple[float, dict]] = {}
+        self.max_geoms = max_geoms
+
+    def clear(self) -> None:
+        self.geoms.clear()
+        self.pairs.clear()
+        self.rings.clear()
+
+
+def validate_product(product: Product) -> None:
+    """Raise ProductError naming the part and the problem for input relations cannot use."""
+    if not product.parts:
+        raise ProductError(f"product {product.name!r} has zero parts")
+    seen: set[str] = set()
+    for p in product.parts:
+        if not isinstance(p.id, str) or not p.id:
+            raise ProductError(f"a part has an empty or non-string id {p.id!r}", part=str(p.id))
+        if p.id in seen:
+            raise ProductError(f"duplicate part id {p.id!r}", part=p.id)
+        seen.add(p.id)
+        if p.deformable not in DEFORMABLE_KINDS:
+            raise ProductError(f"part {p.id!r}: unknown deformable kind {p.deformable!r} "
+                               f"(one of {DEFORMABLE_KINDS})", part=p.id)
+        T = np.asarray(p.pose, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ProductError(f"part {p.id!r}: pose must be a finite (4, 4) matrix", part=p.id)
+        m = p.mesh
+        if m is None or not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:
+            raise ProductError(f"part {p.id!r}: mesh is missing or empty", part=p.id)
+        if not np.all(np.isfinite(m.vertices)):
+            raise ProductError(f"part {p.id!r}: mesh has NaN or infinite vertices", part=p.id)
+        if not m.is_watertight:
+            raise ProductError(f"part {p.id!r}: mesh is not watertight (open or non-manifold surface)",
+                               part=p.id)
+        if abs(float(m.volume)) <= 0.0:
+            raise ProductError(f"part {p.id!r}: mesh encloses no volume", part=p.id)
+
+
+def _relation_mesh(p) -> trimesh.Trimesh:
+    m = p.mesh_in_product()
+    if p.deformable == "string":
+        m = string_tips(m)
+    if m.volume < 0:  # inverted winding: rays need outward normals
+        m.invert()
+    return m
+
+
+def extract_relations(product: Product, tol: Tolerances | None = None, cache: RelationCache | None = None,
+                      progress: Callable[[str, float], None] | None = None) -> Relations:
+    """Interference-free, insertion and degree-of-constraint matrices of ``product`` (§3.4).
+
+    Raises ProductError (naming the part) on bad input: zero parts, duplicate ids, empty,
+    NaN or non-watertight meshes, unknown deformable kinds, parts interpenetrating far
+    beyond contact tolerance in the assembled pose. ``cache`` makes re-extraction after a
+    part swap incremental; ``progress(stage, fraction)`` is called while it runs.
+    """
+    tol = tol or Tolerances()
+    cache = cache if cache is not None else RelationCache()
+    t0 = time.perf_counter()
+    validate_product(product)
+    parts = product.parts
+    n = len(parts)
+    ids = [p.id for p in parts]
+    tkey = tol.key()
+
+    geoms: list[_Geom] = []
+    new_geoms = 0
+    for k, p in enumerate(parts):
+        key = hashlib.sha1((mesh_key(p.mesh, p.pose, p.deformable) + tkey).encode()).hexdigest()
+        g = cache.geoms.get(key)
+        if g is None:
+            g = _make_geom(key, _relation_mesh(p), tol)
+            cache.geoms[key] = g
+            new_geoms += 1
+        geoms.append(g)
+        if progress:
+            progress("rays", (k + 1) / n)
+    t_rays = time.perf_counter()
+
+    M = {d: np.zeros((n, n), dtype=bool) for d in DIRECTIONS}
+    I = np.zeros((n, n), dtype=bool)  # noqa: E741
+    C = np.zeros((n, n), dtype=int)
+    contact = np.zeros((n, n), dtype=bool)
+    computed = 0
+    pad = tol.contact + tol.grid
+    total = n * (n - 1) // 2
+    done = 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            gi, gj = geoms[i], geoms[j]
+            pk = (gi.key, gj.key)
+            rec = cache.pairs.get(pk)
+            if rec is None:
+                rec = _compute_pair(ids[i], ids[j], gi, gj, tol, pad)
+                cache.pairs[pk] = rec
+                computed += 1
+            for d in DIRECTIONS:
+                M[d][i, j] = not rec.blocked_i[d]
+                M[d][j, i] = not rec.blocked_j[d]
+            I[i, j], I[j, i] = rec.ins_ij, rec.ins_ji
+            C[i, j] = C[j, i] = rec.C
+            contact[i, j] = contact[j, i] = rec.area >= tol.min_contact_area
+            done += 1
+        if progress and total:
+            progress("pairs", done / total)
+
+    ring_scale: dict[str, float] = {}
+    for i, p in enumerate(parts):
+        if p.deformable == "ring":
+            I[i, :] = False
+            I[:, i] = False
+            ring_scale[p.id] = _ring_rows(i, parts, geoms, M, tol, cache)
+
+    t_end = time.perf_counter()
+    stats = {"parts": n, "pairs": total, "pairs_computed": computed, "parts_rasterised": new_geoms,
+             "t_rays_s": t_rays - t0, "t_pairs_s": t_end - t_rays, "t_total_s": t_end - t0}
+    log.info("relations of %s: %d parts, %d/%d pairs computed in %.2f s", product.name, n, computed,
+             total, t_end - t0)
+    return Relations(ids=ids, M=M, I=I, C=C, contact=contact, ring_scale=ring_scale, stats=stats)
+
+
+def _compute_pair(id_i: str, id_j: str, gi: _Geom, gj: _Geom, tol: Tolerances, pad: float) -> _Pair:
+    blocked_i = dict.fromkeys(DIRECTIONS, False)
+    blocked_j = dict.fromkeys(DIRECTIONS, False)
+    near = _aabb_overlap(gi.bounds, gj.bounds, pad)
+    for a, ax in enumerate("xyz"):
+        plus, minus = _sweep(gi.rays[a], gj.rays[a], tol)
+        blocked_i["+" + ax], blocked_i["-" + ax] = plus, minus
+        blocked_j["-" + ax], blocked_j["+" + ax] = plus, minus  # transposition symmetry
+    if not near:
+        return _Pair(blocked_i, blocked_j, False, False, 0, 0.0)
+    depth = min(_overlap_depth(gi.rays[a], gj.rays[a]) for a in range(3))
+    if depth > tol.contact:
+        vol = _overlap_volume(gi.mesh, gj.mesh)
+        smaller = min(abs(gi.mesh.volume), abs(gj.mesh.volume))
+        if vol > tol.max_overlap_frac * smaller:
+            raise ProductError(
+                f"parts {id_i!r} and {id_j!r} interpenetrate in the assembled pose by "
+                f"{vol * 1e9:.1f} mm^3 ({100 * vol / smaller:.0f} % of the smaller part), far beyond "
+                f"contact tolerance", part=id_i)
+    c, area = _degree_of_constraint(gi, gj, tol)
+    return _Pair(blocked_i, blocked_j, _inserted(gi, gj, tol), _inserted(gj, gi, tol), c, area)
+
+
+def _ring_rows(i: int, parts, geoms: list[_Geom], M: dict, tol: Tolerances, cache: RelationCache) -> float:
+    """Replace ring part i's rows of M by those of its stretched shape; return the scale adopted."""
+    others = tuple(g.key for k, g in enumerate(geoms) if k != i)
+    ck = (geoms[i].key, others)
+    got = cache.rings.get(ck)
+    if got is None:
+        base = geoms[i].mesh
+        n = len(parts)
+        rows = None
+        scale = 1.0
+        for s in tol.ring_scales:
+            g = _make_geom(f"{geoms[i].key}@{s}", stretch_ring(base, s), tol)
+            rows = {d: np.ones(n, dtype=bool) for d in DIRECTIONS}
+            for j in range(n):
+                if j == i:
+                    continue
+                for a, ax in enumerate("xyz"):
+                    plus, minus = _sweep(g.rays[a], geoms[j].rays[a], tol)
+                    rows["+" + ax][j] = not plus
+                    rows["-" + ax][j] = not minus
+            scale = s
+            if any(rows[d][np.arange(n) != i].all() for d in DIRECTIONS):
+                break
+        got = (scale, rows)
+        cache.rings[ck] = got
+    scale, rows = got
+    for d in DIRECTIONS:
+        M[d][i, :] = rows[d]
+        M[d][i, i] = False
+    return scale
