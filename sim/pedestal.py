@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +19,7 @@ import numpy as np
 import pybullet as p
 from pybullet_utils import bullet_client
 
-from arcell.perception.markers import DEFAULT_CACHE, write_pedestal_assets
+from arcell.perception.markers import DEFAULT_CACHE, write_pedestal_assets, write_pedestal_geometry
 from arcell.perception.objects import ObjectModel
 from sim.cameras import CameraModel, look_at, view_matrix
 
@@ -53,7 +54,7 @@ def _object_obj(obj: ObjectModel, cache: Path, mesh=None) -> Path:
     key = hashlib.sha1(m.vertices.tobytes() + m.faces.tobytes()).hexdigest()[:16]
     path = cache / f"object_{key}.obj"
     if not path.exists():
-        tmp = path.with_suffix(".tmp.obj")
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
         trimesh.exchange.export.export_mesh(m, str(tmp), file_type="obj", include_texture=False)
         tmp.replace(path)
     return path
@@ -61,31 +62,47 @@ def _object_obj(obj: ObjectModel, cache: Path, mesh=None) -> Path:
 
 def spawn_on_pedestal(client, obj: ObjectModel, pose_world_object, dict_name: str, *,
                       cache_dir: str | Path | None = None, with_object: bool = True, mesh=None,
-                      fixed: bool = True) -> PedestalBodies:
+                      fixed: bool = True, style: str = "geometry") -> PedestalBodies:
     """Create the pedestal (markers textured) and the object standing on it.
 
     pose_world_object : (4, 4) float, object frame (bottom centre, z up) in the world
     mesh : the object's own trimesh in its part frame (product parts); None: the approximate shape
+    style : 'geometry' (markers' black cells as a flat black mesh on a white disc: renders the same in
+        TinyRenderer and EGL) or 'texture' (one OBJ with explicit UVs and an atlas PNG; TinyRenderer only:
+        the EGL plugin mixed up texture ids here once several textured bodies existed)
     Bodies are static (mass 0) unless ``fixed`` is false.
     """
     T_wo = np.asarray(pose_world_object, float)
     if T_wo.shape != (4, 4):
         raise ValueError("pose_world_object must be (4, 4)")
     cache = Path(cache_dir) if cache_dir is not None else DEFAULT_CACHE
-    obj_path, png_path = write_pedestal_assets(obj.pedestal, dict_name, list(obj.marker_ids), cache)
     T_wp = T_wo @ obj.pedestal_in_object()
-    vis = client.createVisualShape(p.GEOM_MESH, fileName=str(obj_path), rgbaColor=[1, 1, 1, 1])
     col = client.createCollisionShape(p.GEOM_CYLINDER, radius=obj.pedestal.radius, height=obj.pedestal.thickness,
                                       collisionFramePosition=[0, 0, -obj.pedestal.thickness / 2])
     mass = 0.0 if fixed else 0.05
-    ped = client.createMultiBody(mass, col, vis, basePosition=T_wp[:3, 3].tolist(),
-                                 baseOrientation=_quat(T_wp[:3, :3]))
-    key = (id(client), str(png_path))
-    tex = _TEX_CACHE.get(key)
-    if tex is None:
-        tex = client.loadTexture(str(png_path))
-        _TEX_CACHE[key] = tex
-    client.changeVisualShape(ped, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1])
+    if style == "geometry":
+        disc_path, cells_path = write_pedestal_geometry(obj.pedestal, dict_name, list(obj.marker_ids), cache)
+        vis = client.createVisualShape(p.GEOM_MESH, fileName=str(disc_path), rgbaColor=[0.97, 0.97, 0.97, 1])
+        cells = client.createVisualShape(p.GEOM_MESH, fileName=str(cells_path), rgbaColor=[0.02, 0.02, 0.02, 1])
+        ped = client.createMultiBody(
+            mass, col, vis, basePosition=T_wp[:3, 3].tolist(), baseOrientation=_quat(T_wp[:3, :3]),
+            linkMasses=[0.0], linkCollisionShapeIndices=[-1], linkVisualShapeIndices=[cells],
+            linkPositions=[[0, 0, 0]], linkOrientations=[[0, 0, 0, 1]], linkInertialFramePositions=[[0, 0, 0]],
+            linkInertialFrameOrientations=[[0, 0, 0, 1]], linkParentIndices=[0], linkJointTypes=[p.JOINT_FIXED],
+            linkJointAxis=[[0, 0, 1]])
+    elif style == "texture":
+        obj_path, png_path = write_pedestal_assets(obj.pedestal, dict_name, list(obj.marker_ids), cache)
+        vis = client.createVisualShape(p.GEOM_MESH, fileName=str(obj_path), rgbaColor=[1, 1, 1, 1])
+        ped = client.createMultiBody(mass, col, vis, basePosition=T_wp[:3, 3].tolist(),
+                                     baseOrientation=_quat(T_wp[:3, :3]))
+        key = (id(client), str(png_path))
+        tex = _TEX_CACHE.get(key)
+        if tex is None:
+            tex = client.loadTexture(str(png_path))
+            _TEX_CACHE[key] = tex
+        client.changeVisualShape(ped, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1])
+    else:
+        raise ValueError(f"pedestal style must be 'geometry' or 'texture', got {style!r}")
     body = None
     if with_object:
         path = _object_obj(obj, cache, mesh)

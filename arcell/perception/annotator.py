@@ -406,7 +406,8 @@ class Annotator:
         theta = math.atan2(R[1, 0], R[0, 0])  # object x axis in the image plane
         phi = math.acos(min(1.0, abs(float(R[:, 2] @ np.array([0, 0, -1.0])))))  # object z vs optical axis
         centre = (obj.shape_points(8)[:, :2].mean(0)).tolist() + [h_o / 2]
-        (uc, vc), zc = self.project(np.array([centre]), T_co)
+        uvc, zc = self.project(np.array([centre]), T_co)
+        uc, vc = uvc[0]
         if zc[0] <= 1e-3:
             return None
         s = self.K[0, 0] / zc[0]

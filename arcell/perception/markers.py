@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -228,11 +229,87 @@ def write_pedestal_assets(ped: Pedestal, dict_name: str, ids: list[int],
     obj_path, png_path = cache / f"pedestal_{key}.obj", cache / f"pedestal_{key}.png"
     if not (obj_path.exists() and png_path.exists()):
         atlas = pedestal_atlas(dict_name, list(ids))
-        tmp_png = png_path.with_suffix(".tmp.png")
+        tmp_png = png_path.with_suffix(f".{os.getpid()}.tmp.png")
         cv2.imwrite(str(tmp_png), cv2.cvtColor(atlas, cv2.COLOR_RGB2BGR))
         tmp_png.replace(png_path)
-        tmp_obj = obj_path.with_suffix(".tmp.obj")
+        tmp_obj = obj_path.with_suffix(f".{os.getpid()}.tmp")
         tmp_obj.write_text(pedestal_obj_text(ped, len(ids)))
         tmp_obj.replace(obj_path)
         log.debug("wrote pedestal assets %s", obj_path)
     return obj_path, png_path
+
+
+def marker_cells(dict_name: str, marker_id: int) -> np.ndarray:
+    """(c, c) bool: True where marker ``marker_id`` is black, border included (c = bits + 2)."""
+    d = dictionary(dict_name)
+    if not 0 <= marker_id < d.bytesList.shape[0]:
+        raise ValueError(f"marker id {marker_id} not in {dict_name}")
+    c = d.markerSize + 2
+    return cv2.aruco.generateImageMarker(d, int(marker_id), c, borderBits=1) < 128
+
+
+def black_cells_obj_text(ped: Pedestal, dict_name: str, ids: list[int], lift: float = 0.0004) -> str:
+    """Wavefront OBJ of the markers' black cells as flat quads (z = ``lift``) in the pedestal frame.
+
+    Markers as geometry instead of a texture: renders identically with TinyRenderer and the EGL
+    plugin (whose texture ids were unreliable here with several textured bodies).
+    """
+    v: list[str] = []
+    f: list[str] = []
+    for k, mid in enumerate(ids[:ped.n_markers]):
+        cells = marker_cells(dict_name, int(mid))
+        n = cells.shape[0]
+        s = ped.marker_size / n
+        T = ped.marker_pose(k)
+        # row r (top = +y), column c (left = -x) of the marker image
+        for r in range(n):
+            c = 0
+            while c < n:
+                if not cells[r, c]:
+                    c += 1
+                    continue
+                c0 = c
+                while c < n and cells[r, c]:
+                    c += 1  # merge a horizontal run into one quad
+                x0, x1 = -ped.marker_size / 2 + c0 * s, -ped.marker_size / 2 + c * s
+                y1, y0 = ped.marker_size / 2 - r * s, ped.marker_size / 2 - (r + 1) * s
+                quad = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], float)
+                pts = quad @ T[:3, :3].T + T[:3, 3]
+                pts[:, 2] = lift
+                base = len(v)
+                v += [f"v {p[0]:.6f} {p[1]:.6f} {p[2]:.6f}" for p in pts]
+                f.append(f"f {base + 1} {base + 2} {base + 3}")
+                f.append(f"f {base + 1} {base + 3} {base + 4}")
+    return "# arcell pedestal marker cells (generated)\no markers\n" + "\n".join(v + f) + "\n"
+
+
+def disc_obj_text(ped: Pedestal, segments: int = 64) -> str:
+    """Wavefront OBJ of the plain pedestal disc (-thickness <= z <= 0) in the pedestal frame."""
+    t = np.linspace(0, 2 * math.pi, segments, endpoint=False)
+    v = ["v 0 0 0", f"v 0 0 {-ped.thickness:.6f}"]
+    v += [f"v {ped.radius * math.cos(a):.6f} {ped.radius * math.sin(a):.6f} 0" for a in t]
+    v += [f"v {ped.radius * math.cos(a):.6f} {ped.radius * math.sin(a):.6f} {-ped.thickness:.6f}" for a in t]
+    f = []
+    for i in range(segments):
+        j = (i + 1) % segments
+        ti, tj, bi, bj = 3 + i, 3 + j, 3 + segments + i, 3 + segments + j
+        f += [f"f 1 {ti} {tj}", f"f 2 {bj} {bi}", f"f {bi} {bj} {tj}", f"f {bi} {tj} {ti}"]
+    return "# arcell pedestal disc (generated)\no disc\n" + "\n".join(v + f) + "\n"
+
+
+def write_pedestal_geometry(ped: Pedestal, dict_name: str, ids: list[int],
+                            cache_dir: str | Path | None = None) -> tuple[Path, Path]:
+    """Write (or reuse) the disc OBJ and the black-cells OBJ; return (disc_path, cells_path)."""
+    if len(ids) != ped.n_markers:
+        raise ValueError(f"pedestal has {ped.n_markers} markers, got {len(ids)} ids")
+    cache = Path(cache_dir) if cache_dir is not None else DEFAULT_CACHE
+    cache.mkdir(parents=True, exist_ok=True)
+    key = hashlib.sha1(repr((ped, dict_name, list(ids), "geom1")).encode()).hexdigest()[:16]
+    disc, cells = cache / f"disc_{key}.obj", cache / f"cells_{key}.obj"
+    for path, text in ((disc, lambda: disc_obj_text(ped)), (cells, lambda: black_cells_obj_text(ped, dict_name,
+                                                                                                 ids))):
+        if not path.exists():
+            tmp = path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(text())
+            tmp.replace(path)
+    return disc, cells
