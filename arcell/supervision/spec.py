@@ -221,18 +221,25 @@ def specs_from_config(cfg: SupervisorParams, only: Sequence[str] | None = None,
     return [node_spec(cfg, n, params_dir) for n in names]
 
 
-def missing_modules(specs: Sequence[NodeSpec]) -> list[str]:
-    """Names of nodes whose module cannot be imported here (custom ``cmd`` specs are not checked)."""
+def missing_modules(specs: Sequence[NodeSpec], cwd: str | Path = REPO) -> list[str]:
+    """Names of nodes whose module ``python -m`` could not find from ``cwd`` (``cmd`` specs are not checked)."""
     out = []
-    for s in specs:
-        if s.cmd:
-            continue
-        try:
-            found = importlib.util.find_spec(s.module_name) is not None
-        except (ImportError, ValueError):
-            found = False
-        if not found:
-            out.append(s.name)
+    added = str(cwd) not in sys.path
+    if added:  # children run `python -m` in cwd, which puts cwd first on their path
+        sys.path.insert(0, str(cwd))
+    try:
+        for s in specs:
+            if s.cmd:
+                continue
+            try:
+                found = importlib.util.find_spec(s.module_name) is not None
+            except (ImportError, ValueError):
+                found = False
+            if not found:
+                out.append(s.name)
+    finally:
+        if added:
+            sys.path.remove(str(cwd))
     return out
 
 

@@ -139,7 +139,7 @@ class Supervisor:
         naming the node that could not start (after stopping the ones already up) or whose module is
         missing.
         """
-        missing = missing_modules([n.spec for n in self._nodes.values()])
+        missing = missing_modules([n.spec for n in self._nodes.values()], self.cwd)
         if missing:
             mods = ", ".join(self._nodes[m].spec.module_name for m in missing)
             raise StartError(missing[0] if len(missing) == 1 else ",".join(missing),
@@ -439,7 +439,7 @@ class Supervisor:
                 self._set(n, BACKOFF)
             else:
                 self.events.add(ev.START_FAILED, name, reason=reason, returncode=rc)
-                log.error("%s could not start: %s", name, full)
+                log.info("%s could not start: %s", name, full)  # the StartError carries it to the user
                 self._set(n, FAILED)
             return
         self.events.add(ev.CRASH, name, returncode=rc, reason=reason)

@@ -1,0 +1,154 @@
+"""`arcell up`: bring the cell's nodes up headless through the supervisor, serve, shut down cleanly.
+
+Run folder (``--run-dir``, default ``runs/<UTC timestamp>``): ``logs/<node>.log``, ``supervisor.log``,
+``events.jsonl`` (spawn / ready / fault / crash / restart / recovered / stop events), ``summary.json``.
+
+Scenario hook: ``--scenario NAME`` imports ``arcell.cell.scenario`` and calls its
+``run(name, supervisor, args) -> int`` once every node is ready (optionally ``prepare(name, specs,
+args) -> specs`` first, to change nodes or params). ``args.chaos`` and ``args.duration`` are the
+scenario's to honour. Without a scenario, ``--chaos`` SIGKILLs the config's ``chaos_targets`` once each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import signal
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+HELP = "bring the whole cell up headless through the supervisor"
+SCENARIO_MODULE = "arcell.cell.scenario"
+EXIT_START_FAILED = 1
+EXIT_BAD_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--nodes", help="comma-separated subset of the config's nodes (config order is kept)")
+    p.add_argument("--run-dir", type=Path, help="run folder (default runs/<UTC timestamp>)")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="bring up, serve S seconds, shut down cleanly (default: until SIGINT/SIGTERM)")
+    p.add_argument("--scenario", metavar="NAME", help=f"run a whole-cell scenario ({SCENARIO_MODULE})")
+    p.add_argument("--chaos", action="store_true", help="SIGKILL some nodes once each; report recovery times")
+    p.add_argument("--config", type=Path, help="supervisor config (default params/supervisor.yaml)")
+    p.add_argument("--params-dir", type=Path, help="folder of <node>.yaml params files (default params/)")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+
+
+def default_run_dir() -> Path:
+    return Path("runs") / datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+
+
+def _setup_logging(run_dir: Path, verbose: bool) -> None:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    fmt = logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
+    root = logging.getLogger()
+    root.setLevel(logging.DEBUG if verbose else logging.INFO)
+    fh = logging.FileHandler(run_dir / "supervisor.log")
+    fh.setFormatter(fmt)
+    sh = logging.StreamHandler(sys.stderr)
+    sh.setFormatter(fmt)
+    sh.setLevel(logging.DEBUG if verbose else logging.WARNING)
+    root.addHandler(fh)
+    root.addHandler(sh)
+
+
+def _err(msg: str) -> None:
+    print(f"arcell up: {msg}", file=sys.stderr, flush=True)
+
+
+def run(args) -> int:
+    from arcell.supervision import Chaos, StartError, load_config, missing_modules, specs_from_config
+
+    if args.duration is not None and args.duration < 0:
+        _err("--duration must be >= 0")
+        return EXIT_BAD_USAGE
+    try:
+        cfg = load_config(args.config)
+    except (OSError, ValueError) as exc:
+        _err(f"bad supervisor config: {exc}")
+        return EXIT_BAD_USAGE
+    only = [n.strip() for n in args.nodes.split(",") if n.strip()] if args.nodes else None
+    specs = specs_from_config(cfg, only, args.params_dir)
+
+    scenario = None
+    if args.scenario:
+        try:
+            scenario = importlib.import_module(SCENARIO_MODULE)
+        except ModuleNotFoundError as exc:
+            if exc.name != SCENARIO_MODULE:
+                raise
+            _err(f"--scenario {args.scenario}: scenario support ({SCENARIO_MODULE}) is not in place yet")
+            return EXIT_BAD_USAGE
+        if hasattr(scenario, "prepare"):
+            specs = scenario.prepare(args.scenario, specs, args)
+
+    absent = missing_modules(specs)
+    if absent:
+        _err(f"node(s) {', '.join(absent)} not importable "
+             f"({', '.join(s.module_name for s in specs if s.name in absent)}): not written yet, or a typo?")
+        return EXIT_START_FAILED
+    missing_params = [s.name for s in specs if s.params_file and not s.cmd and not Path(s.params_file).is_file()]
+    if missing_params:
+        _err(f"params file missing for node(s) {', '.join(missing_params)} "
+             f"({', '.join(str(s.params_file) for s in specs if s.name in missing_params)})")
+        return EXIT_START_FAILED
+
+    run_dir = (args.run_dir or default_run_dir()).resolve()
+    _setup_logging(run_dir, args.verbose)
+    from arcell_nodes.supervisor import CellSupervisor
+
+    try:
+        sup = CellSupervisor(specs, run_dir, poll_period_s=cfg.poll_period_s)
+    except ValueError as exc:
+        _err(str(exc))
+        return EXIT_BAD_USAGE
+
+    def on_signal(signum, _frame):
+        logging.getLogger(__name__).warning("got %s: shutting down", signal.Signals(signum).name)
+        sup.request_stop()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    chaos = None
+    rc = 0
+    t0 = time.monotonic()
+    try:
+        try:
+            up = sup.start()
+        except StartError as exc:
+            _err(str(exc))
+            return EXIT_START_FAILED
+        if not up:
+            _err("interrupted during bring-up")
+            return EXIT_INTERRUPTED
+        print(f"arcell up: {len(specs)} node(s) ready in {time.monotonic() - t0:.1f} s: "
+              f"{', '.join(sup.nodes)}; run folder {run_dir}", flush=True)
+        if scenario is not None:
+            rc = int(scenario.run(args.scenario, sup, args) or 0)
+        else:
+            if args.chaos:
+                targets = [t for t in cfg.chaos_targets if t in sup.nodes]
+                if not targets:
+                    _err(f"--chaos: none of the chaos_targets {cfg.chaos_targets} is running")
+                chaos = Chaos(sup, targets, cfg.chaos_first_after_s, cfg.chaos_interval_s).start()
+            if args.duration is None:
+                print("arcell up: serving; Ctrl-C (SIGINT) or SIGTERM stops the cell", flush=True)
+            sup.wait(timeout=args.duration)
+    finally:
+        if chaos is not None:
+            chaos.cancel()
+        sup.stop()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    for f in sup.events.faults():
+        rec = "not recovered" if f["recovery_s"] is None else f"recovered in {f['recovery_s']:.2f} s"
+        print(f"arcell up: fault {f['node']} ({f['cause']}, {f['signal'] or f['returncode']}): {rec}", flush=True)
+    if sup.failure:
+        _err(sup.failure)
+        return EXIT_START_FAILED
+    print(f"arcell up: stopped cleanly; logs in {run_dir / 'logs'}", flush=True)
+    return rc

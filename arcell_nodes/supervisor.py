@@ -1,0 +1,140 @@
+"""The supervisor's ROS side: readiness from the ROS graph, seen by a small rclpy node in the supervisor process.
+
+``python -m arcell_nodes.supervisor [ARGS]`` is ``arcell up [ARGS]``.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import rclpy
+from rcl_interfaces.srv import ListParameters
+from rclpy.executors import SingleThreadedExecutor
+
+from arcell.supervision import NodeSpec, Supervisor, SupervisorParams
+
+PARAMS_CLASS = SupervisorParams
+PING_RESEND_S = 1.0  # a request sent before the new server matched is lost: ask again
+
+
+class GraphProbe:
+    """Answers "is this node's instance ready?" from the ROS graph, for ``arcell.supervision.Supervisor``.
+
+    Ready means: every ``readiness.topics`` entry is published or subscribed by the node, every
+    ``readiness.services`` entry is served by it, and (``ping``) it answers ``/<node>/list_parameters``.
+    The ping matters after a SIGKILL: the dead instance's endpoints linger in the DDS graph until
+    their lease runs out, but only a live, spinning instance answers. Uses its own rclpy context,
+    spun in a background thread, so it does not disturb rclpy use elsewhere in the process.
+    """
+
+    def __init__(self, node_name: str = "supervisor"):
+        self._context = rclpy.Context()
+        rclpy.init(args=[], context=self._context)
+        self.node = rclpy.create_node(node_name, context=self._context, start_parameter_services=False)
+        self._executor = SingleThreadedExecutor(context=self._context)
+        self._executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, name="supervisor-graph", daemon=True)
+        self._thread.start()
+        self._lock = threading.Lock()
+        self._clients: dict[str, object] = {}
+        self._pings: dict[str, dict] = {}
+
+    def _spin(self) -> None:
+        try:
+            self._executor.spin()
+        except Exception:  # context shut down under us at close()
+            pass
+
+    def begin(self, spec: NodeSpec) -> None:
+        with self._lock:
+            if spec.readiness.ping and spec.name not in self._clients:
+                self._clients[spec.name] = self.node.create_client(
+                    ListParameters, f"/{spec.name}/list_parameters")
+            self._pings[spec.name] = {"future": None, "sent": 0.0, "ok": False}
+
+    def check(self, spec: NodeSpec) -> list[str]:
+        r, name = spec.readiness, spec.name
+        unmet: list[str] = []
+        if r.topics:
+            have = self._by_node(self.node.get_publisher_names_and_types_by_node, name)
+            have |= self._by_node(self.node.get_subscriber_names_and_types_by_node, name)
+            unmet += [f"topic {t}" for t in r.topics if t not in have]
+        if r.services:
+            have = self._by_node(self.node.get_service_names_and_types_by_node, name)
+            unmet += [f"service {s}" for s in r.services if s not in have]
+        if r.ping and not self._pinged(name):
+            unmet.append(f"answer on /{name}/list_parameters")
+        return unmet
+
+    def _by_node(self, query, name: str) -> set[str]:
+        try:
+            return {topic for topic, _types in query(name, "/")}
+        except Exception:  # NodeNameNonExistentError while the node is not in the graph yet
+            return set()
+
+    def _pinged(self, name: str) -> bool:
+        with self._lock:
+            st = self._pings.setdefault(name, {"future": None, "sent": 0.0, "ok": False})
+            if st["ok"]:
+                return True
+            fut = st["future"]
+            if fut is not None and fut.done() and fut.exception() is None and fut.result() is not None:
+                st["ok"] = True
+                return True
+            client = self._clients.get(name)
+            now = time.monotonic()
+            if client is not None and (fut is None or now - st["sent"] > PING_RESEND_S) and client.service_is_ready():
+                if fut is not None:
+                    fut.cancel()
+                st["future"] = client.call_async(ListParameters.Request(depth=1))
+                st["sent"] = now
+            return False
+
+    def close(self) -> None:
+        try:
+            self._executor.shutdown(timeout_sec=1.0)
+            self.node.destroy_node()
+        finally:
+            rclpy.try_shutdown(context=self._context)
+            self._thread.join(2.0)
+
+
+class CellSupervisor(Supervisor):
+    """A Supervisor with a GraphProbe when any spec needs the ROS graph; the probe closes on stop()."""
+
+    def __init__(self, specs: Sequence[NodeSpec], run_dir: str | Path, **kw):
+        probe = kw.pop("graph_probe", None)
+        self._own_probe = probe is None and any(s.readiness.needs_graph for s in specs)
+        if self._own_probe:
+            probe = GraphProbe()
+        try:
+            super().__init__(specs, run_dir, graph_probe=probe, **kw)
+        except Exception:
+            if self._own_probe:
+                probe.close()
+            raise
+
+    def stop(self) -> dict[str, int | None]:
+        try:
+            return super().stop()
+        finally:
+            if self._own_probe and self.probe is not None:
+                self.probe.close()
+                self._own_probe = False
+
+
+def main(argv: list[str] | None = None) -> int:
+    from arcell.cli.main import main as cli_main
+
+    args = sys.argv[1:] if argv is None else argv
+    if "--ros-args" in args:  # started like a node: ROS args are not ours
+        args = args[:args.index("--ros-args")]
+    return cli_main(["up", *args])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,283 @@
+"""The supervisor with real nodes over Fast DDS: readiness from the graph, SIGKILL recovery, `arcell up` exits.
+
+The cell tests bring the simulator up through the supervisor (skipped until arcell_nodes.cell_sim
+exists); the tiny-node tests check the same machinery in a second.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from arcell.params import PARAMS_DIR, read_params_file
+from arcell.supervision import NodeSpec, Readiness, RestartPolicy, load_config, specs_from_config
+from tests.ros.graph import REPO, call, wait_for
+
+pytestmark = [pytest.mark.ros, pytest.mark.timeout(240)]
+
+TINY = "tests.ros.tiny_node"
+HAVE_CELL_SIM = importlib.util.find_spec("arcell_nodes.cell_sim") is not None
+needs_cell_sim = pytest.mark.skipif(not HAVE_CELL_SIM, reason="arcell_nodes.cell_sim not written yet")
+FAST = RestartPolicy(max_restarts=3, backoff_initial_s=0.2, backoff_max_s=1.0)
+
+
+def tiny_spec(params_file: Path, restart: RestartPolicy = FAST) -> NodeSpec:
+    return NodeSpec(name="tiny", module=TINY, params_file=str(params_file),
+                    readiness=Readiness(topics=("/tiny/heartbeat",), services=("/tiny/toggle",), ping=True,
+                                        timeout_s=30.0), restart=restart, grace_s=5.0)
+
+
+def write_tiny_params(path: Path, rate_hz) -> Path:
+    path.write_text(yaml.safe_dump({"tiny": {"ros__parameters": {"rate_hz": rate_hz}}}))
+    return path
+
+
+def write_config(path: Path, nodes: list[str], node: dict, **top) -> Path:
+    body = {"nodes": nodes, "ready_timeout_s": 120.0, "grace_s": 10.0, "backoff_initial_s": 0.2,
+            "node": node, **top}
+    path.write_text(yaml.safe_dump({"supervisor": {"ros__parameters": body}}))
+    return path
+
+
+def arcell_up(*args: str, timeout: float = 180.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "arcell.cli.main", "up", *args], cwd=REPO, env=os.environ.copy(),
+                          capture_output=True, text=True, timeout=timeout)
+
+
+class Counter:
+    """Messages of one topic with their arrival times, thread-safe."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.msgs: list[tuple[float, object]] = []
+
+    def __call__(self, msg):
+        with self.lock:
+            self.msgs.append((time.monotonic(), msg))
+
+    def since(self, t0: float) -> list:
+        with self.lock:
+            return [m for t, m in self.msgs if t >= t0]
+
+    def last(self):
+        with self.lock:
+            return self.msgs[-1][1] if self.msgs else None
+
+
+# ---------------------------------------------------------------- tiny node: fast checks of the machinery
+def test_tiny_node_is_ready_from_the_graph_and_restored_after_sigkill(ros_node, tmp_path):
+    from std_msgs.msg import Float64
+    from std_srvs.srv import SetBool
+
+    from arcell_nodes.supervisor import CellSupervisor
+
+    seen = Counter()
+    ros_node.create_subscription(Float64, "/tiny/heartbeat", seen, 10)
+    client = ros_node.create_client(SetBool, "/tiny/toggle")
+    sup = CellSupervisor([tiny_spec(write_tiny_params(tmp_path / "tiny.yaml", 20.0))], tmp_path / "run")
+    try:
+        assert sup.start()
+        assert wait_for(lambda: len(seen.since(0)) >= 5, 15, ros_node)
+        assert call(ros_node, client, SetBool.Request(data=True)).success
+        old = sup.pid("tiny")
+        assert seen.last().data == old
+        sup.kill("tiny", signal.SIGKILL, cause="test")
+        assert sup.wait_ready("tiny", 30)
+        new = sup.pid("tiny")
+        assert new != old
+        assert wait_for(lambda: seen.last().data == new, 15, ros_node)
+        assert call(ros_node, client, SetBool.Request(data=False)).success
+    finally:
+        sup.stop()
+    (fault,) = sup.events.faults()
+    assert fault["node"] == "tiny" and fault["signal"] == "SIGKILL" and fault["recovery_s"] > 0
+    assert sup.status()["tiny"]["starts"] == 2
+    stopped = [e for e in sup.events.of("stopped")]
+    assert [(e.detail["returncode"], e.detail["how"]) for e in stopped] == [(0, "sigint")]
+
+
+def test_arcell_up_duration_exits_zero_and_a_wrong_param_type_names_the_node(tmp_path):
+    good = write_tiny_params(tmp_path / "good.yaml", 20.0)
+    bad = write_tiny_params(tmp_path / "bad.yaml", "fast")
+    over = {"module": TINY, "topics": ["/tiny/heartbeat"], "services": ["/tiny/toggle"]}
+    cfg_good = write_config(tmp_path / "good_sup.yaml", ["tiny"], {"tiny": {**over, "params_file": str(good)}})
+    cfg_bad = write_config(tmp_path / "bad_sup.yaml", ["tiny"], {"tiny": {**over, "params_file": str(bad)}})
+
+    run = tmp_path / "run_ok"
+    r = arcell_up("--config", str(cfg_good), "--duration", "1.5", "--run-dir", str(run))
+    assert r.returncode == 0, r.stderr
+    assert "stopped cleanly" in r.stdout
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["failure"] is None and summary["nodes"]["tiny"]["last_rc"] == 0
+    assert "tiny node up" in (run / "logs" / "tiny.log").read_text()
+
+    r = arcell_up("--config", str(cfg_bad), "--duration", "1.5", "--run-dir", str(tmp_path / "run_bad"))
+    assert r.returncode == 1
+    assert "node 'tiny' could not start" in r.stderr and "rate_hz" in r.stderr
+
+
+def test_arcell_up_names_nodes_that_do_not_exist(tmp_path):
+    r = arcell_up("--nodes", "no_such_node", "--duration", "1", "--run-dir", str(tmp_path / "run"))
+    assert r.returncode == 1
+    assert "no_such_node" in r.stderr
+
+
+def test_sigterm_to_arcell_up_shuts_the_cell_down_cleanly(tmp_path):
+    params = write_tiny_params(tmp_path / "tiny.yaml", 20.0)
+    cfg = write_config(tmp_path / "sup.yaml", ["tiny"], {"tiny": {"module": TINY, "params_file": str(params),
+                                                                  "topics": ["/tiny/heartbeat"]}})
+    run = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "arcell.cli.main", "up", "--config", str(cfg),
+                             "--run-dir", str(run)], cwd=REPO, env=os.environ.copy(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (run / "events.jsonl").exists():
+            time.sleep(0.1)
+        while time.monotonic() < deadline and '"ready"' not in (run / "events.jsonl").read_text():
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    events = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
+    assert [e["kind"] for e in events][-2:] == ["stop", "stopped"]
+    assert events[-1]["detail"] == {"returncode": 0, "how": "sigint"}
+
+
+# ---------------------------------------------------------------- the cell simulator through the supervisor
+def _sim_params() -> dict:
+    return read_params_file(PARAMS_DIR / "cell_sim.yaml", "cell_sim")
+
+
+def _rate(stamps: list[float]) -> float:
+    return (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 else 0.0
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory):
+    """cell_sim brought up by the supervisor from params/supervisor.yaml (its readiness probes)."""
+    from arcell_nodes.supervisor import CellSupervisor
+
+    (spec,) = specs_from_config(load_config(), ["cell_sim"])
+    sup = CellSupervisor([spec], tmp_path_factory.mktemp("cell") / "run")
+    try:
+        assert sup.start()
+        yield sup
+    finally:
+        sup.stop()
+
+
+@needs_cell_sim
+def test_cell_streams_at_the_configured_rates_and_obeys_commands(cell, ros_node):
+    from sensor_msgs.msg import Image, JointState
+    from std_msgs.msg import Float64
+    from std_srvs.srv import SetBool
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    from arcell_msgs_py import names
+    from arcell_msgs_py.joints import joint_state_from_msg
+
+    p = _sim_params()
+    joints, images = Counter(), {c: Counter() for c in names.CAMERAS}
+    ros_node.create_subscription(JointState, names.JOINT_STATES, joints, names.QOS_SENSOR)
+    for cam in names.CAMERAS:
+        ros_node.create_subscription(Image, names.image_topic(cam), images[cam], names.QOS_SENSOR)
+    t0 = time.monotonic()
+    assert wait_for(lambda: len(joints.since(t0)) > 0 and all(len(c.since(t0)) > 0 for c in images.values()),
+                    60, ros_node)
+    t1 = time.monotonic()
+    wait_for(lambda: False, 4.0, ros_node)
+    js_rate = _rate([t for t, _ in joints.msgs if t >= t1])
+    cam_rates = {c: _rate([t for t, _ in images[c].msgs if t >= t1]) for c in names.CAMERAS}
+    print(f"joint_states {js_rate:.1f} Hz, cameras {cam_rates}")
+    # arrival rates on a loaded 2-core machine: within a factor of the configured ones
+    js_cfg = float(p.get("joint_state_rate_hz", 50.0))
+    cam_cfg = float(p.get("camera_rate_hz", 10.0))
+    assert 0.4 * js_cfg <= js_rate <= 1.5 * js_cfg
+    for cam, r in cam_rates.items():
+        assert 0.3 * cam_cfg <= r <= 1.5 * cam_cfg, cam
+    img = images["overhead"].last()
+    assert img.width > 0 and img.height > 0 and len(img.data) == img.step * img.height
+
+    def position(name: str) -> float:
+        s = joint_state_from_msg(joints.last())
+        return float(s.position[list(s.names).index(name)])
+
+    arm = names.ARMS[0]
+    jn = names.arm_joint_names(arm)
+    j1 = position(jn[0])
+    stage0 = position(names.STAGE_JOINT)
+    traj = JointTrajectory(joint_names=jn)
+    target = [position(j) for j in jn]
+    target[0] = j1 + 0.4
+    pt = JointTrajectoryPoint(positions=target)
+    pt.time_from_start.sec = 1
+    traj.points.append(pt)
+    ros_node.create_publisher(JointTrajectory, names.arm_trajectory_topic(arm), names.QOS_COMMAND).publish(traj)
+    ros_node.create_publisher(Float64, names.STAGE_COMMAND, names.QOS_COMMAND).publish(Float64(data=stage0 + 0.5))
+    assert wait_for(lambda: abs(position(jn[0]) - (j1 + 0.4)) < 0.05, 30, ros_node), position(jn[0])
+    assert wait_for(lambda: abs(math.remainder(position(names.STAGE_JOINT) - stage0 - 0.5, 2 * math.pi)) < 0.05,
+                    30, ros_node)
+
+    vac = ros_node.create_client(SetBool, names.JIG_VACUUM)
+    assert call(ros_node, vac, SetBool.Request(data=True)).success
+    assert call(ros_node, vac, SetBool.Request(data=False)).success
+
+
+@needs_cell_sim
+def test_sigkilled_cell_sim_is_restored_and_the_graph_works_again(cell, ros_node):
+    from sensor_msgs.msg import Image, JointState
+    from std_srvs.srv import SetBool
+
+    from arcell_msgs_py import names
+
+    pid = cell.pid("cell_sim")
+    cell.kill("cell_sim", signal.SIGKILL, cause="test")
+    t_kill = time.monotonic()
+    assert cell.wait_ready("cell_sim", 120), cell.status()
+    assert cell.pid("cell_sim") != pid
+    joints, image = Counter(), Counter()
+    ros_node.create_subscription(JointState, names.JOINT_STATES, joints, names.QOS_SENSOR)
+    ros_node.create_subscription(Image, names.image_topic("overhead"), image, names.QOS_SENSOR)
+    assert wait_for(lambda: joints.since(t_kill) and image.since(t_kill), 60, ros_node)
+    vac = ros_node.create_client(SetBool, names.JIG_VACUUM)
+    assert call(ros_node, vac, SetBool.Request(data=True)).success
+    fault = cell.events.faults()[-1]
+    assert fault["node"] == "cell_sim" and fault["recovery_s"] is not None
+    print(f"cell_sim recovered {fault['recovery_s']:.2f} s after SIGKILL")
+
+
+@needs_cell_sim
+def test_arcell_up_with_cell_sim_for_a_duration_and_with_a_wrong_param_type(tmp_path):
+    run = tmp_path / "run"
+    r = arcell_up("--nodes", "cell_sim", "--duration", "2", "--run-dir", str(run))
+    assert r.returncode == 0, r.stderr
+    events = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
+    assert [e["kind"] for e in events] == ["spawn", "ready", "stop", "stopped"]
+    assert events[-1]["detail"]["how"] == "sigint" and events[-1]["detail"]["returncode"] == 0
+
+    # a params file with a wrong type: one number becomes a string
+    values = _sim_params()
+    key = next(k for k, v in values.items() if isinstance(v, float))
+    bad_dir = tmp_path / "params"
+    bad_dir.mkdir()
+    (bad_dir / "cell_sim.yaml").write_text(
+        yaml.safe_dump({"cell_sim": {"ros__parameters": {**values, key: "not-a-number"}}}))
+    r = arcell_up("--nodes", "cell_sim", "--params-dir", str(bad_dir), "--duration", "2",
+                  "--run-dir", str(tmp_path / "bad"))
+    assert r.returncode == 1
+    assert "node 'cell_sim' could not start" in r.stderr and key in r.stderr
