@@ -1,0 +1,267 @@
+"""Sequence optimisation with pymoo: single-objective GA and NSGA-II over (A, C) (§3.5.4, Fig 3.12).
+
+Thin pymoo classes wrap the pure kernels of :mod:`arcell.planning.ga`: a sampling that does
+the rearrange initialisation (plus warm-start seeds), a variation that applies one of the
+four operators per mating at the §3.5.2 rates, and a vectorised problem. ``iterations``
+independent runs (seeds spawned from ``seed``) are pooled; the result is the non-dominated
+set of their final populations and the sequence with the highest A + C.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from pymoo.algorithms.moo.nsga2 import NSGA2
+from pymoo.algorithms.soo.nonconvex.ga import GA
+from pymoo.core.callback import Callback
+from pymoo.core.crossover import Crossover
+from pymoo.core.problem import Problem
+from pymoo.core.sampling import Sampling
+from pymoo.operators.mutation.nom import NoMutation
+from pymoo.optimize import minimize
+from pymoo.util.nds.non_dominated_sorting import NonDominatedSorting
+
+from arcell.params import doc
+from arcell.planning.ga import (
+    OPERATOR_RATES,
+    SequenceProblem,
+    decode,
+    encode,
+    evaluate,
+    initial_population,
+    vary,
+)
+from arcell.planning.relations import DIRECTIONS
+
+log = logging.getLogger(__name__)
+
+OBJECTIVES = ("nsga2", "A", "B", "C")
+
+
+@dataclass(frozen=True)
+class GAParams:
+    """Genetic-algorithm parameters (Table 3.1)."""
+
+    generations: int = doc("generation updates per run (Table 3.1: 100)", default=100)
+    iterations: int = doc("independent runs pooled into the result (Table 3.1: 10)", default=10)
+    pop_size: int = doc("chromosomes per generation; 0 = the number of parts (Table 3.1)", default=0)
+    init: str = doc("initialisation: 'rearrange' (§3.5.1) or 'random'", default="rearrange")
+    objective: str = doc("'nsga2' over (A, C), or one of 'A', 'B', 'C' for the single-objective GA",
+                         default="nsga2")
+    crossover_rate: float = doc("share of matings by crossover (§3.5.2: 0.2)", default=0.2)
+    mutation_rate: float = doc("share of matings by mutation (0.1)", default=0.1)
+    cut_and_paste_rate: float = doc("share of matings by cut-and-paste (0.35)", default=0.35)
+    break_and_join_rate: float = doc("share of matings by break-and-join (0.35)", default=0.35)
+    seed: int = doc("random seed: the same seed and product give the same plan", default=0)
+
+    def __post_init__(self):
+        if self.generations < 1 or self.iterations < 1:
+            raise ValueError("generations and iterations must be >= 1")
+        if self.pop_size < 0:
+            raise ValueError("pop_size must be >= 0 (0 = number of parts)")
+        if self.init not in ("rearrange", "random"):
+            raise ValueError(f"init must be 'rearrange' or 'random', got {self.init!r}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
+        rates = self.rates
+        if min(rates.values()) < 0 or sum(rates.values()) <= 0:
+            raise ValueError("operator rates must be >= 0 and not all zero")
+        if self.seed < 0:
+            raise ValueError("seed must be >= 0")
+
+    @property
+    def rates(self) -> dict[str, float]:
+        return {"crossover": self.crossover_rate, "mutation": self.mutation_rate,
+                "cut_and_paste": self.cut_and_paste_rate, "break_and_join": self.break_and_join_rate}
+
+
+assert set(GAParams().rates) == set(OPERATOR_RATES)
+
+
+@dataclass
+class Solution:
+    """One sequence with its fitness values; ids and direction names."""
+
+    order: list[str]
+    directions: list[str]
+    feasible: bool
+    A: float
+    B: float
+    C: float  # fitness 2, Eq 3.5
+    max_cstd: int  # H, Eq 3.2
+    cstd: list[int]  # per step
+    alpha: int = 0
+    beta: int = 0
+    r: int = 0
+
+    @property
+    def sequence(self) -> list[dict]:
+        return [{"part": p, "direction": d} for p, d in zip(self.order, self.directions)]
+
+
+@dataclass
+class PlanResult:
+    best: Solution
+    pareto: list[Solution]
+    history: dict  # per generation, averaged over runs: mean_A, mean_C, n_feasible
+    timing_s: dict = field(default_factory=dict)
+    params: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------
+# pymoo wrappers
+
+
+class SequencePymooProblem(Problem):
+    """X = [order (n) | direction indices (n)]; minimises -fitness."""
+
+    def __init__(self, sp: SequenceProblem, objective: str = "nsga2"):
+        n = sp.n
+        self.sp = sp
+        self.objective = objective
+        xu = np.concatenate([np.full(n, n - 1), np.full(n, len(DIRECTIONS) - 1)])
+        super().__init__(n_var=2 * n, n_obj=2 if objective == "nsga2" else 1, xl=0, xu=xu, vtype=int)
+
+    def _evaluate(self, X, out, *args, **kwargs):
+        ev = evaluate(self.sp, *decode(X, self.sp.n))
+        if self.objective == "nsga2":
+            out["F"] = -np.column_stack([ev["A"], ev["Cfit"]])
+        else:
+            key = {"A": "A", "B": "B", "C": "Cfit"}[self.objective]
+            out["F"] = -ev[key][:, None]
+
+
+class RearrangeSampling(Sampling):
+    def __init__(self, sp: SequenceProblem, method: str = "rearrange", seeds=None):
+        super().__init__()
+        self.sp, self.method, self.seeds = sp, method, seeds or []
+
+    def _do(self, problem, n_samples, *args, random_state=None, **kwargs):
+        return encode(*initial_population(self.sp, n_samples, random_state, self.method, self.seeds))
+
+
+class AssemblyVariation(Crossover):
+    """Every mating yields two offspring through one operator drawn at the §3.5.2 rates."""
+
+    def __init__(self, sp: SequenceProblem, rates: dict[str, float] | None = None):
+        super().__init__(n_parents=2, n_offsprings=2, prob=1.0)
+        self.sp, self.rates = sp, rates or OPERATOR_RATES
+
+    def _do(self, problem, X, *args, random_state=None, **kwargs):
+        n = self.sp.n
+        _, n_matings, n_var = X.shape
+        out = np.empty((2, n_matings, n_var), dtype=np.int64)
+        for k in range(n_matings):
+            a = (X[0, k, :n].astype(np.int64), X[0, k, n:].astype(np.int64))
+            b = (X[1, k, :n].astype(np.int64), X[1, k, n:].astype(np.int64))
+            (co, cd), (do, dd) = vary(self.sp, a, b, random_state, self.rates)
+            out[0, k, :n], out[0, k, n:] = co, cd
+            out[1, k, :n], out[1, k, n:] = do, dd
+        return out
+
+
+class _History(Callback):
+    def __init__(self, sp: SequenceProblem):
+        super().__init__()
+        self.sp = sp
+        self.rows: list[tuple[float, float, int]] = []
+
+    def notify(self, algorithm):
+        ev = evaluate(self.sp, *decode(algorithm.pop.get("X"), self.sp.n))
+        self.rows.append((float(ev["A"].mean()), float(ev["Cfit"].mean()), int(ev["feasible"].sum())))
+
+
+# ---------------------------------------------------------------------------------------------
+# driver
+
+
+def _solutions(sp: SequenceProblem, X: np.ndarray) -> tuple[np.ndarray, dict]:
+    X = np.unique(np.atleast_2d(X).astype(np.int64), axis=0)
+    return X, evaluate(sp, *decode(X, sp.n))
+
+
+def _solution(sp: SequenceProblem, x: np.ndarray, ev: dict, k: int) -> Solution:
+    n = sp.n
+    return Solution(order=[sp.ids[i] for i in x[:n]], directions=[DIRECTIONS[d] for d in x[n:]],
+                    feasible=bool(ev["feasible"][k]), A=float(ev["A"][k]), B=float(ev["B"][k]),
+                    C=float(ev["Cfit"][k]), max_cstd=int(ev["H"][k]), cstd=[int(c) for c in ev["cstd"][k]],
+                    alpha=int(ev["alpha"][k]), beta=int(ev["beta"][k]), r=int(ev["r"][k]))
+
+
+def seeds_from(solutions: list[Solution], sp: SequenceProblem) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Warm-start chromosomes from earlier solutions: parts matched by id, new parts appended, gone ones dropped."""
+    index = {pid: i for i, pid in enumerate(sp.ids)}
+    out = []
+    for s in solutions:
+        order = [index[p] for p in s.order if p in index]
+        dirs = [DIRECTIONS.index(d) for p, d in zip(s.order, s.directions) if p in index]
+        missing = [i for i in range(sp.n) if i not in set(order)]
+        order += missing
+        dirs += [dirs[-1] if dirs else 5] * len(missing)
+        out.append((np.asarray(order, dtype=np.int64), np.asarray(dirs, dtype=np.int64)))
+    return out
+
+
+def optimise(sp: SequenceProblem, params: GAParams | None = None, warm_start: list[Solution] | None = None,
+             progress: Callable[[int, int], None] | None = None) -> PlanResult:
+    """Run ``params.iterations`` GA / NSGA-II runs and pool them (see module docstring)."""
+    params = params or GAParams()
+    t0 = time.perf_counter()
+    n = sp.n
+    if n == 0:
+        raise ValueError("nothing to plan: zero parts")
+    pop = params.pop_size or n
+    pop = max(pop, 4)
+    seeds = seeds_from(warm_start or [], sp)
+    children = np.random.SeedSequence(params.seed).spawn(params.iterations)
+    finals, histories = [], []
+    problem = SequencePymooProblem(sp, params.objective)
+    for it, child in enumerate(children):
+        rng_seed = int(child.generate_state(1)[0])
+        sampling = RearrangeSampling(sp, params.init, seeds)
+        variation = AssemblyVariation(sp, params.rates)
+        if params.objective == "nsga2":
+            algo = NSGA2(pop_size=pop, sampling=sampling, crossover=variation, mutation=NoMutation(),
+                         eliminate_duplicates=True)
+        else:
+            algo = GA(pop_size=pop, sampling=sampling, crossover=variation, mutation=NoMutation(),
+                      eliminate_duplicates=True)
+        hist = _History(sp)
+        res = minimize(problem, algo, ("n_gen", params.generations), seed=rng_seed, callback=hist,
+                       verbose=False, copy_algorithm=False)
+        finals.append(res.pop.get("X"))
+        histories.append(hist.rows)
+        if progress:
+            progress(it + 1, params.iterations)
+    t_opt = time.perf_counter()
+
+    X, ev = _solutions(sp, np.concatenate(finals))
+    feas = np.flatnonzero(ev["feasible"])
+    if params.objective == "nsga2":
+        pool = feas if feas.size else np.arange(len(X))
+        F = -np.column_stack([ev["A"][pool], ev["Cfit"][pool]])
+        front = pool[NonDominatedSorting().do(F, only_non_dominated_front=True)]
+        score = ev["A"] + ev["Cfit"]
+    else:
+        key = {"A": "A", "B": "B", "C": "Cfit"}[params.objective]
+        score = ev[key] + 1e-6 * (ev["A"] + ev["Cfit"])  # ties broken by the other fitness values
+        pool = feas if feas.size else np.arange(len(X))
+        front = pool[[int(np.argmax(score[pool]))]]
+    # deterministic order of the front: by A descending, then C
+    front = front[np.lexsort((-ev["Cfit"][front], -ev["A"][front]))]
+    best_k = int(front[np.argmax(score[front])])
+    pareto = [_solution(sp, X[k], ev, k) for k in front]
+    best = _solution(sp, X[best_k], ev, best_k)
+
+    L = min(len(h) for h in histories)
+    H = np.asarray([h[:L] for h in histories], dtype=float)  # (runs, gens, 3)
+    history = {"mean_A": H[:, :, 0].mean(0).tolist(), "mean_C": H[:, :, 1].mean(0).tolist(),
+               "n_feasible": H[:, :, 2].mean(0).tolist(), "pop_size": pop}
+    timing = {"optimise": t_opt - t0, "total": time.perf_counter() - t0}
+    log.info("planned %d parts: best A=%.1f C=%.1f H=%d feasible=%s in %.2f s", n, best.A, best.C,
+             best.max_cstd, best.feasible, timing["total"])
+    return PlanResult(best=best, pareto=pareto, history=history, timing_s=timing, params=asdict(params))
