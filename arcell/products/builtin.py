@@ -6,6 +6,13 @@ frame, and returns a :class:`Product` in metres and kilograms. ``truth['insertio
 pairs in contact in the assembled pose). The geometric contact convention (coincident planar
 seats, 0.1 mm radial fit clearance, >= 0.5 mm elsewhere) is documented in
 :mod:`arcell.products.geometry`.
+
+Ground-truth insertion rule: male i is inserted into female j iff i passes into a hole of j
+(through or blind, round or radial) and touches j's hole wall there (fit clearance). A shaft
+that only passes through a plate inside a bearing is inserted into the bearing, not the plate;
+a screw is inserted into its washer, the clamped part and the tapped part; ``ring`` parts
+(belt, chain) are neither male nor female; ``string`` parts (wires) are male through their pins.
+Every truth pair is in contact; the tests check that on the meshes.
 """
 
 from __future__ import annotations

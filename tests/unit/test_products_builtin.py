@@ -14,6 +14,10 @@ from arcell.products import list_products, load_product
 from arcell.products.geometry import CONTACT_TOL_M, MIN_GAP_M
 
 SMALL = ["motor_plate_bolts", "case_study_1"]
+COUNTS = {"motor_plate_bolts": 3, "case_study_1": 5, "belt_drive": 33, "belt_drive_wires": 36,
+          "belt_drive_ratio": 33, "flat_belt_drive": 27, "chain_drive": 27, "belt_drive_big_pulley": 33,
+          "belt_drive_long_shaft": 33}
+SWAPS = {"belt_drive_big_pulley": "output_pulley", "belt_drive_long_shaft": "output_shaft"}
 
 
 def _fcl(mesh: trimesh.Trimesh) -> fcl.CollisionObject:
@@ -49,9 +53,49 @@ def contacts_and_overlaps(product) -> tuple[set[frozenset], float, float]:
 
 
 def test_registry_lists_required_products():
-    names = list_products()
-    for n in SMALL:
-        assert n in names
+    assert list_products() == list(COUNTS)
+
+
+@pytest.mark.parametrize("name", list(COUNTS))
+def test_every_builtin_is_clean(name):
+    """Watertight, finite, part count, truths name real parts, truth pairs touch, nothing overlaps."""
+    p = load_product(name)
+    assert len(p.parts) == COUNTS[name]
+    ids = set(p.ids)
+    assert len(ids) == len(p.parts)
+    for part in p.parts:
+        assert part.mesh.is_watertight and np.isfinite(part.mesh.vertices).all(), part.id
+        assert part.mesh.volume > 0 and part.resolved_mass > 0, part.id
+        R = part.pose[:3, :3]
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    ins = p.truth["insertions"]
+    assert ins and len(set(ins)) == len(ins)
+    assert all(m in ids and f in ids and m != f for m, f in ins)
+    contacts, worst, gap = contacts_and_overlaps(p)
+    assert worst < 1e-12, "parts overlap in the assembled pose"
+    assert gap >= MIN_GAP_M, "a non-contact gap is inside the ambiguous band"
+    assert {frozenset(x) for x in ins} <= contacts  # a male touches its female (fit clearance)
+    for part in p.parts:  # every part touches something: nothing floats
+        assert any(part.id in c for c in contacts), part.id
+    # deformable parts: one ring in every drive; strings only with pins into the terminal block
+    kinds = {q.id: q.deformable for q in p.parts}
+    if name not in SMALL:
+        assert sum(k == "ring" for k in kinds.values()) == 1
+        assert all(kinds[m] != "ring" and kinds[f] != "ring" for m, f in ins)
+    for pid, k in kinds.items():
+        if k == "string":
+            assert (pid, "terminal_block") in ins
+
+
+@pytest.mark.parametrize("name, swapped", list(SWAPS.items()))
+def test_surprise_swaps_change_one_mesh(name, swapped):
+    base, swap = load_product("belt_drive"), load_product(name)
+    assert base.ids == swap.ids
+    changed = [a.id for a, b in zip(base.parts, swap.parts)
+               if a.mesh.identifier_hash != b.mesh.identifier_hash or not np.array_equal(a.pose, b.pose)]
+    assert changed == [swapped]
+    assert base.truth["insertions"] == swap.truth["insertions"]
+    assert swap.part(swapped).mesh.volume > base.part(swapped).mesh.volume
 
 
 @pytest.mark.parametrize("name", SMALL)
