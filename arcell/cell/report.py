@@ -1,0 +1,161 @@
+"""The run report of the whole-cell scenario: JSON for machines, one self-contained HTML page for people."""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import logging
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+REPORT_VERSION = 1
+
+
+@dataclass
+class StepRecord:
+    """One assembly step as executed."""
+
+    index: int
+    part: str
+    direction: str
+    arm: str
+    fixed_part: str | None = None
+    posture: str | None = None
+    success: bool = False
+    position_error_mm: float | None = None
+    angle_error_deg: float | None = None
+    detected: bool | None = None
+    detection_error_mm: float | None = None
+    plan: str = "initial"
+    note: str = ""
+    duration_s: float = 0.0
+    frame: str | None = None  # PNG file name inside the run folder
+
+
+@dataclass
+class Fault:
+    """An injected fault and how long the cell took to recover."""
+
+    node: str
+    signal: str
+    at_s: float
+    recovered: bool = False
+    recovery_s: float | None = None
+
+
+@dataclass
+class RunReport:
+    product: str
+    started: str
+    steps: list[StepRecord] = field(default_factory=list)
+    phases: dict[str, float] = field(default_factory=dict)
+    plans: dict[str, Any] = field(default_factory=dict)  # "initial", "after_surprise": assembly plans
+    fixing_plans: dict[str, Any] = field(default_factory=dict)
+    surprise: dict[str, Any] = field(default_factory=dict)
+    faults: list[Fault] = field(default_factory=list)
+    detection: dict[str, Any] = field(default_factory=dict)
+    images: dict[str, str] = field(default_factory=dict)  # caption -> PNG file name in run folder
+    notes: list[str] = field(default_factory=list)
+    bag: str | None = None
+    success: bool = False
+
+    def summary(self) -> dict[str, Any]:
+        ok = [s for s in self.steps if s.success]
+        errs = [s.position_error_mm for s in self.steps if s.position_error_mm is not None]
+        angs = [s.angle_error_deg for s in self.steps if s.angle_error_deg is not None]
+        return {
+            "steps": len(self.steps),
+            "succeeded": len(ok),
+            "failed": len(self.steps) - len(ok),
+            "max_position_error_mm": max(errs) if errs else None,
+            "max_angle_error_deg": max(angs) if angs else None,
+            "total_s": round(sum(self.phases.values()), 2),
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["version"] = REPORT_VERSION
+        d["summary"] = self.summary()
+        return d
+
+
+def _img_tag(run_dir: Path, name: str | None, width: int = 320) -> str:
+    if not name:
+        return ""
+    path = run_dir / name
+    if not path.exists():
+        return f"<em>missing {html.escape(name)}</em>"
+    data = base64.b64encode(path.read_bytes()).decode()
+    return f'<img src="data:image/png;base64,{data}" width="{width}" alt="{html.escape(name)}">'
+
+
+def _plan_table(plan: dict | None) -> str:
+    if not plan:
+        return "<p>none</p>"
+    seq = plan.get("sequence") or [{"part": p, "direction": d} for p, d in
+                                   zip(plan.get("order", []), plan.get("directions", []))]
+    cstd = plan.get("step_cstd") or [None] * len(seq)
+    rows = "".join(
+        f"<tr><td>{i + 1}</td><td>{html.escape(str(s['part']))}</td><td>{html.escape(str(s['direction']))}</td>"
+        f"<td>{'' if c is None else c}</td></tr>"
+        for i, (s, c) in enumerate(zip(seq, cstd))
+    )
+    head = (f"<p>max CSTD {plan.get('max_cstd', '?')}, fitness {html.escape(json.dumps(plan.get('fitness')))}"
+            f"</p>")
+    return head + f"<table><tr><th>step</th><th>part</th><th>direction</th><th>CSTD</th></tr>{rows}</table>"
+
+
+def write(report: RunReport, run_dir: str | Path) -> tuple[Path, Path]:
+    """Write report.json and report.html into ``run_dir``; returns both paths."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    jpath = run_dir / "report.json"
+    jpath.write_text(json.dumps(report.to_dict(), indent=2, default=str))
+    s = report.summary()
+    step_rows = "".join(
+        "<tr class='{cls}'><td>{i}</td><td>{part}</td><td>{dir}</td><td>{arm}</td><td>{fixed}</td>"
+        "<td>{ok}</td><td>{pe}</td><td>{ae}</td><td>{plan}</td><td>{note}</td><td>{img}</td></tr>".format(
+            cls="ok" if st.success else "bad", i=st.index + 1, part=html.escape(st.part),
+            dir=html.escape(st.direction), arm=st.arm, fixed=html.escape(f"{st.fixed_part} / {st.posture}"),
+            ok="yes" if st.success else "FAILED",
+            pe="" if st.position_error_mm is None else f"{st.position_error_mm:.2f}",
+            ae="" if st.angle_error_deg is None else f"{st.angle_error_deg:.2f}",
+            plan=st.plan, note=html.escape(st.note), img=_img_tag(run_dir, st.frame, 200))
+        for st in report.steps
+    )
+    phase_rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{v:.2f}</td></tr>" for k, v in report.phases.items())
+    fault_rows = "".join(
+        f"<tr><td>{html.escape(f.node)}</td><td>{f.signal}</td><td>{f.at_s:.1f}</td><td>{f.recovered}</td>"
+        f"<td>{'' if f.recovery_s is None else f'{f.recovery_s:.2f}'}</td></tr>" for f in report.faults
+    )
+    images = "".join(f"<figure>{_img_tag(run_dir, n, 420)}<figcaption>{html.escape(c)}</figcaption></figure>"
+                     for c, n in report.images.items())
+    notes = "".join(f"<li>{html.escape(n)}</li>" for n in report.notes)
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>arcell run: {html.escape(report.product)}</title>
+<style>body{{font-family:sans-serif;margin:2em}} table{{border-collapse:collapse;margin:1em 0}}
+td,th{{border:1px solid #ccc;padding:3px 6px;font-size:13px}} tr.bad{{background:#fdd}} tr.ok{{background:#efe}}
+figure{{display:inline-block;margin:0.5em}}</style></head><body>
+<h1>arcell run report: {html.escape(report.product)}</h1>
+<p>started {html.escape(report.started)}; {s['succeeded']}/{s['steps']} steps succeeded;
+max position error {s['max_position_error_mm']} mm, max angle error {s['max_angle_error_deg']} deg;
+total {s['total_s']} s; overall {'SUCCESS' if report.success else 'FAILED'}; bag {html.escape(str(report.bag))}</p>
+<h2>Steps</h2><table><tr><th>#</th><th>part</th><th>direction</th><th>arm</th><th>fixed / posture</th>
+<th>success</th><th>pos err mm</th><th>ang err deg</th><th>plan</th><th>note</th><th>frame</th></tr>{step_rows}</table>
+<h2>Surprise part</h2><pre>{html.escape(json.dumps(report.surprise, indent=2, default=str))}</pre>
+<h2>Plan before the surprise part</h2>{_plan_table(report.plans.get('initial'))}
+<h2>Plan after the surprise part</h2>{_plan_table(report.plans.get('after_surprise'))}
+<h2>Fixing plans</h2><pre>{html.escape(json.dumps(report.fixing_plans, indent=1, default=str)[:20000])}</pre>
+<h2>Phases (s)</h2><table>{phase_rows}</table>
+<h2>Faults</h2><table><tr><th>node</th><th>signal</th><th>at s</th><th>recovered</th><th>recovery s</th></tr>{fault_rows}</table>
+<h2>Detection</h2><pre>{html.escape(json.dumps(report.detection, indent=2, default=str))}</pre>
+<h2>Figures</h2>{images}
+<h2>Notes</h2><ul>{notes}</ul>
+</body></html>"""
+    hpath = run_dir / "report.html"
+    hpath.write_text(page)
+    log.info("report written to %s", hpath)
+    return jpath, hpath
