@@ -109,7 +109,7 @@ def default_views(rng: np.random.Generator, n: int) -> list[tuple[float, float, 
 
 def evaluate(db, n_frames: int = 24, seed: int = 0, labels: list[str] | None = None, renderer: str = "egl",
              intrinsics=None, occlude_half: bool = True, methods=("multi", "single"),
-             cache_dir=None) -> Report:
+             cache_dir=None, debug_dir=None) -> Report:
     """Render ``n_frames`` frames (one object each, on the table's 3 x 8 grid, 8 azimuths), annotate
     them and compare with the truth. Conditions: 'full' and 'half_occluded' (half of the object's
     visible markers painted over in the image)."""
@@ -159,6 +159,11 @@ def evaluate(db, n_frames: int = 24, seed: int = 0, labels: list[str] | None = N
                         continue
                     pos_err = math.hypot(a.table_position_mm[0] - x * 1000, a.table_position_mm[1] - y * 1000)
                     left = ped_mask & ~res.mask
+                    if debug_dir is not None and (left & dark).any() and m == "multi":
+                        vis = img.copy()
+                        vis[res.mask] //= 2
+                        vis[left] = (255, 0, 0)
+                        cv2.imwrite(f"{debug_dir}/left_{f:03d}_{cond}.png", vis[:, :, ::-1])
                     after = ann._detector.detectMarkers(cv2.cvtColor(res.masked, cv2.COLOR_RGB2GRAY))[1]
                     report.samples.append(Sample(
                         label, m, cond, True, iou(a.bbox, truth_box), angle_error_deg(a.azimuth_deg, yaw % 360),

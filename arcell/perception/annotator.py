@@ -57,7 +57,7 @@ class AnnotatorParams:
     mask_margin_px: float = doc("the pedestal mask grows by this many pixels beyond the fitted rim ellipse",
                                 default=3.0)
     object_margin_px: int = doc("the object's silhouette is shrunk by this many pixels before it is kept out of"
-                                " the mask", default=2)
+                                " the mask", default=3)
     bbox_margin_px: float = doc("single-marker method: the margin m_b of Eq 2.1 / 2.2 in pixels", default=6.0)
     adaptive_window_min: int = doc("ArUco adaptive threshold smallest window (px)", default=7)
     adaptive_window_max: int = doc("ArUco adaptive threshold largest window (px)", default=17)
