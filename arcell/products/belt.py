@@ -120,7 +120,8 @@ def _set_screw(b: _Builder, pid: str, host: str, x: float, z: float, shaft_r: fl
 
 def _sprocket(x: float, z: float, R: float, rollers: list[tuple[float, float]], bore_r: float, hub_r: float,
               lay: dict[str, float], roller_r: float, disc: tuple[float, float]) -> mf.Manifold:
-    N = len(rollers)  # noqa: F841 - pockets come from the roller positions plus the pitch circle
+    # pockets at every roller near the sprocket: those in the wrap sit in them with fit clearance,
+    # those leaving on the spans get room to go (a real tooth profile does the same)
     teeth = cyl(R + 2.5, disc[0], disc[1], "y", (x, z))
     pockets = [cyl(roller_r + C, disc[0] - 1, disc[1] + 1, "y", (px, pz)) for px, pz in rollers
                if math.hypot(px - x, pz - z) < R + 2.5 + roller_r + 1.0]

@@ -334,7 +334,10 @@ def load_scene(path: str | Path, units: str = "m", name: str | None = None) -> P
     parts: list[Part] = []
     used: set[str] = set()
     has_transforms = path.suffix.lower() in (".glb", ".gltf", ".dae", ".3mf")
-    for node in scene.graph.nodes_geometry:
+    # keep the file's body order (graph node order is not stable across formats)
+    order = {g: k for k, g in enumerate(scene.geometry)}
+    nodes = sorted(scene.graph.nodes_geometry, key=lambda n: (order.get(scene.graph[n][1], 0), str(n)))
+    for node in nodes:
         T, geom_name = scene.graph[node]
         geom = scene.geometry[geom_name]
         if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:

@@ -136,7 +136,7 @@ def test_scene_glb_round_trip(tmp_path):
     p = load_product("motor_plate_bolts")
     glb = save_scene(p, tmp_path / "assembly.glb")
     q = load_scene(glb, units="m")
-    assert sorted(q.ids) == sorted(p.ids)
+    assert q.ids == p.ids
     for part in p.parts:
         other = q.part(part.id)
         np.testing.assert_allclose(other.pose, part.pose, atol=1e-7)
@@ -161,3 +161,28 @@ def test_scene_obj_mm(tmp_path):
     assert q.part("rubber_band").deformable == "ring"
     np.testing.assert_allclose(q.part("rubber_band").pose[:3, 3], [0, 0, 0.02], atol=1e-9)
     np.testing.assert_allclose(q.part("block").mesh.extents, [0.01] * 3, atol=1e-9)
+
+
+def test_belt_drive_scene_and_folder_round_trip(tmp_path):
+    p = load_product("belt_drive")
+    q = load_scene(save_scene(p, tmp_path / "bd.glb"))
+    assert q.ids == p.ids and len(q.parts) == 33
+    assert q.part("rubber_band").deformable == "ring"
+    save_product(p, tmp_path / "bd", units="m", pose_format="xyz_rpy")
+    r = load_product(tmp_path / "bd")
+    _same(p, r, atol=1e-6)
+    assert r.truth["insertions"] == p.truth["insertions"]
+
+
+def test_cli_list_export_show(tmp_path, capsys):
+    from arcell.cli.main import main
+
+    assert main(["products"]) == 0
+    out = capsys.readouterr().out
+    assert "belt_drive " in out and " 33 " in out and "case_study_1" in out
+    assert main(["products", "export", "case_study_1", str(tmp_path / "cs1"), "--glb"]) == 0
+    assert (tmp_path / "cs1" / "product.yaml").is_file() and (tmp_path / "cs1" / "assembly.glb").is_file()
+    assert main(["products", "show", str(tmp_path / "cs1")]) == 0
+    assert "p1->p2" in capsys.readouterr().out
+    assert main(["products", "show", "nope"]) == 1
+    assert "neither a built-in" in capsys.readouterr().err
