@@ -21,7 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="annotator params file (default params/annotator.yaml when present)")
     p.add_argument("--objects", type=Path, default=None, help="object database YAML (default params/objects.yaml)")
     p.add_argument("--all", action="store_true",
-                   help="keep every annotated frame (default: only new viewpoints, appendix A.2)")
+                   help="keep every annotated object (default: only new viewpoints, appendix A.2)")
     p.add_argument("--force", action="store_true", help="write into an existing non-empty output folder")
 
 
@@ -43,16 +43,12 @@ def _annotator_params(args):
     return dataclasses.replace(p, **changes) if changes else p
 
 
-def novelty_filter():
-    """is_novel(detection) from the perception coverage filter (appendix A.2), or None if absent."""
-    try:
-        from arcell.perception import coverage
-    except ImportError:
-        return None
-    tracker = coverage.CoverageTracker() if hasattr(coverage, "CoverageTracker") else None
-    if tracker is None or not hasattr(tracker, "offer_detection"):
-        return None
-    return tracker.offer_detection
+def novelty_filter(labels):
+    """(is_novel(detection) -> bool, coverage): the appendix A.2 viewpoint filter with its histograms."""
+    from arcell.perception.coverage import Coverage
+
+    coverage = Coverage(list(labels))
+    return coverage.offer, coverage
 
 
 def run(args) -> int:
@@ -75,9 +71,9 @@ def run(args) -> int:
         return 2
     image_topic = f"/cell/{p.camera}/image_raw"
     info_topic = f"/cell/{p.camera}/camera_info"
-    is_novel = None if args.all else novelty_filter()
-    if not args.all and is_novel is None:
-        print("arcell dataset: no coverage filter available; keeping every annotated frame", file=sys.stderr)
+    is_novel, coverage = novelty_filter(db.labels)
+    if args.all:
+        is_novel = None
 
     def progress(n: int) -> None:
         if n % 10 == 0:
@@ -87,7 +83,12 @@ def run(args) -> int:
                             image_topic=image_topic, info_topic=info_topic, categories=db.labels,
                             is_novel=is_novel, progress=progress)
     print("", file=sys.stderr)
-    (args.output / "report.json").write_text(json.dumps(report.as_dict(), indent=1))
+    summary = report.as_dict()
+    if not args.all:
+        summary["coverage"] = coverage.to_dict()
+        if coverage.kept:
+            coverage.radar_png(args.output / "coverage.png")
+    (args.output / "report.json").write_text(json.dumps(summary, indent=1))
     c = report.counts
     print(f"{args.output}: {c['images']} image(s), {c['annotations']} annotation(s) from {c['frames']} frame(s) "
           f"of {image_topic}")

@@ -15,29 +15,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from arcell.params import doc
+from arcell.perception.coverage import TableGrid
 
-
-@dataclasses.dataclass(frozen=True)
-class GridParams:
-    rows: int = doc("grid rows (along the table's x axis)", default=3)
-    cols: int = doc("grid columns (along the table's y axis)", default=8)
-    n_orientations: int = doc("azimuth patterns, evenly spaced over 360°", default=8)
-    center_xy: tuple[float, ...] = doc("grid centre in the table frame (m)", default=(0.45, 0.0))
-    pitch_xy: tuple[float, ...] = doc("distance between neighbouring positions along x, y (m)",
-                                      default=(0.09, 0.07))
-
-    def __post_init__(self):
-        if self.rows < 1 or self.cols < 1 or self.n_orientations < 1:
-            raise ValueError("rows, cols and n_orientations must be >= 1")
-        if len(self.center_xy) != 2 or len(self.pitch_xy) != 2:
-            raise ValueError("center_xy and pitch_xy take two numbers")
-        if min(self.pitch_xy) <= 0:
-            raise ValueError(f"pitch_xy must be > 0, got {self.pitch_xy}")
-
-    @property
-    def n_positions(self) -> int:
-        return self.rows * self.cols
+N_ORIENTATIONS = 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,27 +35,26 @@ class Placement:
     yaw_deg: float
 
 
-def grid_positions(grid: GridParams = GridParams()) -> np.ndarray:
-    """(rows*cols, 2) float: table (x, y) of each position, row-major."""
-    cx, cy = grid.center_xy
-    px, py = grid.pitch_xy
-    xs = cx + (np.arange(grid.rows) - (grid.rows - 1) / 2) * px
-    ys = cy + (np.arange(grid.cols) - (grid.cols - 1) / 2) * py
-    return np.array([(x, y) for x in xs for y in ys], dtype=np.float64)
+def grid_positions(grid: TableGrid | None = None) -> np.ndarray:
+    """(rows*cols, 2) float: table (x, y) in metres of each position, row-major (the coverage grid's cells)."""
+    return (grid or TableGrid()).centres_mm() / 1000.0
 
 
-def plan_session(labels: Sequence[str], grid: GridParams = GridParams(), scenes: int | None = None,
-                 ) -> list[list[Placement]]:
+def plan_session(labels: Sequence[str], grid: TableGrid | None = None, scenes: int | None = None,
+                 n_orientations: int = N_ORIENTATIONS) -> list[list[Placement]]:
     """Scenes of a session; all (position, orientation) pairs per object when ``scenes`` is None.
 
     Objects of one scene sit on distinct positions (spread evenly round the grid).
     """
+    grid = grid or TableGrid()
     labels = list(labels)
+    if n_orientations < 1:
+        raise ValueError(f"n_orientations must be >= 1, got {n_orientations}")
     if not labels:
         raise ValueError("a session needs at least one object")
     if len(set(labels)) != len(labels):
         raise ValueError(f"duplicate object labels {labels}")
-    n_pos, n_ori = grid.n_positions, grid.n_orientations
+    n_pos, n_ori = grid.n, n_orientations
     if len(labels) > n_pos:
         raise ValueError(f"{len(labels)} objects do not fit on {n_pos} positions")
     total = n_pos * n_ori

@@ -110,3 +110,21 @@ def test_dataset_cli_errors(tmp_path):
     (tmp_path / "junk" / "junk.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\xff" * 64)
     rc, out, _ = _run_cli(["dataset", str(tmp_path / "junk"), "-o", str(tmp_path / "ds2")])
     assert rc == 0 and "0 image(s)" in out
+
+
+def test_repeated_viewpoints_are_not_kept(tmp_path, frames):
+    rgbs, intr, _ = frames
+    with BagWriter(tmp_path / "bag") as w:
+        w.write(INFO, "sensor_msgs/msg/CameraInfo", 1,
+                serialize_message(camera_info_to_msg(intr, header("overhead_optical", 1))))
+        for i in range(3):  # the same view three times, then a new one
+            w.write(IMG, "sensor_msgs/msg/Image", 10 + i,
+                    serialize_message(image_to_msg(rgbs[0], "rgb8", header("overhead_optical", 10 + i))))
+        w.write(IMG, "sensor_msgs/msg/Image", 20,
+                serialize_message(image_to_msg(rgbs[1], "rgb8", header("overhead_optical", 20))))
+    rc, out, err = _run_cli(["dataset", str(tmp_path / "bag"), "-o", str(tmp_path / "ds")])
+    assert rc == 0, err
+    report = json.loads((tmp_path / "ds" / "report.json").read_text())
+    assert report["counts"]["images"] == 2 and report["counts"]["not_novel"] == 2
+    assert report["coverage"]["kept"] == 6
+    assert (tmp_path / "ds" / "coverage.png").exists()

@@ -7,15 +7,16 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from arcell.recording.session import GridParams, grid_positions, plan_session
+from arcell.perception.coverage import TableGrid
+from arcell.recording.session import grid_positions, plan_session
 
 
-def test_grid_is_3_by_8_centred():
-    g = GridParams()
+def test_grid_is_the_coverage_grid():
+    g = TableGrid()
     xy = grid_positions(g)
-    assert xy.shape == (24, 2)
-    assert np.allclose(xy.mean(axis=0), g.center_xy)
-    assert len({tuple(p) for p in np.round(xy, 6)}) == 24
+    assert xy.shape == (24, 2) and len({tuple(p) for p in np.round(xy, 6)}) == 24
+    # every planned position falls in its own coverage cell
+    assert [g.index(x * 1000, y * 1000) for x, y in xy] == list(range(24))
 
 
 def test_full_session_covers_every_pair_once_per_object():
@@ -45,4 +46,4 @@ def test_bad_plans_rejected():
     with pytest.raises(ValueError):
         plan_session(["a"], scenes=0)
     with pytest.raises(ValueError):
-        GridParams(pitch_xy=(0.0, 0.1))
+        plan_session(["a"], n_orientations=0)
