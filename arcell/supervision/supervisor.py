@@ -11,6 +11,7 @@ one lives in ``arcell_nodes.supervisor``). One monitor thread drives every node'
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import os
@@ -72,6 +73,7 @@ class _Node:
     recovering: bool = False
     fault_mono: float = 0.0
     pending_fault_mono: float | None = None
+    launch: bool = False  # the monitor should spawn it at next_start_mono
     last_rc: int | None = None
     reason: str = ""
 
@@ -126,6 +128,7 @@ class Supervisor:
         self._stopped = False
         self._monitor: threading.Thread | None = None
         self.failure: str | None = None
+        self._failed_node = ""
 
     # ----- public API -----
     @property
@@ -149,12 +152,16 @@ class Supervisor:
             with self._lock:
                 if self._stop_requested.is_set():
                     break
-                self._spawn(self._nodes[name])
+                self._launch(self._nodes[name])
             state = self._wait_states(name, {READY, FAILED})
             if state == FAILED:
                 reason = self._nodes[name].reason
                 self.stop()
                 raise StartError(name, reason)
+            if self.failure is not None:  # an earlier node failed for good meanwhile
+                failed, reason = self._failed_node, self.failure
+                self.stop()
+                raise StartError(failed, reason)
             if state is None:  # stop requested
                 break
         if self._stop_requested.is_set():
@@ -206,7 +213,7 @@ class Supervisor:
             if spec is not None:
                 n.spec = spec
             n.recovering = False
-            self._spawn(n)
+            self._launch(n)
         return self.wait_ready(node, timeout)
 
     def request_stop(self) -> None:
@@ -308,7 +315,7 @@ class Supervisor:
         with self._cond:
             n = self._node(name)
             while n.state not in states:
-                if self._stop_requested.is_set():
+                if self._stop_requested.is_set() or self.failure is not None:
                     return None
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
@@ -316,21 +323,33 @@ class Supervisor:
                 self._cond.wait(0.2 if left is None else min(left, 0.2))
             return n.state
 
+    def _launch(self, n: _Node, delay_s: float = 0.0, state: str = PENDING) -> None:
+        """Have the monitor thread spawn ``n`` after ``delay_s``.
+
+        Every spawn happens on the monitor thread: children get SIGTERM when the thread that forked
+        them ends (PR_SET_PDEATHSIG), and that thread lives exactly as long as the supervision.
+        """
+        n.launch = True
+        n.next_start_mono = time.monotonic() + delay_s
+        self._set(n, state)
+
     def _spawn(self, n: _Node) -> None:
         spec = n.spec
+        n.launch = False
         path = self.log_path(spec.name)
         n.starts += 1
         with path.open("ab") as f:
-            n.log_offset = f.tell()
             stamp = datetime.now(timezone.utc).isoformat(timespec="milliseconds")
             f.write(f"=== arcell supervisor: start #{n.starts} of {spec.name} at {stamp}: "
                     f"{' '.join(spec.command())}\n".encode())
             f.flush()
+            n.log_offset = f.tell()  # this start's output begins after the header
             env = dict(self._env)
             env.update(spec.env)
             try:
                 n.proc = subprocess.Popen(spec.command(), stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                          env=env, cwd=self.cwd, start_new_session=True)
+                                          env=env, cwd=self.cwd, start_new_session=True,
+                                          preexec_fn=_die_with_parent)
             except OSError as exc:
                 n.proc = None
                 self._on_failure(n, f"could not be spawned: {exc}", time.monotonic())
@@ -386,7 +405,7 @@ class Supervisor:
                 self._on_exit(n, rc, now)
             elif n.restarts and now - n.ready_mono >= n.spec.restart.stable_after_s:
                 n.restarts = 0  # up long enough: the restart budget is back
-        elif n.state == BACKOFF and not self._stopping and now >= n.next_start_mono:
+        elif n.state in (PENDING, BACKOFF) and n.launch and not self._stopping and now >= n.next_start_mono:
             self._spawn(n)
 
     def _unmet(self, n: _Node, now: float) -> list[str]:
@@ -412,8 +431,7 @@ class Supervisor:
             return ""
 
     def _log_tail(self, n: _Node, lines: int = 15) -> str:
-        text = self._log_text(n).splitlines()[1:]  # skip the header line
-        return "\n".join(text[-lines:])
+        return "\n".join(self._log_text(n).splitlines()[-lines:])
 
     def _on_exit(self, n: _Node, rc: int, now: float) -> None:
         n.proc = None
@@ -434,9 +452,8 @@ class Supervisor:
             n.start_failures += 1
             if n.start_failures <= policy.start_retries and not self._stopping:
                 delay = policy.delay(n.start_failures)
-                n.next_start_mono = now + delay
                 self.events.add(ev.RESTART, name, delay_s=delay, restart=n.start_failures, reason=reason)
-                self._set(n, BACKOFF)
+                self._launch(n, delay, BACKOFF)
             else:
                 self.events.add(ev.START_FAILED, name, reason=reason, returncode=rc)
                 log.info("%s could not start: %s", name, full)  # the StartError carries it to the user
@@ -451,20 +468,33 @@ class Supervisor:
         if n.restarts >= policy.max_restarts:
             self.events.add(ev.GAVE_UP, name, reason=reason, restarts=n.restarts)
             self.failure = f"node {name!r} failed for good after {n.restarts} restart(s): {full}"
+            self._failed_node = name
             log.error("%s", self.failure)
             self._set(n, FAILED)
             return
         n.restarts += 1
         n.total_restarts += 1
         delay = policy.delay(n.restarts)
-        n.next_start_mono = now + delay
         self.events.add(ev.RESTART, name, delay_s=delay, restart=n.restarts, reason=reason)
-        self._set(n, BACKOFF)
+        self._launch(n, delay, BACKOFF)
 
     def _write_summary(self) -> None:
         summary = {"run_dir": str(self.run_dir), "failure": self.failure, "nodes": self.status(),
                    "faults": self.events.faults()}
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+
+
+try:
+    _prctl = ctypes.CDLL(None, use_errno=True).prctl
+except (OSError, AttributeError):  # not Linux
+    _prctl = None
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the forked child: get SIGTERM if the supervisor dies, so no node outlives a killed `arcell up`."""
+    if _prctl is not None:
+        _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:

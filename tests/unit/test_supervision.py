@@ -6,6 +6,7 @@ import json
 import signal
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -262,3 +263,39 @@ def test_bad_config_is_rejected(tmp_path, bad):
     path.write_text(yaml.safe_dump({"supervisor": {"ros__parameters": body}}))
     with pytest.raises(ValueError):
         load_config(path)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux")
+def test_nodes_do_not_outlive_a_killed_supervisor(tmp_path):
+    import subprocess
+
+    driver = f"""
+import sys, time
+sys.path.insert(0, {str(Path(__file__).resolve().parents[2])!r})
+from arcell.supervision import NodeSpec, Readiness, Supervisor
+sup = Supervisor([NodeSpec("a", cmd=(sys.executable, "-c", {SERVE!r}, "a", {str(tmp_path / 'o.txt')!r}),
+                           readiness=Readiness(log_pattern="READY"))], {str(tmp_path / 'run')!r})
+sup.start()
+print(sup.pid("a"), flush=True)
+time.sleep(60)
+"""
+    proc = subprocess.Popen([sys.executable, "-c", driver], stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(proc.stdout.readline())
+        assert _alive(child)
+        proc.kill()
+        proc.wait(5)
+        deadline = time.monotonic() + 10
+        while _alive(child) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _alive(child)
+    finally:
+        proc.kill()
