@@ -31,3 +31,8 @@ supervisor:
           - /cell/jig/vacuum
           - /cell/left_gripper/close
           - /cell/right_gripper/close
+      recorder:
+        services: [/recorder/start, /recorder/stop]
+      jig_planner:
+        topics: [/planning/fixing_plan]
+        services: [/jig_planner/plan]

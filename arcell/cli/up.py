@@ -150,5 +150,10 @@ def run(args) -> int:
     if sup.failure:
         _err(sup.failure)
         return EXIT_START_FAILED
-    print(f"arcell up: stopped cleanly; logs in {run_dir / 'logs'}", flush=True)
+    rough = [f"{e.node} ({e.detail['how']}, {e.detail['returncode']})" for e in sup.events.of("stopped")
+             if e.detail["how"] not in ("sigint", "exited") or e.detail["returncode"] not in (0, None)]
+    if rough:
+        _err(f"stopped, but not cleanly: {', '.join(rough)}; logs in {run_dir / 'logs'}")
+    else:
+        print(f"arcell up: stopped cleanly; logs in {run_dir / 'logs'}", flush=True)
     return rc
