@@ -313,3 +313,51 @@ def write_pedestal_geometry(ped: Pedestal, dict_name: str, ids: list[int],
             tmp.write_text(text())
             tmp.replace(path)
     return disc, cells
+
+
+def draw_pedestal_top(ped: Pedestal, dict_name: str, ids: list[int], px_per_m: float = 4000.0) -> np.ndarray:
+    """(n, n) uint8 top view of the pedestal (white disc, black cells, grey outside).
+
+    Pixel (u, v) shows the pedestal-frame point ((u + 0.5 - n/2) / px_per_m, (n/2 - v - 0.5) / px_per_m):
+    x right, y up. For synthetic (renderer-free) tests: warp it into a camera with a homography.
+    """
+    n = int(math.ceil(2 * ped.radius * px_per_m)) + 4
+    img = np.full((n, n), 128, np.uint8)
+    c = n / 2
+    cv2.circle(img, (int(round(c)), int(round(c))), int(ped.radius * px_per_m), 245, -1, lineType=cv2.LINE_AA)
+    for k, mid in enumerate(ids[:ped.n_markers]):
+        cells = marker_cells(dict_name, int(mid))
+        m = cells.shape[0]
+        size_px = int(round(ped.marker_size * px_per_m))
+        tile = cv2.resize(np.where(cells, 0, 245).astype(np.uint8), (size_px, size_px),
+                          interpolation=cv2.INTER_NEAREST)
+        # tile pixel (a, b) -> marker-frame (x, y) -> pedestal frame -> top-view pixel
+        T = ped.marker_pose(k)
+        s = ped.marker_size / size_px
+        A = np.array([[s, 0, -ped.marker_size / 2 + s / 2], [0, -s, ped.marker_size / 2 - s / 2], [0, 0, 1]])
+        B = np.array([[T[0, 0], T[0, 1], T[0, 3]], [T[1, 0], T[1, 1], T[1, 3]], [0, 0, 1]])
+        C = np.array([[px_per_m, 0, c - 0.5], [0, -px_per_m, c - 0.5], [0, 0, 1]])
+        M = (C @ B @ A)[:2]
+        warped = cv2.warpAffine(tile, M, (n, n), flags=cv2.INTER_NEAREST, borderValue=255)
+        area = cv2.warpAffine(np.full_like(tile, 255), M, (n, n), flags=cv2.INTER_NEAREST, borderValue=0)
+        img[area > 0] = warped[area > 0]
+        del m
+    return img
+
+
+def render_pedestal_plane(ped: Pedestal, dict_name: str, ids: list[int], K: np.ndarray, T_cam_ped: np.ndarray,
+                          size: tuple[int, int] = (640, 480), background: int = 110,
+                          px_per_m: float = 4000.0) -> np.ndarray:
+    """(h, w, 3) uint8: the pedestal's top face seen by a pinhole camera (a homography, no renderer).
+
+    T_cam_ped : (4, 4) float, the pedestal frame in the camera optical frame
+    """
+    top = draw_pedestal_top(ped, dict_name, ids, px_per_m)
+    n = top.shape[0]
+    c = n / 2
+    A = np.array([[1 / px_per_m, 0, (0.5 - c) / px_per_m], [0, -1 / px_per_m, (c - 0.5) / px_per_m], [0, 0, 1]])
+    P = np.asarray(K, float) @ np.c_[T_cam_ped[:3, 0], T_cam_ped[:3, 1], T_cam_ped[:3, 3]]
+    H = P @ A
+    w, h = size
+    warped = cv2.warpPerspective(top, H, (w, h), flags=cv2.INTER_AREA, borderValue=background)
+    return np.repeat(warped[:, :, None], 3, axis=2)

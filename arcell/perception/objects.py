@@ -337,6 +337,9 @@ def _pedestal_from(d: dict | None, base: Pedestal | None = None) -> Pedestal:
     return Pedestal(**kw)
 
 
+_OBJECT_KEYS = {"label", "name", "feature", "rgba", "shape", "offset", "pedestal", "marker_ids", "first_marker_id"}
+
+
 def load_db(path: str | Path | None = None) -> ObjectDB:
     """Read ``params/objects.yaml`` (or ``path``) into an ObjectDB; ValueError names the bad entry."""
     path = Path(path) if path is not None else OBJECTS_FILE
@@ -348,6 +351,11 @@ def load_db(path: str | Path | None = None) -> ObjectDB:
     next_id = 0
     for i, od in enumerate(data["objects"]):
         try:
+            if not isinstance(od, dict):
+                raise TypeError("an object entry must be a mapping")
+            unknown = sorted(set(od) - _OBJECT_KEYS)
+            if unknown:
+                raise ValueError(f"unknown key(s) {unknown}")
             opad = _pedestal_from(od.get("pedestal"), ped) if od.get("pedestal") else ped
             if "marker_ids" in od:
                 ids = tuple(int(v) for v in od["marker_ids"])
