@@ -7,9 +7,12 @@ float64 homogeneous matrices. The jig's holding model is documented in sim/jig.p
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
+import os
 import pkgutil
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -64,8 +67,10 @@ class _Hold:
 class _Push:
     part: str
     force: np.ndarray
-    point: np.ndarray | None  # in the part frame; None: centre of mass
+    point: np.ndarray | None  # in the part's COM frame; None: centre of mass
     until_s: float
+    start: np.ndarray  # (3,) world start of the application point
+    max_travel: float
 
 
 @dataclass
@@ -595,9 +600,14 @@ class Cell:
             mass = max(1e-3, volume * self.params.part_density)
         if not (math.isfinite(float(mass)) and mass > 0):
             raise ValueError(f"mass must be > 0, got {mass}")
+        mesh_file = None if isinstance(mesh, trimesh.Trimesh) else str(mesh)
+        if texture is not None and mesh_file and mesh_file.lower().endswith(".obj"):
+            visual_file, visual_scale = str(Path(mesh_file).resolve()), scale  # keeps the file's UVs
+        else:
+            visual_file, visual_scale = _obj_cache(m), 1.0
         spec = {"id": part_id, "vertices": np.asarray(m.vertices), "faces": np.asarray(m.faces), "rgba": rgba,
-                "texture": texture, "mesh_file": None if isinstance(mesh, trimesh.Trimesh) else str(mesh),
-                "scale": scale, "com": com, "fixed": bool(fixed)}
+                "texture": texture, "visual_file": visual_file, "visual_scale": visual_scale, "com": com,
+                "fixed": bool(fixed)}
         body = self._create_part_body(spec, T, 0.0 if fixed else float(mass), collide=not self.render_only)
         self._parts[part_id] = _Part(part_id, body, m, com, float(mass), bool(fixed), spec)
         return body
@@ -617,15 +627,9 @@ class Cell:
                 col = c.createCollisionShape(p.GEOM_MESH, vertices=np.asarray(hull.vertices).tolist())
             if col < 0:
                 raise ValueError("pybullet could not build a collision shape for the mesh")
-        vis = -1
-        mesh_file = spec.get("mesh_file")
-        if spec.get("texture") and mesh_file and mesh_file.lower().endswith(".obj"):
-            vis = c.createVisualShape(p.GEOM_MESH, fileName=mesh_file, meshScale=[spec["scale"]] * 3,
-                                      rgbaColor=[1, 1, 1, 1])
-        if vis < 0:
-            tm = trimesh.Trimesh(verts, faces, process=False)
-            vis = c.createVisualShape(p.GEOM_MESH, vertices=verts.tolist(), indices=faces.ravel().tolist(),
-                                      normals=np.asarray(tm.vertex_normals).tolist(), rgbaColor=spec["rgba"])
+        # a visual from an OBJ file: the EGL plugin cannot draw meshes given as vertex lists
+        vis = c.createVisualShape(p.GEOM_MESH, fileName=spec["visual_file"], meshScale=[spec["visual_scale"]] * 3,
+                                  rgbaColor=[1, 1, 1, 1] if spec.get("texture") else spec["rgba"])
         if vis < 0:
             raise ValueError("pybullet could not build a visual shape for the mesh")
         T_com = T @ _translation(com)
@@ -695,33 +699,47 @@ class Cell:
     def body_id(self, part_id: str) -> int:
         return self._get(part_id).body
 
-    def push(self, part_id: str, force, point=None, duration: float = 0.5) -> None:
+    def push(self, part_id: str, force, point=None, duration: float = 0.5, max_travel: float = 0.07) -> None:
         """Apply a probe force (3,) N in world axes at a world point (3,) (None: the CoG) for duration s.
 
-        The point is fixed on the part (it moves with it). Counts as external load for the jig model.
+        The point is fixed on the part (it moves with it); the probe stops once that point has travelled
+        max_travel m (the 70 mm push stroke of dissertation 4.6.4). Counts as external load for the jig model.
+        Step the cell to let it act.
         """
         part = self._get(part_id)
         f = np.asarray(force, dtype=np.float64)
         if f.shape != (3,) or not np.all(np.isfinite(f)):
             raise ValueError("force must be 3 finite numbers")
+        if not (math.isfinite(duration) and duration >= 0 and max_travel > 0):
+            raise ValueError("duration must be >= 0 and max_travel > 0")
         local = None
+        T = self._com_pose(part)
+        start = T[:3, 3]
         if point is not None:
             pt = np.asarray(point, dtype=np.float64)
             if pt.shape != (3,) or not np.all(np.isfinite(pt)):
                 raise ValueError("point must be 3 finite numbers")
-            T = self._com_pose(part)
             local = (np.linalg.inv(T) @ np.append(pt, 1.0))[:3]
-        self._pushes.append(_Push(part_id, f, local, self.time_s + float(duration)))
+            start = pt
+        self._pushes.append(_Push(part_id, f, local, self.time_s + float(duration), start.copy(), float(max_travel)))
+
+    def _push_point(self, ps: _Push) -> np.ndarray:
+        T = self._com_pose(self._parts[ps.part])
+        return T[:3, 3] if ps.point is None else (T @ np.append(ps.point, 1.0))[:3]
 
     def _apply_pushes(self, t: float) -> None:
         if not self._pushes:
             return
-        self._pushes = [ps for ps in self._pushes if ps.until_s > t and ps.part in self._parts]
+        keep = []
         for ps in self._pushes:
-            part = self._parts[ps.part]
-            T = self._com_pose(part)
-            pt = T[:3, 3] if ps.point is None else (T @ np.append(ps.point, 1.0))[:3]
-            self.client.applyExternalForce(part.body, -1, ps.force.tolist(), pt.tolist(), p.WORLD_FRAME)
+            if ps.until_s <= t or ps.part not in self._parts:
+                continue
+            pt = self._push_point(ps)
+            if np.linalg.norm(pt - ps.start) > ps.max_travel:
+                continue
+            keep.append(ps)
+            self.client.applyExternalForce(self._parts[ps.part].body, -1, ps.force.tolist(), pt.tolist(), p.WORLD_FRAME)
+        self._pushes = keep
 
     # ------------------------------------------------------------------ vacuum jig
     @property
@@ -805,12 +823,10 @@ class Cell:
                 f = cp[9] * np.asarray(cp[7]) + cp[10] * np.asarray(cp[11]) + cp[12] * np.asarray(cp[13])
                 forces.append(f)
                 points.append(cp[5])
-            for ps in self._pushes:
+            for ps in self._pushes:  # the probes applied in the step just taken
                 if ps.part == pid and ps.until_s > t - P.dt:
-                    T = self._com_pose(part)
-                    pt = T[:3, 3] if ps.point is None else (T @ np.append(ps.point, 1.0))[:3]
                     forces.append(ps.force)
-                    points.append(pt)
+                    points.append(self._push_point(ps))
             if forces:
                 F = np.asarray(forces) @ R.T
                 X = np.asarray(points) @ R.T + tvec
@@ -920,6 +936,18 @@ class Cell:
             self.client.disconnect()
         except Exception:  # already gone
             pass
+
+
+def _obj_cache(mesh: trimesh.Trimesh) -> str:
+    """The mesh as an OBJ file in the temp dir, named by content (shared by cells and render workers)."""
+    data = np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes() + np.ascontiguousarray(
+        mesh.faces, dtype=np.int64).tobytes()
+    path = Path(tempfile.gettempdir()) / f"arcell_mesh_{hashlib.sha1(data).hexdigest()[:16]}.obj"
+    if not path.exists():
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(trimesh.exchange.obj.export_obj(mesh, include_texture=False, include_color=False))
+        tmp.replace(path)
+    return str(path)
 
 
 def _translation(xyz) -> np.ndarray:

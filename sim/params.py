@@ -61,7 +61,7 @@ class CellParams:
     jig_xy: list[float] = doc("soft jig centre on the table (x, y)", default_factory=lambda: [0.55, 0.0])
     jig_radius: float = doc("soft jig membrane radius (dissertation: 160 mm diameter)", default=0.08)
     jig_height: float = doc("soft jig bed top height above the table", default=0.06)
-    jig_bed_stiffness: float = doc("vented bed contact stiffness N/m per contact point (compliant)", default=150.0)
+    jig_bed_stiffness: float = doc("vented bed contact stiffness N/m per contact point (compliant)", default=250.0)
     jig_bed_damping: float = doc("vented bed contact damping N*s/m", default=5.0)
     jig_friction: float = doc("membrane friction coefficient (silicone, high)", default=1.0)
     jig_vacuum_pressure: float = doc("confining pressure when evacuated Pa (dissertation: about 90 kPa)", default=90000.0)

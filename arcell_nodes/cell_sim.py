@@ -1,0 +1,345 @@
+"""Cell simulator node: steps the PyBullet cell (sim/) and serves it over standard ROS 2 interfaces.
+
+Publishes /clock, joint states (both arms + stage), per camera rgb8 Image + CameraInfo and a 32SC1
+ground-truth body-id mask, part poses (PoseArray, order in the latched arcell.part_ids/1 String) on
+names.PART_POSES and names.GT_PART_POSES, the jig state and sim diagnostics. Takes JointTrajectory
+per arm, a Float64 stage yaw, SetBool grippers and jig vacuum, spawn/remove part (AddDiagnostics with
+arcell.spawn_part/1 / arcell.remove_part/1 JSON) and a Trigger reset.
+
+Physics runs in a timer paced to wall-clock time (or flat out with real_time=false). Cameras render in
+one worker process each (sim/render_worker.py) from a snapshot taken at the camera tick, so physics keeps
+its pace: in real-time mode a tick whose worker is still busy is dropped (counted in /diagnostics); with
+real_time=false physics waits for the worker, so every tick is rendered. Bad input is answered with a
+warning or success=False and the reason; the node keeps its state and keeps serving.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.srv import AddDiagnostics
+from geometry_msgs.msg import PoseArray
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from std_msgs.msg import Float64, String
+from std_srvs.srv import SetBool, Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from arcell_msgs_py import diagnostics, names, schemas
+from arcell_msgs_py.geometry import pose_to_msg
+from arcell_msgs_py.images import Intrinsics, camera_info_to_msg, image_to_msg
+from arcell_msgs_py.joints import JointSample, joint_state_to_msg, trajectory_from_msg
+from arcell_msgs_py.params import ParamBinding
+from arcell_msgs_py.stamps import header, time_to_msg
+from sim.cell import Cell
+from sim.params import CellParams
+from sim.render_worker import Frame, RenderWorker
+
+PARAMS_CLASS = CellParams
+_MAX_CATCHUP_S = 0.1  # real-time mode: never run more than this much sim time in one tick
+_RESTART_FIELDS_NOTE = "takes effect when the node restarts"
+_LIVE_FIELDS = {"real_time", "camera_rate_hz", "joint_state_rate_hz", "part_pose_rate_hz", "clock_rate_hz"}
+
+
+def _every(params: CellParams, rate: float) -> int:
+    """Physics steps between publications at ``rate`` Hz of sim time (0: never)."""
+    return 0 if rate <= 0 else max(1, int(round(params.physics_hz / rate)))
+
+
+class CellSimNode(Node):
+    def __init__(self):
+        super().__init__(names.CELL_SIM)
+        self.binding = ParamBinding(self, CellParams, on_change=self._on_params)
+        P = self.binding.params
+        self.cell = Cell(P)
+        log = self.get_logger()
+        self.workers: dict[str, RenderWorker] = {}
+        if P.render_workers:
+            try:
+                for cam in names.CAMERAS:
+                    self.workers[cam] = RenderWorker(P, [cam])
+            except Exception as exc:  # e.g. no /dev/shm: render inline instead
+                log.warning(f"render workers unavailable ({exc}); rendering in the physics process")
+                self._close_workers()
+        self._specs_version = 0
+        self.dropped = {cam: 0 for cam in names.CAMERAS}
+        self.published = {cam: 0 for cam in names.CAMERAS}
+        self._intr = {cam: Intrinsics(*self.cell.intrinsics(cam)) for cam in names.CAMERAS}
+
+        self.pub_clock = self.create_publisher(Clock, names.CLOCK, 10)
+        self.pub_joints = self.create_publisher(JointState, names.JOINT_STATES, names.QOS_SENSOR)
+        self.pub_poses = self.create_publisher(PoseArray, names.PART_POSES, names.QOS_SENSOR)
+        self.pub_gt_poses = self.create_publisher(PoseArray, names.GT_PART_POSES, names.QOS_SENSOR)
+        self.pub_ids = self.create_publisher(String, names.PART_IDS, names.QOS_LATCHED)
+        self.pub_jig = self.create_publisher(DiagnosticArray, names.JIG_STATE, names.QOS_SENSOR)
+        self.pub_diag = self.create_publisher(DiagnosticArray, names.SIM_DIAGNOSTICS, 10)
+        self.pub_image = {c: self.create_publisher(Image, names.image_topic(c), names.QOS_SENSOR) for c in names.CAMERAS}
+        self.pub_info = {c: self.create_publisher(CameraInfo, names.camera_info_topic(c), names.QOS_SENSOR)
+                         for c in names.CAMERAS}
+        self.pub_mask = {c: self.create_publisher(Image, names.gt_mask_topic(c), names.QOS_SENSOR) for c in names.CAMERAS}
+
+        for arm in names.ARMS:
+            self.create_subscription(JointTrajectory, names.arm_trajectory_topic(arm),
+                                     lambda msg, arm=arm: self._on_trajectory(arm, msg), names.QOS_COMMAND)
+            self.create_service(SetBool, names.gripper_service(arm),
+                                lambda req, res, arm=arm: self._on_gripper(arm, req, res))
+        self.create_subscription(Float64, names.STAGE_COMMAND, self._on_stage, names.QOS_COMMAND)
+        self.create_service(SetBool, names.JIG_VACUUM, self._on_vacuum)
+        self.create_service(AddDiagnostics, names.SPAWN_PART, self._on_spawn)
+        self.create_service(AddDiagnostics, names.REMOVE_PART, self._on_remove)
+        self.create_service(Trigger, names.RESET_CELL, self._on_reset)
+
+        self._publish_part_ids()
+        self._wall0 = time.monotonic()
+        self._steps0 = self.cell.steps
+        self._diag_wall = (self._wall0, self.cell.time_s)
+        self._rtf = 0.0
+        self.create_timer(0.005, self._tick)
+        mode = f"{len(self.workers)} render worker(s)" if self.workers else "inline rendering"
+        log.info(f"cell simulator up: {P.physics_hz} Hz physics, cameras at {P.camera_rate_hz} Hz "
+                 f"({P.renderer}, {mode}), real_time={P.real_time}")
+
+    # ------------------------------------------------------------------ params
+    def _on_params(self, params: CellParams) -> None:
+        changed = [f for f in params.__dataclass_fields__ if getattr(params, f) != getattr(self.cell.params, f)]
+        later = [f for f in changed if f not in _LIVE_FIELDS]
+        if later:
+            self.get_logger().warning(f"parameter(s) {later} {_RESTART_FIELDS_NOTE}")
+        if "real_time" in changed:
+            self._wall0, self._steps0 = time.monotonic(), self.cell.steps
+
+    @property
+    def params(self) -> CellParams:
+        return self.binding.params
+
+    # ------------------------------------------------------------------ stepping
+    def _tick(self) -> None:
+        P, cell = self.params, self.cell
+        if P.real_time:
+            due = self._steps0 + int((time.monotonic() - self._wall0) * P.physics_hz)
+            n = due - cell.steps
+            cap = int(_MAX_CATCHUP_S * P.physics_hz)
+            if n > cap:  # fell behind (slow machine): let sim time lag rather than spiral
+                self._wall0, self._steps0 = time.monotonic(), cell.steps
+                n = cap
+        else:
+            n = max(1, P.physics_hz // 20)
+        for _ in range(max(0, n)):
+            self._step_once()
+        self._collect_frames(wait=False)
+        now = time.monotonic()
+        if now - self._diag_wall[0] >= 1.0:
+            self._rtf = (cell.time_s - self._diag_wall[1]) / (now - self._diag_wall[0])
+            self._diag_wall = (now, cell.time_s)
+            self._publish_diagnostics()
+
+    def _step_once(self) -> None:
+        P, cell = self.params, self.cell
+        k = cell.steps
+        cam_every = _every(P, P.camera_rate_hz)
+        if cam_every and k % cam_every == 0:
+            self._camera_tick()
+        try:
+            cell.step(1)
+        except Exception as exc:  # a physics hiccup must not end the node
+            self.get_logger().error(f"physics step failed: {exc}")
+            return
+        k = cell.steps
+        for rate, fn in ((P.clock_rate_hz, self._publish_clock), (P.joint_state_rate_hz, self._publish_joints),
+                         (P.part_pose_rate_hz, self._publish_poses)):
+            every = _every(P, rate)
+            if every and k % every == 0:
+                fn()
+
+    def _stamp_ns(self, t_s: float | None = None) -> int:
+        return int(round((self.cell.time_s if t_s is None else t_s) * 1e9))
+
+    def _camera_tick(self) -> None:
+        cell = self.cell
+        if not self.workers:
+            for cam in names.CAMERAS:
+                rgb, mask, _ = cell.render(cam, mask=True)
+                self._publish_frame(Frame(cam, cell.time_s, rgb, mask, None, cell.camera_pose(cam), 0.0))
+            return
+        state = specs = None
+        for cam, w in self.workers.items():
+            if w.busy:
+                if self.params.real_time:
+                    self._collect_frames(wait=False)
+                    if w.busy:
+                        self.dropped[cam] += 1
+                        continue
+                else:
+                    self._collect_one(cam, w, timeout=60.0)
+            if state is None:
+                state, specs = cell.kinematic_state(), cell.part_specs()
+            try:
+                w.submit(cell.time_s, state, specs, self._specs_version, mask=True)
+            except (OSError, BrokenPipeError, RuntimeError) as exc:
+                self.get_logger().error(f"render worker {cam} failed ({exc}); rendering inline from now on")
+                self._close_workers()
+                return
+
+    def _collect_frames(self, wait: bool) -> None:
+        for cam, w in list(self.workers.items()):
+            self._collect_one(cam, w, timeout=60.0 if wait else 0.0)
+
+    def _collect_one(self, cam: str, w: RenderWorker, timeout: float) -> None:
+        try:
+            frames = w.poll(timeout)
+        except RuntimeError as exc:
+            self.get_logger().warning(f"render {cam}: {exc}")
+            return
+        except (EOFError, OSError) as exc:
+            self.get_logger().error(f"render worker {cam} died ({exc}); rendering inline from now on")
+            self._close_workers()
+            return
+        for f in frames or []:
+            self._publish_frame(f)
+
+    def _publish_frame(self, f: Frame) -> None:
+        h = header(names.camera_frame(f.camera), self._stamp_ns(f.stamp_s))
+        self.pub_image[f.camera].publish(image_to_msg(f.rgb, "rgb8", h))
+        self.pub_info[f.camera].publish(camera_info_to_msg(self._intr[f.camera], h))
+        if f.mask is not None:
+            self.pub_mask[f.camera].publish(image_to_msg(f.mask, "32SC1", h))
+        self.published[f.camera] += 1
+
+    def _publish_clock(self) -> None:
+        self.pub_clock.publish(Clock(clock=time_to_msg(self._stamp_ns())))
+
+    def _publish_joints(self) -> None:
+        s = self.cell.joint_state()
+        sample = JointSample(s.names, s.positions, s.velocities, np.zeros(len(s.names)))
+        self.pub_joints.publish(joint_state_to_msg(sample, header(names.FRAME_WORLD, self._stamp_ns())))
+
+    def _publish_poses(self) -> None:
+        h = header(names.FRAME_WORLD, self._stamp_ns())
+        msg = PoseArray(header=h, poses=[pose_to_msg(self.cell.part_pose(pid)) for pid in self.cell.part_ids()])
+        self.pub_poses.publish(msg)
+        self.pub_gt_poses.publish(msg)
+        cell = self.cell
+        st = diagnostics.Status(
+            "cell_sim: jig", diagnostics.OK, "evacuated" if cell.vacuum else "vented", "soft_jig",
+            {"vacuum": str(cell.vacuum).lower(), "held": ",".join(cell.held_parts()),
+             "dislodged": ",".join(f"{k}:{v}" for k, v in cell.dislodged_parts().items())})
+        self.pub_jig.publish(diagnostics.diagnostics_to_msg([st], h))
+
+    def _publish_part_ids(self) -> None:
+        self.pub_ids.publish(schemas.to_msg(schemas.PART_IDS, {"ids": self.cell.part_ids()}))
+        self._specs_version += 1
+
+    def _publish_diagnostics(self) -> None:
+        P = self.params
+        level = diagnostics.OK if (self._rtf >= 0.95 or not P.real_time) else diagnostics.WARN
+        st = diagnostics.Status(
+            "cell_sim: rate", level, f"real-time factor {self._rtf:.2f}", "cell_sim",
+            {"rtf": f"{self._rtf:.3f}", "sim_time_s": f"{self.cell.time_s:.3f}",
+             **{f"{c}_frames": str(self.published[c]) for c in names.CAMERAS},
+             **{f"{c}_dropped": str(self.dropped[c]) for c in names.CAMERAS}})
+        self.pub_diag.publish(diagnostics.diagnostics_to_msg([st], header("", self._stamp_ns())))
+
+    # ------------------------------------------------------------------ commands
+    def _on_trajectory(self, arm: str, msg: JointTrajectory) -> None:
+        a = self.cell.arms[arm]
+        try:
+            traj = trajectory_from_msg(msg, expected_names=a.joint_names + a.finger_names)
+            self.cell.follow_trajectory(arm, traj.names, traj.positions, traj.times)
+        except ValueError as exc:
+            self.get_logger().warning(f"ignoring {arm} arm trajectory: {exc}")
+
+    def _on_stage(self, msg: Float64) -> None:
+        try:
+            self.cell.set_stage_angle(msg.data)
+        except ValueError as exc:
+            self.get_logger().warning(f"ignoring stage command: {exc}")
+
+    def _on_gripper(self, arm: str, req, res):
+        self.cell.set_gripper(arm, req.data)
+        res.success, res.message = True, f"{arm} gripper {'closing' if req.data else 'open'}"
+        return res
+
+    def _on_vacuum(self, req, res):
+        self.cell.set_vacuum(req.data)
+        held = self.cell.held_parts()
+        res.success = True
+        res.message = f"jig evacuated, holding {held}" if req.data else "jig vented"
+        return res
+
+    def _on_spawn(self, req, res):
+        try:
+            d = schemas.loads(schemas.SPAWN_PART, req.load_namespace)
+            mesh = Path(d["mesh"]).expanduser()
+            self.cell.spawn_part(d["id"], str(mesh), d.get("pose", np.eye(4).tolist()), mass=d.get("mass"),
+                                 fixed=d.get("fixed", False), rgba=d.get("rgba"), scale=d.get("scale", 1.0))
+        except ValueError as exc:  # SchemaError is a ValueError
+            res.success, res.message = False, f"cannot spawn part: {exc}"
+            self.get_logger().warning(res.message)
+            return res
+        self._publish_part_ids()
+        res.success, res.message = True, f"spawned {d['id']}"
+        return res
+
+    def _on_remove(self, req, res):
+        try:
+            d = schemas.loads(schemas.REMOVE_PART, req.load_namespace)
+            self.cell.remove_part(d["id"])
+        except ValueError as exc:
+            res.success, res.message = False, f"cannot remove part: {exc}"
+            self.get_logger().warning(res.message)
+            return res
+        self._publish_part_ids()
+        res.success, res.message = True, f"removed {d['id']}"
+        return res
+
+    def _on_reset(self, req, res):
+        self.cell.reset()
+        self._publish_part_ids()
+        res.success, res.message = True, "cell reset"
+        return res
+
+    # ------------------------------------------------------------------ shutdown
+    def _close_workers(self) -> None:
+        for w in self.workers.values():
+            w.close()
+        self.workers = {}
+
+    def destroy_node(self):
+        self._close_workers()
+        self.cell.close()
+        super().destroy_node()
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    rc = 0
+    try:
+        node = CellSimNode()
+    except Exception as exc:  # invalid parameters (ValueError, rclpy's parameter type errors)
+        print(f"{names.CELL_SIM}: {exc}", file=sys.stderr)
+        rc = 1
+    try:
+        if node is not None:
+            rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:
+        if rclpy.ok():  # a real failure; after SIGTERM a timer may still try to publish: that is no error
+            raise
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())
