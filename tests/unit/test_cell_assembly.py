@@ -1,0 +1,81 @@
+"""Geometry of the whole-cell scenario: mounting on the jig, tray presentation, grasps, pose errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from arcell.cell import assembly as asm
+from arcell.products.model import Part, Product
+
+
+def _product() -> Product:
+    plate = trimesh.creation.box((0.10, 0.06, 0.01))
+    pin = trimesh.creation.cylinder(radius=0.004, height=0.03)
+    return Product("toy", [
+        Part("plate", "plate", plate, asm.translation([0, 0, 0.005])),
+        Part("pin", "pin", pin, asm.translation([0.02, 0, 0.025])),
+    ])
+
+
+def test_mount_pose_rests_fixed_parts_on_the_jig():
+    prod = _product()
+    jig = asm.translation([0.55, 0.0, 0.06])
+    T = asm.mount_pose(prod, np.eye(3), ["plate"], jig, sink=0.002)
+    v = trimesh.transform_points(prod.part("plate").mesh_in_product().vertices, T)
+    assert v[:, 2].min() == pytest.approx(0.058)
+    assert np.allclose((v[:, :2].min(0) + v[:, :2].max(0)) / 2, [0.55, 0.0])
+    # upside down: the plate's top face goes down, the pin points down into ... the plate still rests on the bed
+    R = np.diag([1.0, -1.0, -1.0])
+    T2 = asm.mount_pose(prod, R, ["plate"], jig, sink=0.0)
+    v2 = trimesh.transform_points(prod.part("plate").mesh_in_product().vertices, T2)
+    assert v2[:, 2].min() == pytest.approx(0.06)
+    with pytest.raises(ValueError):
+        asm.mount_pose(prod, np.ones((3, 3)), ["plate"], jig)
+
+
+def test_tray_presentation_keeps_orientation_and_sits_on_the_holder():
+    prod = _product()
+    slot = asm.translation([0.4, 0.4, 0.01])
+    R = asm.rot_z(0.3)[:3, :3]
+    T = asm.tray_presentation(prod, "pin", R, slot, lift=0.02, yaw=0.1, offset_xy=(0.005, 0))
+    v = trimesh.transform_points(prod.part("pin").mesh.vertices, T)
+    assert v[:, 2].min() == pytest.approx(0.03)
+    assert np.allclose(T[:3, :3], asm.rot_z(0.4)[:3, :3])
+    assert np.allclose((v[:, :2].min(0) + v[:, :2].max(0)) / 2, [0.405, 0.4], atol=1e-9)
+
+
+def test_top_grasp_closes_across_the_narrow_side():
+    box = trimesh.creation.box((0.06, 0.02, 0.03))
+    box.apply_transform(asm.rot_z(np.pi / 2) @ asm.translation([0, 0, 0.015]))
+    g = asm.top_grasp(box.vertices, depth=0.01)
+    assert g.feasible and g.width == pytest.approx(0.02)
+    assert abs(g.T_world_ee[0, 1]) == pytest.approx(1.0)  # closing along world x (the box's narrow side)
+    assert g.T_world_ee[2, 2] == pytest.approx(-1.0)
+    assert g.T_world_ee[2, 3] == pytest.approx(0.02)
+    wide = trimesh.creation.box((0.2, 0.1, 0.01))
+    assert not asm.top_grasp(wide.vertices).feasible
+
+
+def test_hand_target_and_errors():
+    rng = np.random.default_rng(0)
+    T_part = asm.rot_z(0.7) @ asm.translation([0.5, 0.1, 0.2])
+    T_ee_part = asm.translation(rng.normal(size=3) * 0.01) @ asm.rot_z(0.2)
+    T_ee = asm.hand_target(T_part, T_ee_part)
+    assert np.allclose(T_ee @ T_ee_part, T_part)
+    pe, ae = asm.pose_error(T_part @ asm.translation([0.001, 0, 0]), T_part)
+    assert pe == pytest.approx(1.0) and ae == pytest.approx(0.0, abs=1e-6)
+    pe, ae = asm.pose_error(T_part @ asm.rot_z(np.radians(1.5)), T_part)
+    assert ae == pytest.approx(1.5, abs=1e-6)
+
+
+def test_relative_error_uses_the_base_part_frame():
+    prod = _product()
+    T_wp = asm.rot_z(0.5) @ asm.translation([0.3, 0.2, 0.1])
+    base = T_wp @ prod.part("plate").pose
+    pin = T_wp @ prod.part("pin").pose @ asm.translation([0, 0, 0.0015])
+    pe, ae = asm.relative_error(prod, "pin", pin, "plate", base)
+    assert pe == pytest.approx(1.5) and ae == pytest.approx(0.0, abs=1e-6)
+    with pytest.raises(ValueError):
+        asm.direction_vector("up")
