@@ -50,8 +50,8 @@ class AnnotatorParams:
     objects_file: str = doc("object database YAML; '' = params/objects.yaml", default="")
     product: str = doc("also annotate the parts of this built-in product ('' = only the database)", default="")
     camera_in_table: list[float] = doc(
-        "camera optical frame in the table frame, 16 numbers row-major; empty = azimuth relative to the camera,"
-        " no table position", default_factory=list)
+        "camera optical frame in the table frame, 16 numbers row-major; all zeros (or empty) = unknown: azimuth"
+        " relative to the camera, no table position", default_factory=lambda: [0.0] * 16)
     min_markers: int = doc("markers of an object that must be seen to annotate it", default=1)
     max_reprojection_px: float = doc("reject a pose whose RMS corner reprojection error exceeds this", default=3.0)
     mask_margin_px: float = doc("the pedestal mask grows by this many pixels beyond the fitted rim ellipse",
@@ -66,6 +66,10 @@ class AnnotatorParams:
     seed: int = doc("seed of the noise mask", default=0)
     publish_masked: bool = doc("publish the masked training image", default=True)
 
+    @property
+    def has_camera_in_table(self) -> bool:
+        return bool(self.camera_in_table) and any(v != 0.0 for v in self.camera_in_table)
+
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
@@ -73,7 +77,7 @@ class AnnotatorParams:
             raise ValueError(f"mask_mode must be one of {MASK_MODES}, got {self.mask_mode!r}")
         if self.camera_in_table and len(self.camera_in_table) != 16:
             raise ValueError("camera_in_table needs 16 numbers (row-major 4x4) or none")
-        if self.camera_in_table:
+        if self.has_camera_in_table:
             T = np.asarray(self.camera_in_table, float).reshape(4, 4)
             if not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1]) or \
                     not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
@@ -221,7 +225,7 @@ class Annotator:
         self.params = params or AnnotatorParams()
         self.db = db if db is not None else load_db(self.params.objects_file or None)
         self.set_intrinsics(intrinsics)
-        if camera_in_table is None and self.params.camera_in_table:
+        if camera_in_table is None and self.params.has_camera_in_table:
             camera_in_table = np.asarray(self.params.camera_in_table, float).reshape(4, 4)
         self.camera_in_table = None if camera_in_table is None else _rigid(camera_in_table)
         self.background = None
