@@ -35,8 +35,9 @@ large lever s(u) - c_A.u, contact low on the part) holds; a tall, narrow one pus
 lever, long moment arm) tips out - the qualitative finding of Fig 4.9 (P2-a fails, P1-a/b hold). A push
 with a downward component adds to N and to the resisting side, as for plate P2-c.
 
-Defaults give, for a 0.2 kg 30x30x120 mm bar pushed 100 mm above the bed: standing (A = 9 cm^2)
-it tips at ~2.8 N; lying (A = 36 cm^2) pushed 20 mm up it holds to ~50 N (see tests/unit/test_sim_jig.py).
+Defaults give, for a 0.2 kg 30x30x120 mm bar: standing (A = 9 cm^2) and pushed sideways 100 mm above
+its base it tips at ~3.0 N; lying (A = 36 cm^2) and pushed 20 mm above its base it holds up to ~74 N
+(tipping) / ~80 N (sliding) - see tests/unit/test_sim_jig.py.
 """
 
 from __future__ import annotations

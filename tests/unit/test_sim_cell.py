@@ -1,0 +1,251 @@
+"""The PyBullet cell core (sim/cell.py) without ROS: stage, soft jig, arms, gripper, parts, cameras."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from sim import names as sim_names
+from sim.cell import Cell
+from sim.params import CellParams
+
+
+@pytest.fixture
+def cell():
+    c = Cell(CellParams(renderer="tiny"))
+    yield c
+    c.close()
+
+
+def _bar(extents) -> trimesh.Trimesh:
+    m = trimesh.creation.box(extents)
+    m.apply_translation([0, 0, extents[2] / 2])  # part frame at the middle of its bottom face
+    return m
+
+
+def _up(T, z):
+    T = np.array(T, dtype=float)
+    T[2, 3] += z
+    return T
+
+
+def test_joint_names_match_the_message_contract():
+    from arcell_msgs_py import names
+
+    assert sim_names.ARMS == names.ARMS and sim_names.CAMERAS == names.CAMERAS
+    assert sim_names.STAGE_JOINT == names.STAGE_JOINT
+    for arm in names.ARMS:
+        assert sim_names.arm_joint_names(arm) == names.arm_joint_names(arm)
+        assert sim_names.finger_joint_names(arm) == names.finger_joint_names(arm)
+
+
+def test_joint_state_covers_both_arms_and_the_stage(cell):
+    js = cell.joint_state()
+    assert js.names == tuple(sim_names.all_joint_names())
+    assert js.positions.shape == js.velocities.shape == (19,)
+    np.testing.assert_allclose(js.positions[:7], cell.params.arm_home, atol=1e-6)
+
+
+def test_stage_turns_to_the_commanded_angle_at_its_speed_limit(cell):
+    cell.set_stage_angle(1.2)
+    cell.step(int(0.5 * 240))
+    assert 0.3 < cell.stage_angle() < 0.5 + 0.05  # 1 rad/s limit
+    cell.step(int(1.5 * 240))
+    assert cell.stage_angle() == pytest.approx(1.2, abs=0.01)
+    R = cell.stage_top_pose()[:3, :3]
+    assert np.arctan2(R[1, 0], R[0, 0]) == pytest.approx(1.2, abs=0.01)
+    with pytest.raises(ValueError, match="finite"):
+        cell.set_stage_angle(float("nan"))
+    assert cell.stage_target == 1.2
+
+
+def test_a_part_on_the_turntable_turns_with_it(cell):
+    cell.spawn_part("box", _bar([0.04, 0.04, 0.04]), _up(cell.stage_top_pose() @ _tx(0.05), 0.002), mass=0.1)
+    cell.step(60)
+    p0 = cell.part_pose("box")[:3, 3] - cell.stage_top_pose()[:3, 3]
+    cell.set_stage_angle(np.pi / 2)
+    cell.step(480)
+    p1 = cell.part_pose("box")[:3, 3] - cell.stage_top_pose()[:3, 3]
+    assert np.degrees(np.arctan2(p1[1], p1[0]) - np.arctan2(p0[1], p0[0])) == pytest.approx(90, abs=5)
+
+
+def _tx(x):
+    T = np.eye(4)
+    T[0, 3] = x
+    return T
+
+
+def test_a_part_dropped_on_the_vented_jig_settles_into_it(cell):
+    top = cell.jig_top_pose()
+    cell.spawn_part("bar", _bar([0.03, 0.12, 0.03]), _up(top, 0.02), mass=0.2)
+    cell.step(240)
+    p0 = cell.part_pose("bar")
+    cell.step(120)
+    # at rest: the soft contact jitters by micrometres only
+    assert np.linalg.norm(cell.part_pose("bar")[:3, 3] - p0[:3, 3]) < 2e-4
+    sink = top[2, 3] - cell.part_pose("bar")[2, 3]
+    assert 0.0005 < sink < 0.006  # sank into the compliant bed, not through it
+    assert abs(cell.part_pose("bar")[0, 3] - top[0, 3]) < 0.005
+
+
+def _held_after_push(cell, extents, force, height) -> tuple[bool, float]:
+    top = cell.jig_top_pose()
+    cell.spawn_part("p", _bar(extents), _up(top, 0.001), mass=0.2)
+    cell.step(120)
+    cell.set_vacuum(True)
+    assert cell.held_parts() == ["p"]
+    T0 = cell.part_pose("p")
+    cell.push("p", [force, 0, 0], T0[:3, 3] + [-extents[0] / 2, 0, height], duration=0.5)
+    cell.step(150)
+    moved = float(np.linalg.norm(cell.part_pose("p")[:3, 3] - T0[:3, 3]))
+    return "p" in cell.held_parts(), moved
+
+
+def test_vacuum_holds_both_postures_under_a_small_push(cell):
+    assert _held_after_push(cell, [0.03, 0.03, 0.12], 1.0, 0.10) == (True, pytest.approx(0.0, abs=1e-3))
+    cell.reset()
+    assert _held_after_push(cell, [0.03, 0.12, 0.03], 1.0, 0.02) == (True, pytest.approx(0.0, abs=1e-3))
+
+
+def test_a_larger_push_dislodges_the_tall_posture_but_not_the_low_wide_one(cell):
+    held, moved = _held_after_push(cell, [0.03, 0.03, 0.12], 10.0, 0.10)
+    assert not held and moved > 0.02 and cell.dislodged_parts() == {"p": "tip"}
+    cell.reset()
+    held, moved = _held_after_push(cell, [0.03, 0.12, 0.03], 10.0, 0.02)
+    assert held and moved < 1e-3
+
+
+def test_venting_releases_and_the_vented_jig_does_not_hold(cell):
+    cell.spawn_part("p", _bar([0.03, 0.12, 0.03]), _up(cell.jig_top_pose(), 0.001), mass=0.2)
+    cell.step(120)
+    cell.set_vacuum(True)
+    cell.set_vacuum(False)
+    assert not cell.vacuum and cell.held_parts() == []
+    T0 = cell.part_pose("p")
+    cell.push("p", [10.0, 0, 0], T0[:3, 3] + [-0.015, 0, 0.02], duration=0.3)
+    cell.step(100)
+    assert np.linalg.norm(cell.part_pose("p")[:3, 3] - T0[:3, 3]) > 0.01
+
+
+def test_spawn_rejects_bad_meshes_ids_and_poses(cell, tmp_path):
+    with pytest.raises(ValueError, match="not found"):
+        cell.spawn_part("a", str(tmp_path / "missing.stl"), np.eye(4))
+    bad = tmp_path / "corrupt.stl"
+    bad.write_bytes(b"solid x\n facet garbage \x00\x01\x02")
+    with pytest.raises(ValueError):
+        cell.spawn_part("a", str(bad), np.eye(4))
+    with pytest.raises(ValueError, match="NaN"):
+        cell.spawn_part("a", _bar([0.02] * 3), np.full((4, 4), np.nan))
+    good = tmp_path / "cube.stl"
+    _bar([0.02] * 3).export(good)
+    cell.spawn_part("a", str(good), _up(np.eye(4), 0.3), mass=0.05)
+    with pytest.raises(ValueError, match="exists"):
+        cell.spawn_part("a", str(good), np.eye(4))
+    assert cell.part_ids() == ["a"]
+    np.testing.assert_allclose(cell.part_pose("a")[:3, 3], [0, 0, 0.3], atol=1e-6)
+    cell.remove_part("a")
+    with pytest.raises(ValueError, match="unknown part"):
+        cell.remove_part("a")
+
+
+def test_ik_reaches_a_pose_and_the_arm_moves_there(cell):
+    T = cell.ee_pose("right")
+    T[:3, 3] = [0.45, -0.25, 0.25]
+    q = cell.arm_ik("right", T)
+    assert np.linalg.norm(cell.fk("right", q)[:3, 3] - T[:3, 3]) < 1e-3
+    assert cell.move_arm_to("right", T)
+    assert np.linalg.norm(cell.ee_pose("right")[:3, 3] - T[:3, 3]) < 0.005
+    R_err = cell.ee_pose("right")[:3, :3].T @ T[:3, :3]
+    assert np.degrees(np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1))) < 2.0
+
+
+def test_trajectories_are_validated_and_followed(cell):
+    names = cell.arms["left"].joint_names
+    with pytest.raises(ValueError, match="unknown joint"):
+        cell.follow_trajectory("left", ["right_panda_joint1"], [[0.0]], [1.0])
+    with pytest.raises(ValueError, match="positions must be"):
+        cell.follow_trajectory("left", names, [[0.0] * 6], [1.0])
+    with pytest.raises(ValueError, match="NaN"):
+        cell.follow_trajectory("left", names[:1], [[float("nan")]], [1.0])
+    with pytest.raises(ValueError, match="one time per waypoint"):
+        cell.follow_trajectory("left", names[:1], [[0.1], [0.2]], [1.0])
+    with pytest.raises(ValueError, match="unknown arm"):
+        cell.follow_trajectory("middle", names[:1], [[0.1]], [1.0])
+    cell.follow_trajectory("left", names[:1], [[0.4]], [0.5])
+    cell.step(240)
+    assert cell.arm_positions("left")[0] == pytest.approx(0.4, abs=0.01)
+    assert not cell.trajectory_active("left")
+
+
+def test_gripper_grasps_lifts_and_releases_a_part(cell):
+    box_xy = np.array([0.45, -0.15])
+    T = np.eye(4)
+    T[:2, 3] = box_xy
+    cell.spawn_part("cube", _bar([0.03, 0.03, 0.05]), T, mass=0.05)
+    cell.step(30)
+    down = np.diag([1.0, -1.0, -1.0, 1.0])  # approach straight down
+    down[:3, 3] = [*box_xy, 0.12]
+    assert cell.move_arm_to("right", down)
+    down[2, 3] = 0.03
+    assert cell.move_arm_linear("right", down, speed=0.2)
+    cell.set_gripper("right", True)
+    cell.step(120)
+    assert cell.grasped_part("right") == "cube"
+    down[2, 3] = 0.15
+    cell.move_arm_linear("right", down, speed=0.2)
+    assert cell.part_pose("cube")[2, 3] > 0.08
+    cell.set_gripper("right", False)
+    cell.step(240)
+    assert cell.grasped_part("right") is None and cell.part_pose("cube")[2, 3] < 0.03
+
+
+def test_render_matches_the_camera_model(cell):
+    cell.spawn_part("cube", _bar([0.05, 0.05, 0.05]), cell.jig_top_pose(), mass=0.1, rgba=[1, 0, 0, 1])
+    cell.step(60)
+    for cam in sim_names.CAMERAS:
+        w, h, *_ = cell.intrinsics(cam)
+        T_cam = cell.camera_pose(cam)
+        R = T_cam[:3, :3]
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+    rgb, mask, depth = cell.render("overhead")
+    assert rgb.shape == (480, 640, 3) and rgb.dtype == np.uint8
+    assert mask.shape == (480, 640) and mask.dtype == np.int32
+    assert depth.shape == (480, 640) and depth.dtype == np.float32
+    body = cell.body_id("cube")
+    assert cell.body_names()[body] == "cube"
+    assert (mask == body).sum() > 200
+    top_centre = cell.part_pose("cube") @ np.array([0, 0, 0.05, 1.0])
+    u, v = cell.camera_model("overhead").project(cell.camera_pose("overhead"), top_centre[:3])[0]
+    assert mask[int(round(v)), int(round(u))] == body
+    assert rgb[int(v), int(u), 0] > 150 and rgb[int(v), int(u), 1] < 60
+    z_cam = (np.linalg.inv(cell.camera_pose("overhead")) @ top_centre)[2]
+    assert depth[int(round(v)), int(round(u))] == pytest.approx(z_cam, abs=0.005)
+
+
+def test_a_render_mirror_reproduces_the_physics_cell(cell):
+    cell.spawn_part("cube", _bar([0.05, 0.05, 0.05]), cell.stage_top_pose(), mass=0.1)
+    cell.set_stage_angle(0.7)
+    cell.follow_trajectory("right", cell.arms["right"].joint_names[:1], [[-0.4]], [0.5])
+    cell.step(240)
+    mirror = Cell(cell.params, render_only=True)
+    try:
+        mirror.apply_kinematic_state(cell.kinematic_state(), cell.part_specs())
+        np.testing.assert_allclose(mirror.camera_pose("hand_eye"), cell.camera_pose("hand_eye"), atol=1e-9)
+        np.testing.assert_allclose(mirror.part_pose("cube"), cell.part_pose("cube"), atol=1e-9)
+        a = cell.render("overhead")[1] == cell.body_id("cube")
+        b = mirror.render("overhead")[1] == mirror.body_id("cube")
+        assert a.sum() > 100 and (a ^ b).sum() < 0.05 * a.sum()
+    finally:
+        mirror.close()
+
+
+def test_params_are_validated():
+    with pytest.raises(ValueError, match="renderer"):
+        CellParams(renderer="vulkan")
+    with pytest.raises(ValueError, match="physics_hz"):
+        CellParams(physics_hz=5)
+    with pytest.raises(ValueError, match="arm_home"):
+        CellParams(arm_home=[0.0] * 6)
+    with pytest.raises(ValueError, match="camera_rate_hz"):
+        CellParams(camera_rate_hz=float("nan"))
