@@ -324,23 +324,27 @@ def _capsule_path(points: list[tuple[float, float, float]], r: float) -> mf.Mani
 
 
 def _terminal_block(b: _Builder, cfg: DriveConfig) -> None:
-    """Terminal block on the base in front of the unit; wires with pins inserted from above (#3)."""
-    x0, x1, y0, y1, h = -24.0, 24.0, 12.0, 28.0, 12.0
+    """Terminal block on the base in front of the unit; wires with pins inserted from above (#3).
+
+    A wire's mesh has two bodies: the rigid pin (its tip) and the cable standing on the pin's
+    top face, so relation extraction can tell the tip from the deformable region (§3.4.4).
+    """
+    x0, x1, y0, y1, h, yh = -24.0, 24.0, 18.0, 32.0, 12.0, 26.0
     top = BASE_TOP + h
-    pin_r, pin_len, depth = 0.8, 8.0, 10.0
+    pin_r, pin_len, depth, cable_r = 0.8, 8.0, 10.0, 1.2
     xs = np.linspace(x0 + 8.0, x1 - 8.0, cfg.wires)
     block = box(x0, x1, y0, y1, BASE_TOP, top)
-    block = block - union(*[cyl(pin_r + C, top - depth, top + 1.0, "z", (x, 20.0)) for x in xs])
+    block = block - union(*[cyl(pin_r + C, top - depth, top + 1.0, "z", (x, yh)) for x in xs])
     b.add("terminal_block", "terminal block", block, frame(((x0 + x1) / 2, (y0 + y1) / 2, BASE_TOP)), density=PLASTIC)
     for k, x in enumerate(xs, 1):
-        tip0 = top - pin_len + 2.0
-        pin = cyl(pin_r, tip0, top + 2.5, "z", (x, 20.0))
+        pin_top = top + 2.5
+        pin = cyl(pin_r, top - pin_len + 2.0, pin_top, "z", (x, yh))
         side = -1.0 if x < 0 else 1.0
-        path = [(x, 20.0, top + 2.0 + 1.2), (x, 20.0, top + 8.0), (x + side * 6.0, 26.0, top + 12.0),
-                (x + side * 16.0, 30.0, top + 12.0), (x + side * 26.0, 31.0, top + 10.0)]
-        wire = union(pin, cyl(1.2, top + 2.0, top + 3.2, "z", (x, 20.0)), _capsule_path(path, 1.2))
-        b.add(f"wire_{k}", "copper wire with a pin", wire, frame((x, 20.0, top + 2.0)), density=BRASS,
-              deformable="string", into=("terminal_block",))
+        c0 = pin_top + cable_r
+        path = [(x, yh, c0), (x, yh, top + 8.0), (x + side * 4.0, 33.0, top + 10.0), (x + side * 14.0, 33.5, top + 10.0)]
+        cable = union(cyl(cable_r, pin_top, c0, "z", (x, yh)), _capsule_path(path, cable_r))
+        b.add(f"wire_{k}", "copper wire with a pin", [pin, cable], frame((x, yh, pin_top)),
+              density=BRASS, deformable="string", into=("terminal_block",))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -24,6 +24,7 @@ from functools import lru_cache
 
 import manifold3d as mf
 import numpy as np
+import trimesh
 
 from arcell.products.geometry import (
     FIT_CLEARANCE,
@@ -105,15 +106,22 @@ def _ensure_loaded() -> None:
 # part construction
 
 
-def make_part(pid: str, name: str, pose_mm: np.ndarray, *, world: mf.Manifold | None = None,
-              local: mf.Manifold | None = None, deformable: str = "rigid",
+def make_part(pid: str, name: str, pose_mm: np.ndarray, *, world: mf.Manifold | list[mf.Manifold] | None = None,
+              local: mf.Manifold | list[mf.Manifold] | None = None, deformable: str = "rigid",
               density: float | None = ALUMINIUM, mass: float | None = None) -> Part:
-    """A Part from a solid given in the product frame (``world``) or the part frame (``local``), mm."""
+    """A Part from a solid given in the product frame (``world``) or the part frame (``local``), mm.
+
+    A list of solids makes one mesh of separate bodies (a wire's pin and cable), not fused.
+    """
     T = np.asarray(pose_mm, dtype=np.float64)
     if (world is None) == (local is None):
         raise ValueError("give exactly one of world= or local=")
-    solid = local if local is not None else localize(world, T)
-    mesh = to_trimesh(solid)
+    given = local if local is not None else world
+    solids = given if isinstance(given, list) else [given]
+    if local is None:
+        solids = [localize(s, T) for s in solids]
+    meshes = [to_trimesh(s) for s in solids]
+    mesh = meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
     if not mesh.is_watertight:
         raise ValueError(f"generator bug: part {pid!r} is not watertight")
     pose = T.copy()

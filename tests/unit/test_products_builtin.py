@@ -83,8 +83,9 @@ def test_every_builtin_is_clean(name):
         assert sum(k == "ring" for k in kinds.values()) == 1
         assert all(kinds[m] != "ring" and kinds[f] != "ring" for m, f in ins)
     for pid, k in kinds.items():
-        if k == "string":
+        if k == "string":  # male through its pin; the pin is a body of its own beside the cable
             assert (pid, "terminal_block") in ins
+            assert len(p.part(pid).mesh.split(only_watertight=True)) == 2
 
 
 @pytest.mark.parametrize("name, swapped", list(SWAPS.items()))
