@@ -235,3 +235,37 @@ def case_study_1(plate_t: float = 5.0, block_h: float = 30.0, bolt_r: float = 4.
                                  "p1-p4": 8, "p4-p5": 8},
     }
     return Product(name="case_study_1", parts=parts, truth=truth)
+
+
+# ---------------------------------------------------------------------------------------------
+# derived products (scaling studies, sub-assemblies)
+
+
+def replicate(product: Product, copies: int, pitch: float = 0.25, axis: int = 1) -> Product:
+    """``copies`` side-by-side copies of ``product`` (pitch metres apart along ``axis``), e.g. 2 x 33 = 66 parts.
+
+    Copy k > 1 suffixes ids with ``@k``; truth pairs are replicated with them.
+    """
+    if copies < 1:
+        raise ValueError(f"copies must be >= 1, got {copies}")
+    parts, truth_ins = [], []
+    for k in range(copies):
+        sfx = "" if k == 0 else f"@{k + 1}"
+        for q in product.parts:
+            pose = q.pose.copy()
+            pose[axis, 3] += k * pitch
+            parts.append(Part(id=q.id + sfx, name=q.name, mesh=q.mesh.copy(), pose=pose, deformable=q.deformable,
+                              density=q.density, mass=q.mass))
+        truth_ins += [(m + sfx, f + sfx) for m, f in product.truth.get("insertions", [])]
+    return Product(name=f"{product.name}_x{copies}", parts=parts, truth={"insertions": truth_ins})
+
+
+def subset(product: Product, ids: list[str]) -> Product:
+    """The parts ``ids`` of ``product`` (a sub-assembly), truth pairs restricted to them."""
+    keep = set(ids)
+    missing = keep - set(product.ids)
+    if missing:
+        raise KeyError(f"product {product.name!r} has no parts {sorted(missing)}")
+    parts = [q for q in copy_product(product).parts if q.id in keep]
+    ins = [(m, f) for m, f in product.truth.get("insertions", []) if m in keep and f in keep]
+    return Product(name=f"{product.name}_subset{len(parts)}", parts=parts, truth={"insertions": ins})

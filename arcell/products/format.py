@@ -333,7 +333,7 @@ def load_scene(path: str | Path, units: str = "m", name: str | None = None) -> P
     scale = UNITS[units]
     parts: list[Part] = []
     used: set[str] = set()
-    has_transforms = path.suffix.lower() in (".glb", ".gltf", ".dae", ".3mf")
+    has_transforms = path.suffix.lower() in (".glb", ".gltf", ".dae", ".3mf", ".step", ".stp")
     # keep the file's body order (graph node order is not stable across formats)
     order = {g: k for k, g in enumerate(scene.geometry)}
     nodes = sorted(scene.graph.nodes_geometry, key=lambda n: (order.get(scene.graph[n][1], 0), str(n)))

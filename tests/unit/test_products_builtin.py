@@ -136,3 +136,17 @@ def test_builtin_copies_are_independent():
     a.parts[0].pose[0, 3] = 5.0
     b = load_product("case_study_1")
     assert b.parts[0].pose[0, 3] == 0.0 and b.parts[0].mesh.bounds[1][0] < 0.1
+
+
+def test_replicate_and_subset_for_scaling_studies():
+    from arcell.products.builtin import replicate, subset
+
+    bd = load_product("belt_drive")
+    two = replicate(bd, 2)
+    assert len(two.parts) == 66 and len(set(two.ids)) == 66
+    assert len(two.truth["insertions"]) == 2 * len(bd.truth["insertions"])
+    a, b = two.part("motor").mesh_in_product(), two.part("motor@2").mesh_in_product()
+    assert b.bounds[0][1] - a.bounds[0][1] == pytest.approx(0.25)
+    assert b.bounds[0][1] > two.part("base_plate").mesh_in_product().bounds[1][1]  # copies apart
+    few = subset(bd, bd.ids[:10])
+    assert len(few.parts) == 10 and all(m in few.ids and f in few.ids for m, f in few.truth["insertions"])
