@@ -10,6 +10,7 @@ the population is evaluated at once with array operations.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -43,6 +44,13 @@ class SequenceProblem:
     @property
     def n(self) -> int:
         return len(self.ids)
+
+    @cached_property
+    def block_bits(self) -> list[list[int]]:
+        """block_bits[d][i]: the parts that block i along d, as a Python-int bit set (fast scalar scans)."""
+        weights = [1 << j for j in range(self.n)]
+        return [[sum(w for w, b in zip(weights, row.tolist()) if b) for row in self.blocked[d]]
+                for d in range(len(DIRECTIONS))]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -83,12 +91,16 @@ def evaluate(problem: SequenceProblem, orders: np.ndarray, dirs: np.ndarray) -> 
             "H": H, "alpha": alpha, "beta": beta, "r": r, "cstd": cstd}
 
 
-def feasible_directions(problem: SequenceProblem, part: int, placed: np.ndarray) -> np.ndarray:
+def feasible_directions(problem: SequenceProblem, part: int, placed) -> list[int]:
     """Direction indices along which ``part`` can be assembled with parts ``placed`` in place."""
-    placed = np.asarray(placed, dtype=np.int64)
-    if placed.size == 0:
-        return np.arange(len(DIRECTIONS))
-    return np.flatnonzero(~problem.blocked[:, part][:, placed].any(axis=1))
+    mask = 0
+    for j in np.asarray(placed, dtype=np.int64).tolist():
+        mask |= 1 << j
+    return _free_dirs(problem.block_bits, part, mask)
+
+
+def _free_dirs(bits: list[list[int]], part: int, mask: int) -> list[int]:
+    return [d for d in range(len(DIRECTIONS)) if not bits[d][part] & mask]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -104,27 +116,33 @@ def rearrange(problem: SequenceProblem, order: np.ndarray, dirs: np.ndarray,
     direction changes); failing that it moves to just before the first part that blocks it,
     and the scan resumes there. Bounded by n^2 moves.
     """
+    bits = problem.block_bits
     seq = [int(x) for x in order]
     ds = [int(x) for x in dirs]
     n = len(seq)
     k, moves = 1, 0
+    mask = 1 << seq[0] if n else 0
     while k < n and moves <= n * n:
         p = seq[k]
-        placed = np.asarray(seq[:k])
-        blockers = problem.blocked[ds[k], p, placed]
-        if not blockers.any():
+        blockers = bits[ds[k]][p] & mask
+        if not blockers:
+            mask |= 1 << p
             k += 1
             continue
-        ok = feasible_directions(problem, p, placed)
-        if ok.size:
-            ds[k] = ds[k - 1] if ds[k - 1] in ok else int(rng.choice(ok))
+        ok = _free_dirs(bits, p, mask)
+        if ok:
+            ds[k] = ds[k - 1] if ds[k - 1] in ok else ok[int(rng.integers(len(ok)))]
+            mask |= 1 << p
             k += 1
             continue
-        j = int(np.flatnonzero(blockers)[0])
+        j = next(i for i in range(k) if (blockers >> seq[i]) & 1)
         seq.insert(j, seq.pop(k))
         ds.insert(j, ds.pop(k))
         moves += 1
         k = max(j, 1)
+        mask = 0
+        for q in seq[:k]:
+            mask |= 1 << q
     return np.asarray(seq, dtype=np.int64), np.asarray(ds, dtype=np.int64)
 
 
@@ -186,8 +204,8 @@ def mutation(order: np.ndarray, dirs: np.ndarray, rng: np.random.Generator,
     if problem is not None and rng.random() < 0.5:
         k = int(rng.integers(0, n))
         ok = feasible_directions(problem, int(o[k]), o[:k])
-        if ok.size:
-            d[k] = int(rng.choice(ok))
+        if ok:
+            d[k] = ok[int(rng.integers(len(ok)))]
     return o, d
 
 
@@ -224,9 +242,14 @@ def break_and_join(order: np.ndarray, dirs: np.ndarray, rng: np.random.Generator
 def vary(problem: SequenceProblem, a, b, rng: np.random.Generator, rates: dict[str, float] | None = None):
     """Two offspring of parents a and b, each mating using one operator drawn with ``rates``."""
     rates = rates or OPERATOR_RATES
-    names = list(rates)
-    p = np.asarray([rates[k] for k in names], dtype=float)
-    op = names[int(rng.choice(len(names), p=p / p.sum()))]
+    u = rng.random() * sum(rates.values())
+    acc = 0.0
+    op = "break_and_join"
+    for name, rate in rates.items():
+        acc += rate
+        if u < acc:
+            op = name
+            break
     if op == "crossover":
         return crossover(a, b, rng)
     if op == "mutation":

@@ -1,10 +1,14 @@
-"""Sequence optimisation with pymoo: single-objective GA and NSGA-II over (A, C) (§3.5.4, Fig 3.12).
+"""Sequence optimisation: single-objective GA and NSGA-II over (A, C) (§3.5.4, Fig 3.12).
 
 Thin pymoo classes wrap the pure kernels of :mod:`arcell.planning.ga`: a sampling that does
 the rearrange initialisation (plus warm-start seeds), a variation that applies one of the
-four operators per mating at the §3.5.2 rates, and a vectorised problem. ``iterations``
-independent runs (seeds spawned from ``seed``) are pooled; the result is the non-dominated
-set of their final populations and the sequence with the highest A + C.
+four operators per mating at the §3.5.2 rates, and a vectorised problem; ``engine='pymoo'``
+runs them in pymoo's NSGA2 / GA. The default ``engine='fast'`` is the same NSGA-II
+(binary tournament on rank and crowding, duplicate elimination, rank-and-crowding survival
+with pymoo's non-dominated sorting) in a lean loop: pymoo's per-generation bookkeeping
+costs more than a 33-part generation itself. ``iterations`` independent runs (seeds
+spawned from ``seed``) are pooled; the result is the non-dominated set of their final
+populations and the sequence with the highest A + C.
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ from arcell.planning.relations import DIRECTIONS
 log = logging.getLogger(__name__)
 
 OBJECTIVES = ("nsga2", "A", "B", "C")
+ENGINES = ("fast", "pymoo")
 
 
 @dataclass(frozen=True)
@@ -57,8 +62,12 @@ class GAParams:
     cut_and_paste_rate: float = doc("share of matings by cut-and-paste (0.35)", default=0.35)
     break_and_join_rate: float = doc("share of matings by break-and-join (0.35)", default=0.35)
     seed: int = doc("random seed: the same seed and product give the same plan", default=0)
+    engine: str = doc("'fast' (lean NSGA-II loop) or 'pymoo' (pymoo's NSGA2 / GA with the same operators)",
+                      default="fast")
 
     def __post_init__(self):
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
         if self.generations < 1 or self.iterations < 1:
             raise ValueError("generations and iterations must be >= 1")
         if self.pop_size < 0:
@@ -206,6 +215,100 @@ def seeds_from(solutions: list[Solution], sp: SequenceProblem) -> list[tuple[np.
     return out
 
 
+def _run_pymoo(sp, params: GAParams, pop: int, seeds, problem, rng_seed: int):
+    sampling = RearrangeSampling(sp, params.init, seeds)
+    variation = AssemblyVariation(sp, params.rates)
+    cls = NSGA2 if params.objective == "nsga2" else GA
+    algo = cls(pop_size=pop, sampling=sampling, crossover=variation, mutation=NoMutation(),
+               eliminate_duplicates=True)
+    hist = _History(sp)
+    res = minimize(problem, algo, ("n_gen", params.generations), seed=rng_seed, callback=hist,
+                   verbose=False, copy_algorithm=False)
+    return res.pop.get("X"), hist.rows
+
+
+def _objectives(sp: SequenceProblem, X: np.ndarray, objective: str):
+    ev = evaluate(sp, *decode(X, sp.n))
+    if objective == "nsga2":
+        F = -np.column_stack([ev["A"], ev["Cfit"]])
+    else:
+        F = -ev[{"A": "A", "B": "B", "C": "Cfit"}[objective]][:, None]
+    return F, ev
+
+
+def crowding_distance(F: np.ndarray) -> np.ndarray:
+    """(k,) NSGA-II crowding distance of one front F (k, m); boundary points get inf."""
+    k, m = F.shape
+    if k <= 2:
+        return np.full(k, np.inf)
+    d = np.zeros(k)
+    for j in range(m):
+        o = np.argsort(F[:, j], kind="stable")
+        f = F[o, j]
+        span = f[-1] - f[0]
+        d[o[0]] = d[o[-1]] = np.inf
+        if span > 0:
+            d[o[1:-1]] += (f[2:] - f[:-2]) / span
+    return d
+
+
+def rank_and_crowding(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Non-domination rank (0 = best, pymoo's sorting) and crowding distance of each row of F."""
+    rank = np.empty(len(F), dtype=np.int64)
+    crowd = np.empty(len(F))
+    if F.shape[1] == 1:  # single objective: rank by value
+        order = np.argsort(F[:, 0], kind="stable")
+        rank[order] = np.arange(len(F))
+        crowd[:] = 0.0
+        return rank, crowd
+    for r, front in enumerate(NonDominatedSorting().do(F)):
+        rank[front] = r
+        crowd[front] = crowding_distance(F[front])
+    return rank, crowd
+
+
+def _first_unique(X: np.ndarray) -> np.ndarray:
+    """Indices of the first occurrence of each distinct row, in order."""
+    seen: set[bytes] = set()
+    keep = []
+    for k, row in enumerate(X):
+        key = row.tobytes()
+        if key not in seen:
+            seen.add(key)
+            keep.append(k)
+    return np.asarray(keep, dtype=np.int64)
+
+
+def _run_fast(sp, params: GAParams, pop: int, seeds, rng: np.random.Generator):
+    n = sp.n
+    X = encode(*initial_population(sp, pop, rng, params.init, seeds))
+    X = X[_first_unique(X)]
+    F, ev = _objectives(sp, X, params.objective)
+    rows = []
+    for _ in range(params.generations):
+        rank, crowd = rank_and_crowding(F)
+        # binary tournament: lower rank, then larger crowding distance
+        cand = rng.integers(0, len(X), size=(2 * ((pop + 1) // 2), 2))
+        a, b = cand[:, 0], cand[:, 1]
+        a_wins = (rank[a] < rank[b]) | ((rank[a] == rank[b]) & (crowd[a] >= crowd[b]))
+        parents = np.where(a_wins, a, b).reshape(-1, 2)
+        kids = []
+        for pa, pb in parents:
+            ca, cb = vary(sp, (X[pa, :n], X[pa, n:]), (X[pb, :n], X[pb, n:]), rng, params.rates)
+            kids.append(np.concatenate(ca))
+            kids.append(np.concatenate(cb))
+        Xall = np.concatenate([X, np.asarray(kids, dtype=np.int64)[:pop]])
+        Xall = Xall[_first_unique(Xall)]  # drop duplicates, parents first
+        Fall, evall = _objectives(sp, Xall, params.objective)
+        # survival: whole fronts, the last one cut by crowding distance
+        rank, crowd = rank_and_crowding(Fall)
+        order = np.lexsort((-crowd, rank))[:pop]
+        X, F = Xall[order], Fall[order]
+        rows.append((float(evall["A"][order].mean()), float(evall["Cfit"][order].mean()),
+                     int(evall["feasible"][order].sum())))
+    return X, rows
+
+
 def optimise(sp: SequenceProblem, params: GAParams | None = None, warm_start: list[Solution] | None = None,
              progress: Callable[[int, int], None] | None = None) -> PlanResult:
     """Run ``params.iterations`` GA / NSGA-II runs and pool them (see module docstring)."""
@@ -222,19 +325,12 @@ def optimise(sp: SequenceProblem, params: GAParams | None = None, warm_start: li
     problem = SequencePymooProblem(sp, params.objective)
     for it, child in enumerate(children):
         rng_seed = int(child.generate_state(1)[0])
-        sampling = RearrangeSampling(sp, params.init, seeds)
-        variation = AssemblyVariation(sp, params.rates)
-        if params.objective == "nsga2":
-            algo = NSGA2(pop_size=pop, sampling=sampling, crossover=variation, mutation=NoMutation(),
-                         eliminate_duplicates=True)
+        if params.engine == "fast":
+            X, rows = _run_fast(sp, params, pop, seeds, np.random.default_rng(rng_seed))
         else:
-            algo = GA(pop_size=pop, sampling=sampling, crossover=variation, mutation=NoMutation(),
-                      eliminate_duplicates=True)
-        hist = _History(sp)
-        res = minimize(problem, algo, ("n_gen", params.generations), seed=rng_seed, callback=hist,
-                       verbose=False, copy_algorithm=False)
-        finals.append(res.pop.get("X"))
-        histories.append(hist.rows)
+            X, rows = _run_pymoo(sp, params, pop, seeds, problem, rng_seed)
+        finals.append(X)
+        histories.append(rows)
         if progress:
             progress(it + 1, params.iterations)
     t_opt = time.perf_counter()

@@ -36,6 +36,7 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
+from arcell.products.format import ProductError as _ProductError
 from arcell.products.model import DEFORMABLE_KINDS, Product
 
 log = logging.getLogger(__name__)
@@ -79,7 +80,7 @@ class Tolerances:
         return repr(tuple(getattr(self, f.name) for f in fields(self)))
 
 
-class ProductError(ValueError):
+class ProductError(_ProductError):
     """A product that relations cannot be extracted from; ``part`` names the culprit when known."""
 
     def __init__(self, message: str, part: str | None = None):

@@ -1,0 +1,202 @@
+"""Plan an assembly sequence from a product: relations (§3.4) then GA / NSGA-II (§3.5); the plan as plain data."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from arcell.params import doc
+from arcell.planning.ga import SequenceProblem
+from arcell.planning.nsga import GAParams, PlanResult, Solution, optimise
+from arcell.planning.relations import RelationCache, Relations, Tolerances, extract_relations
+from arcell.products.model import Product
+
+
+@dataclass
+class Plan:
+    product: str
+    relations: Relations
+    result: PlanResult
+    timing_s: dict
+
+    @property
+    def best(self) -> Solution:
+        return self.result.best
+
+
+def plan_product(product: Product, params: GAParams | None = None, tol: Tolerances | None = None,
+                 cache: RelationCache | None = None, warm_start: list[Solution] | None = None,
+                 progress: Callable[[str, float], None] | None = None) -> Plan:
+    """Relations, then the optimiser; ``cache`` and ``warm_start`` make a replan incremental.
+
+    Raises relations.ProductError on bad input (the message names the part and the problem).
+    """
+    params = params or GAParams()
+    t0 = time.perf_counter()
+    R = extract_relations(product, tol=tol, cache=cache, progress=progress)
+    t1 = time.perf_counter()
+    sp = SequenceProblem.from_relations(R)
+
+    def on_run(done: int, total: int) -> None:
+        if progress:
+            progress("optimise", done / total)
+
+    result = optimise(sp, params, warm_start=warm_start, progress=on_run)
+    t2 = time.perf_counter()
+    timing = {"relations": t1 - t0, "optimise": t2 - t1, "total": t2 - t0,
+              "pairs_computed": R.stats["pairs_computed"], "pairs": R.stats["pairs"]}
+    return Plan(product=product.name, relations=R, result=result, timing_s=timing)
+
+
+def _solution_dict(s: Solution) -> dict:
+    return {"order": list(s.order), "directions": list(s.directions), "feasible": s.feasible,
+            "A": s.A, "B": s.B, "C": s.C, "max_cstd": s.max_cstd}
+
+
+def plan_to_dict(plan: Plan, history: bool = False) -> dict:
+    """The plan as JSON-able data (the ``arcell.assembly_plan/1`` payload; ``history`` adds convergence)."""
+    b = plan.best
+    out = {
+        "product": plan.product,
+        "parts": list(plan.relations.ids),
+        "sequence": [{"part": p, "direction": d, "cstd": int(c)} for p, d, c in zip(b.order, b.directions, b.cstd)],
+        "order": list(b.order),
+        "directions": list(b.directions),
+        "feasible": b.feasible,
+        "fitness": {"A": b.A, "B": b.B, "C": b.C},
+        "max_cstd": b.max_cstd,
+        "cstd": [int(c) for c in b.cstd],
+        "pareto": [_solution_dict(s) for s in plan.result.pareto],
+        "timing_s": {k: float(v) for k, v in plan.timing_s.items() if k in ("relations", "optimise", "total")},
+        "relations": {"pairs": int(plan.timing_s["pairs"]), "pairs_computed": int(plan.timing_s["pairs_computed"]),
+                      "ring_scale": dict(plan.relations.ring_scale)},
+        "params": dict(plan.result.params),
+    }
+    if history:
+        out["history"] = dict(plan.result.history)
+    return out
+
+
+def solutions_from_dict(data: dict) -> list[Solution]:
+    """Warm-start solutions from a plan payload's Pareto set (fitness values are recomputed anyway)."""
+    out = []
+    for s in data.get("pareto", []):
+        out.append(Solution(order=list(s["order"]), directions=list(s["directions"]), feasible=bool(s["feasible"]),
+                            A=float(s["A"]), B=float(s["B"]), C=float(s["C"]), max_cstd=int(s["max_cstd"]), cstd=[]))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the sequence planner service core (what the ROS node wraps)
+
+
+@dataclass(frozen=True)
+class SequencePlannerParams:
+    """Parameters of the sequence_planner node."""
+
+    product: str = doc("built-in product name or product folder path to plan", default="belt_drive")
+    generations: int = doc("generation updates per run (Table 3.1: 100)", default=100)
+    iterations: int = doc("independent runs pooled into the result (Table 3.1: 10)", default=10)
+    pop_size: int = doc("chromosomes per generation; 0 = the number of parts", default=0)
+    init: str = doc("initialisation: 'rearrange' (§3.5.1) or 'random'", default="rearrange")
+    objective: str = doc("'nsga2' over (A, C), or 'A', 'B', 'C' for the single-objective GA", default="nsga2")
+    seed: int = doc("random seed: the same seed and product give the same plan", default=0)
+    engine: str = doc("'fast' NSGA-II loop or 'pymoo'", default="fast")
+    replan_generations: int = doc("generations per run of a warm-started replan (the previous Pareto set seeds it)",
+                                  default=20)
+    plan_on_start: bool = doc("plan the product once at start-up", default=True)
+    watch_period_s: float = doc("how often a product folder is checked for changes on disk (0 = never)",
+                                default=2.0)
+
+    def __post_init__(self):
+        if not self.product.strip():
+            raise ValueError("product must name a built-in product or a folder")
+        if self.watch_period_s < 0:
+            raise ValueError("watch_period_s must be >= 0")
+        if self.replan_generations < 1:
+            raise ValueError("replan_generations must be >= 1")
+        self.ga()  # validates the GA fields
+
+    def ga(self) -> GAParams:
+        return GAParams(generations=self.generations, iterations=self.iterations, pop_size=self.pop_size,
+                        init=self.init, objective=self.objective, seed=self.seed, engine=self.engine)
+
+
+def folder_stamp(spec: str) -> tuple | None:
+    """A fingerprint of a product folder's files (names, sizes, mtimes); None for built-ins."""
+    path = Path(spec)
+    if not path.exists():
+        return None
+    root = path if path.is_dir() else path.parent
+    files = sorted(p for p in root.rglob("*") if p.is_file())
+    return tuple((str(p.relative_to(root)), p.stat().st_size, p.stat().st_mtime_ns) for p in files)
+
+
+def summarise(data: dict, limit: int = 12) -> str:
+    """One line: product, fitness, max CSTD, timing and the first steps of the sequence."""
+    steps = " ".join(f"{s['part']}({s['direction']})" for s in data["sequence"][:limit])
+    more = f" ... (+{len(data['sequence']) - limit})" if len(data["sequence"]) > limit else ""
+    rel = data.get("relations", {})
+    return (f"{data['product']}: {len(data['order'])} parts, {'feasible' if data['feasible'] else 'INFEASIBLE'}, "
+            f"A={data['fitness']['A']:g} C={data['fitness']['C']:g} max CSTD {data['max_cstd']}, "
+            f"{len(data['pareto'])} Pareto, {data['timing_s']['total']:.2f} s "
+            f"({rel.get('pairs_computed', '?')}/{rel.get('pairs', '?')} pairs computed): {steps}{more}")
+
+
+class SequencePlanner:
+    """Plans, keeps the last good plan, and replans incrementally (relation cache + warm start)."""
+
+    def __init__(self, params: SequencePlannerParams, tol: Tolerances | None = None):
+        self.params = params
+        self.tol = tol
+        self.cache = RelationCache()
+        self.data: dict | None = None  # the last good plan payload
+        self.product: Product | None = None
+        self._planned_spec: str | None = None
+        self._stamp: tuple | None = None
+
+    def set_params(self, params: SequencePlannerParams) -> None:
+        self.params = params
+
+    @property
+    def stale(self) -> bool:
+        """Does the current product parameter differ from what was planned, or its folder on disk?"""
+        if self._planned_spec != self.params.product:
+            return True
+        return folder_stamp(self.params.product) != self._stamp
+
+    def plan(self, warm_start: bool = False, progress=None) -> tuple[bool, str]:
+        """Plan ``params.product``; on success keep it as the last good plan. (ok, one-line message)."""
+        from arcell.products import load_product
+
+        spec = self.params.product
+        try:
+            stamp = folder_stamp(spec)
+            product = load_product(spec)
+            warm = None
+            ga = self.params.ga()
+            if warm_start and self.data is not None:
+                warm = solutions_from_dict(self.data)
+                ga = dataclasses.replace(ga, generations=self.params.replan_generations)
+            p = plan_product(product, ga, tol=self.tol, cache=self.cache, warm_start=warm,
+                             progress=progress)
+            data = plan_to_dict(p)
+            data["product"] = spec
+            data["product_name"] = product.name
+        except Exception as exc:  # bad input of any kind: report it, keep the last good plan
+            kept = f"; keeping the last good plan ({self.data['product']})" if self.data else ""
+            return False, f"cannot plan {spec!r}: {exc}{kept}"
+        self.data, self.product = data, product
+        self._planned_spec, self._stamp = spec, stamp
+        return True, summarise(data)
+
+    def positions(self) -> dict[str, np.ndarray]:
+        """Assembled positions (part-frame origins in the product frame) of the planned product's parts."""
+        if self.product is None:
+            return {}
+        return {p.id: np.asarray(p.pose, dtype=float)[:3, 3] for p in self.product.parts}

@@ -1,0 +1,13 @@
+sequence_planner:
+  ros__parameters:
+    product: belt_drive
+    generations: 100
+    iterations: 10
+    pop_size: 0
+    init: rearrange
+    objective: nsga2
+    seed: 0
+    engine: fast
+    replan_generations: 20
+    plan_on_start: true
+    watch_period_s: 2.0
