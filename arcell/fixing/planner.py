@@ -354,7 +354,7 @@ def plan_fixing(
     steps: list[FixingStep] = []
     for i in range(1, len(seq)):
         added = seq[i]
-        A = reachable_list(C, W, [index[p] for p in target], index[added])
+        A = reachable_list(C, M, [index[p] for p in target], index[added])
         if not A.any():
             reason = f"A({'+'.join(target)}, {added}) is all 0 at step {i + 1}: no reachable direction"
             log.info("fixing plan of %s stops: %s", product or "product", reason)

@@ -129,3 +129,18 @@ def test_rotation_up_is_proper_and_turns_up_to_z():
         R = fx.rotation_up(d)
         assert np.allclose(R @ R.T, np.eye(3)) and np.linalg.det(R) == pytest.approx(1.0)
         assert np.allclose(R @ fx.AXES[d], [0, 0, 1])
+
+
+def test_combined_part_needs_contact_with_one_member_only():
+    # a stack a < b < c: c touches only b, but must leave a and b upwards (Eq 4.2 on P_t = a+b)
+    ids = ["a", "b", "c"]
+    C = np.array([[0, 1, 0], [0, 0, 1], [0, 0, 0]])
+    M = {d: np.zeros((3, 3), int) for d in fx.DIRECTIONS}
+    for i, k in ((0, 1), (0, 2), (1, 2)):
+        M["+z"][i, k] = M["-z"][k, i] = 1
+    props = {p: fx.MassProps.from_points(0.1, [0, 0, 0.01 * n + 0.005], _box([-0.02, -0.02, 0.01 * n], [0.02, 0.02, 0.01 * (n + 1)]))
+             for n, p in enumerate(ids)}
+    plan = fx.plan_fixing(ids, ids, C, M, props)
+    assert plan.complete and [s.bottom_part for s in plan.steps] == ["a", "a"]
+    M["+z"][0, 2] = 0  # c cannot pass a: not reachable from the combined part
+    assert fx.reachable_list(C, M, [0, 1], 2).tolist() == [0] * 6
