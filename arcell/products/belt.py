@@ -305,14 +305,15 @@ def drive(cfg: DriveConfig) -> Product:
             p.id = ren.get(p.id, p.id)
             p.name = p.name.replace("pulley", "sprocket")
         b.insertions = [(ren.get(m, m), ren.get(f, f)) for m, f in b.insertions]
-    return Product(name=cfg.name, parts=b.parts, truth={"insertions": b.insertions, "config": _config_doc(cfg)})
+    return Product(name=cfg.name, parts=b.parts, truth={"insertions": b.insertions, "generator": _config_doc(cfg)})
 
 
 def _config_doc(cfg: DriveConfig) -> dict:
+    """How to regenerate: ``drive(DriveConfig(**params))`` (lengths in mm)."""
     d = {k: getattr(cfg, k) for k in cfg.__dataclass_fields__}
     if d["idler"] is not None:
         d["idler"] = list(d["idler"])
-    return d
+    return {"function": "arcell.products.belt.drive", "units": "mm", "params": d}
 
 
 def _capsule_path(points: list[tuple[float, float, float]], r: float) -> mf.Manifold:

@@ -150,3 +150,13 @@ def test_replicate_and_subset_for_scaling_studies():
     assert b.bounds[0][1] > two.part("base_plate").mesh_in_product().bounds[1][1]  # copies apart
     few = subset(bd, bd.ids[:10])
     assert len(few.parts) == 10 and all(m in few.ids and f in few.ids for m, f in few.truth["insertions"])
+
+
+def test_regenerate_from_recorded_parameters():
+    from arcell.products.belt import DriveConfig, drive
+
+    p = load_product("belt_drive_ratio")
+    gen = p.truth["generator"]
+    q = drive(DriveConfig(**gen["params"]))
+    assert q.ids == p.ids
+    assert all(a.mesh.identifier_hash == b.mesh.identifier_hash for a, b in zip(p.parts, q.parts))
