@@ -63,6 +63,7 @@ class Sample:
 @dataclass
 class Report:
     samples: list[Sample] = field(default_factory=list)
+    frame_ms: list[float] = field(default_factory=list)
 
     def select(self, method: str, condition: str = "full") -> list[Sample]:
         return [s for s in self.samples if s.method == method and s.condition == condition]
@@ -107,70 +108,109 @@ def default_views(rng: np.random.Generator, n: int) -> list[tuple[float, float, 
             for _ in range(n)]
 
 
+OVERHEAD_EYE = (0.5, 0.0, 1.3)  # the cell's default overhead camera (sim/params.py)
+
+
+def _spread_cells(rng, grid, k: int, min_dist: float) -> list[tuple[float, float]]:
+    """k grid cells at least ``min_dist`` apart (pedestals must not overlap), random order."""
+    order = rng.permutation(len(grid))
+    out: list[tuple[float, float]] = []
+    for i in order:
+        c = grid[int(i)]
+        if all(math.dist(c, o) >= min_dist for o in out):
+            out.append(c)
+        if len(out) == k:
+            break
+    return out
+
+
 def evaluate(db, n_frames: int = 24, seed: int = 0, labels: list[str] | None = None, renderer: str = "egl",
              intrinsics=None, occlude_half: bool = True, methods=("multi", "single"),
-             cache_dir=None, debug_dir=None) -> Report:
-    """Render ``n_frames`` frames (one object each, on the table's 3 x 8 grid, 8 azimuths), annotate
-    them and compare with the truth. Conditions: 'full' and 'half_occluded' (half of the object's
-    visible markers painted over in the image)."""
+             cache_dir=None, debug_dir=None, views: str = "hand_eye") -> Report:
+    """Render ``n_frames`` frames, annotate them and compare with the truth.
+
+    views : 'hand_eye' (one object per frame, a camera 0.45-0.70 m away at 40-85° elevation) or
+        'overhead' (the cell's fixed overhead camera 1.3 m above the table, up to six objects per frame)
+    Objects stand on the table's 3 x 8 grid at 8 azimuths (±10°). Conditions: 'full' and
+    'half_occluded' (every other visible marker of each object painted over in the image).
+    """
     from arcell.perception.annotator import Annotator, AnnotatorParams
-    from sim.cameras import CameraModel
+    from sim.cameras import CameraModel, look_at
     from sim.pedestal import PedestalScene, orbit_camera
 
+    if views not in ("hand_eye", "overhead"):
+        raise ValueError("views must be 'hand_eye' or 'overhead'")
     rng = np.random.default_rng(seed)
-    cam = intrinsics or CameraModel(640, 480, 615.0, 615.0, 320.0, 240.0)
+    if intrinsics is None:
+        intrinsics = CameraModel(640, 480, 615.0, 615.0, 320.0, 240.0) if views == "hand_eye" else \
+            CameraModel(640, 480, 554.0, 554.0, 320.0, 240.0)
+    cam = intrinsics
     labels = labels or db.labels
     scene = PedestalScene(renderer=renderer, cache_dir=cache_dir)
     annotators = {m: Annotator(db, cam, AnnotatorParams(method=m, mask_mode="background")) for m in methods}
+    detector = annotators[methods[0]]._detector
     report = Report()
     grid = [(0.25 + 0.12 * i, -0.42 + 0.12 * j) for i in range(3) for j in range(8)]
     try:
         for f in range(n_frames):
-            label = labels[f % len(labels)]
-            obj = db.get(label)
-            x, y = grid[int(rng.integers(len(grid)))]
-            yaw = 45.0 * int(rng.integers(8)) + float(rng.uniform(-10, 10))
-            dist, elev, azim = default_views(rng, 1)[0]
-            T_wc = orbit_camera([x, y, obj.height * 0.4], dist, elev, azim)
+            if views == "hand_eye":
+                objs = [db.get(labels[f % len(labels)])]
+                cells = [grid[int(rng.integers(len(grid)))]]
+            else:
+                objs = [db.get(lb) for lb in rng.permutation(labels)[:6]]
+                min_d = 2 * max(o.pedestal.radius for o in objs) + 0.005
+                cells = _spread_cells(rng, grid, len(objs), min_d)
+                objs = objs[:len(cells)]
+            yaws = [45.0 * int(rng.integers(8)) + float(rng.uniform(-10, 10)) for _ in objs]
+            if views == "hand_eye":
+                dist, elev, azim = default_views(rng, 1)[0]
+                T_wc = orbit_camera([cells[0][0], cells[0][1], objs[0].height * 0.4], dist, elev, azim)
+            else:
+                T_wc = look_at(OVERHEAD_EYE, (OVERHEAD_EYE[0], OVERHEAD_EYE[1], 0.0), up=(1.0, 0.0, 0.0))
             bg, _, _ = scene.render(cam, T_wc)
-            bodies = scene.place(obj, x, y, yaw, db.dictionary)
+            placed = [scene.place(o, x, y, yaw, db.dictionary) for o, (x, y), yaw in zip(objs, cells, yaws)]
             rgb, seg, _ = scene.render(cam, T_wc)
-            truth_box = mask_box(seg == bodies.object)
-            ped_mask = seg == bodies.pedestal
             dark = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) < 110
-            # ground-truth marker quads in the image (for the occlusion condition)
-            corners_w = obj.pedestal.all_corners() @ (bodies.pose @ obj.pedestal_in_object())[:3, :3].T \
-                + (bodies.pose @ obj.pedestal_in_object())[:3, 3]
-            quads = [cam.project(T_wc, c) for c in corners_w]
             conditions = {"full": rgb}
             if occlude_half:
-                det = annotators[methods[0]]._detector.detectMarkers(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))[1]
-                seen = sorted({int(i) for i in (det.ravel() if det is not None else [])} & set(obj.marker_ids))
-                hide = [obj.marker_ids.index(m) for m in seen[::2]]  # every other visible one: half
-                conditions["half_occluded"] = occlude_markers(rgb, [quads[k] for k in hide])
+                det = detector.detectMarkers(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))[1]
+                seen_all = {int(i) for i in (det.ravel() if det is not None else [])}
+                hide = []
+                for o, b in zip(objs, placed):
+                    T_wp = b.pose @ o.pedestal_in_object()
+                    corners_w = o.pedestal.all_corners() @ T_wp[:3, :3].T + T_wp[:3, 3]
+                    seen = sorted(seen_all & set(o.marker_ids))
+                    hide += [cam.project(T_wc, corners_w[o.marker_ids.index(m)]) for m in seen[::2]]
+                conditions["half_occluded"] = occlude_markers(rgb, hide)
             for cond, img in conditions.items():
                 for m, ann in annotators.items():
                     t0 = time.perf_counter()
                     res = ann.annotate(img, camera_in_table=T_wc, background=bg)
                     ms = (time.perf_counter() - t0) * 1000
-                    a = res.by_label().get(label)
-                    if a is None or truth_box is None:
-                        report.samples.append(Sample(label, m, cond, False, ms=ms))
-                        continue
-                    pos_err = math.hypot(a.table_position_mm[0] - x * 1000, a.table_position_mm[1] - y * 1000)
-                    left = ped_mask & ~res.mask
-                    if debug_dir is not None and (left & dark).any() and m == "multi":
-                        vis = img.copy()
-                        vis[res.mask] //= 2
-                        vis[left] = (255, 0, 0)
-                        cv2.imwrite(f"{debug_dir}/left_{f:03d}_{cond}.png", vis[:, :, ::-1])
-                    after = ann._detector.detectMarkers(cv2.cvtColor(res.masked, cv2.COLOR_RGB2GRAY))[1]
-                    report.samples.append(Sample(
-                        label, m, cond, True, iou(a.bbox, truth_box), angle_error_deg(a.azimuth_deg, yaw % 360),
-                        pos_err, a.azimuth_bin == int(round((yaw % 360) / 45.0)) % 8,
-                        int(left.sum()), int((left & dark).sum()),
-                        0 if after is None else int(len(after)), ms))
-            scene.remove(label)
+                    report.frame_ms.append(ms)
+                    after = detector.detectMarkers(cv2.cvtColor(res.masked, cv2.COLOR_RGB2GRAY))[1]
+                    after_ids = [] if after is None else [int(i) for i in after.ravel()]
+                    found = res.by_label()
+                    for o, b, (x, y), yaw in zip(objs, placed, cells, yaws):
+                        a = found.get(o.label)
+                        truth_box = mask_box(seg == b.object)
+                        if a is None or truth_box is None:
+                            report.samples.append(Sample(o.label, m, cond, False, ms=ms))
+                            continue
+                        pos_err = math.hypot(a.table_position_mm[0] - x * 1000, a.table_position_mm[1] - y * 1000)
+                        left = (seg == b.pedestal) & ~res.mask
+                        if debug_dir is not None and (left & dark).any() and m == "multi":
+                            vis = img.copy()
+                            vis[res.mask] //= 2
+                            vis[left] = (255, 0, 0)
+                            cv2.imwrite(f"{debug_dir}/left_{f:03d}_{cond}_{o.label}.png", vis[:, :, ::-1])
+                        report.samples.append(Sample(
+                            o.label, m, cond, True, iou(a.bbox, truth_box),
+                            angle_error_deg(a.azimuth_deg, yaw % 360), pos_err,
+                            a.azimuth_bin == int(round((yaw % 360) / 45.0)) % 8,
+                            int(left.sum()), int((left & dark).sum()),
+                            sum(1 for i in after_ids if i in o.marker_ids), ms))
+            scene.clear()
     finally:
         scene.close()
     return report

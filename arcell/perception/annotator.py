@@ -236,6 +236,8 @@ class Annotator:
         self.rng = rng if rng is not None else np.random.default_rng(self.params.seed)
         self._detector = self._make_detector()
         self._shape_cache: dict[str, list[np.ndarray]] = {}
+        self._corner_cache: dict[str, np.ndarray] = {}
+        self._rim_cache: dict[tuple[str, int], list[np.ndarray]] = {}
         self.totals: dict[str, int] = {"frames": 0, "frames_without_markers": 0, "unknown_marker_ids": 0,
                                        "objects": 0, "rejected_poses": 0, "bad_frames": 0}
 
@@ -272,8 +274,10 @@ class Annotator:
         pc = pts @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
         z = pc[:, 2]
         if self._undistorted:
-            zs = np.where(z > 1e-6, z, 1e-6)
-            uv = np.c_[self.K[0, 0] * pc[:, 0] / zs + self.K[0, 2], self.K[1, 1] * pc[:, 1] / zs + self.K[1, 2]]
+            zs = np.maximum(z, 1e-6)
+            uv = np.empty((len(pc), 2))
+            uv[:, 0] = self.K[0, 0] * pc[:, 0] / zs + self.K[0, 2]
+            uv[:, 1] = self.K[1, 1] * pc[:, 1] / zs + self.K[1, 2]
         else:
             uv, _ = cv2.projectPoints(pc.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)
             uv = uv.reshape(-1, 2)
@@ -368,8 +372,15 @@ class Annotator:
         T[:3, 3] = np.asarray(tvec).ravel()
         return T, err
 
+    def _corners(self, obj: ObjectModel) -> np.ndarray:
+        c = self._corner_cache.get(obj.label)
+        if c is None:
+            c = obj.corners_in_object()
+            self._corner_cache[obj.label] = c
+        return c
+
     def _annotate_multi(self, obj, ks, cs, mids, T_tc, w, h) -> ObjectAnnotation | None:
-        corners_o = obj.corners_in_object()
+        corners_o = self._corners(obj)
         obj_pts = np.ascontiguousarray(corners_o[ks].reshape(-1, 3))
         img_pts = np.ascontiguousarray(np.concatenate(cs).reshape(-1, 2))
         sol = self._solve(obj_pts, img_pts, square=False)
@@ -444,11 +455,16 @@ class Annotator:
     # --- masks ---
     def pedestal_polygon(self, obj: ObjectModel, T_co: np.ndarray, n: int = 24) -> np.ndarray | None:
         """(m, 2) int32 convex polygon of the pedestal's image region (steps 1-3: rim points, ellipse fit)."""
-        T_cp = T_co @ obj.pedestal_in_object()
+        key = (obj.label, n)
+        rims = self._rim_cache.get(key)
+        if rims is None:
+            inv = obj.pedestal_in_object()
+            rims = [obj.pedestal.boundary(n, z=zr) @ inv[:3, :3].T + inv[:3, 3]
+                    for zr in (0.0, -obj.pedestal.thickness)]
+            self._rim_cache[key] = rims
         polys = []
-        for zr in (0.0, -obj.pedestal.thickness):
-            rim = obj.pedestal.boundary(n, z=zr)
-            uv, z = self.project(rim, T_cp)
+        for rim in rims:
+            uv, z = self.project(rim, T_co)
             if np.any(z <= 1e-3):
                 return None
             (cx, cy), (a, b), ang = cv2.fitEllipse(uv.astype(np.float32))
@@ -481,38 +497,31 @@ class Annotator:
             if poly is not None:
                 cv2.fillConvexPoly(mask, poly, 255)
             self.object_silhouette(keep, obj, a.pose_camera)
-        x, y, bw, bh = cv2.boundingRect(cv2.findNonZero(mask)) if mask.any() else (0, 0, 0, 0)
-        if bw == 0:
-            return out, mask.astype(bool)
-        roi = (slice(y, y + bh), slice(x, x + bw))
         k = self.params.object_margin_px
-        keep_roi = keep[roi]
         if k > 0:
-            keep_roi = cv2.erode(keep_roi, np.ones((2 * k + 1, 2 * k + 1), np.uint8))
-        m = (mask[roi] > 0) & (keep_roi == 0)  # step 5: between the rim and the object's boundary
-        mask[roi] = m
-        self._fill(out, mask.astype(bool), roi, m, background)
+            keep = cv2.erode(keep, cv2.getStructuringElement(cv2.MORPH_RECT, (2 * k + 1, 2 * k + 1)))
+        # step 5: between the rim and the object's boundary
+        cv2.bitwise_and(mask, cv2.bitwise_not(keep), dst=mask)
+        self._fill(out, mask, background)
         return out, mask.astype(bool)
 
-    def _fill(self, out, mask_full, roi, m, background) -> None:
-        """Step 6: overwrite the pedestal region with the background (or a fallback fill)."""
+    def _fill(self, out: np.ndarray, mask: np.ndarray, background) -> None:
+        """Step 6: overwrite the pedestal region (mask, uint8) with the background (or a fallback fill)."""
         mode = self.params.mask_mode
         bg = background if background is not None else self.background
         if mode == "background" and bg is not None and bg.shape[:2] == out.shape[:2]:
-            out[roi][m] = np.asarray(bg)[roi][m][:, :3]
+            cv2.copyTo(np.ascontiguousarray(np.asarray(bg)[:, :, :3]), mask, out)
             return
+        sel = mask > 0
         if mode == "noise":
-            out[roi][m] = self.rng.integers(0, 256, size=(int(m.sum()), 3), dtype=np.uint8)
+            out[sel] = self.rng.integers(0, 256, size=(int(sel.sum()), 3), dtype=np.uint8)
             return
         # 'fill' (or no usable background): the median colour of a band around the region
-        y, x = roi
-        y0, y1 = max(0, y.start - 6), min(out.shape[0], y.stop + 6)
-        x0, x1 = max(0, x.start - 6), min(out.shape[1], x.stop + 6)
-        big = mask_full[y0:y1, x0:x1].astype(np.uint8)
-        band = cv2.dilate(big, np.ones((9, 9), np.uint8)) & (1 - big)
-        src = out[y0:y1, x0:x1][band > 0]
+        band = cv2.dilate(mask, np.ones((9, 9), np.uint8))
+        band[sel] = 0
+        src = out[band > 0]
         colour = np.median(src, axis=0).astype(np.uint8) if len(src) else np.array([128, 128, 128], np.uint8)
-        out[roi][m] = colour
+        out[sel] = colour
 
     def _mask_noise(self, img, quads) -> tuple[np.ndarray, np.ndarray]:
         """Single-marker method: uniform RGB noise over each detected marker (grown by a cell)."""
