@@ -204,7 +204,7 @@ def drive(cfg: DriveConfig) -> Product:
         rollers = _chain_points(cfg, R)
         roller_r = 3.0
         b.add("motor_pulley", "motor sprocket", _sprocket(xm, za, R, rollers, motor_shaft_r, 8.0, lay, roller_r, disc),
-              frame((xm, lay["hub0"], za), "+y"), density=STEEL, into=())
+              frame((xm, lay["hub0"], za), "+y"), density=STEEL)
         b.insertions.append(("motor", "motor_pulley"))
     else:
         b.add("motor_pulley", "motor pulley", _pulley(xm, za, cfg.motor_groove_r, flange_r_m, motor_shaft_r, 8.0, lay, True),
