@@ -3,7 +3,8 @@
 Payload ``data`` (lengths in metres, directions as '+x', '-x', '+y', '-y', '+z', '-z' in the product frame):
 
     product, sequence (part ids in assembly order), complete, stop_reason, source (optional:
-    what it was planned from), steps: one per iteration i = 2..η of Algorithm 1, each with
+    what it was planned from), steps: one per iteration i = 2..η of Algorithm 1, each with kind
+    ('assemble', or 'new': the part touches nothing before it and starts a subassembly alone),
     fixed_part (P̂, the part lying on the jig), posture (Â, Table 4.2), fixed_parts (all parts on
     the jig), moving_parts (lowered onto them from above), up / down (product axes pointing up / into
     the jig), cog_height, reachable (A(P_t, P_i), Eq 4.2), rotation (3x3 product -> jig frame),
@@ -43,11 +44,12 @@ FIXING_PLAN = schemas.register(
                     "required": ["fixed_part", "posture", "fixed_parts", "moving_parts", "up"],
                     "properties": {
                         "index": {"type": "integer", "minimum": 2},
+                        "kind": {"enum": ["assemble", "new"]},
                         "added_part": {"type": "string"},
                         "fixed_part": {"type": "string", "minLength": 1},
                         "posture": _DIR,
                         "fixed_parts": {**_IDS, "minItems": 1},
-                        "moving_parts": {**_IDS, "minItems": 1},
+                        "moving_parts": _IDS,
                         "up": _DIR,
                         "down": _DIR,
                         "cog_height": {"type": "number"},

@@ -141,7 +141,10 @@ def reachable_list(C, M: Mapping[str, np.ndarray], fixed: Sequence[int], k: int)
     touches = bool(np.any((C[fixed, k] + C[k, fixed]) > 0))
     if not touches:
         return np.zeros(len(DIRECTIONS), dtype=np.int8)
-    return np.array([int(np.all(np.asarray(M[d])[fixed, k] > 0)) for d in DIRECTIONS], dtype=np.int8)
+    # P_k leaves P_t along d: M[d][t, k], or in the moving part's own row M[-d][k, t]. They agree for
+    # rigid pairs; a ring's row is computed with its stretched shape (§3.4.4), so either view frees it.
+    return np.array([int(np.all((np.asarray(M[d])[fixed, k] > 0) | (np.asarray(M[opposite(d)])[k, fixed] > 0)))
+                     for d in DIRECTIONS], dtype=np.int8)
 
 
 def combined_cog(props: Sequence[MassProps]) -> np.ndarray:
@@ -179,6 +182,10 @@ class Candidate:
 class FixingStep:
     """One iteration of Algorithm 1 (i = 2..η): the assembly of ``added_part`` onto P_t.
 
+    kind : 'assemble' (Algorithm 1), or 'new' when ``added_part`` touches no part placed before it
+        (a sequence from ch. 3 only has to be interference-free): it starts a subassembly of its own,
+        lying on the jig alone in its lowest-CoG posture (``direction`` = ``up``, ``moving_parts`` empty).
+
     direction : Â, the chosen direction of A(P_t, P_i) (P_i leaves P_t along it), as in Table 4.2
     bottom_part : P̂, the part that lies on the jig
     fixed_parts : every part on the jig during this step (P̂ and what is already fixed to it)
@@ -198,6 +205,7 @@ class FixingStep:
     cog_height: float
     rotation: np.ndarray = field(compare=False)
     candidates: tuple[Candidate, ...] = ()
+    kind: str = "assemble"
 
     @property
     def down(self) -> str:
@@ -206,6 +214,7 @@ class FixingStep:
     def to_dict(self) -> dict:
         return {
             "index": self.index,
+            "kind": self.kind,
             "added_part": self.added_part,
             "reachable": dict(zip(DIRECTIONS, (int(v) for v in self.reachable))),
             "posture": self.direction,
@@ -280,6 +289,7 @@ class FixingPlan:
                 up=up,
                 cog_height=float(s.get("cog_height", float("nan"))),
                 rotation=np.asarray(s["rotation"], dtype=np.float64) if "rotation" in s else rotation_up(up),
+                kind=s.get("kind", "assemble"),
                 candidates=tuple(
                     Candidate(c["posture"], tuple(c["fixed_parts"]), (), c["up"], c["fixed_part"],
                               float(c["cog_height"]))
@@ -316,6 +326,7 @@ def plan_fixing(
     product: str = "",
     removal_directions: Sequence[str | None] | None = None,
     natural_up: str | None = "+z",
+    disconnected: str = "new",
     tol: Tolerances = Tolerances(),
 ) -> FixingPlan:
     """Algorithm 1 on an assembly order.
@@ -329,6 +340,9 @@ def plan_fixing(
         fixing serves that direction, so the robot's planned motion becomes a vertical lowering.
     natural_up : the product-frame axis that is up when the product stands as modelled; a direction
         along its axis keeps it up (Table 4.2). None: both signs of every axis compete by CoG.
+    disconnected : a part that touches nothing placed before it: 'new' starts a subassembly of its
+        own (kind 'new'; later parts touching several subassemblies join them all, P_t being their
+        union), 'stop' ends the plan there as Algorithm 1 line 6-7 does.
     """
     ids = list(ids)
     seq = check_sequence(sequence, ids)
@@ -347,16 +361,30 @@ def plan_fixing(
                 check_direction(d)
     if natural_up is not None:
         check_direction(natural_up)
+    if disconnected not in ("new", "stop"):
+        raise FixingError(f"disconnected must be 'new' or 'stop', got {disconnected!r}")
     index = {p: n for n, p in enumerate(ids)}
     C = np.asarray(C)
 
-    target: list[str] = [seq[0]]  # P_t
+    touch = (C + C.T) > 0
+    groups: list[list[str]] = [[seq[0]]]  # subassemblies, each in assembly order
     steps: list[FixingStep] = []
     for i in range(1, len(seq)):
         added = seq[i]
-        A = reachable_list(C, M, [index[p] for p in target], index[added])
+        k = index[added]
+        touched = [g for g in groups if any(touch[index[p], k] for p in g)]
+        if not touched and disconnected == "new":
+            steps.append(_new_subassembly(i + 1, added, props[added], tol))
+            groups.append([added])
+            continue
+        if touched:
+            target = [p for p in seq[:i] if any(p in g for g in touched)]  # P_t
+        else:
+            target = list(groups[0]) if len(groups) == 1 else [p for p in seq[:i]]
+        A = reachable_list(C, M, [index[p] for p in target], k)
         if not A.any():
-            reason = f"A({'+'.join(target)}, {added}) is all 0 at step {i + 1}: no reachable direction"
+            why = "touches no part before it" if not touched else "no direction is free"
+            reason = f"A({'+'.join(target)}, {added}) is all 0 at step {i + 1}: {why}"
             log.info("fixing plan of %s stops: %s", product or "product", reason)
             return FixingPlan(product, seq, tuple(steps), complete=False, stop_reason=reason)
         dirs = [d for d, a in zip(DIRECTIONS, A) if a]
@@ -393,8 +421,20 @@ def plan_fixing(
                 candidates=tuple(cands),
             )
         )
-        target = combined  # P_t <- P_c
+        groups = [g for g in groups if not any(g is t for t in touched)] + [combined]  # P_t <- P_c
     return FixingPlan(product, seq, tuple(steps))
+
+
+def _new_subassembly(index: int, part: str, prop: MassProps, tol: Tolerances) -> FixingStep:
+    """A part touching nothing placed before it, alone on the jig in its lowest-CoG posture."""
+    heights = [(float(prop.com @ AXES[d] - prop.lowest[n]), d) for n, d in enumerate(DIRECTIONS)]
+    best_h, best_up = heights[0]
+    for h, d in heights[1:]:
+        if h < best_h - tol.cog:
+            best_h, best_up = h, d
+    return FixingStep(index=index, added_part=part, reachable=(0,) * len(DIRECTIONS), direction=best_up,
+                      bottom_part=part, fixed_parts=(part,), moving_parts=(), up=best_up, cog_height=best_h,
+                      rotation=rotation_up(best_up), kind="new")
 
 
 def _ups(direction: str, natural_up: str | None) -> tuple[str, ...]:

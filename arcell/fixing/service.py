@@ -210,17 +210,20 @@ class JigPlanner:
         return self.plan(req.product, req.sequence, req.removal_directions)
 
 
-def planned_sequence(product) -> tuple[list[str], list[str | None] | None]:
-    """An assembly order (and per-step removal directions) from the sequence planner (arcell.planning)."""
-    import arcell.planning as planning
+def planned_sequence(product, ga_params=None) -> tuple[list[str], list[str | None]]:
+    """An assembly order and per-step removal directions from the sequence planner (arcell.planning).
 
-    fn = getattr(planning, "plan_sequence", None)
-    if fn is None:
-        raise FixingError("the sequence planner (arcell.planning.plan_sequence) is not available: pass --sequence")
-    result = fn(product)
-    data = result.to_dict() if hasattr(result, "to_dict") else result
-    if isinstance(data, Mapping):
-        data = {"product": product.name, **data}
-        req = request_from_assembly_plan(data)
-        return list(req.sequence), (list(req.removal_directions) if req.removal_directions else None)
-    return list(data), None
+    ga_params : arcell.planning GAParams; default: those of params/sequence_planner.yaml.
+    """
+    from arcell.planning.planner import SequencePlannerParams, plan_product, plan_to_dict
+
+    if ga_params is None:
+        from arcell.params import load
+
+        ga_params = load(SequencePlannerParams, "sequence_planner").ga()
+    try:
+        data = plan_to_dict(plan_product(product, ga_params))
+    except ValueError as exc:  # the sequence planner's ProductError
+        raise FixingError(f"sequence planning failed: {exc}") from None
+    req = request_from_assembly_plan({**data, "product": product.name})
+    return list(req.sequence), list(req.removal_directions or [None] * len(req.sequence))

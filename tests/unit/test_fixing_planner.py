@@ -111,11 +111,35 @@ def test_horizontal_direction_stands_on_the_lower_cog_end():
     assert {c.up for c in s.candidates} == {"+z", "-z"}
 
 
-def test_unreachable_step_ends_the_loop():
+def test_part_touching_nothing_before_it():
     C = np.zeros((3, 3), int)
-    C[0, 1] = 1
-    plan = fx.plan_fixing(["motor", "plate", "bolts"], IDS, C, M_FIG, _props())
-    assert not plan.complete and len(plan.steps) == 1 and "bolts" in plan.stop_reason
+    C[0, 1] = 1  # only motor-plate touch: the bolts float
+    plan = fx.plan_fixing(["motor", "plate", "bolts"], IDS, C, M_FIG, _props(), disconnected="stop")
+    assert not plan.complete and len(plan.steps) == 1 and "touches no part" in plan.stop_reason
+    # two feet a, c side by side, a bridge b on both: in the order a, c, b the foot c touches nothing
+    # before it and starts a subassembly of its own; the bridge then joins both (P_t = a + c)
+    ids = ["a", "b", "c"]
+    C = np.array([[0, 1, 0], [0, 0, 1], [0, 0, 0]])
+    M = {d: np.zeros((3, 3), int) for d in fx.DIRECTIONS}
+    M["+z"][0, 1] = M["+z"][2, 1] = M["-z"][1, 0] = M["-z"][1, 2] = 1
+    M["+x"][0, 2] = M["-x"][2, 0] = 1
+    props = {
+        "a": fx.MassProps.from_points(0.1, [-0.03, 0, 0.01], _box([-0.04, -0.01, 0], [-0.02, 0.01, 0.02])),
+        "c": fx.MassProps.from_points(0.1, [0.03, 0, 0.01], _box([0.02, -0.01, 0], [0.04, 0.01, 0.02])),
+        "b": fx.MassProps.from_points(0.1, [0, 0, 0.025], _box([-0.04, -0.01, 0.02], [0.04, 0.01, 0.03])),
+    }
+    plan = fx.plan_fixing(["a", "c", "b"], ids, C, M, props)
+    assert plan.complete
+    new, join = plan.steps
+    assert (new.kind, new.fixed_parts, new.moving_parts) == ("new", ("c",), ())
+    assert new.cog_height == pytest.approx(0.01)  # a 20 mm cube on any face
+    assert (join.kind, join.fixed_parts, join.moving_parts, join.up) == ("assemble", ("a", "c"), ("b",), "+z")
+
+
+def test_blocked_step_ends_the_loop():
+    M = {d: np.zeros((3, 3), int) for d in fx.DIRECTIONS}  # touching, but nothing can move
+    plan = fx.plan_fixing(["motor", "plate", "bolts"], IDS, C_FIG, M, _props())
+    assert not plan.complete and not plan.steps and "no direction is free" in plan.stop_reason
 
 
 @pytest.mark.parametrize("seq,msg", [([], "empty"), (["motor", "gear"], "unknown"), (["motor", "motor"], "repeats")])
@@ -142,5 +166,5 @@ def test_combined_part_needs_contact_with_one_member_only():
              for n, p in enumerate(ids)}
     plan = fx.plan_fixing(ids, ids, C, M, props)
     assert plan.complete and [s.bottom_part for s in plan.steps] == ["a", "a"]
-    M["+z"][0, 2] = 0  # c cannot pass a: not reachable from the combined part
+    M["+z"][0, 2] = M["-z"][2, 0] = 0  # c cannot pass a: not reachable from the combined part
     assert fx.reachable_list(C, M, [0, 1], 2).tolist() == [0] * 6

@@ -141,18 +141,22 @@ def test_cli_fix_writes_json(tmp_path, capsys):
 
 @pytest.mark.skipif("belt_drive" not in list_products(), reason="belt_drive product not there yet")
 def test_belt_drive_every_step_planned_and_reachable(planner):
-    planning = pytest.importorskip("arcell.planning")
-    if not hasattr(planning, "plan_sequence"):
-        pytest.skip("sequence planner not there yet")
+    from arcell.planning.nsga import GAParams
+
     product = load_product("belt_drive")
-    seq, removal = service.planned_sequence(product)
+    seq, removal = service.planned_sequence(product, GAParams(generations=5, iterations=1, seed=0))
     plan = planner.plan("belt_drive", seq, removal)
     assert plan.complete, plan.stop_reason
-    assert len(plan.steps) == len(seq) - 1
+    assert len(plan.steps) == len(seq) - 1 == len(product.parts) - 1
+    rel = planner.product_data("belt_drive")[1]
+    touch = (rel.C + rel.C.T) > 0
+    idx = {p: n for n, p in enumerate(rel.ids)}
     for n, s in enumerate(plan.steps, start=1):
+        before = [idx[p] for p in seq[:n]]
+        if s.kind == "new":  # touches nothing before it: a subassembly of its own
+            assert not touch[idx[s.added_part], before].any(), s.added_part
+            continue
         assert s.reachable[fx.DIRECTIONS.index(s.direction)] == 1
-        if removal is not None and removal[n] is not None:
-            assert s.direction == removal[n], f"step {s.index}: planned {removal[n]}, fixed for {s.direction}"
+        assert s.direction == removal[n], f"step {s.index}: planned {removal[n]}, fixed for {s.direction}"
         # the moving part is lowered from above: up is the direction it leaves the fixed part in
-        assert s.up == (s.direction if s.bottom_part in s.fixed_parts and s.moving_parts == (s.added_part,)
-                        else fx.opposite(s.direction))
+        assert s.up == (s.direction if s.moving_parts == (s.added_part,) else fx.opposite(s.direction))
