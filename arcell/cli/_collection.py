@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import time
 from collections import Counter, deque
@@ -16,7 +15,7 @@ from diagnostic_msgs.srv import AddDiagnostics
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from arcell_msgs_py import names
+from arcell_msgs_py import names, schemas
 from arcell_msgs_py.detections import detections_from_msg
 from arcell_msgs_py.diagnostics import OK, WARN, Status, diagnostics_to_msg
 from arcell_msgs_py.stamps import header
@@ -124,7 +123,8 @@ class CollectionSession:
     # --- scenes ---
     def clear(self) -> None:
         for part_id in reversed(self.placed):
-            r = self._call(self.remove, AddDiagnostics.Request(load_namespace=json.dumps({"id": part_id})))
+            req = AddDiagnostics.Request(load_namespace=schemas.dumps(schemas.REMOVE_PART, {"id": part_id}))
+            r = self._call(self.remove, req)
             if not r.success:
                 self.counts["remove_failures"] += 1
         self.placed = []
@@ -133,7 +133,8 @@ class CollectionSession:
         self.clear()
         for p in scene:
             for payload in pedestal_spawn_requests(self.db.get(p.label), self.db.dictionary, p.x, p.y, p.yaw_deg):
-                r = self._call(self.spawn, AddDiagnostics.Request(load_namespace=json.dumps(payload)))
+                req = AddDiagnostics.Request(load_namespace=schemas.dumps(schemas.SPAWN_PART, payload))
+                r = self._call(self.spawn, req)
                 if not r.success:
                     raise RuntimeError(f"spawning {payload['id']} failed: {r.message}")
                 self.placed.append(payload["id"])

@@ -22,6 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--objects", type=Path, default=None, help="object database YAML (default params/objects.yaml)")
     p.add_argument("--all", action="store_true",
                    help="keep every annotated object (default: only new viewpoints, appendix A.2)")
+    p.add_argument("--session", action="store_true",
+                   help="keep exactly the frames the recording session kept (its /recording/progress)")
     p.add_argument("--force", action="store_true", help="write into an existing non-empty output folder")
 
 
@@ -55,7 +57,7 @@ def run(args) -> int:
     logging.basicConfig(level=logging.ERROR)
     from arcell.perception.annotator import Annotator
     from arcell.perception.objects import load_db
-    from arcell.recording.replay import export_dataset
+    from arcell.recording.replay import export_dataset, recorded_camera_in_table, session_kept_stamps
 
     if not args.bag.exists():
         print(f"arcell dataset: no bag at {args.bag}", file=sys.stderr)
@@ -79,12 +81,21 @@ def run(args) -> int:
         if n % 10 == 0:
             print(f"\r  {n} frame(s) replayed", end="", file=sys.stderr, flush=True)
 
-    report = export_dataset(args.bag, args.output, lambda intr: Annotator(db, intr, p),
+    only = None
+    if args.session:
+        only = session_kept_stamps(args.bag)
+        is_novel = None
+        print(f"the session kept {len(only)} frame(s)", file=sys.stderr)
+    T_tc = None
+    if not p.has_camera_in_table:
+        # Use the pose the recording's annotator had (table positions and table azimuths need it).
+        T_tc = recorded_camera_in_table(args.bag, f"{p.camera}_optical")
+    report = export_dataset(args.bag, args.output, lambda intr: Annotator(db, intr, p, camera_in_table=T_tc),
                             image_topic=image_topic, info_topic=info_topic, categories=db.labels,
-                            is_novel=is_novel, progress=progress)
+                            is_novel=is_novel, only_stamps=only, progress=progress)
     print("", file=sys.stderr)
     summary = report.as_dict()
-    if not args.all:
+    if is_novel is not None:
         summary["coverage"] = coverage.to_dict()
         if coverage.kept:
             coverage.radar_png(args.output / "coverage.png")

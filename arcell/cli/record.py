@@ -109,6 +109,26 @@ class _Nodes:
                 p.wait(5)
 
 
+def overhead_in_table() -> list[float]:
+    """The overhead camera's optical frame in the table (= world) frame, 16 numbers row-major.
+
+    Mirrors sim.cell.Cell.camera_pose for the fixed overhead camera, from params/cell_sim.yaml, so
+    the annotator can give table positions and table azimuths without building a cell here.
+    """
+    import numpy as np
+
+    from arcell import params
+    from sim.cameras import look_at
+    from sim.params import CellParams
+
+    P = params.load(CellParams, "cell_sim")
+    up = np.array([1.0, 0.0, 0.0])
+    d = np.asarray(P.overhead_target, float) - np.asarray(P.overhead_eye, float)
+    if abs(np.dot(d / np.linalg.norm(d), up)) > 0.99:
+        up = np.array([0.0, 1.0, 0.0])
+    return [float(v) for v in look_at(P.overhead_eye, P.overhead_target, up).ravel()]
+
+
 def _with_timeout(readiness, timeout: float):
     import dataclasses
 
@@ -142,6 +162,11 @@ def run(args) -> int:
         "recorder": ["-p", f"output:={out.resolve()}", "-p", f"storage:={args.storage}"],
         "annotator": ["-p", f"camera:={args.camera}"],
     }
+    if args.camera == "overhead":
+        T = ",".join(repr(float(v)) for v in overhead_in_table())  # all doubles: ROS wants one type
+        ros_args["annotator"] += ["-p", f"camera_in_table:=[{T}]"]
+    else:
+        print(f"note: the {args.camera} camera moves; annotations carry no table positions", file=sys.stderr)
 
     import rclpy
 
@@ -194,7 +219,7 @@ def run(args) -> int:
         if coverage.kept:
             coverage.radar_png(out.with_name(out.name + ".coverage.png"))
         c = session.counts
-        print(f"scenes {len(plan)}, annotated frames {c['annotated_frames']}, kept {c['kept_frames']}, "
+        print(f"scenes {c['scenes']} of {len(plan)}, annotated frames {c['annotated_frames']}, kept {c['kept_frames']}, "
               f"missed {c['missed_scenes']}, objects annotated {c['objects_annotated']} of "
               f"{c['objects_placed']} placed; coverage {100 * coverage.progress():.1f} %")
     return rc

@@ -8,6 +8,7 @@ yet, no annotated object, viewpoints that are not new (when a novelty filter is 
 
 from __future__ import annotations
 
+import json
 import logging
 from collections import Counter
 from collections.abc import Callable
@@ -66,14 +67,60 @@ def intrinsics_of(msg):
                            distortion=tuple(float(v) for v in np.asarray(msg.d, float)), K=k)
 
 
+ANNOTATIONS_TOPIC = "/perception/annotations"
+PROGRESS_TOPIC = "/recording/progress"
+
+
+def _string_payload(ts, m) -> dict | None:
+    """The data of a schema envelope carried by a recorded std_msgs/String, None when it is not one."""
+    try:
+        env = json.loads(ts.deserialize_cdr(m.data, "std_msgs/msg/String").data)
+        return env["data"] if isinstance(env, dict) and isinstance(env.get("data"), dict) else None
+    except Exception:  # not decodable / not JSON: ignored
+        return None
+
+
+def recorded_camera_in_table(bag: str | Path, frame_id: str) -> np.ndarray | None:
+    """(4, 4) camera-in-table pose the recording's annotator used (table_pose @ inv(pose)), or None."""
+    ts = typestore()
+    for m in read_bag(bag, ReadReport(), topics=[ANNOTATIONS_TOPIC]):
+        data = _string_payload(ts, m)
+        if not data or data.get("header", {}).get("frame_id", frame_id) != frame_id:
+            continue
+        for d in data.get("detections", []):
+            if d.get("pose") is not None and d.get("table_pose") is not None:
+                T = np.asarray(d["table_pose"], float) @ np.linalg.inv(np.asarray(d["pose"], float))
+                if np.all(np.isfinite(T)):
+                    return T
+    return None
+
+
+def session_kept_stamps(bag: str | Path) -> set[int]:
+    """Image stamps (ns) of the frames the recording session kept (its /recording/progress messages)."""
+    ts = typestore()
+    out: set[int] = set()
+    for m in read_bag(bag, ReadReport(), topics=[PROGRESS_TOPIC]):
+        try:
+            msg = ts.deserialize_cdr(m.data, m.msgtype)
+            for st in msg.status:
+                kv = {v.key: v.value for v in st.values}
+                if kv.get("last_kept") == "True" and "last_stamp" in kv:
+                    sec, nsec = kv["last_stamp"].split(".")
+                    out.add(int(sec) * 1_000_000_000 + int(nsec))
+        except Exception:  # a progress message of another shape: ignored
+            continue
+    return out
+
+
 def export_dataset(bag: str | Path, out: str | Path, make_annotator: Callable, *,
                    image_topic: str, info_topic: str, categories=(),
-                   is_novel: Callable[[dict], bool] | None = None,
+                   is_novel: Callable[[dict], bool] | None = None, only_stamps: set[int] | None = None,
                    keep_empty: bool = False, progress: Callable[[int], None] | None = None) -> ExportReport:
     """Write ``out/annotations.json`` (COCO) and ``out/images/*.png`` (masked training images).
 
     make_annotator(intrinsics) -> object with ``annotate(rgb) -> AnnotationResult`` (built again when
-    the intrinsics change). is_novel(detection) -> bool keeps only new viewpoints.
+    the intrinsics change). is_novel(detection) -> bool keeps only new viewpoints; only_stamps keeps
+    only the images with these header stamps (ns).
     """
     out = Path(out)
     images_dir = out / "images"
@@ -105,6 +152,10 @@ def export_dataset(bag: str | Path, out: str | Path, make_annotator: Callable, *
         c["frames"] += 1
         if progress is not None:
             progress(c["frames"])
+        stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+        if only_stamps is not None and stamp not in only_stamps:
+            c["not_selected"] += 1
+            continue
         if annotator is None:
             c["no_camera_info"] += 1
             continue
@@ -119,7 +170,6 @@ def export_dataset(bag: str | Path, out: str | Path, make_annotator: Callable, *
         result = annotator.annotate(rgb)
         for k, v in result.counts.items():
             c[f"annotator_{k}"] += int(v)
-        stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
         dets = result.detections()
         if is_novel is not None:
             dets = [d for d in dets if is_novel(d)]
