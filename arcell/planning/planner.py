@@ -159,6 +159,7 @@ class SequencePlanner:
         self.product: Product | None = None
         self._planned_spec: str | None = None
         self._stamp: tuple | None = None
+        self._failed: tuple | None = None  # (spec, stamp) that failed last: not retried until it changes
 
     def set_params(self, params: SequencePlannerParams) -> None:
         self.params = params
@@ -166,9 +167,11 @@ class SequencePlanner:
     @property
     def stale(self) -> bool:
         """Does the current product parameter differ from what was planned, or its folder on disk?"""
-        if self._planned_spec != self.params.product:
-            return True
-        return folder_stamp(self.params.product) != self._stamp
+        spec = self.params.product
+        stamp = folder_stamp(spec)
+        if self._failed == (spec, stamp):
+            return False
+        return self._planned_spec != spec or stamp != self._stamp
 
     def plan(self, warm_start: bool = False, progress=None) -> tuple[bool, str]:
         """Plan ``params.product``; on success keep it as the last good plan. (ok, one-line message)."""
@@ -189,10 +192,11 @@ class SequencePlanner:
             data["product"] = spec
             data["product_name"] = product.name
         except Exception as exc:  # bad input of any kind: report it, keep the last good plan
+            self._failed = (spec, folder_stamp(spec))
             kept = f"; keeping the last good plan ({self.data['product']})" if self.data else ""
             return False, f"cannot plan {spec!r}: {exc}{kept}"
         self.data, self.product = data, product
-        self._planned_spec, self._stamp = spec, stamp
+        self._planned_spec, self._stamp, self._failed = spec, stamp, None
         return True, summarise(data)
 
     def positions(self) -> dict[str, np.ndarray]:

@@ -311,18 +311,26 @@ def _window(ra: _Rays, rb: _Rays):
     return sa, sb, (lu, lv)
 
 
-def _sweep(ri: _Rays, rj: _Rays, tol: Tolerances) -> tuple[bool, bool]:
-    """(blocked moving along +a, blocked moving along -a) for part i with part j in place."""
+def _sweep(ri: _Rays, rj: _Rays, tol: Tolerances, baseline: bool = True) -> tuple[bool, bool]:
+    """(blocked moving along +a, blocked moving along -a) for part i with part j in place.
+
+    ``baseline``: forgive the overlap the two have in the assembled pose (CAD interpenetration)
+    and side contact (eroded footprints); a stretched ring gets no such allowance: it must
+    clear everything it passes.
+    """
     w = _window(ri, rj)
     if w is None:
         return False, False
     sa, sb, _ = w
-    shared = ri.eroded[sa] & rj.eroded[sb]
+    if baseline:
+        shared = ri.eroded[sa] & rj.eroded[sb]
+    else:
+        shared = (ri.count[sa] > 0) & (rj.count[sb] > 0)
     if not shared.any():
         return False, False
     ai, bi = ri.zmin[sa][shared], ri.zmax[sa][shared]
     aj, bj = rj.zmin[sb][shared], rj.zmax[sb][shared]
-    base = np.maximum(0.0, np.minimum(bi, bj) - np.maximum(ai, aj))  # assembled-pose overlap
+    base = np.maximum(0.0, np.minimum(bi, bj) - np.maximum(ai, aj)) if baseline else 0.0
     plus = bool(np.any((bi - aj) - base > tol.contact))
     minus = bool(np.any((bj - ai) - base > tol.contact))
     return plus, minus
@@ -665,7 +673,7 @@ def _ring_rows(i: int, parts, geoms: list[_Geom], M: dict, tol: Tolerances, cach
                 if j == i:
                     continue
                 for a, ax in enumerate("xyz"):
-                    plus, minus = _sweep(g.rays[a], geoms[j].rays[a], tol)
+                    plus, minus = _sweep(g.rays[a], geoms[j].rays[a], tol, baseline=False)
                     rows["+" + ax][j] = not plus
                     rows["-" + ax][j] = not minus
             scale = s

@@ -1,0 +1,81 @@
+"""The sequence planner node in its own process: plan, latched plan, SetParameters swap + replan, bad input."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.ros.graph import REPO, call, start_node, stop, wait_for
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+
+def _set_product(node, value: str):
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    client = node.create_client(SetParameters, "/sequence_planner/set_parameters")
+    req = SetParameters.Request(parameters=[Parameter(
+        name="product", value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value))])
+    return call(node, client, req, timeout=30.0).results[0]
+
+
+def test_plan_swap_replan_and_bad_product(ros_node, tmp_path):
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+    from visualization_msgs.msg import MarkerArray
+
+    from arcell.planning.recheck import recheck_sequence
+    from arcell.products import load_product
+    from arcell_msgs_py import names
+    from arcell_msgs_py.plan import plan_from_msg
+
+    proc = start_node("sequence_planner", tmp_path, REPO / "params" / "sequence_planner.yaml",
+                      {"product": "belt_drive", "iterations": 2, "generations": 15, "replan_generations": 5,
+                       "plan_on_start": False, "watch_period_s": 0.0})
+    try:
+        node = ros_node
+        plan_cli = node.create_client(Trigger, "/sequence_planner/plan")
+        replan_cli = node.create_client(Trigger, "/sequence_planner/replan")
+        res = call(node, plan_cli, Trigger.Request(), timeout=60.0)
+        assert res.success, res.message
+        assert res.message.startswith("belt_drive: 33 parts, feasible")
+
+        # a late joiner gets the latched plan and its markers
+        plans, markers = [], []
+        node.create_subscription(String, names.ASSEMBLY_PLAN, lambda m: plans.append(plan_from_msg(m)),
+                                 names.QOS_LATCHED)
+        node.create_subscription(MarkerArray, names.PLAN_MARKERS, markers.append, names.QOS_LATCHED)
+        assert wait_for(lambda: plans and markers, 20.0, node), "no latched plan"
+        first = plans[-1]
+        assert first["product"] == "belt_drive" and first["feasible"] and len(first["order"]) == 33
+        assert len(markers[-1].markers) == 1 + 2 * 33
+
+        # a surprise part: a larger flanged pulley arrives
+        assert _set_product(node, "belt_drive_big_pulley").successful
+        res = call(node, replan_cli, Trigger.Request(), timeout=60.0)
+        assert res.success, res.message
+        assert wait_for(lambda: plans[-1]["product"] == "belt_drive_big_pulley", 20.0, node)
+        new = plans[-1]
+        assert new["feasible"]
+        rel = new["relations"]
+        assert 0 < rel["pairs_computed"] < rel["pairs"]  # only pairs touching the swapped part
+        swapped = load_product("belt_drive_big_pulley")
+        assert recheck_sequence(swapped, new["order"], new["directions"], ring_scale=rel["ring_scale"]) == []
+
+        # bad input: success=False naming the problem; the last good plan stays
+        n_before = len(plans)
+        assert _set_product(node, str(tmp_path / "no_such_product")).successful
+        res = call(node, replan_cli, Trigger.Request(), timeout=60.0)
+        assert not res.success
+        assert "no_such_product" in res.message and "keeping the last good plan" in res.message
+        wait_for(lambda: False, 1.0, node)
+        assert len(plans) == n_before
+        late = []
+        node.create_subscription(String, names.ASSEMBLY_PLAN, lambda m: late.append(plan_from_msg(m)),
+                                 names.QOS_LATCHED)
+        assert wait_for(lambda: late, 20.0, node)
+        assert late[-1]["product"] == "belt_drive_big_pulley"
+        assert proc.poll() is None
+    finally:
+        rc = stop(proc)
+    assert rc in (0, -2), (tmp_path / "sequence_planner.log").read_text()
