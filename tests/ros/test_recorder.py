@@ -129,13 +129,25 @@ def test_services_and_sqlite3(ros_node, tmp_path):
         start = ros_node.create_client(Trigger, "/recorder/start")
         stop = ros_node.create_client(Trigger, "/recorder/stop")
         assert not call(ros_node, stop, Trigger.Request()).success  # not recording yet
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from arcell_msgs_py.diagnostics import diagnostics_from_msg
+
+        diags = []
+        ros_node.create_subscription(
+            DiagnosticArray, "/diagnostics",
+            lambda m: diags.extend(s for s in diagnostics_from_msg(m) if s.name == "recorder"), 10)
         pubs = _publishers(ros_node)
         _wait_matched(ros_node, pubs)
         r = call(ros_node, start, Trigger.Request())
         assert r.success, r.message
         assert not call(ros_node, start, Trigger.Request()).success  # already recording
         sent = _publish(ros_node, pubs, 20)
-        wait_for(lambda: False, 1.0, ros_node)
+        # Diagnostics count, per topic, what arrived, what was written and what the middleware lost.
+        assert wait_for(lambda: any(d.values.get(f"{TOPICS[1]} recorded") == "20" for d in diags), 10, ros_node)
+        last = [d for d in diags if d.values.get(f"{TOPICS[1]} recorded") == "20"][-1]
+        assert last.values[f"{TOPICS[1]} received"] == "20" and last.values[f"{TOPICS[1]} lost"] == "0"
+        assert last.values["recording"] == "True" and last.level == 0
         r = call(ros_node, stop, Trigger.Request())
         assert r.success and "40 message" in r.message, r.message
         # The same output again: refused with the reason, node keeps serving.
