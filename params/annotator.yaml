@@ -6,9 +6,10 @@ annotator:
     background_path: ""
     objects_file: ""         # "" = params/objects.yaml
     product: ""              # e.g. belt_drive: also annotate that product's parts
-    # camera optical frame in the table frame (row-major 4x4); all zeros = unknown
-    # (azimuth relative to the camera, no table position). A moving camera publishes ~/camera_in_table.
-    camera_in_table: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    # camera optical frame in the table frame (row-major 4x4): here the cell's overhead camera
+    # (sim/params.py: eye 0.5 0 1.3 looking down, table = world z = 0). All zeros = unknown (azimuth
+    # relative to the camera, no table position). A moving camera (hand_eye) publishes ~/camera_in_table.
+    camera_in_table: [0.0, -1.0, 0.0, 0.5, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 1.3, 0.0, 0.0, 0.0, 1.0]
     min_markers: 1
     max_reprojection_px: 3.0
     mask_margin_px: 3.0

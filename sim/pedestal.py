@@ -113,12 +113,50 @@ def spawn_on_pedestal(client, obj: ObjectModel, pose_world_object, dict_name: st
     return PedestalBodies(obj.label, ped, body, T_wo)
 
 
-def spawn_in_cell(cell, obj: ObjectModel, pose_world_object, dict_name: str, **kw) -> PedestalBodies:
-    """Spawn into the simulated cell through its PyBullet client (``cell.client``)."""
-    client = getattr(cell, "client", None)
-    if client is None:
-        raise ValueError("cell has no PyBullet client attribute 'client'")
-    return spawn_on_pedestal(client, obj, pose_world_object, dict_name, **kw)
+PEDESTAL_SUFFIX = "__pedestal"
+MARKERS_SUFFIX = "__markers"
+
+
+def pedestal_parts(obj: ObjectModel, pose_world_object, dict_name: str, cache_dir: str | Path | None = None,
+                   mesh=None) -> list[dict]:
+    """The pedestal and its object as three fixed parts for ``Cell.spawn_part`` / the spawn service.
+
+    Each dict has ``id``, ``mesh`` (an OBJ path), ``pose`` ((4, 4) float), ``fixed`` and ``rgba``: the
+    white disc (``<label>__pedestal``), the black marker cells (``<label>__markers``) and the object
+    (``<label>``; its approximate shape, or a product part's own ``mesh``).
+    """
+    T_wo = np.asarray(pose_world_object, float)
+    if T_wo.shape != (4, 4):
+        raise ValueError("pose_world_object must be (4, 4)")
+    cache = Path(cache_dir) if cache_dir is not None else DEFAULT_CACHE
+    disc, cells = write_pedestal_geometry(obj.pedestal, dict_name, list(obj.marker_ids), cache)
+    T_wp = T_wo @ obj.pedestal_in_object()
+    return [
+        {"id": f"{obj.label}{PEDESTAL_SUFFIX}", "mesh": str(disc), "pose": T_wp, "fixed": True,
+         "rgba": [0.97, 0.97, 0.97, 1.0]},
+        {"id": f"{obj.label}{MARKERS_SUFFIX}", "mesh": str(cells), "pose": T_wp, "fixed": True,
+         "rgba": [0.02, 0.02, 0.02, 1.0]},
+        {"id": obj.label, "mesh": str(_object_obj(obj, cache, mesh)), "pose": T_wo, "fixed": True,
+         "rgba": list(obj.rgba)},
+    ]
+
+
+def spawn_in_cell(cell, obj: ObjectModel, pose_world_object, dict_name: str, cache_dir=None,
+                  mesh=None) -> PedestalBodies:
+    """Stand ``obj`` on its pedestal in the simulated cell through ``cell.spawn_part`` (so the cell's
+    render mirrors and part registry see it). Returns the body ids (pedestal = the disc)."""
+    ids = {}
+    for part in pedestal_parts(obj, pose_world_object, dict_name, cache_dir, mesh):
+        ids[part["id"]] = cell.spawn_part(part["id"], part["mesh"], part["pose"], fixed=True, rgba=part["rgba"])
+    return PedestalBodies(obj.label, ids[f"{obj.label}{PEDESTAL_SUFFIX}"], ids[obj.label],
+                          np.asarray(pose_world_object, float))
+
+
+def remove_from_cell(cell, label: str) -> None:
+    """Remove an object and its pedestal spawned by ``spawn_in_cell``."""
+    for pid in (label, f"{label}{PEDESTAL_SUFFIX}", f"{label}{MARKERS_SUFFIX}"):
+        if pid in cell.part_ids():
+            cell.remove_part(pid)
 
 
 def table_pose(x: float, y: float, yaw_deg: float, pedestal_thickness: float, table_z: float = 0.0) -> np.ndarray:

@@ -44,3 +44,34 @@ def test_single_marker_variant_is_reported_beside(report):
     # its Eq 2.1/2.2 box is loose and its noise mask misses the undetected markers
     assert single["iou_mean"] < multi["iou_mean"]
     assert single["marker_px_left_total"] > 0
+
+
+def test_annotates_a_pedestal_spawned_in_the_cell(tmp_path):
+    """Through H1's Cell: spawn_part bodies, its overhead camera and its camera pose."""
+    import math
+
+    import numpy as np
+
+    from arcell.perception.annotator import Annotator
+    from arcell.perception.objects import load_db
+
+    cell_mod = pytest.importorskip("sim.cell")
+    from sim.pedestal import remove_from_cell, spawn_in_cell, table_pose
+
+    db = load_db()
+    cell = cell_mod.Cell()
+    try:
+        obj = db.get("PB-B")
+        T_wo = table_pose(0.45, 0.2, 100.0, obj.pedestal.thickness)
+        spawn_in_cell(cell, obj, T_wo, db.dictionary, cache_dir=tmp_path)
+        rgb, seg, _ = cell.render("overhead")
+        ann = Annotator(db, cell.camera_model("overhead"), camera_in_table=cell.camera_pose("overhead"))
+        res = ann.annotate(rgb)
+        a = res.by_label()["PB-B"]
+        assert abs((a.azimuth_deg - 100.0 + 180) % 360 - 180) < 2.0
+        assert math.hypot(a.table_position_mm[0] - 450.0, a.table_position_mm[1] - 200.0) < 3.0
+        remove_from_cell(cell, "PB-B")
+        assert not any(pid.startswith("PB-B") for pid in cell.part_ids())
+        assert np.asarray(res.masked).shape == rgb.shape
+    finally:
+        cell.close()
