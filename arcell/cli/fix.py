@@ -43,10 +43,15 @@ def run(args) -> int:
         return 1
     print(f"  step 1: {plan.sequence[0]} (first part)")
     for s in plan.steps:
-        moving = "+".join(s.moving_parts)
-        fixed = "+".join(s.fixed_parts)
-        print(f"  step {s.index}: fixed part {s.bottom_part} (on the jig: {fixed}), posture {s.direction}, "
-              f"{s.up} up / {s.down} face down, CoG {s.cog_height * 1e3:.1f} mm; lower {moving} onto it")
+        if s.kind == "new":
+            print(f"  step {s.index}: {s.added_part} touches nothing before it: a new subassembly, "
+                  f"fixed part {s.bottom_part}, posture {s.direction} ({s.up} up), CoG {s.cog_height * 1e3:.1f} mm")
+            continue
+        others = [p for p in s.fixed_parts if p != s.bottom_part]
+        on_jig = f" (+{len(others)} part(s) on it)" if others else ""
+        moving = "+".join(s.moving_parts) if len(s.moving_parts) <= 3 else f"{len(s.moving_parts)} parts"
+        print(f"  step {s.index}: fixed part {s.bottom_part}{on_jig}, posture {s.direction}, {s.up} up / "
+              f"{s.down} face down, CoG {s.cog_height * 1e3:.1f} mm; lower {moving} onto it")
     if not plan.complete:
         print(f"  stopped: {plan.stop_reason}")
     if args.json is not None:

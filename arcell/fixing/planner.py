@@ -64,6 +64,10 @@ class FixingError(ValueError):
 class Tolerances:
     cog: float = 1e-6
     """m: CoG heights closer than this tie; the earlier candidate (Eq 4.2 order, P_t first) wins."""
+    protrusion: float = 0.010
+    """m: how far the moving part may reach below the fixed part's lowest point (into the soft
+    membrane, as the bolts' shanks through the plate in Table 4.2 Case 2); postures needing more are
+    only taken when every posture does (then the least protruding)."""
 
 
 @dataclass(frozen=True)
@@ -168,7 +172,10 @@ def rotation_up(up: str) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Candidate:
-    """One way to serve a reachable direction: which parts lie on the jig, which axis is up."""
+    """One way to serve a reachable direction: which parts lie on the jig, which axis is up.
+
+    protrusion : m, how far the moving parts reach below the fixed parts' lowest point
+    """
 
     direction: str
     fixed: tuple[str, ...]
@@ -176,6 +183,7 @@ class Candidate:
     up: str
     bottom_part: str
     cog_height: float
+    protrusion: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -402,10 +410,7 @@ def plan_fixing(
             for up in _ups(d, natural_up):
                 fixed, moving = (tuple(target), (added,)) if up == d else ((added,), tuple(target))
                 cands.append(_candidate(d, fixed, moving, up, cog, combined, props))
-        best = cands[0]
-        for c in cands[1:]:
-            if c.cog_height < best.cog_height - tol.cog:
-                best = c
+        best = _choose(cands, tol)
         steps.append(
             FixingStep(
                 index=i + 1,
@@ -437,6 +442,19 @@ def _new_subassembly(index: int, part: str, prop: MassProps, tol: Tolerances) ->
                       rotation=rotation_up(best_up), kind="new")
 
 
+def _choose(cands: list[Candidate], tol: Tolerances) -> Candidate:
+    """Lowest CoG among the postures the membrane can take (first on ties)."""
+    ok = [c for c in cands if c.protrusion <= tol.protrusion]
+    if not ok:
+        least = min(c.protrusion for c in cands)
+        ok = [c for c in cands if c.protrusion <= least + tol.cog]
+    best = ok[0]
+    for c in ok[1:]:
+        if c.cog_height < best.cog_height - tol.cog:
+            best = c
+    return best
+
+
 def _ups(direction: str, natural_up: str | None) -> tuple[str, ...]:
     """The up axes a direction can be served with: its own (P_t fixed) and the opposite (P_i fixed)."""
     if natural_up is not None and direction[1] == natural_up[1]:
@@ -449,4 +467,5 @@ def _candidate(direction, fixed, moving, up, cog, combined, props) -> Candidate:
     lows = [props[p].lowest[k] for p in fixed]
     n = int(np.argmin(lows))
     ground = min(props[p].lowest[k] for p in combined)
-    return Candidate(direction, tuple(fixed), tuple(moving), up, fixed[n], float(cog @ AXES[up] - ground))
+    return Candidate(direction, tuple(fixed), tuple(moving), up, fixed[n], float(cog @ AXES[up] - ground),
+                     float(lows[n] - ground))
