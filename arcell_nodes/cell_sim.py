@@ -45,7 +45,7 @@ from sim.render_worker import Frame, RenderWorker
 PARAMS_CLASS = CellParams
 _MAX_CATCHUP_S = 0.1  # real-time mode: never run more than this much sim time in one tick
 _RESTART_FIELDS_NOTE = "takes effect when the node restarts"
-_LIVE_FIELDS = {"real_time", "camera_rate_hz", "joint_state_rate_hz", "part_pose_rate_hz", "clock_rate_hz"}
+_LIVE_FIELDS = {"real_time", "camera_rate_hz", "gt_mask_every", "joint_state_rate_hz", "part_pose_rate_hz", "clock_rate_hz"}
 
 
 def _every(params: CellParams, rate: float) -> int:
@@ -69,6 +69,7 @@ class CellSimNode(Node):
                 log.warning(f"render workers unavailable ({exc}); rendering in the physics process")
                 self._close_workers()
         self._specs_version = 0
+        self._camera_ticks = 0
         self.dropped = {cam: 0 for cam in names.CAMERAS}
         self.published = {cam: 0 for cam in names.CAMERAS}
         self._intr = {cam: Intrinsics(*self.cell.intrinsics(cam)) for cam in names.CAMERAS}
@@ -163,9 +164,12 @@ class CellSimNode(Node):
 
     def _camera_tick(self) -> None:
         cell = self.cell
+        every = self.params.gt_mask_every
+        with_mask = every > 0 and self._camera_ticks % every == 0
+        self._camera_ticks += 1
         if not self.workers:
             for cam in names.CAMERAS:
-                rgb, mask, _ = cell.render(cam, mask=True)
+                rgb, mask, _ = cell.render(cam, mask=with_mask)
                 self._publish_frame(Frame(cam, cell.time_s, rgb, mask, None, cell.camera_pose(cam), 0.0))
             return
         state = specs = None
@@ -181,7 +185,7 @@ class CellSimNode(Node):
             if state is None:
                 state, specs = cell.kinematic_state(), cell.part_specs()
             try:
-                w.submit(cell.time_s, state, specs, self._specs_version, mask=True)
+                w.submit(cell.time_s, state, specs, self._specs_version, mask=with_mask)
             except (OSError, BrokenPipeError, RuntimeError) as exc:
                 self.get_logger().error(f"render worker {cam} failed ({exc}); rendering inline from now on")
                 self._close_workers()

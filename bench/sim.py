@@ -41,6 +41,7 @@ def _tz(z: float) -> np.ndarray:
 
 
 THREADS = 0
+MASK = True
 
 
 def run_mode(mode: str, params, seconds: float) -> dict:
@@ -66,7 +67,7 @@ def run_mode(mode: str, params, seconds: float) -> dict:
             if mode == "inline":
                 for cam in CAMERAS:
                     tr = time.perf_counter()
-                    cell.render(cam)
+                    cell.render(cam, mask=MASK)
                     render_s.append(time.perf_counter() - tr)
                     frames += 1
             else:
@@ -76,7 +77,7 @@ def run_mode(mode: str, params, seconds: float) -> dict:
                         out = w.poll(timeout=30.0)
                         frames += len(out)
                         render_s += [f.render_s for f in out]
-                    w.submit(cell.time_s, state, specs, 1)
+                    w.submit(cell.time_s, state, specs, 1, mask=MASK)
         tp = time.perf_counter()
         cell.step(1)
         physics_s += time.perf_counter() - tp
@@ -102,9 +103,11 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--modes", default="workers,inline", help="comma list of: workers, inline")
     ap.add_argument("--robot-visual", choices=["light", "full"], default="light")
     ap.add_argument("--threads", type=int, default=0, help="llvmpipe threads per render worker (0: default)")
+    ap.add_argument("--no-mask", action="store_true", help="skip the ground-truth mask (gt_mask_every: 0)")
     args = ap.parse_args(argv)
-    global THREADS
+    global THREADS, MASK
     THREADS = args.threads
+    MASK = not args.no_mask
 
     from sim.params import CellParams
 
@@ -121,7 +124,7 @@ def main(argv: list[str]) -> int:
     peak_children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print()
     print("cell simulator: both arms moving, 240 Hz physics, hand_eye + overhead at 10 Hz, 640x480, "
-          f"robot_visual={args.robot_visual}")
+          f"robot_visual={args.robot_visual}, mask={'no' if args.no_mask else 'every frame'}")
     print(f"{'renderer':8s} {'mode':8s} {'sim s':>6s} {'wall s':>7s} {'RTF':>5s} {'frames':>6s} {'fps':>6s} "
           f"{'ms/frame':>8s} {'physics ms/step':>15s}")
     for r in rows:

@@ -7,6 +7,7 @@ cell_sim:
     joint_state_rate_hz: 50.0
     part_pose_rate_hz: 10.0
     clock_rate_hz: 100.0
+    gt_mask_every: 1
     render_workers: true
     renderer: egl
     robot_visual: light
@@ -40,6 +41,9 @@ cell_sim:
     jig_xy: [0.55, 0.0]
     jig_radius: 0.08
     jig_height: 0.06
+    jig_fixed: true
+    jig_mass: 1.2
+    jig_table_friction: 0.5
     jig_bed_stiffness: 250.0
     jig_bed_damping: 5.0
     jig_friction: 1.0

@@ -31,8 +31,11 @@ from sim.robot import FINGER_OPEN, Arm, load_arm
 log = logging.getLogger(__name__)
 
 _GRASP_CHECK_EVERY = 4  # physics steps between finger-contact checks
+_MIN_GRASP_GAP = 0.003  # m between the fingers for a part to count as held between them
 _BED_JAMMED_STIFFNESS = 2.0e5
 _BED_JAMMED_DAMPING = 2.0e3
+_JIG_BASE_THICKNESS = 0.015
+_JIG_BEADS_MASS = 0.45  # dissertation 4.4: 450 g of glass beads
 
 
 @dataclass(frozen=True)
@@ -212,10 +215,22 @@ class Cell:
             linkParentIndices=[0], linkJointTypes=[p.JOINT_REVOLUTE], linkJointAxis=[[0, 0, 1]])
         c.changeDynamics(self.stage, 0, lateralFriction=1.0, jointDamping=0.1)
         self._stage_target = 0.0
-        # soft jig: membrane bed on a base, 160 mm diameter
-        jcol = c.createCollisionShape(p.GEOM_CYLINDER, radius=P.jig_radius, height=P.jig_height)
-        jvis = c.createVisualShape(p.GEOM_CYLINDER, radius=P.jig_radius, length=P.jig_height, rgbaColor=[0.55, 0.62, 0.7, 1])
-        self.jig = c.createMultiBody(0, jcol, jvis, [P.jig_xy[0], P.jig_xy[1], P.jig_height / 2])
+        # soft jig: a metal base plate and, on a fixed joint, the membrane bed (link 0, soft contact only
+        # there). jig_fixed=false lets the whole jig slide on the table, as on the force plate of Fig 4.7.
+        base_t = _JIG_BASE_THICKNESS
+        bed_h = P.jig_height - base_t
+        bcol = c.createCollisionShape(p.GEOM_CYLINDER, radius=P.jig_radius + 0.005, height=base_t)
+        bvis = c.createVisualShape(p.GEOM_CYLINDER, radius=P.jig_radius + 0.005, length=base_t, rgbaColor=[0.3, 0.3, 0.32, 1])
+        jcol = c.createCollisionShape(p.GEOM_CYLINDER, radius=P.jig_radius, height=bed_h)
+        jvis = c.createVisualShape(p.GEOM_CYLINDER, radius=P.jig_radius, length=bed_h, rgbaColor=[0.55, 0.62, 0.7, 1])
+        self.jig = c.createMultiBody(
+            0.0 if P.jig_fixed else P.jig_mass - _JIG_BEADS_MASS, bcol, bvis, [P.jig_xy[0], P.jig_xy[1], base_t / 2],
+            linkMasses=[_JIG_BEADS_MASS], linkCollisionShapeIndices=[jcol], linkVisualShapeIndices=[jvis],
+            linkPositions=[[0, 0, base_t / 2 + bed_h / 2]], linkOrientations=[[0, 0, 0, 1]],
+            linkInertialFramePositions=[[0, 0, 0]], linkInertialFrameOrientations=[[0, 0, 0, 1]],
+            linkParentIndices=[0], linkJointTypes=[p.JOINT_FIXED], linkJointAxis=[[0, 0, 1]])
+        c.changeDynamics(self.jig, -1, lateralFriction=P.jig_table_friction)
+        self._jig_bed_half = bed_h / 2
         self._set_bed(jammed=False)
         # part tray
         self._tray_top = 0.015
@@ -231,7 +246,7 @@ class Cell:
     def _set_bed(self, jammed: bool) -> None:
         P = self.params
         k, d = (_BED_JAMMED_STIFFNESS, _BED_JAMMED_DAMPING) if jammed else (P.jig_bed_stiffness, P.jig_bed_damping)
-        self.client.changeDynamics(self.jig, -1, contactStiffness=k, contactDamping=d, lateralFriction=P.jig_friction,
+        self.client.changeDynamics(self.jig, 0, contactStiffness=k, contactDamping=d, lateralFriction=P.jig_friction,
                                    spinningFriction=0.002, rollingFriction=0.0005)
 
     def body_names(self) -> dict[int, str]:
@@ -474,6 +489,27 @@ class Cell:
         self.follow_trajectory(arm, self.arms[arm].joint_names, np.array(rows), times)
         return self._settle(arm, T, duration, steps, tol)
 
+    def gripper_push(self, arm: str, start, end, speed: float = 0.1, approach_height: float = 0.08) -> bool:
+        """Push with the closed fingertips along the straight line start (3,) -> end (3,), world metres.
+
+        The gripper closes, comes down vertically onto ``start`` from ``approach_height`` above, pushes
+        to ``end`` at ``speed`` m/s and stays there (the arm's motors are force-limited by arm_max_force).
+        This is the external-force experiment of dissertation 4.6.4 (a 70 mm straight push). True if
+        the fingertips reached ``end``.
+        """
+        start = np.asarray(start, dtype=np.float64)
+        end = np.asarray(end, dtype=np.float64)
+        if start.shape != (3,) or end.shape != (3,) or not (np.all(np.isfinite(start)) and np.all(np.isfinite(end))):
+            raise ValueError("start and end must be 3 finite numbers each")
+        self.set_gripper(arm, True)
+        T = np.diag([1.0, -1.0, -1.0, 1.0])  # approach straight down
+        T[:3, 3] = start + [0.0, 0.0, approach_height]
+        self.move_arm_to(arm, T)
+        T[:3, 3] = start
+        self.move_arm_linear(arm, T, speed=max(speed, 0.1))
+        T[:3, 3] = end
+        return self.move_arm_linear(arm, T, speed=speed, tol=0.01)
+
     def _settle(self, arm, T, duration, steps, tol) -> bool:
         hz = self.params.physics_hz
         limit = steps if steps is not None else int((duration + 1.0) * hz)
@@ -515,6 +551,9 @@ class Cell:
             bodies = {cp[2] for cp in c.getContactPoints(bodyA=a.body, linkIndexA=link)}
             touching.append(bodies)
         common = touching[0] & touching[1]
+        gap = sum(s[0] for s in c.getJointStates(a.body, a.fingers))
+        if gap < _MIN_GRASP_GAP:  # closed on nothing: touching a part with the fingertips is a push, not a grasp
+            return
         for pid, part in self._parts.items():
             if part.body in common and not part.fixed:
                 hand = c.getLinkState(a.body, a.hand_link)
@@ -560,9 +599,9 @@ class Cell:
         return T @ _translation([0, 0, 0.005])
 
     def jig_top_pose(self) -> np.ndarray:
-        """(4, 4) frame at the centre of the jig bed surface (z up)."""
-        P = self.params
-        return _translation([P.jig_xy[0], P.jig_xy[1], P.jig_height])
+        """(4, 4) frame at the centre of the jig bed surface (z up); moves with a sliding jig."""
+        s = self.client.getLinkState(self.jig, 0, computeForwardKinematics=True)
+        return pose_from_pq(s[4], s[5]) @ _translation([0, 0, self._jig_bed_half])
 
     def tray_slot_pose(self, i: int) -> np.ndarray:
         """(4, 4) frame on the tray surface at slot i (row-major)."""
@@ -759,7 +798,7 @@ class Cell:
             self._set_bed(jammed=False)
             return
         c = self.client
-        touching = {cp[2] for cp in c.getContactPoints(bodyA=self.jig)}
+        touching = {cp[2] for cp in c.getContactPoints(bodyA=self.jig, linkIndexA=0)}
         for pid, part in self._parts.items():
             if part.body in touching and not part.fixed:
                 self._hold(pid)
@@ -787,14 +826,14 @@ class Cell:
         c = self.client
         part = self._parts[pid]
         fp = self.footprint(pid)
-        jpos, jquat = c.getBasePositionAndOrientation(self.jig)
-        T_rel = np.linalg.inv(pose_from_pq(jpos, jquat)) @ self._com_pose(part)
+        bed = c.getLinkState(self.jig, 0, computeForwardKinematics=True)  # COM frame: constraint frames use it
+        T_rel = np.linalg.inv(pose_from_pq(bed[0], bed[1])) @ self._com_pose(part)
         pos, quat = pq_from_pose(T_rel)
-        cid = c.createConstraint(self.jig, -1, part.body, -1, p.JOINT_FIXED, [0, 0, 0], pos, [0, 0, 0],
+        cid = c.createConstraint(self.jig, 0, part.body, -1, p.JOINT_FIXED, [0, 0, 0], pos, [0, 0, 0],
                                  parentFrameOrientation=quat)
         c.changeConstraint(cid, maxForce=1.0e4)
         # the jammed membrane and the part move as one: their contact would only fight the constraint
-        c.setCollisionFilterPair(self.jig, part.body, -1, -1, 0)
+        c.setCollisionFilterPair(self.jig, part.body, 0, -1, 0)
         self._holds[pid] = _Hold(pid, cid, fp)
 
     def _unhold(self, pid: str) -> None:
@@ -803,14 +842,14 @@ class Cell:
             return
         self.client.removeConstraint(h.constraint)
         if pid in self._parts:
-            self.client.setCollisionFilterPair(self.jig, self._parts[pid].body, -1, -1, 1)
+            self.client.setCollisionFilterPair(self.jig, self._parts[pid].body, 0, -1, 1)
 
     def _check_holds(self) -> None:
         c = self.client
         P = self.params
         limits = jigmodel.HoldLimits.from_params(P)
         T_jig_inv = np.linalg.inv(self.jig_top_pose())
-        R, tvec = T_jig_inv[:3, :3], T_jig_inv[:3, 3]
+        R, tvec = T_jig_inv[:3, :3], T_jig_inv[:3, 3]  # a sliding jig: judge in its moving frame
         grasped = {g[0] for g in self._grasped.values() if g}
         t = self.time_s
         for pid in list(self._holds):

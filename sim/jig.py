@@ -38,6 +38,12 @@ with a downward component adds to N and to the resisting side, as for plate P2-c
 Defaults give, for a 0.2 kg 30x30x120 mm bar: standing (A = 9 cm^2) and pushed sideways 100 mm above
 its base it tips at ~3.0 N; lying (A = 36 cm^2) and pushed 20 mm above its base it holds up to ~74 N
 (tipping) / ~80 N (sliding) - see tests/unit/test_sim_jig.py.
+
+Fig 4.9 in the simulator (tests/unit/test_sim_cell.py): with ``jig_fixed: false`` the jig (1.2 kg,
+base friction 0.5) slides on the table like the unfixed jig on the force plate, needing ~7 N to move.
+``Cell.gripper_push`` drives the closed fingertips 70 mm through the part: the standing bar pushed
+100 mm up tips out and the jig stays (0 mm, a failure by the dissertation's >= 63 mm criterion); the
+lying bar pushed 20 mm up holds and the jig travels with it (~80 mm, a success).
 """
 
 from __future__ import annotations

@@ -26,6 +26,8 @@ class CellParams:
     joint_state_rate_hz: float = doc("node: JointState publish rate (sim time)", default=50.0)
     part_pose_rate_hz: float = doc("node: part pose PoseArray publish rate (sim time)", default=10.0)
     clock_rate_hz: float = doc("node: /clock publish rate (sim time)", default=100.0)
+    gt_mask_every: int = doc("node: render the ground-truth body-id mask with every n-th frame (0: never); "
+                             "frames without it skip the segmentation pass (EGL: ~2x faster)", default=1)
     render_workers: bool = doc("node: render each camera in its own process mirroring the scene", default=True)
     renderer: str = doc("'tiny' (TinyRenderer) or 'egl' (EGL plugin, software without a GPU)", default="egl")
     robot_visual: str = doc("'light' renders the arms with their collision meshes (4x faster), 'full' with the visual meshes", default="light")
@@ -61,6 +63,10 @@ class CellParams:
     jig_xy: list[float] = doc("soft jig centre on the table (x, y)", default_factory=lambda: [0.55, 0.0])
     jig_radius: float = doc("soft jig membrane radius (dissertation: 160 mm diameter)", default=0.08)
     jig_height: float = doc("soft jig bed top height above the table", default=0.06)
+    jig_fixed: bool = doc("the jig is bolted to the table (false: it slides, as on the force plate of Fig 4.7)",
+                          default=True)
+    jig_mass: float = doc("whole jig mass incl. 450 g of glass beads (used when jig_fixed is false)", default=1.2)
+    jig_table_friction: float = doc("friction between the jig base and the table", default=0.5)
     jig_bed_stiffness: float = doc("vented bed contact stiffness N/m per contact point (compliant)", default=250.0)
     jig_bed_damping: float = doc("vented bed contact damping N*s/m", default=5.0)
     jig_friction: float = doc("membrane friction coefficient (silicone, high)", default=1.0)
@@ -103,7 +109,7 @@ class CellParams:
         for name in ("stage_xy", "jig_xy", "tray_xy"):
             _vec(name, getattr(self, name), 2)
         for name in ("arm_spacing", "arm_max_force", "arm_max_speed", "gripper_force", "stage_radius",
-                     "stage_height", "stage_max_speed", "jig_radius", "jig_height", "jig_bed_stiffness",
+                     "stage_height", "stage_max_speed", "jig_radius", "jig_height", "jig_bed_stiffness", "jig_table_friction",
                      "jig_bed_damping", "jig_friction", "tray_pitch", "part_density", "part_friction"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -112,6 +118,10 @@ class CellParams:
             raise ValueError(f"jig_hold_efficiency must be in [0, 1], got {self.jig_hold_efficiency}")
         if not (self.jig_vacuum_pressure >= 0 and self.jig_conform_depth >= 0):
             raise ValueError("jig_vacuum_pressure and jig_conform_depth must be >= 0")
+        if not (self.jig_mass > 0.5 and self.jig_height > 0.025):
+            raise ValueError("jig_mass must be > 0.5 kg (beads 0.45 kg) and jig_height > 25 mm")
+        if self.gt_mask_every < 0:
+            raise ValueError(f"gt_mask_every must be >= 0, got {self.gt_mask_every}")
         if self.jig_filter_steps < 1 or self.tray_rows < 1 or self.tray_cols < 1:
             raise ValueError("jig_filter_steps, tray_rows, tray_cols must be >= 1")
 

@@ -249,3 +249,25 @@ def test_params_are_validated():
         CellParams(arm_home=[0.0] * 6)
     with pytest.raises(ValueError, match="camera_rate_hz"):
         CellParams(camera_rate_hz=float("nan"))
+
+
+@pytest.mark.parametrize("extents, height, holds", [([0.03, 0.03, 0.12], 0.10, False), ([0.03, 0.12, 0.03], 0.02, True)])
+def test_fig_4_9_a_gripper_push_moves_a_sliding_jig_only_when_the_part_holds(extents, height, holds):
+    """Dissertation 4.6.4: push the fixed part 70 mm; success = the (free) jig moved >= 63 mm with it."""
+    cell = Cell(CellParams(renderer="tiny", jig_fixed=False))
+    try:
+        top = cell.jig_top_pose()
+        cell.spawn_part("p", _bar(extents), _up(top, 0.001), mass=0.2)
+        cell.step(120)
+        cell.set_vacuum(True)
+        j0 = cell.jig_top_pose()[:3, 3]
+        start = top[:3, 3] + [-extents[0] / 2 - 0.02, 0, height]
+        cell.gripper_push("right", start, start + [0.09, 0, 0], speed=0.1)  # 20 mm to contact + 70 mm
+        cell.step(60)
+        jig_moved = np.linalg.norm(cell.jig_top_pose()[:3, 3] - j0)
+        if holds:
+            assert cell.held_parts() == ["p"] and jig_moved >= 0.063
+        else:
+            assert cell.dislodged_parts() == {"p": "tip"} and jig_moved < 0.063
+    finally:
+        cell.close()
