@@ -183,7 +183,9 @@ class SequencePlanner:
             product = load_product(spec)
             warm = None
             ga = self.params.ga()
-            if warm_start and self.data is not None:
+            prev = set(self.data["order"]) if self.data else set()
+            same = len(prev & set(product.ids)) / max(len(product.ids), 1)
+            if warm_start and self.data is not None and same >= 0.5:  # a variant, not another product
                 warm = solutions_from_dict(self.data)
                 ga = dataclasses.replace(ga, generations=self.params.replan_generations)
             p = plan_product(product, ga, tol=self.tol, cache=self.cache, warm_start=warm,
