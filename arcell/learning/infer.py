@@ -1,0 +1,125 @@
+"""Inference: ``Detector.load(ckpt).detect(rgb)`` -> labelled boxes with azimuth class and table position."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from arcell.learning.checkpoint import CheckpointError, load_checkpoint
+from arcell.learning.models import (
+    CROP_SIZE,
+    INPUT_SIZE,
+    N_AZIMUTH,
+    CenterNet,
+    DetectorConfig,
+    OrientationNet,
+    PositionRegressor,
+    crop_square,
+    decode,
+    to_tensor,
+)
+
+log = logging.getLogger(__name__)
+
+
+def pick_device(device: str | None = None) -> torch.device:
+    """'cpu', 'cuda' or None (CUDA when present, else CPU)."""
+    if device in (None, "", "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+class Detector:
+    """Detector + orientation classifier + Eq 2.4 position regressor, as restored from one checkpoint."""
+
+    def __init__(self, classes: list[str], detector: CenterNet, orientation: OrientationNet | None,
+                 position: PositionRegressor, position_image_size: tuple[int, int] | None = None,
+                 device: torch.device | str = "cpu", source: str = ""):
+        self.classes = list(classes)
+        self.device = torch.device(device)
+        self.net = detector.to(self.device).eval()
+        self.orientation = orientation.to(self.device).eval() if orientation is not None else None
+        self.position = position
+        self.position_image_size = position_image_size  # (w, h) of the images the regressor was fitted on
+        self.source = source
+
+    @classmethod
+    def load(cls, path: str | Path, device: str | None = "cpu",
+             expected_classes: list[str] | None = None) -> Detector:
+        """Restore from a checkpoint; CheckpointError (a ValueError) names what is wrong."""
+        ck = load_checkpoint(path, expected_classes)
+        classes = list(ck["classes"])
+        try:
+            net = CenterNet(len(classes), DetectorConfig(**ck["detector_config"]))
+            net.load_state_dict(ck["detector"])
+            ori = None
+            if ck.get("orientation") is not None:
+                ori = OrientationNet(len(classes), width=int(ck.get("orientation_width", 16)))
+                ori.load_state_dict(ck["orientation"])
+        except (RuntimeError, TypeError, KeyError) as exc:
+            raise CheckpointError(f"checkpoint {path}: weights do not fit the model: {exc}") from None
+        size = ck.get("position_image_size")
+        return cls(classes, net, ori, PositionRegressor.from_dict(ck.get("position")),
+                   tuple(size) if size else None, pick_device(device), str(path))
+
+    @torch.no_grad()
+    def detect_batch(self, images: list[np.ndarray], score_threshold: float = 0.5) -> list[list[dict]]:
+        """images : list of (h, w, 3) uint8 RGB -> per image a list of detection dicts:
+        label, class_index, score, bbox [x0, y0, x1, y1] px, azimuth_bin, azimuth_deg, azimuth_score,
+        position_mm [x, y] (None when the regressor is not fitted)."""
+        batch = []
+        for img in images:
+            if not isinstance(img, np.ndarray) or img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+                shape = getattr(img, "shape", None)
+                raise ValueError(f"detect expects (h, w, 3) uint8 RGB, got {shape} {getattr(img, 'dtype', '')}")
+            if img.shape[0] < 8 or img.shape[1] < 8:
+                raise ValueError(f"image too small: {img.shape}")
+            interp = cv2.INTER_AREA if img.shape[1] > INPUT_SIZE else cv2.INTER_LINEAR
+            batch.append(cv2.resize(img, (INPUT_SIZE, INPUT_SIZE), interpolation=interp))
+        out = self.net(to_tensor(np.stack(batch)).to(self.device))
+        out = {k: v.float().cpu() for k, v in out.items()}
+        decoded = decode(out, score_threshold=min(score_threshold, 1.0))
+        results = []
+        for img, d in zip(images, decoded):
+            h, w = img.shape[:2]
+            boxes = d["boxes"] * np.array([w, h, w, h]) / INPUT_SIZE
+            results.append(self._describe(img, boxes, d["scores"], d["classes"]))
+        return results
+
+    def detect(self, rgb: np.ndarray, score_threshold: float = 0.5) -> list[dict]:
+        return self.detect_batch([rgb], score_threshold)[0]
+
+    def _describe(self, img, boxes, scores, classes) -> list[dict]:
+        labels = [self.classes[int(c)] for c in classes]
+        n = len(labels)
+        az_bin = np.full(n, -1, np.int64)
+        az_score = np.zeros(n)
+        if n and self.orientation is not None:
+            crops = np.stack([crop_square(img, b, CROP_SIZE) for b in boxes])
+            logits = self.orientation(to_tensor(crops).to(self.device),
+                                      torch.as_tensor(classes, device=self.device))
+            prob = torch.softmax(logits.float(), 1).cpu().numpy()
+            az_bin, az_score = prob.argmax(1), prob.max(1)
+        pos = None
+        if n and self.position.coef:
+            b = boxes
+            if self.position_image_size is not None:
+                pw, ph = self.position_image_size
+                h, w = img.shape[:2]
+                b = boxes * np.array([pw / w, ph / h, pw / w, ph / h])
+            pos = self.position.predict(b, labels)
+        dets = []
+        for i in range(n):
+            dets.append({
+                "label": labels[i], "class_index": int(classes[i]), "score": float(scores[i]),
+                "bbox": [float(v) for v in boxes[i]],
+                "azimuth_bin": int(az_bin[i]),
+                "azimuth_deg": float(az_bin[i] * 360.0 / N_AZIMUTH) if az_bin[i] >= 0 else None,
+                "azimuth_score": float(az_score[i]),
+                "position_mm": [float(pos[i, 0]), float(pos[i, 1])] if pos is not None else None,
+            })
+        return dets

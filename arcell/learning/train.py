@@ -1,0 +1,217 @@
+"""Training of the detector and the orientation classifier, and the least-squares fit of Eq 2.4."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from arcell.learning.checkpoint import save_checkpoint
+from arcell.learning.data import CocoDataset, SimSource, orientation_crops, to_input
+from arcell.learning.infer import pick_device
+from arcell.learning.models import (
+    CenterNet,
+    DetectorConfig,
+    OrientationNet,
+    PositionRegressor,
+    centernet_loss,
+    gaussian_targets,
+    to_tensor,
+)
+from arcell.learning.synth import CLASSES as SYNTH_CLASSES
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """What ``arcell train`` does; the defaults are the default model (<= 15 min on 2 CPU cores)."""
+
+    minutes: float = 12.0
+    max_steps: int = 0  # > 0: stop after this many steps (then a fixed dataset run is deterministic)
+    seed: int = 0
+    batch: int = 12
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    width: int = 16
+    orientation_width: int = 16
+    orientation_batch: int = 24
+    sim_fresh: bool = False
+    sim_workers: int = 1
+    sim_fraction: float = 0.7  # share of a batch drawn from the simulator when a dataset is given too
+    buffer: int = 384
+    device: str = "auto"
+    threads: int = 0  # 0: leave torch's default
+    checkpoint_every_s: float = 60.0
+    sim_scene: tuple[tuple[str, object], ...] = ()  # SceneConfig overrides for the sim workers
+
+    def __post_init__(self):
+        if self.minutes <= 0 and self.max_steps <= 0:
+            raise ValueError("give minutes > 0 or max_steps > 0")
+        if self.batch < 1 or self.orientation_batch < 0:
+            raise ValueError("batch must be >= 1 and orientation_batch >= 0")
+        if not 0.0 <= self.sim_fraction <= 1.0:
+            raise ValueError("sim_fraction must be in [0, 1]")
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["sim_scene"] = [list(kv) for kv in self.sim_scene]
+        return d
+
+
+def _fit_position(records: list[tuple[np.ndarray, list[str], np.ndarray]]) -> PositionRegressor:
+    boxes = np.concatenate([r[0] for r in records]) if records else np.zeros((0, 4))
+    labels = [lab for r in records for lab in r[1]]
+    pos = np.concatenate([r[2] for r in records]) if records else np.zeros((0, 2))
+    ok = np.all(np.isfinite(pos), axis=1)
+    reg = PositionRegressor()
+    if ok.sum() >= 8:
+        reg.fit(boxes[ok], [lab for lab, k in zip(labels, ok) if k], pos[ok])
+    else:
+        log.warning("too few annotations with a table position (%d): position regressor not fitted", ok.sum())
+    return reg
+
+
+def _lr_factor(frac: float, step: int, warmup: int = 30) -> float:
+    warm = min(1.0, (step + 1) / warmup)
+    return warm * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+
+
+def train(dataset: str | Path | None, out: str | Path, config: TrainConfig = TrainConfig(),
+          progress: Callable[[dict], None] | None = None) -> dict:
+    """Train on a COCO dataset and/or fresh simulator frames; write the checkpoint ``out``.
+
+    dataset None means simulator frames only (``sim_fresh`` implied). Returns a summary dict.
+    """
+    rng = np.random.default_rng(config.seed)
+    torch.manual_seed(config.seed)
+    if config.threads > 0:
+        torch.set_num_threads(config.threads)
+    device = pick_device(config.device)
+    ds = CocoDataset(dataset) if dataset is not None else None
+    classes = ds.classes if ds is not None else list(SYNTH_CLASSES)
+    use_sim = config.sim_fresh or ds is None
+    sim = None
+    if use_sim:
+        sim_classes = [c for c in classes if c in SYNTH_CLASSES]
+        if not sim_classes:
+            raise ValueError(f"--sim-fresh: none of the dataset classes {classes} has a synthetic shape "
+                             f"(known: {list(SYNTH_CLASSES)})")
+        scene = dict(config.sim_scene)
+        scene["classes"] = tuple(sim_classes)
+        sim = SimSource(classes, workers=config.sim_workers, capacity=config.buffer, seed=config.seed, scene=scene)
+    try:
+        return _train_loop(ds, sim, classes, Path(out), config, rng, device, progress)
+    finally:
+        if sim is not None:
+            sim.close()
+
+
+def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
+    net = CenterNet(len(classes), DetectorConfig(width=config.width)).to(device)
+    ori = OrientationNet(len(classes), width=config.orientation_width).to(device)
+    opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    opt_o = torch.optim.AdamW(ori.parameters(), lr=config.lr * 0.5, weight_decay=config.weight_decay)
+    budget = config.minutes * 60.0 if config.minutes > 0 else math.inf
+    t0 = time.monotonic()
+    last_save = t0
+    history: list[dict] = []
+    step = 0
+    pos_records: list = []
+    image_size = None
+    if ds is not None:
+        for i in range(len(ds)):
+            a = ds.annotations(ds.image_ids[i])
+            pos_records.append((a["boxes"], [classes[k] for k in a["labels"]], a["position"]))
+        first = ds.coco.loadImgs([ds.image_ids[0]])[0]
+        image_size = (int(first.get("width", 0)), int(first.get("height", 0)))
+    seen_fresh = 0
+    ema = None
+
+    def payload(final: bool) -> dict:
+        records = pos_records if ds is not None else sim.records
+        size = image_size if ds is not None else sim.image_size
+        return {
+            "classes": list(classes),
+            "detector_config": DetectorConfig(width=config.width).to_dict(),
+            "detector": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+            "orientation": {k: v.detach().cpu() for k, v in ori.state_dict().items()},
+            "orientation_width": config.orientation_width,
+            "position": _fit_position(records).to_dict(),
+            "position_image_size": list(size) if size else None,
+            "train_config": config.to_dict(),
+            "history": history[-200:] if not final else history,
+            "steps": step,
+            "sim_frames": seen_fresh,
+            "dataset": str(ds.json_path) if ds is not None else None,
+        }
+
+    while True:
+        elapsed = time.monotonic() - t0
+        if (config.max_steps and step >= config.max_steps) or (not config.max_steps and elapsed >= budget):
+            break
+        if sim is not None:
+            sim.refresh()
+            seen_fresh = sim.fresh
+        samples = []
+        for _ in range(config.batch):
+            from_sim = sim is not None and (ds is None or rng.random() < config.sim_fraction)
+            samples.append(sim.sample(rng) if from_sim else ds[int(rng.integers(len(ds)))])
+        frac = step / config.max_steps if config.max_steps else elapsed / budget
+        f = _lr_factor(frac, step)
+        for g in opt.param_groups:
+            g["lr"] = config.lr * f
+        for g in opt_o.param_groups:
+            g["lr"] = config.lr * 0.5 * f
+        # --- detector step
+        imgs, boxes, labels = zip(*(to_input(s, rng) for s in samples))
+        x = to_tensor(np.stack(imgs)).to(device)
+        tgt = {k: v.to(device) for k, v in gaussian_targets(list(boxes), list(labels), len(classes)).items()}
+        net.train()
+        loss, parts = centernet_loss(net(x), tgt)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+        opt.step()
+        # --- orientation step on jittered crops of the same frames
+        o_loss = float("nan")
+        if config.orientation_batch:
+            cs, cl, cb = [], [], []
+            for s in samples:
+                c, lab, b = orientation_crops(s, rng)
+                cs.append(c)
+                cl.append(lab)
+                cb.append(b)
+            crops, clabels, cbins = np.concatenate(cs), np.concatenate(cl), np.concatenate(cb)
+            if len(crops):
+                pick = rng.permutation(len(crops))[:config.orientation_batch]
+                ori.train()
+                logits = ori(to_tensor(crops[pick]).to(device), torch.as_tensor(clabels[pick], device=device))
+                lo = torch.nn.functional.cross_entropy(logits, torch.as_tensor(cbins[pick], device=device))
+                opt_o.zero_grad(set_to_none=True)
+                lo.backward()
+                opt_o.step()
+                o_loss = lo.item()
+        step += 1
+        ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
+        rec = {"step": step, "t": round(time.monotonic() - t0, 2), "loss": round(loss.item(), 4),
+               "ema": round(ema, 4), "orientation_loss": round(o_loss, 4) if o_loss == o_loss else None,
+               **{k: round(v, 4) for k, v in parts.items()}, "sim_frames": seen_fresh, "lr": config.lr * f}
+        history.append(rec)
+        if progress is not None:
+            progress({**rec, "frac": min(1.0, frac), "budget_s": budget, "max_steps": config.max_steps})
+        if time.monotonic() - last_save >= config.checkpoint_every_s:
+            save_checkpoint(out, payload(final=False))
+            last_save = time.monotonic()
+    save_checkpoint(out, payload(final=True))
+    wall = time.monotonic() - t0
+    log.info("trained %d steps in %.0f s (%d fresh sim frames) -> %s", step, wall, seen_fresh, out)
+    return {"checkpoint": str(out), "steps": step, "seconds": wall, "sim_frames": seen_fresh,
+            "final_loss": ema, "classes": list(classes), "device": str(device)}
