@@ -7,7 +7,6 @@ parse) is logged; the node keeps its last good fixing plan on names.FIXING_PLAN 
 
 from __future__ import annotations
 
-import json
 import sys
 
 import rclpy
@@ -23,24 +22,13 @@ from arcell_msgs_py.fixing import plan_to_msg
 from arcell_msgs_py.params import ParamBinding
 
 PARAMS_CLASS = JigPlannerParams
-ASSEMBLY_SCHEMA_NAME = "arcell.assembly_plan"
 
 
 def assembly_plan_data(msg: String) -> dict:
-    """The ``data`` of an arcell.assembly_plan/1 message, validated by the sequence planner's schema."""
-    try:
-        from arcell_msgs_py.plan import ASSEMBLY_PLAN
-    except ImportError:
-        ASSEMBLY_PLAN = None
-    if ASSEMBLY_PLAN is not None:
-        return schemas.from_msg(ASSEMBLY_PLAN, msg)
-    try:  # the schema module is not there: check the envelope by hand
-        env = json.loads(msg.data)
-    except json.JSONDecodeError as exc:
-        raise schemas.SchemaError(f"assembly plan is not JSON: {exc}") from None
-    if not isinstance(env, dict) or not str(env.get("schema", "")).startswith(ASSEMBLY_SCHEMA_NAME + "/"):
-        raise schemas.SchemaError(f"expected schema {ASSEMBLY_SCHEMA_NAME}/1")
-    return env.get("data")
+    """The ``data`` of an arcell.assembly_plan/1 message, validated by the sequence planner's module."""
+    from arcell_msgs_py.plan import plan_from_msg
+
+    return plan_from_msg(msg)
 
 
 def summary(plan: FixingPlan) -> str:
@@ -56,6 +44,7 @@ class JigPlannerNode(Node):
         self.binding = ParamBinding(self, JigPlannerParams, on_change=self._on_params)
         self.core = JigPlanner(self.binding.params)
         self.assembly: dict | None = None  # the last assembly plan received (may be bad)
+        self.assembly_error = ""  # why the last assembly plan message could not be read
         self.fixing: FixingPlan | None = None  # the last good fixing plan (published, latched)
         self._pub = self.create_publisher(String, names.FIXING_PLAN, names.QOS_LATCHED)
         self.create_subscription(String, names.ASSEMBLY_PLAN, self._on_assembly_plan, names.QOS_LATCHED)
@@ -67,6 +56,9 @@ class JigPlannerNode(Node):
 
     def replan(self) -> tuple[bool, str]:
         """Plan the last assembly plan; publish on success. (ok, message)."""
+        kept = f"; keeping the last good fixing plan ({self.fixing.product})" if self.fixing else ""
+        if self.assembly_error:
+            return False, f"cannot plan fixing: {self.assembly_error}{kept}"
         if self.assembly is None:
             return False, f"no assembly plan received on {names.ASSEMBLY_PLAN} yet"
         try:
@@ -74,19 +66,19 @@ class JigPlannerNode(Node):
             plan = self.core.plan_request(req)
             msg = plan_to_msg(plan, source={"assembly_plan": {"product": req.product, "order": list(req.sequence)}})
         except (FixingError, schemas.SchemaError) as exc:
-            kept = f"; keeping the last good fixing plan ({self.fixing.product})" if self.fixing else ""
             return False, f"cannot plan fixing: {exc}{kept}"
+        except Exception as exc:  # a bug must not take the node down; say so loudly
+            self.get_logger().error(f"jig planner failed: {type(exc).__name__}: {exc}")
+            return False, f"jig planner failed: {type(exc).__name__}: {exc}{kept}"
         self._pub.publish(msg)
         self.fixing = plan
         return True, summary(plan)
 
     def _on_assembly_plan(self, msg: String) -> None:
         try:
-            self.assembly = assembly_plan_data(msg)
+            self.assembly, self.assembly_error = assembly_plan_data(msg), ""
         except schemas.SchemaError as exc:
-            self.assembly = None
-            self.get_logger().error(f"ignoring assembly plan: {exc}")
-            return
+            self.assembly, self.assembly_error = None, f"bad assembly plan message: {exc}"
         ok, text = self.replan()
         if ok:
             self.get_logger().info(f"fixing plan published: {text}")

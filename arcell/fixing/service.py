@@ -192,7 +192,12 @@ class JigPlanner:
                 raise FixingError(f"unknown product {name!r}: {exc}") from None
             except (KeyError, ValueError) as exc:
                 raise FixingError(f"cannot load product {name!r}: {exc}") from None
-            rel = self._relations(product)
+            try:
+                rel = self._relations(product)
+            except FixingError:
+                raise
+            except ValueError as exc:  # the relation extraction's ProductError names the part
+                raise FixingError(f"relations of {name!r}: {exc}") from None
             self._cache[name] = (product, rel, mass_props_from_product(product))
         return self._cache[name]
 

@@ -1,0 +1,85 @@
+"""The jig_planner node in its own process: assembly plan in, fixing plan out (latched), ~/plan, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tests.ros.graph import REPO, call, start_node, stop, wait_for
+
+pytestmark = pytest.mark.ros
+
+
+def _assembly_plan(order, directions, product="motor_plate_bolts") -> dict:
+    n = len(order)
+    return {"product": product, "order": list(order), "directions": list(directions),
+            "sequence": [{"part": p, "direction": d} for p, d in zip(order, directions)],
+            "feasible": True, "fitness": {"A": 0.0, "C": 0.0}, "max_cstd": 0, "cstd": [0] * n,
+            "pareto": [], "timing_s": {}}
+
+
+def test_jig_planner_node(ros_node, tmp_path):
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+
+    from arcell_msgs_py import names
+    from arcell_msgs_py.fixing import plan_from_msg
+    from arcell_msgs_py.plan import plan_to_msg
+
+    proc = start_node("jig_planner", tmp_path, REPO / "params" / "jig_planner.yaml",
+                      params={"product": "motor_plate_bolts"})
+    try:
+        got = []
+        ros_node.create_subscription(String, names.FIXING_PLAN, lambda m: got.append(plan_from_msg(m)),
+                                     names.QOS_LATCHED)
+        pub = ros_node.create_publisher(String, names.ASSEMBLY_PLAN, names.QOS_LATCHED)
+        client = ros_node.create_client(Trigger, names.private_service(names.JIG_PLANNER, "plan"))
+        assert client.wait_for_service(timeout_sec=30.0), "jig_planner did not come up"
+        r = call(ros_node, client, Trigger.Request())
+        assert not r.success and "no assembly plan" in r.message
+
+        # Table 4.2 Case 2: the bolts come down onto the plate, the motor up into them (the
+        # sequence planner's directions are the parts' motions while they are assembled)
+        pub.publish(plan_to_msg(_assembly_plan(["plate", "bolts", "motor"], ["-z", "-z", "+z"])))
+        assert wait_for(lambda: len(got) >= 1, 30.0, ros_node), "no fixing plan"
+        assert [(s.direction, s.bottom_part) for s in got[-1].steps] == [("+z", "plate"), ("-z", "motor")]
+
+        # a new assembly plan (a replan) gives a new fixing plan by itself: Case 1
+        pub.publish(plan_to_msg(_assembly_plan(["motor", "plate", "bolts"], ["+z", "-z", "-z"])))
+        assert wait_for(lambda: len(got) >= 2, 30.0, ros_node), "no fixing plan after the new assembly plan"
+        assert [(s.direction, s.bottom_part) for s in got[-1].steps] == [("+z", "motor"), ("+z", "motor")]
+        r = call(ros_node, client, Trigger.Request())
+        assert r.success, r.message
+        assert wait_for(lambda: len(got) >= 3, 10.0, ros_node)
+
+        # bad input: unknown part, empty sequence (bypassing the sender's validation), another product
+        bad = [
+            (plan_to_msg(_assembly_plan(["motor", "gear"], ["+z", "-z"])), "unknown"),
+            (String(data=json.dumps({"schema": "arcell.assembly_plan/1",
+                                     "data": _assembly_plan([], [])})), "order"),
+            (plan_to_msg(_assembly_plan(["p5", "p3"], ["+y", "-y"], product="case_study_1")), "case_study_1"),
+            (String(data="not json"), "JSON"),
+        ]
+        for msg, why in bad:
+            n = len(got)
+            pub.publish(msg)
+            wait_for(lambda: False, 0.5, ros_node)
+            r = call(ros_node, client, Trigger.Request())
+            assert not r.success and why in r.message and "keeping the last good" in r.message, r.message
+            assert len(got) == n and proc.poll() is None
+        # the last good fixing plan is still the latched one: a late joiner gets Case 1
+        late = []
+        ros_node.create_subscription(String, names.FIXING_PLAN, lambda m: late.append(plan_from_msg(m)),
+                                     names.QOS_LATCHED)
+        assert wait_for(lambda: late, 10.0, ros_node)
+        assert late[-1].sequence == ("motor", "plate", "bolts")
+    finally:
+        assert stop(proc) == 0 or proc.returncode in (0, -2)
+
+
+def test_jig_planner_rejects_bad_params(tmp_path):
+    proc = start_node("jig_planner", tmp_path, REPO / "params" / "jig_planner.yaml",
+                      params={"natural_up": "up"})
+    assert proc.wait(30) != 0
+    assert "natural_up" in (tmp_path / "jig_planner.log").read_text()
