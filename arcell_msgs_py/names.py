@@ -93,6 +93,8 @@ RESET_CELL = "/cell/reset"  # std_srvs/Trigger
 # --- perception / recording / learning ---
 ANNOTATIONS = "/perception/annotations"  # std_msgs/String, schema arcell.detections/1
 MASKED_IMAGE = "/perception/masked_image"  # sensor_msgs/Image
+ANNOTATOR_CAMERA_POSE = "/annotator/camera_in_table"  # geometry_msgs/PoseStamped: camera optical frame in the table frame
+ANNOTATOR_BACKGROUND = "/annotator/background"  # sensor_msgs/Image, latched: empty scene for the pedestal mask
 DETECTIONS = "/perception/detections"  # std_msgs/String, schema arcell.detections/1
 DETECTION_MARKERS = "/perception/detection_markers"  # visualization_msgs/MarkerArray
 COLLECTION_PROGRESS = "/recording/progress"  # diagnostic_msgs/DiagnosticArray

@@ -1,8 +1,8 @@
 """Annotator node: pedestal markers in a camera's images -> annotations (arcell.detections/1) + masked image.
 
 Subscribes the camera's ``image_raw`` and ``camera_info`` (parameter ``camera``), and optionally
-``~/camera_in_table`` (geometry_msgs/PoseStamped: the camera optical frame in the table frame, for
-a moving hand-eye camera) and ``~/background`` (sensor_msgs/Image, latched / transient local: the
+``/annotator/camera_in_table`` (geometry_msgs/PoseStamped: the camera optical frame in the table frame, for
+a moving hand-eye camera) and ``/annotator/background`` (sensor_msgs/Image, latched / transient local: the
 empty scene, the mask fill).
 Publishes /perception/annotations (std_msgs/String) and /perception/masked_image (rgb8), both
 with the image's header. Frames it cannot use (no camera_info yet, wrong encoding, no markers,
@@ -55,8 +55,9 @@ class AnnotatorNode(Node):
         self._subs: list = []
         self._camera = self.binding.params.camera
         self._subscribe(self._camera)
-        self.create_subscription(PoseStamped, "~/camera_in_table", self._on_camera_pose, names.QOS_STATE)
-        self.create_subscription(Image, "~/background", self._on_background, names.QOS_LATCHED)
+        self.create_subscription(PoseStamped, names.ANNOTATOR_CAMERA_POSE, self._on_camera_pose,
+                                 names.QOS_STATE)
+        self.create_subscription(Image, names.ANNOTATOR_BACKGROUND, self._on_background, names.QOS_LATCHED)
         self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(
             f"annotating {names.image_topic(self.binding.params.camera)} for {len(self._db)} objects "

@@ -45,7 +45,7 @@ def test_annotator_node_annotates_and_skips_bad_frames(ros_node, tmp_path):
         node = ros_node
         img_pub = node.create_publisher(Image, names.image_topic("hand_eye"), names.QOS_SENSOR)
         info_pub = node.create_publisher(CameraInfo, names.camera_info_topic("hand_eye"), names.QOS_SENSOR)
-        pose_pub = node.create_publisher(PoseStamped, "/annotator/camera_in_table", names.QOS_STATE)
+        pose_pub = node.create_publisher(PoseStamped, names.ANNOTATOR_CAMERA_POSE, names.QOS_STATE)
         got: dict[str, list] = {"ann": [], "masked": [], "diag": []}
         node.create_subscription(String, names.ANNOTATIONS, lambda m: got["ann"].append(m), names.QOS_SENSOR)
         node.create_subscription(Image, names.MASKED_IMAGE, lambda m: got["masked"].append(m), names.QOS_SENSOR)
@@ -57,8 +57,14 @@ def test_annotator_node_annotates_and_skips_bad_frames(ros_node, tmp_path):
         img, T_tc = _scene()
         h = header(names.camera_frame("hand_eye"), 2_000_000_000)
         intr = images.Intrinsics(640, 480, 615.0, 615.0, 320.0, 240.0)
+        def counts():
+            if not got["diag"]:
+                return {}
+            return {kv.key: kv.value for kv in got["diag"][-1].values}
+
         # bad input first: an image before any camera_info, then a wrong encoding
         img_pub.publish(images.image_to_msg(img, "rgb8", h))
+        assert wait_for(lambda: counts().get("no_camera_info") == "1", 10.0, node)
         info_pub.publish(images.camera_info_to_msg(intr, h))
         pose_pub.publish(geometry.pose_stamped_to_msg(T_tc, h))
         wait_for(lambda: False, 0.5, node)
@@ -77,11 +83,6 @@ def test_annotator_node_annotates_and_skips_bad_frames(ros_node, tmp_path):
         assert wait_for(lambda: len(got["masked"]) >= 2, 10.0, node)
         masked = images.image_from_msg(got["masked"][-1])
         assert masked.shape == img.shape and not np.array_equal(masked, img)
-
-        def counts():
-            if not got["diag"]:
-                return {}
-            return {kv.key: kv.value for kv in got["diag"][-1].values}
 
         assert wait_for(lambda: counts().get("wrong_encoding") == "1" and counts().get("frames") == "4", 10.0, node)
         c = counts()
