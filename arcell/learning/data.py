@@ -10,6 +10,7 @@ import json
 import logging
 import math
 import multiprocessing as mp
+import os
 import queue
 from pathlib import Path
 
@@ -52,7 +53,7 @@ def _position_mm(ann: dict, unit_mm: float) -> tuple[float, float]:
         return float(v[0]) * unit_mm, float(v[1]) * unit_mm
     pose = ann.get("pose")
     if isinstance(pose, (list, tuple)) and len(pose) == 4:
-        return float(pose[0][3]) * unit_mm, float(pose[1][3]) * unit_mm
+        return float(pose[0][3]) * 1000.0, float(pose[1][3]) * 1000.0  # poses are in metres
     return math.nan, math.nan
 
 
@@ -97,8 +98,9 @@ class CocoDataset:
         self.cat_to_index = {c["id"]: self.classes.index(c["name"]) for c in cats if c["name"] in self.classes}
         self.index_to_cat = {v: k for k, v in self.cat_to_index.items()}
         info = self.coco.dataset.get("info") or {}
-        unit = str(info.get("position_unit", "m")).lower()
-        self.unit_mm = {"m": 1000.0, "mm": 1.0, "cm": 10.0}.get(unit, 1000.0)
+        # arcell.recording.coco writes 'position' in mm; a dataset may say otherwise in info.
+        unit = str(info.get("position_unit", "mm")).lower()
+        self.unit_mm = {"m": 1000.0, "mm": 1.0, "cm": 10.0}.get(unit, 1.0)
         self.image_ids = sorted(self.coco.getImgIds())
         if not self.image_ids:
             raise ValueError(f"{self.json_path}: dataset has no images")
@@ -224,10 +226,8 @@ def orientation_crops(sample: dict, rng: np.random.Generator | None = None, size
 
 
 # ----------------------------------------------------------------------------- on-line simulator source
-def _sim_worker(out_q, stop, scene_kwargs: dict, seed: int) -> None:
+def _sim_worker(out_q, stop, scene_kwargs: dict, seed: int, parent: int) -> None:
     """Render scenes forever into out_q (runs in its own process so rendering overlaps training)."""
-    import os
-
     from arcell.learning.synth import SceneConfig, SynthScene
 
     try:
@@ -236,9 +236,10 @@ def _sim_worker(out_q, stop, scene_kwargs: dict, seed: int) -> None:
         pass
     scene = SynthScene(SceneConfig(**scene_kwargs), seed)
     try:
-        while not stop.is_set():
+        # A parent killed without cleanup must not leave its renderer running.
+        while not stop.is_set() and os.getppid() == parent:
             item = scene.sample()
-            while not stop.is_set():
+            while not stop.is_set() and os.getppid() == parent:
                 try:
                     out_q.put(item, timeout=0.2)
                     break
@@ -265,7 +266,7 @@ class SimSource:
         self._stop = ctx.Event()
         kwargs = dict(scene or {})
         kwargs.setdefault("classes", tuple(c for c in self.classes))
-        self._procs = [ctx.Process(target=_sim_worker, args=(self._q, self._stop, kwargs, seed * 1000 + i),
+        self._procs = [ctx.Process(target=_sim_worker, args=(self._q, self._stop, kwargs, seed * 1000 + i, os.getpid()),
                                    daemon=True) for i in range(workers)]
         for p in self._procs:
             p.start()

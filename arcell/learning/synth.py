@@ -219,7 +219,7 @@ class SynthScene:
 
 def write_coco(out_dir: str | Path, n: int, seed: int, config: SceneConfig = SceneConfig()) -> Path:
     """Render ``n`` scenes into ``out_dir`` (images/*.png + annotations.json, COCO with extra fields
-    azimuth [deg] and position [m] per annotation). Returns the path of the json."""
+    azimuth [deg] and position [mm] per annotation, as arcell.recording.coco writes). Returns the path of the json."""
     import cv2
 
     out = Path(out_dir)
@@ -238,12 +238,13 @@ def write_coco(out_dir: str | Path, n: int, seed: int, config: SceneConfig = Sce
                 x0, y0, x1, y1 = o["bbox"]
                 anns.append({"id": len(anns) + 1, "image_id": i + 1, "category_id": cat_id[o["label"]],
                              "bbox": [x0, y0, x1 - x0, y1 - y0], "area": float((x1 - x0) * (y1 - y0)),
-                             "iscrowd": 0, "azimuth": o["azimuth"], "position": o["position"]})
+                             "iscrowd": 0, "azimuth": o["azimuth"],
+                             "position": [1000.0 * o["position"][0], 1000.0 * o["position"][1]]})
     finally:
         scene.close()
     path = out / "annotations.json"
     path.write_text(json.dumps({
         "info": {"description": f"arcell synthetic scenes, seed {seed}, light {config.light}",
-                 "position_unit": "m", "azimuth_unit": "deg"},
+                 "position_unit": "mm", "azimuth_unit": "deg"},
         "images": images, "annotations": anns, "categories": cats}))
     return path

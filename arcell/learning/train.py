@@ -215,3 +215,16 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
     log.info("trained %d steps in %.0f s (%d fresh sim frames) -> %s", step, wall, seen_fresh, out)
     return {"checkpoint": str(out), "steps": step, "seconds": wall, "sim_frames": seen_fresh,
             "final_loss": ema, "classes": list(classes), "device": str(device)}
+
+
+def save_untrained(path: str | Path, classes: list[str], width: int = 8, orientation_width: int = 8,
+                   seed: int = 0) -> Path:
+    """A randomly initialised checkpoint (tests, smoke runs of the node): same format as ``train`` writes."""
+    torch.manual_seed(seed)
+    net = CenterNet(len(classes), DetectorConfig(width=width))
+    ori = OrientationNet(len(classes), width=orientation_width)
+    return save_checkpoint(path, {
+        "classes": list(classes), "detector_config": DetectorConfig(width=width).to_dict(),
+        "detector": net.state_dict(), "orientation": ori.state_dict(), "orientation_width": orientation_width,
+        "position": PositionRegressor().to_dict(), "position_image_size": None, "train_config": {},
+        "history": [], "steps": 0, "sim_frames": 0, "dataset": None})
