@@ -21,13 +21,15 @@ TABLE_2_4 = {"single": {"position_mm": 32.0, "orientation_deg": 2.7, "detection_
              "multi": {"position_mm": 55.0, "orientation_deg": 2.9, "detection_rate": 1.00}}
 
 
-def _accuracy(db, views: str, frames: int, seed: int, renderer: str) -> dict:
+def _accuracy(db, views: str, frames: int, seed: int, renderer: str, labels=None, meshes=None) -> dict:
     from arcell.perception.accuracy import evaluate
 
     t0 = time.perf_counter()
-    rep = evaluate(db, n_frames=frames, seed=seed, renderer=renderer, views=views)
+    rep = evaluate(db, n_frames=frames, seed=seed, renderer=renderer, views=views, labels=labels, meshes=meshes,
+                   methods=("multi", "single") if meshes is None else ("multi",))
     took = time.perf_counter() - t0
-    out = {f"{m}/{c}": rep.summary(m, c) for m in ("multi", "single") for c in ("full", "half_occluded")}
+    out = {f"{m}/{c}": rep.summary(m, c) for m in ("multi", "single") for c in ("full", "half_occluded")
+           if rep.select(m, c)}
     out["_wall_s"] = took
     return out
 
@@ -104,6 +106,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--repeats", type=int, default=100, help="timed annotations per speed case")
     ap.add_argument("--renderer", choices=("egl", "tiny"), default="egl")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--product", default="belt_drive", help="also measure this built-in product's parts ('' = skip)")
     ap.add_argument("--json", type=Path, help="write the figures here")
     args = ap.parse_args(argv)
 
@@ -116,6 +119,16 @@ def main(argv: list[str]) -> int:
         results["overhead"] = _accuracy(db, "overhead", args.overhead_frames, args.seed + 1, args.renderer)
         _print_accuracy(f"accuracy, overhead camera ({args.overhead_frames} frames, up to 6 objects each)",
                         results["overhead"])
+    if args.product:
+        from arcell.products import load_product
+
+        prod = load_product(args.product)
+        pdb = db.with_product(prod)
+        labels = [f"{prod.name}/{p.id}" for p in prod.parts]
+        meshes = {f"{prod.name}/{p.id}": p.mesh for p in prod.parts}
+        results["product"] = _accuracy(pdb, "hand_eye", len(labels), args.seed + 2, args.renderer, labels, meshes)
+        _print_accuracy(f"accuracy, {args.product} parts (one frame each, approximate shapes from the meshes)",
+                        results["product"])
     print("\ndissertation Table 2.4 (real camera, motion capture truth): "
           + "; ".join(f"{m}: position {v['position_mm']} mm, orientation {v['orientation_deg']}°, "
                       f"detection {100 * v['detection_rate']:.0f} %" for m, v in TABLE_2_4.items()))

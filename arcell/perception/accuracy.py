@@ -126,11 +126,12 @@ def _spread_cells(rng, grid, k: int, min_dist: float) -> list[tuple[float, float
 
 def evaluate(db, n_frames: int = 24, seed: int = 0, labels: list[str] | None = None, renderer: str = "egl",
              intrinsics=None, occlude_half: bool = True, methods=("multi", "single"),
-             cache_dir=None, debug_dir=None, views: str = "hand_eye") -> Report:
+             cache_dir=None, debug_dir=None, views: str = "hand_eye", meshes: dict | None = None) -> Report:
     """Render ``n_frames`` frames, annotate them and compare with the truth.
 
     views : 'hand_eye' (one object per frame, a camera 0.45-0.70 m away at 40-85° elevation) or
         'overhead' (the cell's fixed overhead camera 1.3 m above the table, up to six objects per frame)
+    meshes : label -> trimesh of the true object (product parts); others render their approximate shape
     Objects stand on the table's 3 x 8 grid at 8 azimuths (±10°). Conditions: 'full' and
     'half_occluded' (every other visible marker of each object painted over in the image).
     """
@@ -168,7 +169,8 @@ def evaluate(db, n_frames: int = 24, seed: int = 0, labels: list[str] | None = N
             else:
                 T_wc = look_at(OVERHEAD_EYE, (OVERHEAD_EYE[0], OVERHEAD_EYE[1], 0.0), up=(1.0, 0.0, 0.0))
             bg, _, _ = scene.render(cam, T_wc)
-            placed = [scene.place(o, x, y, yaw, db.dictionary) for o, (x, y), yaw in zip(objs, cells, yaws)]
+            placed = [scene.place(o, x, y, yaw, db.dictionary, mesh=(meshes or {}).get(o.label))
+                      for o, (x, y), yaw in zip(objs, cells, yaws)]
             rgb, seg, _ = scene.render(cam, T_wc)
             dark = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) < 110
             conditions = {"full": rgb}

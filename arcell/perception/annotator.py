@@ -351,7 +351,7 @@ class Annotator:
         self.totals["rejected_poses"] += counts["rejected_poses"]
 
         if method == "multi":
-            masked, mask = self._mask_pedestals(img, annotations, background)
+            masked, mask = self._mask_pedestals(img, annotations, background, quads)
         else:
             masked, mask = self._mask_noise(img, quads)
         return AnnotationResult(annotations, masked, mask, counts)
@@ -484,7 +484,7 @@ class Annotator:
             hull = cv2.convexHull(np.round(uv).astype(np.int32))
             cv2.fillConvexPoly(mask, hull, value)
 
-    def _mask_pedestals(self, img, anns, background) -> tuple[np.ndarray, np.ndarray]:
+    def _mask_pedestals(self, img, anns, background, quads=()) -> tuple[np.ndarray, np.ndarray]:
         h, w = img.shape[:2]
         out = img.copy()
         mask = np.zeros((h, w), np.uint8)
@@ -502,6 +502,11 @@ class Annotator:
             keep = cv2.erode(keep, cv2.getStructuringElement(cv2.MORPH_RECT, (2 * k + 1, 2 * k + 1)))
         # step 5: between the rim and the object's boundary
         cv2.bitwise_and(mask, cv2.bitwise_not(keep), dst=mask)
+        # a detected marker is wholly visible: mask it even where the approximate shape (larger than
+        # a non-convex part) claims its pixels
+        for q in quads:
+            c = q.mean(0)
+            cv2.fillConvexPoly(mask, np.round(c + (q - c) * 1.35).astype(np.int32), 255)
         self._fill(out, mask, background)
         return out, mask.astype(bool)
 

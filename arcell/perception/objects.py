@@ -266,12 +266,57 @@ class ObjectDB:
         return db
 
 
-def part_object(part, first_id: int, base: Pedestal, label: str | None = None) -> ObjectModel:
+def _section_sizes(mesh, centre_xy, z_levels) -> np.ndarray:
+    """(n, 3) float: per z level the half sizes (hx, hy) and radius of the mesh's horizontal section."""
+    import trimesh
+
+    out = np.zeros((len(z_levels), 3))
+    for i, z in enumerate(z_levels):
+        try:
+            seg = trimesh.intersections.mesh_plane(mesh, [0, 0, 1.0], [0, 0, float(z)])
+        except Exception:  # degenerate slice
+            seg = np.zeros((0, 2, 3))
+        if len(seg) == 0:
+            continue
+        d = seg.reshape(-1, 3)[:, :2] - centre_xy
+        out[i] = [np.max(np.abs(d[:, 0])), np.max(np.abs(d[:, 1])), np.max(np.hypot(d[:, 0], d[:, 1]))]
+    return out
+
+
+def _split_levels(sizes: np.ndarray, max_parts: int = 3, penalty: float = 0.03) -> list[tuple[int, int]]:
+    """Contiguous groups [a, b) of levels, at most ``max_parts``, minimising the area the groups'
+    maxima add over the levels' own sizes (plus ``penalty`` x the largest size per extra group)."""
+    n = len(sizes)
+    top = float(np.max(sizes)) if n else 0.0
+
+    def cost(a, b):
+        return float(np.sum(np.max(sizes[a:b]) - sizes[a:b]))
+
+    best: dict[tuple[int, int], tuple[float, list]] = {}
+
+    def solve(a: int, k: int) -> tuple[float, list]:
+        if (a, k) in best:
+            return best[(a, k)]
+        res = (cost(a, n), [(a, n)])
+        if k > 1:
+            for b in range(a + 1, n):
+                c, rest = solve(b, k - 1)
+                total = cost(a, b) + c + penalty * top * n / max(n, 1)
+                if total < res[0] - 1e-12:
+                    res = (total, [(a, b)] + rest)
+        best[(a, k)] = res
+        return res
+
+    return solve(0, max_parts)[1]
+
+
+def part_object(part, first_id: int, base: Pedestal, label: str | None = None, levels: int = 16) -> ObjectModel:
     """An ObjectModel for a product part standing on its mesh's lowest face (its local frame's -z).
 
-    The approximate shape is a cylinder when the mesh's horizontal section is round (its convex
-    hull fills π/4 of its bounding box within 6 %), else a box: the two cases of Fig 2.4 that
-    product parts (shafts, pulleys, nuts / plates, brackets) mostly are.
+    The approximate shape stacks 1-3 boxes (the convex hull of the horizontal outline fills >= 92 %
+    of its bounding box) or cylinders (round and polygonal parts), fitted to horizontal sections
+    of the mesh at ``levels`` heights and grouped where the section size changes (a screw: head
+    and shank) - Fig 2.4's primitives, derived from the mesh.
     """
     mesh = part.mesh
     lo, hi = mesh.bounds
@@ -280,19 +325,37 @@ def part_object(part, first_id: int, base: Pedestal, label: str | None = None) -
     mesh_offset = np.eye(4)
     mesh_offset[:3, 3] = [-cx, -cy, -lo[2]]
     height = max(float(ext[2]), 1e-3)
+    xy = mesh.vertices[:, :2] - [cx, cy]
+    r_hull = max(float(np.max(np.hypot(xy[:, 0], xy[:, 1]))), 1e-9)
     try:
         from scipy.spatial import ConvexHull
 
-        hull_area = ConvexHull(mesh.vertices[:, :2]).volume
-    except Exception:  # degenerate (flat) sections
+        hull_area = ConvexHull(xy).volume
+    except Exception:  # degenerate (flat) outlines
         hull_area = ext[0] * ext[1]
     fill = hull_area / max(ext[0] * ext[1], 1e-12)
-    round_ = abs(fill - math.pi / 4) < 0.06 and abs(ext[0] - ext[1]) < 0.1 * max(ext[0], ext[1])
-    if round_:
-        shape = (Primitive("cylinder", height, radius=float(max(ext[0], ext[1]) / 2)),)
-    else:
-        shape = (Primitive("box", height, size=(max(float(ext[0]), 1e-3), max(float(ext[1]), 1e-3))),)
-    foot = math.hypot(ext[0], ext[1]) / 2
+    # a box when the outline fills its bounding box; else a cylinder (round parts, and polygonal
+    # ones such as hex nuts with the radius of the circle of equal area, so corners cancel out)
+    round_ = fill < 0.92
+    radius_factor = min(1.0, math.sqrt(hull_area / math.pi) / r_hull) if round_ else 1.0
+    dz = height / levels
+    z = lo[2] + (np.arange(levels) + 0.5) * dz
+    sizes = _section_sizes(mesh, np.array([cx, cy]), z)
+    if not np.any(sizes):
+        sizes[:] = [ext[0] / 2, ext[1] / 2, math.hypot(ext[0], ext[1]) / 2]
+    key = sizes[:, 2] if round_ else sizes[:, 0] + sizes[:, 1]
+    shape = []
+    z0 = 0.0
+    for a, b in _split_levels(key):
+        h = (b - a) * dz
+        seg = sizes[a:b]
+        if round_:
+            shape.append(Primitive("cylinder", h, radius=max(radius_factor * float(seg[:, 2].max()), 5e-4), z0=z0))
+        else:
+            shape.append(Primitive("box", h, size=(max(2 * float(seg[:, 0].max()), 1e-3),
+                                                   max(2 * float(seg[:, 1].max()), 1e-3)), z0=z0))
+        z0 += h
+    foot = max(float(np.max(sizes[:, 2])), 1e-3)
     ped = base
     need = foot + base.marker_size / 2 + 0.004
     if need > base.ring_radius:
@@ -302,7 +365,7 @@ def part_object(part, first_id: int, base: Pedestal, label: str | None = None) -
                        marker_size=base.marker_size, n_markers=base.n_markers,
                        angle_offset_deg=base.angle_offset_deg)
     return ObjectModel(label=label or part.id, name=getattr(part, "name", part.id),
-                       marker_ids=tuple(range(first_id, first_id + ped.n_markers)), shape=shape, pedestal=ped,
+                       marker_ids=tuple(range(first_id, first_id + ped.n_markers)), shape=tuple(shape), pedestal=ped,
                        feature="product part", part_id=part.id, mesh_offset=mesh_offset)
 
 
