@@ -125,6 +125,25 @@ def main(argv: list[str]) -> int:
             result["plan"].append({"case": case, "step": r["step"], "posture": r["direction"], "fixed_part": r["fixed_part"],
                                    "up": r["posture"].up, "kept": r["kept"], "held": r["held"], "trials": r["trials"]})
 
+    # belt_drive with the sequence planner's order: each step's fixed posture under its assembly load
+    # (information: Algorithm 1 picks by CoG, it does not know the jig's holding limits)
+    from arcell.fixing.service import planned_sequence
+
+    bd = load_product("belt_drive")
+    seq, removal = planned_sequence(bd)
+    bd_plan = planner.plan("belt_drive", seq, removal)
+    rng = np.random.default_rng(vp.seed + 3)
+    held = [v.assembly_load_trial(cell, bd, pz, vp, rng)["held"] for pz in v.plan_postures(bd_plan)]
+    fails = [f"{s.index}:{s.bottom_part}({s.up} up, {len(s.fixed_parts)} on the jig)"
+             for s, h in zip(bd_plan.steps, held) if not h]
+    print(f"belt_drive ({len(bd.parts)} parts, planned sequence): {len(bd_plan.steps)} steps planned, "
+          f"{sum(s.kind == 'new' for s in bd_plan.steps)} start a subassembly; fixed posture held under "
+          f"the step's load (10 N down + 2 N sideways at the top) in {sum(held)}/{len(held)}")
+    if fails:
+        print(f"  not held: {', '.join(fails)}")
+    result["belt_drive"] = {"steps": len(bd_plan.steps), "held": sum(held), "not_held": fails,
+                            "new_subassemblies": sum(s.kind == "new" for s in bd_plan.steps)}
+
     timing = time_planner()
     print(f"planner timing, {timing['parts']} parts with known relations: median {timing['median_ms']:.2f} ms, "
           f"max {timing['max_ms']:.2f} ms (target <= 100 ms; shared machine, other load)")
