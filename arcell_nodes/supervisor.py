@@ -19,6 +19,7 @@ from arcell.supervision import NodeSpec, Supervisor, SupervisorParams
 
 PARAMS_CLASS = SupervisorParams
 PING_RESEND_S = 1.0  # a request sent before the new server matched is lost: ask again
+DISCOVERY_SETTLE_S = 1.0  # a fresh participant has seen the live graph after about this long
 
 
 class GraphProbe:
@@ -32,6 +33,7 @@ class GraphProbe:
     """
 
     def __init__(self, node_name: str = "supervisor"):
+        self._created = time.monotonic()
         self._context = rclpy.Context()
         rclpy.init(args=[], context=self._context)
         self.node = rclpy.create_node(node_name, context=self._context, start_parameter_services=False)
@@ -42,6 +44,7 @@ class GraphProbe:
         self._lock = threading.Lock()
         self._clients: dict[str, object] = {}
         self._pings: dict[str, dict] = {}
+        self._beats: dict[str, dict] = {}
 
     def _spin(self) -> None:
         try:
@@ -51,10 +54,11 @@ class GraphProbe:
 
     def begin(self, spec: NodeSpec) -> None:
         with self._lock:
-            if spec.readiness.ping and spec.name not in self._clients:
+            if (spec.readiness.ping or spec.liveness_timeout_s > 0) and spec.name not in self._clients:
                 self._clients[spec.name] = self.node.create_client(
                     ListParameters, f"/{spec.name}/list_parameters")
             self._pings[spec.name] = {"future": None, "sent": 0.0, "ok": False}
+            self._beats[spec.name] = {"future": None, "sent": 0.0, "last": None}
 
     def check(self, spec: NodeSpec) -> list[str]:
         r, name = spec.readiness, spec.name
@@ -94,6 +98,50 @@ class GraphProbe:
                 st["sent"] = now
             return False
 
+    def conflict(self, spec: NodeSpec, timeout_s: float = 1.5) -> str | None:
+        """Before a first start: is a live node of this name already in the graph (another cell)?
+
+        Readiness goes by node name, so a second live instance would make the new one look ready.
+        Stale entries of a killed instance do not count: only a node that answers is live.
+        """
+        settle = DISCOVERY_SETTLE_S - (time.monotonic() - self._created)
+        if settle > 0:
+            time.sleep(settle)
+        if spec.name not in {n for n, ns in self.node.get_node_names_and_namespaces() if ns == "/"}:
+            return None
+        with self._lock:
+            client = self._clients.get(spec.name)
+            if client is None:
+                client = self._clients[spec.name] = self.node.create_client(
+                    ListParameters, f"/{spec.name}/list_parameters")
+        if not client.wait_for_service(timeout_sec=timeout_s):
+            return None
+        done = threading.Event()
+        fut = client.call_async(ListParameters.Request(depth=1))
+        fut.add_done_callback(lambda _f: done.set())
+        if done.wait(timeout_s) and fut.exception() is None and fut.result() is not None:
+            return (f"a node named {spec.name!r} is already running on ROS_DOMAIN_ID="
+                    f"{self._context.get_domain_id()} (another cell or a left-over process?)")
+        fut.cancel()
+        return None
+
+    def heartbeat(self, spec: NodeSpec) -> float | None:
+        """Monotonic time ``spec``'s node last answered ``~/list_parameters``; pings about once a second."""
+        with self._lock:
+            st = self._beats.setdefault(spec.name, {"future": None, "sent": 0.0, "last": None})
+            fut, now = st["future"], time.monotonic()
+            if fut is not None and fut.done():
+                if fut.exception() is None and fut.result() is not None:
+                    st["last"] = now
+                st["future"] = fut = None
+            client = self._clients.get(spec.name)
+            if client is not None and (fut is None or now - st["sent"] > PING_RESEND_S):
+                if fut is not None:
+                    fut.cancel()
+                st["future"] = client.call_async(ListParameters.Request(depth=1))
+                st["sent"] = now
+            return st["last"]
+
     def close(self) -> None:
         try:
             self._executor.shutdown(timeout_sec=1.0)
@@ -108,7 +156,7 @@ class CellSupervisor(Supervisor):
 
     def __init__(self, specs: Sequence[NodeSpec], run_dir: str | Path, **kw):
         probe = kw.pop("graph_probe", None)
-        self._own_probe = probe is None and any(s.readiness.needs_graph for s in specs)
+        self._own_probe = probe is None and any(s.readiness.needs_graph or s.liveness_timeout_s > 0 for s in specs)
         if self._own_probe:
             probe = GraphProbe()
         try:

@@ -2,7 +2,7 @@
 # ROS 2 params form. Top-level keys are defaults for every node; node.<name>.<key> overrides one
 # (keys: topics, services, ping, log_pattern, settle_s, module, params_file, ros_args,
 #  ready_timeout_s, grace_s, max_restarts, backoff_initial_s, backoff_factor, backoff_max_s,
-#  stable_after_s, start_retries). Readiness = every listed topic/service is in the ROS graph for that
+#  stable_after_s, start_retries, liveness_timeout_s). Readiness = every listed topic/service is in the ROS graph for that
 # node and (ping) the node answers its ~/list_parameters service. Shutdown runs in reverse order.
 supervisor:
   ros__parameters:
@@ -16,6 +16,7 @@ supervisor:
     stable_after_s: 30.0
     start_retries: 0
     ping: true
+    liveness_timeout_s: 0.0  # > 0: kill + restart a ready node that answers no ping this long (hung)
     poll_period_s: 0.05
     chaos_targets: [detector, sequence_planner]
     chaos_first_after_s: 5.0

@@ -85,6 +85,10 @@ class Readiness:
 class NodeSpec:
     """One supervised OS process.
 
+    ``liveness_timeout_s`` > 0: a ready node that answers no heartbeat (the graph probe's ping) for
+    that long counts as hung and is killed and restarted. Off by default: a node busy in a long
+    callback on a single-threaded executor does not answer either.
+
     With an empty ``cmd`` the command is
     ``python -m <module> --ros-args --params-file <params_file> -r __node:=<name> <ros_args...>``.
     """
@@ -98,12 +102,15 @@ class NodeSpec:
     restart: RestartPolicy = field(default_factory=RestartPolicy)
     grace_s: float = 5.0
     env: Mapping[str, str] = field(default_factory=dict)
+    liveness_timeout_s: float = 0.0
 
     def __post_init__(self):
         if not self.name or not self.name.replace("_", "").isalnum():
             raise ValueError(f"node name must be an identifier, got {self.name!r}")
         if self.grace_s < 0:
             raise ValueError("grace_s must be >= 0")
+        if self.liveness_timeout_s < 0:
+            raise ValueError("liveness_timeout_s must be >= 0 (0: off)")
 
     @property
     def module_name(self) -> str:
@@ -133,6 +140,7 @@ class SupervisorParams:
     stable_after_s: float = doc("a node up this long gets its restart budget back", default=30.0)
     start_retries: int = doc("retries of a node that fails its very first start", default=0)
     ping: bool = doc("ready only once the node answers ~/list_parameters", default=True)
+    liveness_timeout_s: float = doc("restart a ready node that answers no ping this long (0: off)", default=0.0)
     poll_period_s: float = doc("how often processes and probes are checked", default=0.05)
     chaos_targets: list[str] = doc("nodes --chaos SIGKILLs, once each", default_factory=list)
     chaos_first_after_s: float = doc("seconds after bring-up of the first chaos kill", default=5.0)
@@ -167,6 +175,7 @@ _NODE_KEYS: dict[str, type] = {
     "ros_args": list[str], "log_pattern": str, "settle_s": float, "ping": bool,
     "ready_timeout_s": float, "grace_s": float, "max_restarts": int, "backoff_initial_s": float,
     "backoff_factor": float, "backoff_max_s": float, "stable_after_s": float, "start_retries": int,
+    "liveness_timeout_s": float,
 }
 
 
@@ -203,6 +212,7 @@ def node_spec(cfg: SupervisorParams, name: str, params_dir: str | Path | None = 
             stable_after_s=get("stable_after_s"), start_retries=get("start_retries"),
         ),
         grace_s=float(get("grace_s")),
+        liveness_timeout_s=float(get("liveness_timeout_s")),
     )
 
 

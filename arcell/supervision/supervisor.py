@@ -45,6 +45,12 @@ class GraphProbe(Protocol):
     def check(self, spec: NodeSpec) -> list[str]:
         """Unmet conditions of ``spec.readiness`` (topics, services, ping); empty when ready."""
 
+    def heartbeat(self, spec: NodeSpec) -> float | None:
+        """Monotonic time the node last answered a ping (keeps pinging); None if never. Optional."""
+
+    def conflict(self, spec: NodeSpec) -> str | None:
+        """Why ``spec`` must not be started (a live node of that name exists), or None. Optional."""
+
 
 class StartError(RuntimeError):
     """A node could not be started; ``node`` names it, ``reason`` says why (with its log tail)."""
@@ -104,7 +110,7 @@ class Supervisor:
             raise ValueError("no nodes to supervise")
         if len(set(names)) != len(names):
             raise ValueError(f"node names must be unique: {names}")
-        needs = [s.name for s in specs if s.readiness.needs_graph]
+        needs = [s.name for s in specs if s.readiness.needs_graph or s.liveness_timeout_s > 0]
         if needs and graph_probe is None:
             raise ValueError(f"nodes {needs} have topic/service/ping readiness checks: pass a graph_probe")
         self.run_dir = Path(run_dir)
@@ -149,6 +155,13 @@ class Supervisor:
                              f"module(s) not importable: {mods} (node(s) {', '.join(missing)} not written yet?)")
         self._ensure_monitor()
         for name in self._order:
+            spec = self._nodes[name].spec
+            if spec.readiness.needs_graph and hasattr(self.probe, "conflict"):
+                why = self.probe.conflict(spec)
+                if why:
+                    self.events.add(ev.START_FAILED, name, reason=why)
+                    self.stop()
+                    raise StartError(name, why)
             with self._lock:
                 if self._stop_requested.is_set():
                     break
@@ -356,7 +369,7 @@ class Supervisor:
                 return
         n.spawned_mono = time.monotonic()
         n.log_matched = False
-        if self.probe is not None and spec.readiness.needs_graph:
+        if self.probe is not None and (spec.readiness.needs_graph or spec.liveness_timeout_s > 0):
             self.probe.begin(spec)
         self.events.add(ev.SPAWN, spec.name, pid=n.proc.pid, start=n.starts)
         log.info("started %s (pid %d, start #%d)", spec.name, n.proc.pid, n.starts)
@@ -403,8 +416,21 @@ class Supervisor:
             rc = n.proc.poll()
             if rc is not None:
                 self._on_exit(n, rc, now)
-            elif n.restarts and now - n.ready_mono >= n.spec.restart.stable_after_s:
+                return
+            if n.restarts and now - n.ready_mono >= n.spec.restart.stable_after_s:
                 n.restarts = 0  # up long enough: the restart budget is back
+            timeout = n.spec.liveness_timeout_s
+            if timeout > 0 and self.probe is not None and hasattr(self.probe, "heartbeat"):
+                seen = self.probe.heartbeat(n.spec)
+                quiet = now - max(n.ready_mono, seen or 0.0)
+                if quiet > timeout:
+                    _signal_group(n.proc, signal.SIGKILL)
+                    try:
+                        rc = n.proc.wait(5.0)
+                    except subprocess.TimeoutExpired:
+                        rc = None
+                    n.proc, n.last_rc = None, rc
+                    self._on_failure(n, f"hung: no heartbeat answer for {quiet:.1f} s (killed)", now, rc)
         elif n.state in (PENDING, BACKOFF) and n.launch and not self._stopping and now >= n.next_start_mono:
             self._spawn(n)
 
@@ -509,14 +535,28 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
 
 
 def terminate(proc: subprocess.Popen, grace_s: float) -> tuple[int | None, str]:
-    """SIGINT, wait ``grace_s``; SIGTERM, wait; SIGKILL. Returns (return code, what ended it). Unlocked."""
-    if proc.poll() is not None:
-        return proc.returncode, "exited"
-    for sig, wait_s, how in ((signal.SIGINT, grace_s, "sigint"), (signal.SIGTERM, TERM_WAIT_S, "sigterm"),
-                             (signal.SIGKILL, 10.0, "sigkill")):
-        _signal_group(proc, sig)
-        try:
-            return proc.wait(wait_s), how
-        except subprocess.TimeoutExpired:
-            continue
-    return proc.poll(), "unkillable"
+    """SIGINT, wait ``grace_s``; SIGTERM, wait; SIGKILL. Returns (return code, what ended it). Unlocked.
+
+    SIGINT and SIGTERM go to the node process only (as Ctrl-C would to a node run by hand): it shuts
+    its own helpers down. SIGKILL, and the sweep once the node is gone, hit its whole process group.
+    """
+    rc, how = proc.poll(), "exited"
+    if rc is None:
+        for sig, wait_s, name in ((signal.SIGINT, grace_s, "sigint"), (signal.SIGTERM, TERM_WAIT_S, "sigterm"),
+                                  (signal.SIGKILL, 10.0, "sigkill")):
+            if sig == signal.SIGKILL:
+                _signal_group(proc, sig)
+            else:
+                proc.send_signal(sig)
+            try:
+                rc, how = proc.wait(wait_s), name
+                break
+            except subprocess.TimeoutExpired:
+                continue
+        else:
+            return proc.poll(), "unkillable"
+    try:  # helpers the node left behind
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+    return rc, how

@@ -6,6 +6,7 @@ exists); the tiny-node tests check the same machinery in a second.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import math
@@ -107,6 +108,27 @@ def test_tiny_node_is_ready_from_the_graph_and_restored_after_sigkill(ros_node, 
     assert [(e.detail["returncode"], e.detail["how"]) for e in stopped] == [(0, "sigint")]
 
 
+def test_hung_node_is_detected_by_heartbeat_and_restarted(ros_node, tmp_path):
+    from std_srvs.srv import Trigger
+
+    from arcell_nodes.supervisor import CellSupervisor
+
+    tiny = dataclasses.replace(tiny_spec(write_tiny_params(tmp_path / "tiny.yaml", 20.0)), liveness_timeout_s=2.5)
+    sup = CellSupervisor([tiny], tmp_path / "run")
+    try:
+        assert sup.start()
+        old = sup.pid("tiny")
+        hang = ros_node.create_client(Trigger, "/tiny/hang")
+        assert hang.wait_for_service(timeout_sec=10)
+        hang.call_async(Trigger.Request())  # never answered
+        crash = sup.events.wait_for(lambda e: e.kind == "crash", 20)
+        assert crash is not None and "hung" in crash.detail["reason"]
+        assert sup.wait_ready("tiny", 30) and sup.pid("tiny") != old
+    finally:
+        sup.stop()
+    assert "hanging on purpose" in sup.log_path("tiny").read_text()
+
+
 def test_arcell_up_duration_exits_zero_and_a_wrong_param_type_names_the_node(tmp_path):
     good = write_tiny_params(tmp_path / "good.yaml", 20.0)
     bad = write_tiny_params(tmp_path / "bad.yaml", "fast")
@@ -125,6 +147,24 @@ def test_arcell_up_duration_exits_zero_and_a_wrong_param_type_names_the_node(tmp
     r = arcell_up("--config", str(cfg_bad), "--duration", "1.5", "--run-dir", str(tmp_path / "run_bad"))
     assert r.returncode == 1
     assert "node 'tiny' could not start" in r.stderr and "rate_hz" in r.stderr
+
+
+def test_a_second_live_node_of_the_same_name_is_refused(tmp_path):
+    from arcell.supervision import StartError
+    from arcell_nodes.supervisor import CellSupervisor
+
+    params = write_tiny_params(tmp_path / "tiny.yaml", 20.0)
+    first = CellSupervisor([tiny_spec(params)], tmp_path / "run1")
+    second = CellSupervisor([tiny_spec(params)], tmp_path / "run2")
+    try:
+        assert first.start()
+        with pytest.raises(StartError, match="already running") as err:
+            second.start()
+        assert err.value.node == "tiny" and second.status()["tiny"]["starts"] == 0
+        assert first.state("tiny") == "ready"
+    finally:
+        second.stop()
+        first.stop()
 
 
 def test_arcell_up_names_nodes_that_do_not_exist(tmp_path):
@@ -167,13 +207,17 @@ def _rate(stamps: list[float]) -> float:
     return (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 else 0.0
 
 
-@pytest.fixture(scope="module")
+CELL_NODES = ["cell_sim", "annotator"]  # the simulator and a node that consumes its images
+
+
+@pytest.fixture(scope="class")
 def cell(tmp_path_factory):
-    """cell_sim brought up by the supervisor from params/supervisor.yaml (its readiness probes)."""
+    """cell_sim + annotator brought up by the supervisor from params/supervisor.yaml (its readiness probes)."""
     from arcell_nodes.supervisor import CellSupervisor
 
-    (spec,) = specs_from_config(load_config(), ["cell_sim"])
-    sup = CellSupervisor([spec], tmp_path_factory.mktemp("cell") / "run")
+    specs = specs_from_config(load_config(), CELL_NODES)
+    assert [s.name for s in specs] == CELL_NODES
+    sup = CellSupervisor(specs, tmp_path_factory.mktemp("cell") / "run")
     try:
         assert sup.start()
         yield sup
@@ -182,83 +226,96 @@ def cell(tmp_path_factory):
 
 
 @needs_cell_sim
-def test_cell_streams_at_the_configured_rates_and_obeys_commands(cell, ros_node):
-    from sensor_msgs.msg import Image, JointState
-    from std_msgs.msg import Float64
-    from std_srvs.srv import SetBool
-    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+class TestCellThroughTheSupervisor:
+    """One cell (cell_sim + annotator) brought up by the supervisor for these tests (stopped before the CLI
+    tests start theirs)."""
 
-    from arcell_msgs_py import names
-    from arcell_msgs_py.joints import joint_state_from_msg
+    def test_cell_streams_at_the_configured_rates_and_obeys_commands(self, cell, ros_node):
+        from sensor_msgs.msg import Image, JointState
+        from std_msgs.msg import Float64, String
+        from std_srvs.srv import SetBool
+        from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-    p = _sim_params()
-    joints, images = Counter(), {c: Counter() for c in names.CAMERAS}
-    ros_node.create_subscription(JointState, names.JOINT_STATES, joints, names.QOS_SENSOR)
-    for cam in names.CAMERAS:
-        ros_node.create_subscription(Image, names.image_topic(cam), images[cam], names.QOS_SENSOR)
-    t0 = time.monotonic()
-    assert wait_for(lambda: len(joints.since(t0)) > 0 and all(len(c.since(t0)) > 0 for c in images.values()),
-                    60, ros_node)
-    t1 = time.monotonic()
-    wait_for(lambda: False, 4.0, ros_node)
-    js_rate = _rate([t for t, _ in joints.msgs if t >= t1])
-    cam_rates = {c: _rate([t for t, _ in images[c].msgs if t >= t1]) for c in names.CAMERAS}
-    print(f"joint_states {js_rate:.1f} Hz, cameras {cam_rates}")
-    # arrival rates on a loaded 2-core machine: within a factor of the configured ones
-    js_cfg = float(p.get("joint_state_rate_hz", 50.0))
-    cam_cfg = float(p.get("camera_rate_hz", 10.0))
-    assert 0.4 * js_cfg <= js_rate <= 1.5 * js_cfg
-    for cam, r in cam_rates.items():
-        assert 0.3 * cam_cfg <= r <= 1.5 * cam_cfg, cam
-    img = images["overhead"].last()
-    assert img.width > 0 and img.height > 0 and len(img.data) == img.step * img.height
+        from arcell_msgs_py import detections, names
+        from arcell_msgs_py.joints import joint_state_from_msg
 
-    def position(name: str) -> float:
-        s = joint_state_from_msg(joints.last())
-        return float(s.position[list(s.names).index(name)])
+        p = _sim_params()
+        joints, images, annotations = Counter(), {c: Counter() for c in names.CAMERAS}, Counter()
+        ros_node.create_subscription(JointState, names.JOINT_STATES, joints, names.QOS_SENSOR)
+        ros_node.create_subscription(String, names.ANNOTATIONS, annotations, names.QOS_SENSOR)
+        for cam in names.CAMERAS:
+            ros_node.create_subscription(Image, names.image_topic(cam), images[cam], names.QOS_SENSOR)
+        t0 = time.monotonic()
+        assert wait_for(lambda: len(joints.since(t0)) > 0 and all(len(c.since(t0)) > 0 for c in images.values()),
+                        60, ros_node)
+        t1 = time.monotonic()
+        wait_for(lambda: False, 4.0, ros_node)
+        js_rate = _rate([t for t, _ in joints.msgs if t >= t1])
+        cam_rates = {c: _rate([t for t, _ in images[c].msgs if t >= t1]) for c in names.CAMERAS}
+        print(f"joint_states {js_rate:.1f} Hz, cameras {cam_rates}")
+        # arrival rates on a loaded 2-core machine: within a factor of the configured ones
+        js_cfg = float(p.get("joint_state_rate_hz", 50.0))
+        cam_cfg = float(p.get("camera_rate_hz", 10.0))
+        assert 0.4 * js_cfg <= js_rate <= 1.5 * js_cfg
+        for cam, r in cam_rates.items():
+            assert 0.3 * cam_cfg <= r <= 1.5 * cam_cfg, cam
+        img = images["overhead"].last()
+        assert img.width > 0 and img.height > 0 and len(img.data) == img.step * img.height
+        # the annotator (the second node) turns the overhead stream into annotations
+        assert wait_for(lambda: annotations.since(t1), 20, ros_node)
+        ann = detections.detections_from_msg(annotations.last())
+        assert ann["header"]["frame_id"] == names.camera_frame("overhead")
 
-    arm = names.ARMS[0]
-    jn = names.arm_joint_names(arm)
-    j1 = position(jn[0])
-    stage0 = position(names.STAGE_JOINT)
-    traj = JointTrajectory(joint_names=jn)
-    target = [position(j) for j in jn]
-    target[0] = j1 + 0.4
-    pt = JointTrajectoryPoint(positions=target)
-    pt.time_from_start.sec = 1
-    traj.points.append(pt)
-    ros_node.create_publisher(JointTrajectory, names.arm_trajectory_topic(arm), names.QOS_COMMAND).publish(traj)
-    ros_node.create_publisher(Float64, names.STAGE_COMMAND, names.QOS_COMMAND).publish(Float64(data=stage0 + 0.5))
-    assert wait_for(lambda: abs(position(jn[0]) - (j1 + 0.4)) < 0.05, 30, ros_node), position(jn[0])
-    assert wait_for(lambda: abs(math.remainder(position(names.STAGE_JOINT) - stage0 - 0.5, 2 * math.pi)) < 0.05,
-                    30, ros_node)
+        def position(name: str) -> float:
+            s = joint_state_from_msg(joints.last())
+            return float(s.position[list(s.names).index(name)])
 
-    vac = ros_node.create_client(SetBool, names.JIG_VACUUM)
-    assert call(ros_node, vac, SetBool.Request(data=True)).success
-    assert call(ros_node, vac, SetBool.Request(data=False)).success
+        arm = names.ARMS[0]
+        jn = names.arm_joint_names(arm)
+        j1 = position(jn[0])
+        stage0 = position(names.STAGE_JOINT)
+        traj = JointTrajectory(joint_names=jn)
+        target = [position(j) for j in jn]
+        target[0] = j1 + 0.4
+        pt = JointTrajectoryPoint(positions=target)
+        pt.time_from_start.sec = 1
+        traj.points.append(pt)
+        ros_node.create_publisher(JointTrajectory, names.arm_trajectory_topic(arm), names.QOS_COMMAND).publish(traj)
+        ros_node.create_publisher(Float64, names.STAGE_COMMAND, names.QOS_COMMAND).publish(Float64(data=stage0 + 0.5))
+        assert wait_for(lambda: abs(position(jn[0]) - (j1 + 0.4)) < 0.05, 30, ros_node), position(jn[0])
+        assert wait_for(lambda: abs(math.remainder(position(names.STAGE_JOINT) - stage0 - 0.5, 2 * math.pi)) < 0.05,
+                        30, ros_node)
+
+        vac = ros_node.create_client(SetBool, names.JIG_VACUUM)
+        assert call(ros_node, vac, SetBool.Request(data=True)).success
+        assert call(ros_node, vac, SetBool.Request(data=False)).success
 
 
-@needs_cell_sim
-def test_sigkilled_cell_sim_is_restored_and_the_graph_works_again(cell, ros_node):
-    from sensor_msgs.msg import Image, JointState
-    from std_srvs.srv import SetBool
+    def test_sigkilled_cell_sim_is_restored_and_the_graph_works_again(self, cell, ros_node):
+        from sensor_msgs.msg import Image, JointState
+        from std_msgs.msg import String
+        from std_srvs.srv import SetBool
 
-    from arcell_msgs_py import names
+        from arcell_msgs_py import names
 
-    pid = cell.pid("cell_sim")
-    cell.kill("cell_sim", signal.SIGKILL, cause="test")
-    t_kill = time.monotonic()
-    assert cell.wait_ready("cell_sim", 120), cell.status()
-    assert cell.pid("cell_sim") != pid
-    joints, image = Counter(), Counter()
-    ros_node.create_subscription(JointState, names.JOINT_STATES, joints, names.QOS_SENSOR)
-    ros_node.create_subscription(Image, names.image_topic("overhead"), image, names.QOS_SENSOR)
-    assert wait_for(lambda: joints.since(t_kill) and image.since(t_kill), 60, ros_node)
-    vac = ros_node.create_client(SetBool, names.JIG_VACUUM)
-    assert call(ros_node, vac, SetBool.Request(data=True)).success
-    fault = cell.events.faults()[-1]
-    assert fault["node"] == "cell_sim" and fault["recovery_s"] is not None
-    print(f"cell_sim recovered {fault['recovery_s']:.2f} s after SIGKILL")
+        pid, annotator = cell.pid("cell_sim"), cell.pid("annotator")
+        cell.kill("cell_sim", signal.SIGKILL, cause="test")
+        t_kill = time.monotonic()
+        assert cell.wait_ready("cell_sim", 120), cell.status()
+        assert cell.pid("cell_sim") != pid
+        joints, image, annotations = Counter(), Counter(), Counter()
+        ros_node.create_subscription(JointState, names.JOINT_STATES, joints, names.QOS_SENSOR)
+        ros_node.create_subscription(Image, names.image_topic("overhead"), image, names.QOS_SENSOR)
+        ros_node.create_subscription(String, names.ANNOTATIONS, annotations, names.QOS_SENSOR)
+        # the new simulator streams, and the annotator (never restarted) gets its images again
+        assert wait_for(lambda: joints.since(t_kill) and image.since(t_kill) and annotations.since(t_kill),
+                        60, ros_node)
+        assert cell.pid("annotator") == annotator and cell.status()["annotator"]["starts"] == 1
+        vac = ros_node.create_client(SetBool, names.JIG_VACUUM)
+        assert call(ros_node, vac, SetBool.Request(data=True)).success
+        fault = cell.events.faults()[-1]
+        assert fault["node"] == "cell_sim" and fault["recovery_s"] is not None
+        print(f"cell_sim recovered {fault['recovery_s']:.2f} s after SIGKILL")
 
 
 @needs_cell_sim

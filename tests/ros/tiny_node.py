@@ -4,19 +4,21 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from dataclasses import dataclass
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float64
-from std_srvs.srv import SetBool
+from std_srvs.srv import SetBool, Trigger
 
 from arcell.params import doc
 from arcell_msgs_py.params import ParamBinding
 
 TOPIC = "/tiny/heartbeat"  # Float64: the process id, so a test tells instances apart
 SERVICE = "/tiny/toggle"
+HANG = "/tiny/hang"  # Trigger: the callback never returns, so the node stops answering (a hung node)
 
 
 @dataclass(frozen=True)
@@ -35,11 +37,17 @@ class TinyNode(Node):
         self.flag = False
         self.pub = self.create_publisher(Float64, TOPIC, 10)
         self.srv = self.create_service(SetBool, SERVICE, self.on_toggle)
+        self.hang = self.create_service(Trigger, HANG, self.on_hang)
         self.timer = self.create_timer(1.0 / self.binding.params.rate_hz, self.tick)
         self.get_logger().info("tiny node up")
 
     def tick(self):
         self.pub.publish(Float64(data=float(os.getpid())))
+
+    def on_hang(self, req, resp):
+        self.get_logger().warn("hanging on purpose")
+        while True:
+            time.sleep(1.0)
 
     def on_toggle(self, req, resp):
         self.flag = bool(req.data)

@@ -224,6 +224,29 @@ def test_kill_of_unknown_or_stopped_node_is_a_clear_error(tmp_path):
         sup.kill("a")
 
 
+class SilentProbe:
+    """A graph probe whose node never answers a heartbeat."""
+
+    def begin(self, spec):
+        pass
+
+    def check(self, spec):
+        return []
+
+    def heartbeat(self, spec):
+        return None
+
+
+def test_a_node_that_stops_answering_heartbeats_is_killed_and_restarted(tmp_path):
+    hung = NodeSpec("hung", cmd=(sys.executable, "-c", SERVE, "hung", str(tmp_path / "o.txt")),
+                    readiness=READY_LOG, restart=FAST, liveness_timeout_s=0.3)
+    with Supervisor([hung], tmp_path / "run", graph_probe=SilentProbe()) as sup:
+        crash = sup.events.wait_for(lambda e: e.kind == ev.CRASH, 10)
+        assert crash is not None and "hung" in crash.detail["reason"]
+        assert sup.wait_ready("hung", 10)
+    assert sup.status()["hung"]["starts"] >= 2
+
+
 def test_graph_readiness_needs_a_probe(tmp_path):
     with pytest.raises(ValueError, match="graph_probe"):
         Supervisor([NodeSpec("a", readiness=Readiness(topics=("/x",)))], tmp_path)
