@@ -15,6 +15,7 @@ warning or success=False and the reason; the node keeps its state and keeps serv
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -39,8 +40,9 @@ from arcell_msgs_py.joints import JointSample, joint_state_to_msg, trajectory_fr
 from arcell_msgs_py.params import ParamBinding
 from arcell_msgs_py.stamps import header, time_to_msg
 from sim.cell import Cell
+from sim.commands import CommandServer
 from sim.params import CellParams
-from sim.render_worker import Frame, RenderWorker
+from sim.render_worker import Frame, RenderWorker, close_all
 
 PARAMS_CLASS = CellParams
 _MAX_CATCHUP_S = 0.1  # real-time mode: never run more than this much sim time in one tick
@@ -58,13 +60,18 @@ class CellSimNode(Node):
         super().__init__(names.CELL_SIM)
         self.binding = ParamBinding(self, CellParams, on_change=self._on_params)
         P = self.binding.params
-        self.cell = Cell(P)
+        # with render workers the physics process renders only as a fallback: skip the EGL plugin there
+        self.cell = Cell(dataclasses.replace(P, renderer="tiny") if P.render_workers else P)
+        self.commands = CommandServer(self.cell)
+        self._applied_params = P
         log = self.get_logger()
         self.workers: dict[str, RenderWorker] = {}
         if P.render_workers:
             try:
-                for cam in names.CAMERAS:
-                    self.workers[cam] = RenderWorker(P, [cam])
+                for cam in names.CAMERAS:  # start them in parallel, then wait
+                    self.workers[cam] = RenderWorker(P, [cam], wait=False)
+                for w in self.workers.values():
+                    w.wait_ready()
             except Exception as exc:  # e.g. no /dev/shm: render inline instead
                 log.warning(f"render workers unavailable ({exc}); rendering in the physics process")
                 self._close_workers()
@@ -96,6 +103,7 @@ class CellSimNode(Node):
         self.create_service(AddDiagnostics, names.SPAWN_PART, self._on_spawn)
         self.create_service(AddDiagnostics, names.REMOVE_PART, self._on_remove)
         self.create_service(Trigger, names.RESET_CELL, self._on_reset)
+        self.create_service(AddDiagnostics, names.CELL_COMMAND, self._on_command)
 
         self._publish_part_ids()
         self._wall0 = time.monotonic()
@@ -109,7 +117,9 @@ class CellSimNode(Node):
 
     # ------------------------------------------------------------------ params
     def _on_params(self, params: CellParams) -> None:
-        changed = [f for f in params.__dataclass_fields__ if getattr(params, f) != getattr(self.cell.params, f)]
+        old = self._applied_params
+        self._applied_params = params
+        changed = [f for f in params.__dataclass_fields__ if getattr(params, f) != getattr(old, f)]
         later = [f for f in changed if f not in _LIVE_FIELDS]
         if later:
             self.get_logger().warning(f"parameter(s) {later} {_RESTART_FIELDS_NOTE}")
@@ -294,6 +304,8 @@ class CellSimNode(Node):
     def _on_remove(self, req, res):
         try:
             d = schemas.loads(schemas.REMOVE_PART, req.load_namespace)
+            self.cell.part_pose(d["id"])  # ValueError for an unknown id, before anything changes
+            self.commands.part_removed(d["id"])
             self.cell.remove_part(d["id"])
         except ValueError as exc:
             res.success, res.message = False, f"cannot remove part: {exc}"
@@ -305,14 +317,32 @@ class CellSimNode(Node):
 
     def _on_reset(self, req, res):
         self.cell.reset()
+        self.commands.reset()
         self._publish_part_ids()
         res.success, res.message = True, "cell reset"
         return res
 
+    def _on_command(self, req, res):
+        try:
+            d = schemas.loads(schemas.CELL_COMMAND, req.load_namespace)
+            out = self.commands.handle(d)
+            res.message = schemas.dumps(schemas.CELL_COMMAND_RESULT, out)
+        except ValueError as exc:  # SchemaError, bad op or arguments
+            res.success, res.message = False, f"cell command failed: {exc}"
+            self.get_logger().warning(res.message)
+            return res
+        except Exception as exc:  # noqa: BLE001 - a pybullet error must not end the node
+            res.success, res.message = False, f"cell command failed: {type(exc).__name__}: {exc}"
+            self.get_logger().error(res.message)
+            return res
+        if d["op"] in ("place", "forget"):
+            self._publish_part_ids()
+        res.success = True
+        return res
+
     # ------------------------------------------------------------------ shutdown
     def _close_workers(self) -> None:
-        for w in self.workers.values():
-            w.close()
+        close_all(self.workers.values())
         self.workers = {}
 
     def destroy_node(self):

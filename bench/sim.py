@@ -47,7 +47,7 @@ MASK = True
 def run_mode(mode: str, params, seconds: float) -> dict:
     from sim.cell import Cell
     from sim.names import CAMERAS
-    from sim.render_worker import RenderWorker
+    from sim.render_worker import RenderWorker, close_all
 
     cell = Cell(params, render_only=False)
     _scene(cell)
@@ -87,8 +87,7 @@ def run_mode(mode: str, params, seconds: float) -> dict:
             frames += len(out)
             render_s += [f.render_s for f in out]
     wall = time.perf_counter() - t0
-    for w in workers.values():
-        w.close()
+    close_all(workers.values())
     cell.close()
     sim_s = n_steps / hz
     return {"mode": mode, "sim_s": sim_s, "wall_s": wall, "rtf": sim_s / wall, "frames": frames,

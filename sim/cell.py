@@ -141,6 +141,7 @@ class Cell:
 
     def __init__(self, params: CellParams | None = None, client=None, render_only: bool = False):
         self.params = params or CellParams()
+        self._own_client = client is None
         self.client = client or bullet_client.BulletClient(connection_mode=p.DIRECT)
         self.render_only = render_only
         self.rng = np.random.default_rng(self.params.seed)
@@ -971,6 +972,9 @@ class Cell:
         self.set_stage_angle(0.0)
 
     def close(self) -> None:
+        """Disconnect the physics client (when this cell created it)."""
+        if not self._own_client:
+            return
         try:
             self.client.disconnect()
         except Exception:  # already gone

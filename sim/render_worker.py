@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,19 @@ class Frame:
 
 
 def _serve(conn, params: CellParams, cameras: list[str], threads: int) -> None:
+    import signal
+
+    # Ctrl-C of the process group is for the parent; the worker ends when its pipe closes or says stop
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        _loop(conn, params, cameras, threads)
+    except (EOFError, BrokenPipeError, ConnectionResetError):
+        pass  # the parent went away
+    finally:
+        conn.close()
+
+
+def _loop(conn, params: CellParams, cameras: list[str], threads: int) -> None:
     if threads > 0:
         os.environ["LP_NUM_THREADS"] = str(threads)  # llvmpipe (EGL) threads; before the plugin loads
     import time
@@ -40,10 +54,7 @@ def _serve(conn, params: CellParams, cameras: list[str], threads: int) -> None:
     cell = Cell(params, render_only=True)
     conn.send(("ready", os.getpid()))
     while True:
-        try:
-            msg = conn.recv()
-        except EOFError:
-            break
+        msg = conn.recv()
         if msg[0] == "stop":
             break
         _, stamp, state, specs, with_mask, with_depth = msg
@@ -55,16 +66,16 @@ def _serve(conn, params: CellParams, cameras: list[str], threads: int) -> None:
                 rgb, mask, depth = cell.render(cam, mask=with_mask)
                 out.append(Frame(cam, stamp, rgb, mask, depth if with_depth else None, cell.camera_pose(cam),
                                  time.perf_counter() - t0))
-            conn.send(("frames", out))
         except Exception as exc:  # report, keep serving
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
-    conn.close()
+            continue
+        conn.send(("frames", out))
 
 
 class RenderWorker:
     """A process rendering ``cameras`` of a mirrored cell; one request in flight at a time."""
 
-    def __init__(self, params: CellParams, cameras: list[str], threads: int = 0, start_timeout: float = 60.0):
+    def __init__(self, params: CellParams, cameras: list[str], threads: int = 0, wait: bool = True):
         ctx = mp.get_context("spawn")  # never fork a process that runs DDS threads
         self._conn, child = ctx.Pipe()
         self.cameras = list(cameras)
@@ -72,14 +83,26 @@ class RenderWorker:
                                  name=f"render-{'-'.join(cameras)}")
         self._proc.start()
         child.close()
-        if not self._conn.poll(start_timeout):
-            self.close()
-            raise RuntimeError(f"render worker for {cameras} did not start")
-        kind, _ = self._conn.recv()
-        if kind != "ready":
-            raise RuntimeError(f"render worker for {cameras} failed: {_}")
         self._busy = False
+        self._ready = False
         self._specs_version = None
+        if wait:
+            self.wait_ready()
+
+    def wait_ready(self, timeout: float = 60.0) -> None:
+        """Block until the worker has built its mirror; RuntimeError if it does not come up."""
+        if self._ready:
+            return
+        if not self._conn.poll(timeout):
+            self.close()
+            raise RuntimeError(f"render worker for {self.cameras} did not start in {timeout:.0f} s")
+        try:
+            kind, detail = self._conn.recv()
+        except EOFError:
+            raise RuntimeError(f"render worker for {self.cameras} died while starting") from None
+        if kind != "ready":
+            raise RuntimeError(f"render worker for {self.cameras} failed: {detail}")
+        self._ready = True
 
     @property
     def busy(self) -> bool:
@@ -109,12 +132,38 @@ class RenderWorker:
             raise RuntimeError(payload)
         return payload
 
-    def close(self) -> None:
+    def request_stop(self) -> None:
+        """Ask the worker to end (it finishes the frame in hand first)."""
         try:
             self._conn.send(("stop",))
         except (OSError, BrokenPipeError):
             pass
-        self._proc.join(5)
+
+    def close(self, timeout: float = 3.0) -> None:
+        self.request_stop()
+        self._finish(time.monotonic() + timeout)
+
+    def _finish(self, deadline: float) -> None:
+        """Wait for the worker to end, reading any frame still in flight: a worker blocked sending a
+        megabyte frame into a pipe nobody reads would never see the stop."""
+        while self._proc.is_alive() and time.monotonic() < deadline:
+            try:
+                if self._conn.poll(0.05):
+                    self._conn.recv()
+            except (EOFError, OSError):  # the worker closed its end: it is on its way out
+                self._proc.join(max(0.0, deadline - time.monotonic()))
+                break
         if self._proc.is_alive():
             self._proc.terminate()
             self._proc.join(2)
+        self._conn.close()
+
+
+def close_all(workers, timeout: float = 3.0) -> None:
+    """Stop several workers in parallel."""
+    workers = list(workers)
+    for w in workers:
+        w.request_stop()
+    deadline = time.monotonic() + timeout
+    for w in workers:
+        w._finish(deadline)
