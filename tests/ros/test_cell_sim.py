@@ -118,6 +118,10 @@ def test_cell_sim_streams_obeys_commands_and_survives_bad_input(ros_node, tmp_pa
         assert r.success, r.message
         r = call(node, spawn, spawn_req({"id": "ghost", "mesh": str(tmp_path / "missing.stl")}))
         assert not r.success and "not found" in r.message
+        corrupt = tmp_path / "corrupt.stl"
+        corrupt.write_bytes(b"solid x\n facet garbage \x00\x01")
+        r = call(node, spawn, spawn_req({"id": "junk", "mesh": str(corrupt)}))
+        assert not r.success and r.message.startswith("cannot spawn part")
         r = call(node, spawn, AddDiagnostics.Request(load_namespace="{not json"))
         assert not r.success and "JSON" in r.message
         r = call(node, spawn, spawn_req({"id": "bar", "mesh": str(mesh)}))
@@ -162,4 +166,9 @@ def test_cell_sim_streams_obeys_commands_and_survives_bad_input(ros_node, tmp_pa
         assert proc.poll() is None
     finally:
         rc = stop(proc)
-    assert rc == 0, (tmp_path / "logs" / "cell_sim.log").read_text()[-3000:]
+    log = (tmp_path / "logs" / "cell_sim.log").read_text()
+    assert rc == 0, log[-3000:]
+    # each bad command was reported with its reason
+    for reason in ("unknown joint names ['no_such_joint']", "point 0 has 6 positions for 7 joints",
+                   "point 0 has NaN or inf positions", "stage angle must be finite, got nan"):
+        assert reason in log, reason
