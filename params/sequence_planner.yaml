@@ -9,5 +9,6 @@ sequence_planner:
     seed: 0
     engine: fast
     replan_generations: 20
+    replan_iterations: 3
     plan_on_start: true
     watch_period_s: 2.0

@@ -109,6 +109,8 @@ class SequencePlannerParams:
     engine: str = doc("'fast' NSGA-II loop or 'pymoo'", default="fast")
     replan_generations: int = doc("generations per run of a warm-started replan (the previous Pareto set seeds it)",
                                   default=20)
+    replan_iterations: int = doc("independent runs of a warm-started replan (each starts from the previous Pareto set)",
+                                 default=3)
     plan_on_start: bool = doc("plan the product once at start-up", default=True)
     watch_period_s: float = doc("how often a product folder is checked for changes on disk (0 = never)",
                                 default=2.0)
@@ -118,8 +120,8 @@ class SequencePlannerParams:
             raise ValueError("product must name a built-in product or a folder")
         if self.watch_period_s < 0:
             raise ValueError("watch_period_s must be >= 0")
-        if self.replan_generations < 1:
-            raise ValueError("replan_generations must be >= 1")
+        if self.replan_generations < 1 or self.replan_iterations < 1:
+            raise ValueError("replan_generations and replan_iterations must be >= 1")
         self.ga()  # validates the GA fields
 
     def ga(self) -> GAParams:
@@ -187,7 +189,8 @@ class SequencePlanner:
             same = len(prev & set(product.ids)) / max(len(product.ids), 1)
             if warm_start and self.data is not None and same >= 0.5:  # a variant, not another product
                 warm = solutions_from_dict(self.data)
-                ga = dataclasses.replace(ga, generations=self.params.replan_generations)
+                ga = dataclasses.replace(ga, generations=self.params.replan_generations,
+                                         iterations=self.params.replan_iterations)
             p = plan_product(product, ga, tol=self.tol, cache=self.cache, warm_start=warm,
                              progress=progress)
             data = plan_to_dict(p)

@@ -436,9 +436,15 @@ def _holes(r: _Rays, level: float):
     got = r.sections.get(level)
     if got is None:
         inside = ((r.layers < level).sum(axis=2) % 2) == 1
-        holes = ndimage.binary_fill_holes(inside) & ~inside
-        labels, n = ndimage.label(holes)
-        areas = np.bincount(labels.ravel(), minlength=n + 1)
+        # holes = components of the outside that do not reach the grid's border (binary_fill_holes'
+        # definition, same connectivity) in one labelling pass instead of its iterated dilation
+        lab, n = ndimage.label(~inside)
+        border = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+        remap = np.zeros(n + 1, dtype=np.int64)
+        hole_ids = np.setdiff1d(np.arange(1, n + 1), border)
+        remap[hole_ids] = np.arange(1, hole_ids.size + 1)
+        labels = remap[lab]
+        areas = np.bincount(labels.ravel(), minlength=hole_ids.size + 1)
         got = (labels, areas)
         r.sections[level] = got
     return got
