@@ -1,0 +1,595 @@
+"""Tray detector: find a product's parts lying in the cell's part tray, seen by the fixed overhead camera.
+
+ROS-free. ``ensure_tray_detector(product, cache_dir)`` renders training frames with ``sim.Cell``
+(render-only: the same scene, renderer and camera as the cell), trains a small CenterNet on the
+tray's region of interest and caches the checkpoint under a hash of the product's content and the
+settings. ``locate(ckpt, rgb, K, T_world_cam, table_z)`` returns the detections with the centre of
+each part projected onto a horizontal plane in the world.
+
+Classes: with ``grouping='part'`` (the default) one generic class ``part``: screws and washers are
+3-7 px wide in the overhead image, too small to tell apart, and the cell knows which part it
+presented; ``grouping='shape'`` gives one class per group of identical meshes (named after the
+group's first part id; ``part_class`` in the checkpoint maps every part id to its class).
+
+The detector's keypoint is trained on the image projection of the centre of the part's world
+bounding box (not the 2-D box centre), so projecting it onto the plane at the part's centre height
+gives the footprint centre without the parallax of the tray being ~0.4 m off the camera axis.
+That footprint centre is what ``arcell.cell.assembly.tray_presentation`` puts at slot + offset;
+``pose_at_located`` turns it back into a part pose.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from arcell.learning.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from arcell.learning.data import color_jitter
+from arcell.learning.models import (
+    CenterNet,
+    DetectorConfig,
+    centernet_loss,
+    decode,
+    gaussian_targets,
+    to_tensor,
+)
+
+log = logging.getLogger(__name__)
+
+TRAY_FORMAT = "arcell.tray_detector/1"
+GENERIC = "part"
+
+
+@dataclass(frozen=True)
+class TrayConfig:
+    """How a tray detector is trained. ``budget_s`` is split: ``render_share`` rendering, the rest training."""
+
+    grouping: str = "part"  # 'part' (one generic class) or 'shape' (identical meshes share a class)
+    budget_s: float = 240.0
+    render_share: float = 0.35
+    max_frames: int = 600
+    input_size: int = 192
+    width: int = 12
+    batch: int = 8
+    lr: float = 3e-3
+    seed: int = 0
+    threads: int = 1
+    max_parts: int = 3  # parts in the tray at once in a training frame
+    xy_jitter: float = 0.008  # m, presentation offset in training (the cell uses 4 mm)
+    recolor: float = 0.3  # share of training parts drawn in a random colour (the cell's default is orange)
+    arm_jitter: float = 0.35  # rad, joint noise of the arms (they pass over the tray)
+    lift: float = 0.02  # holder post height, as the executor presents parts
+
+    def __post_init__(self):
+        if self.grouping not in ("part", "shape"):
+            raise ValueError(f"grouping must be 'part' or 'shape', got {self.grouping!r}")
+        if self.budget_s <= 0 or not 0 < self.render_share < 1:
+            raise ValueError("budget_s > 0 and 0 < render_share < 1 required")
+        if self.input_size % 16 or self.input_size < 64:
+            raise ValueError("input_size must be a multiple of 16, >= 64")
+
+
+# ----------------------------------------------------------------------------- product content
+def _mesh_key(mesh) -> str:
+    v = np.round(np.asarray(mesh.vertices, np.float64), 6)
+    f = np.asarray(mesh.faces, np.int64)
+    return hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()[:16]
+
+
+def part_classes(product, grouping: str = "part") -> tuple[list[str], dict[str, str]]:
+    """(classes, part id -> class). 'shape': parts with identical meshes share the first one's id."""
+    if grouping == "part":
+        return [GENERIC], {p.id: GENERIC for p in product.parts}
+    first: dict[str, str] = {}
+    mapping = {}
+    for p in product.parts:
+        k = _mesh_key(p.mesh)
+        first.setdefault(k, p.id)
+        mapping[p.id] = first[k]
+    return list(dict.fromkeys(mapping.values())), mapping
+
+
+def product_hash(product, config: TrayConfig, cell_params=None) -> str:
+    """Hash of the part meshes, the training settings and the cell's camera/tray parameters."""
+    h = hashlib.sha1(TRAY_FORMAT.encode())
+    for p in product.parts:
+        h.update(p.id.encode() + _mesh_key(p.mesh).encode())
+    h.update(json.dumps(asdict(config), sort_keys=True).encode())
+    if cell_params is not None:
+        d = asdict(cell_params)
+        keep = {k: v for k, v in d.items() if k.startswith(("overhead", "tray", "renderer", "shadows", "camera"))}
+        h.update(json.dumps(keep, sort_keys=True, default=str).encode())
+    return h.hexdigest()[:16]
+
+
+# ----------------------------------------------------------------------------- geometry
+def axis_rotations() -> list[np.ndarray]:
+    """The 24 rotations that map axes onto axes ((3, 3) each), identity first."""
+    out = []
+    for perm in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)):
+        for signs in np.ndindex(2, 2, 2):
+            R = np.zeros((3, 3))
+            for i, (j, s) in enumerate(zip(perm, signs)):
+                R[i, j] = -1.0 if s else 1.0
+            if np.linalg.det(R) > 0:
+                out.append(R)
+    out.sort(key=lambda R: -np.trace(R))
+    return out
+
+
+def centre_of(vertices_local: np.ndarray, T_world_part: np.ndarray) -> np.ndarray:
+    """(3,) world centre of the axis-aligned world bounding box of a part's vertices (n, 3) at pose T."""
+    v = np.asarray(vertices_local, np.float64) @ T_world_part[:3, :3].T + T_world_part[:3, 3]
+    return (v.min(0) + v.max(0)) / 2
+
+
+def pose_at_located(T_nominal: np.ndarray, vertices_local: np.ndarray, xy_world) -> np.ndarray:
+    """T_nominal (4, 4) moved horizontally so the part's footprint centre is at ``xy_world`` (2,) m."""
+    T = np.array(T_nominal, dtype=np.float64, copy=True)
+    c = centre_of(vertices_local, T)
+    T[:2, 3] += np.asarray(xy_world, np.float64)[:2] - c[:2]
+    return T
+
+
+def project(K: np.ndarray, T_world_cam: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """points (n, 3) world -> (n, 2) px with K (3, 3) and world_T_optical (4, 4)."""
+    T = np.linalg.inv(T_world_cam)
+    pc = np.asarray(points, np.float64).reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
+    uv = pc @ np.asarray(K, np.float64).T
+    return uv[:, :2] / uv[:, 2:3]
+
+
+def pixel_to_plane(K: np.ndarray, T_world_cam: np.ndarray, uv, z: float) -> np.ndarray | None:
+    """Ray through pixel uv (2,) intersected with the plane z = const -> (3,) world point (None: parallel/behind)."""
+    d_cam = np.linalg.solve(np.asarray(K, np.float64), np.array([uv[0], uv[1], 1.0]))
+    d = T_world_cam[:3, :3] @ d_cam
+    o = T_world_cam[:3, 3]
+    if abs(d[2]) < 1e-9:
+        return None
+    t = (z - o[2]) / d[2]
+    return o + t * d if t > 0 else None
+
+
+def roi_of(K: np.ndarray, T_world_cam: np.ndarray, region: dict, image_wh: tuple[int, int]) -> tuple[int, int, int]:
+    """Square ROI (x0, y0, side) px covering the tray region (world box, see ``tray_region``)."""
+    x0, x1, y0, y1 = region["xy"]
+    pts = [[x, y, z] for x in (x0, x1) for y in (y0, y1) for z in (region["z"], region["z"] + region["height"])]
+    pts = np.array(pts)
+    T = np.linalg.inv(T_world_cam)
+    if np.any(pts @ T[2, :3] + T[2, 3] <= 0):
+        raise ValueError("the tray is not in this image (behind the camera)")
+    uv = project(K, T_world_cam, pts)
+    lo, hi = uv.min(0) - region["margin_px"], uv.max(0) + region["margin_px"]
+    w, h = image_wh
+    inside = np.clip(np.minimum(hi, (w, h)) - np.maximum(lo, 0), 0, None).prod()
+    if inside < 0.5 * np.prod(hi - lo):
+        raise ValueError(f"the tray is not in this image (projects to {lo.round()}..{hi.round()} px)")
+    side = int(math.ceil(max(hi - lo)))
+    c = (lo + hi) / 2
+    side = min(side, w, h)
+    ox = int(np.clip(round(c[0] - side / 2), 0, w - side))
+    oy = int(np.clip(round(c[1] - side / 2), 0, h - side))
+    return ox, oy, side
+
+
+def tray_region(cell) -> dict:
+    """World box of the tray top of a sim.Cell: xy (x0, x1, y0, y1), z (surface), height above it, margin."""
+    P = cell.params
+    tw = P.tray_pitch * (P.tray_rows + 0.5) / 2
+    tl = P.tray_pitch * (P.tray_cols + 0.5) / 2
+    z = float(cell.tray_slot_pose(0)[2, 3])
+    return {"xy": [P.tray_xy[0] - tw, P.tray_xy[0] + tw, P.tray_xy[1] - tl, P.tray_xy[1] + tl], "z": z,
+            "height": 0.08, "margin_px": 6}
+
+
+# ----------------------------------------------------------------------------- training frames
+class TrayScene:
+    """A render-only sim.Cell with one body per part shape, placed in tray slots per sample."""
+
+    def __init__(self, product, classes: list[str], part_class: dict[str, str], config: TrayConfig,
+                 cell_params=None, seed: int = 0):
+        os.environ.setdefault("LP_NUM_THREADS", "1")  # llvmpipe: one render thread per core otherwise
+        from sim.cell import Cell
+        from sim.params import CellParams
+
+        self.cell = Cell(cell_params or CellParams(), render_only=True)
+        self.config = config
+        self.rng = np.random.default_rng(seed)
+        self.classes = classes
+        self.K = self.cell.camera_model("overhead").K
+        self.T_cam = self.cell.camera_pose("overhead")
+        self.region = tray_region(self.cell)
+        self.n_slots = self.cell.params.tray_rows * self.cell.params.tray_cols
+        self.rotations = axis_rotations()
+        seen: dict[str, str] = {}
+        for p in product.parts:  # identical meshes render alike: one body each
+            seen.setdefault(_mesh_key(p.mesh), p.id)
+        self.parts = [product.part(pid) for pid in seen.values()]
+        self.label = {p.id: classes.index(part_class[p.id]) for p in self.parts}
+        self.bodies = {}
+        for i, p in enumerate(self.parts):
+            self.bodies[p.id] = self.cell.spawn_part(p.id, p.mesh, self._park(i))
+        self.home = np.asarray(self.cell.params.arm_home, np.float64)
+
+    def _park(self, i: int) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, 3] = [20.0 + 0.5 * i, 20.0, 0.0]
+        return T
+
+    def close(self) -> None:
+        self.cell.close()
+
+    def present(self, part, slot: int, R: np.ndarray, yaw: float, offset_xy) -> np.ndarray:
+        from arcell.cell.assembly import tray_presentation
+
+        return tray_presentation(_OnePart(part), part.id, R, self.cell.tray_slot_pose(slot), lift=self.config.lift,
+                                 yaw=yaw, offset_xy=offset_xy)
+
+    def sample(self, yaw_range: float = math.pi, xy_jitter: float | None = None, recolor: float | None = None,
+               arm_jitter: float | None = None, n_parts: int | None = None, parts: list | None = None) -> dict:
+        """One overhead frame: rgb (h, w, 3), and per visible part: label index, part id, mask box (4,),
+        keypoint (2,) px of the world box centre, centre (3,) world, slot."""
+        cfg, r, cell = self.config, self.rng, self.cell
+        xy_jitter = cfg.xy_jitter if xy_jitter is None else xy_jitter
+        recolor = cfg.recolor if recolor is None else recolor
+        arm_jitter = cfg.arm_jitter if arm_jitter is None else arm_jitter
+        for i, p in enumerate(self.parts):
+            cell.set_part_pose(p.id, self._park(i))
+        if parts is None:
+            k = n_parts or int(r.choice(np.arange(1, cfg.max_parts + 1), p=_decay(cfg.max_parts)))
+            k = min(k, len(self.parts), self.n_slots)
+            parts = [self.parts[j] for j in r.choice(len(self.parts), size=k, replace=False)]
+        slots = r.choice(self.n_slots, size=len(parts), replace=False)
+        placed = []
+        for p, slot in zip(parts, slots):
+            R = self.rotations[int(r.integers(len(self.rotations)))] if r.random() < 0.7 else self.rotations[0]
+            T = self.present(p, int(slot), R, float(r.uniform(-yaw_range, yaw_range)),
+                             r.uniform(-xy_jitter, xy_jitter, 2))
+            cell.set_part_pose(p.id, T)
+            rgba = [0.8, 0.5, 0.2, 1.0] if r.random() >= recolor else [*r.uniform(0.1, 0.95, 3), 1.0]
+            cell.client.changeVisualShape(self.bodies[p.id], -1, rgbaColor=rgba)
+            placed.append((p, int(slot), T))
+        for arm in ("left", "right"):
+            q = self.home + (r.normal(0, arm_jitter, 7) if r.random() < 0.6 else 0.0)
+            cell.set_arm_positions(arm, q)
+        rgb, seg, _ = cell.render("overhead")
+        objs = []
+        for p, slot, T in placed:
+            ys, xs = np.nonzero(seg == self.bodies[p.id])
+            if xs.size < 3:
+                continue
+            c = centre_of(p.mesh.vertices, T)
+            kp = project(self.K, self.T_cam, c[None])[0]
+            objs.append({"label": self.label[p.id], "part": p.id, "slot": slot, "centre": c, "keypoint": kp,
+                         "box": np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], np.float64),
+                         "pixels": int(xs.size)})
+        return {"rgb": rgb, "objects": objs}
+
+
+class _OnePart:
+    """Product stand-in holding one part (tray_presentation only asks product.part(id))."""
+
+    def __init__(self, part):
+        self._p = part
+
+    def part(self, part_id):
+        return self._p
+
+
+def _decay(n: int) -> np.ndarray:
+    w = 0.5 ** np.arange(n)
+    return w / w.sum()
+
+
+def _roi_input(rgb: np.ndarray, roi: tuple[int, int, int], size: int, rng=None, shift: float = 0.06,
+               zoom: float = 0.08) -> tuple[np.ndarray, np.ndarray]:
+    """Crop the ROI (jittered with rng) and resize to size x size -> (image, A (2, 3) full px -> input px)."""
+    ox, oy, side = roi
+    s = side
+    if rng is not None:
+        s = side * (1 + rng.uniform(-zoom, zoom))
+        ox = ox + rng.uniform(-shift, shift) * side
+        oy = oy + rng.uniform(-shift, shift) * side
+    k = size / s
+    A = np.array([[k, 0, -ox * k], [0, k, -oy * k]], np.float64)
+    img = cv2.warpAffine(rgb, A.astype(np.float32), (size, size), flags=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+    return img, A
+
+
+def _train_boxes(objs: list[dict], A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes in input px centred on the keypoint, sized like the mask box (the net's centre = keypoint)."""
+    boxes, labels = [], []
+    k = A[0, 0]
+    for o in objs:
+        kp = A[:, :2] @ o["keypoint"] + A[:, 2]
+        w, h = (o["box"][2] - o["box"][0]) * k, (o["box"][3] - o["box"][1]) * k
+        boxes.append([kp[0] - w / 2, kp[1] - h / 2, kp[0] + w / 2, kp[1] + h / 2])
+        labels.append(o["label"])
+    return np.array(boxes, np.float64).reshape(-1, 4), np.array(labels, np.int64)
+
+
+# ----------------------------------------------------------------------------- train / cache
+def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfig(), cell_params=None,
+                        progress: Callable[[dict], None] | None = None) -> dict:
+    """Render frames, train, write the checkpoint ``out``. Returns a summary dict."""
+    t0 = time.monotonic()
+    old_threads = torch.get_num_threads()
+    if config.threads > 0:
+        torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    classes, part_class = part_classes(product, config.grouping)
+    scene = TrayScene(product, classes, part_class, config, cell_params, seed=config.seed)
+    frames = []
+    heights: dict[int, list[float]] = {}
+    try:
+        roi = roi_of(scene.K, scene.T_cam, scene.region, (scene.cell.params.overhead_width,
+                                                           scene.cell.params.overhead_height))
+        render_budget = config.budget_s * config.render_share
+        while len(frames) < config.max_frames and (time.monotonic() - t0 < render_budget or len(frames) < 8):
+            s = scene.sample()
+            ox, oy, side = roi
+            s["rgb"] = s["rgb"][oy:oy + side, ox:ox + side].copy()  # keep only the ROI (memory)
+            for o in s["objects"]:
+                o["keypoint"] = o["keypoint"] - (ox, oy)
+                o["box"] = o["box"] - (ox, oy, ox, oy)
+                heights.setdefault(o["label"], []).append(float(o["centre"][2] - scene.region["z"]))
+            frames.append(s)
+            if progress is not None and len(frames) % 25 == 0:
+                progress({"phase": "render", "frames": len(frames), "t": time.monotonic() - t0})
+        region, K, T_cam = scene.region, scene.K, scene.T_cam
+        cam_wh = (scene.cell.params.overhead_width, scene.cell.params.overhead_height)
+    finally:
+        scene.close()
+    render_s = time.monotonic() - t0
+    net = CenterNet(len(classes), DetectorConfig(width=config.width, head=2 * config.width))
+    opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=1e-4)
+    train_budget = max(config.budget_s - render_s, 10.0)
+    t1 = time.monotonic()
+    step, ema = 0, None
+    side = roi[2]
+    local_roi = (0, 0, side)
+    net.train()
+    while time.monotonic() - t1 < train_budget:
+        frac = (time.monotonic() - t1) / train_budget
+        lr = config.lr * min(1.0, (step + 1) / 30) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        imgs, boxes, labels = [], [], []
+        for j in rng.integers(len(frames), size=config.batch):
+            f = frames[int(j)]
+            img, A = _roi_input(f["rgb"], local_roi, config.input_size, rng)
+            if rng.random() < 0.8:
+                img = color_jitter(img, rng, 0.7)
+            b, lab = _train_boxes(f["objects"], A)
+            imgs.append(img)
+            boxes.append(b)
+            labels.append(lab)
+        tgt = gaussian_targets(boxes, labels, len(classes), size=config.input_size)
+        loss, parts = centernet_loss(net(to_tensor(np.stack(imgs))), tgt)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+        opt.step()
+        step += 1
+        ema = loss.item() if ema is None else 0.97 * ema + 0.03 * loss.item()
+        if progress is not None and step % 50 == 0:
+            progress({"phase": "train", "step": step, "loss": ema, "t": time.monotonic() - t0})
+    wall = time.monotonic() - t0
+    meta = {
+        "format": TRAY_FORMAT, "product": product.name, "grouping": config.grouping, "part_class": part_class,
+        "region": region, "input_size": config.input_size, "train_K": np.asarray(K).tolist(),
+        "train_camera_pose": np.asarray(T_cam).tolist(), "train_image_wh": list(cam_wh),
+        "centre_height": {classes[k]: float(np.median(v)) for k, v in heights.items()},
+        "config": asdict(config), "frames": len(frames), "steps": step, "render_s": render_s, "seconds": wall,
+        "final_loss": ema,
+    }
+    save_checkpoint(out, {
+        "classes": classes, "detector_config": DetectorConfig(width=config.width, head=2 * config.width).to_dict(),
+        "detector": {k: v.detach().cpu() for k, v in net.state_dict().items()}, "orientation": None,
+        "position": None, "position_image_size": None, "tray": meta})
+    if config.threads > 0:
+        torch.set_num_threads(old_threads)
+    log.info("tray detector for %s: %d frames, %d steps in %.0f s -> %s", product.name, len(frames), step, wall, out)
+    return {"checkpoint": str(out), "frames": len(frames), "steps": step, "seconds": wall, "render_s": render_s,
+            "classes": classes, "final_loss": ema}
+
+
+def ensure_tray_detector(product, cache_dir: str | Path, *, budget_s: float = 240.0, config: TrayConfig | None = None,
+                         cell_params=None, progress: Callable[[dict], None] | None = None) -> Path:
+    """Checkpoint path of a tray detector for ``product``: loaded from the cache when one with the same
+    product content, settings and camera exists, else trained (about ``budget_s`` seconds on CPU)."""
+    config = TrayConfig(**{**asdict(config or TrayConfig()), "budget_s": float(budget_s)})
+    key = product_hash(product, config, cell_params)
+    path = Path(cache_dir) / f"tray_{_safe(product.name)}_{key}.pt"
+    if path.is_file():
+        try:
+            load_tray(path)
+            log.info("tray detector for %s from the cache: %s", product.name, path)
+            return path
+        except CheckpointError as exc:
+            log.warning("cached tray detector unusable (%s); training again", exc)
+    train_tray_detector(product, path, config, cell_params, progress)
+    return path
+
+
+def _safe(name: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)[:40]
+
+
+# ----------------------------------------------------------------------------- inference
+@dataclass
+class TrayModel:
+    net: CenterNet
+    classes: list[str]
+    meta: dict
+    source: str
+
+
+_CACHE: dict[tuple[str, float], TrayModel] = {}
+
+
+def load_tray(path: str | Path) -> TrayModel:
+    """Restore a tray detector; CheckpointError names what is wrong. Cached per (path, mtime)."""
+    path = Path(path)
+    key = (str(path.resolve()), path.stat().st_mtime if path.is_file() else -1.0)
+    if key in _CACHE:
+        return _CACHE[key]
+    ck = load_checkpoint(path)
+    meta = ck.get("tray")
+    if not isinstance(meta, dict) or meta.get("format") != TRAY_FORMAT:
+        raise CheckpointError(f"checkpoint {path} is not a tray detector ({TRAY_FORMAT})")
+    try:
+        net = CenterNet(len(ck["classes"]), DetectorConfig(**ck["detector_config"]))
+        net.load_state_dict(ck["detector"])
+    except (RuntimeError, TypeError, KeyError) as exc:
+        raise CheckpointError(f"checkpoint {path}: weights do not fit the model: {exc}") from None
+    model = TrayModel(net.eval(), list(ck["classes"]), meta, str(path))
+    _CACHE[key] = model
+    return model
+
+
+@torch.no_grad()
+def locate(ckpt: str | Path | TrayModel, image_rgb: np.ndarray, camera_K, camera_pose_world, table_z: float, *,
+           score_threshold: float = 0.3, centre_z: float | None = None, threads: int = 1) -> list[dict]:
+    """Detect parts in the tray in an overhead frame.
+
+    image_rgb : (h, w, 3) uint8; camera_K : (3, 3); camera_pose_world : (4, 4) world_T_optical;
+    table_z : z (m) of the tray surface. Each detection's keypoint is projected onto the plane
+    z = centre_z (default table_z + the class's typical centre height above the tray, from training;
+    pass the presented part's centre z, ``centre_of(vertices, T_tray)[2]``, for the best accuracy).
+    ``threads`` torch threads for this call (0: leave torch's setting).
+    Returns [{label, score, box [x0, y0, x1, y1] px (full image), keypoint [u, v] px, xy_world [x, y] m}],
+    best first. ValueError on a bad image, CheckpointError on a bad checkpoint.
+    """
+    model = ckpt if isinstance(ckpt, TrayModel) else load_tray(ckpt)
+    if not isinstance(image_rgb, np.ndarray) or image_rgb.ndim != 3 or image_rgb.shape[2] != 3 \
+            or image_rgb.dtype != np.uint8:
+        raise ValueError(f"locate expects (h, w, 3) uint8 RGB, got {getattr(image_rgb, 'shape', None)} "
+                         f"{getattr(image_rgb, 'dtype', '')}")
+    K = np.asarray(camera_K, np.float64).reshape(3, 3)
+    T = np.asarray(camera_pose_world, np.float64).reshape(4, 4)
+    h, w = image_rgb.shape[:2]
+    meta = model.meta
+    region = dict(meta["region"], z=float(table_z))
+    roi = roi_of(K, T, region, (w, h))
+    if roi[2] < 16:
+        raise ValueError(f"the tray is too small in this image (ROI {roi})")
+    size = int(meta["input_size"])
+    img, A = _roi_input(image_rgb, roi, size)
+    old_threads = torch.get_num_threads()
+    if threads > 0 and threads != old_threads:
+        torch.set_num_threads(threads)  # one small frame: more threads only contend (0.26 s vs 8 ms on 2 busy cores)
+    try:
+        out = model.net(to_tensor(img[None]))
+    finally:
+        if threads > 0 and threads != old_threads:
+            torch.set_num_threads(old_threads)
+    d = decode(out, score_threshold=score_threshold, nms_iou=0.3)[0]
+    inv = 1.0 / A[0, 0]
+    dets = []
+    for box, score, cls in zip(d["boxes"], d["scores"], d["classes"]):
+        label = model.classes[int(cls)]
+        b = box * inv + np.array([roi[0], roi[1], roi[0], roi[1]])
+        kp = ((b[0] + b[2]) / 2, (b[1] + b[3]) / 2)
+        z = centre_z if centre_z is not None else table_z + float(meta["centre_height"].get(label, 0.03))
+        p = pixel_to_plane(K, T, kp, z)
+        dets.append({"label": label, "score": float(score), "box": [float(v) for v in b],
+                     "keypoint": [float(kp[0]), float(kp[1])],
+                     "xy_world": [float(p[0]), float(p[1])] if p is not None else None})
+    return dets
+
+
+def nearest(dets: list[dict], xy, max_dist: float = 0.045) -> dict | None:
+    """The detection whose xy_world is closest to ``xy`` (e.g. the slot the part was presented in)."""
+    best, bd = None, max_dist
+    for d in dets:
+        if d["xy_world"] is None:
+            continue
+        dist = math.hypot(d["xy_world"][0] - xy[0], d["xy_world"][1] - xy[1])
+        if dist <= bd:
+            best, bd = d, dist
+    return best
+
+
+def executor_locate(ckpt: str | Path, frame: Callable[[], tuple[np.ndarray, np.ndarray, np.ndarray]], table_z: float,
+                    product, *, score_threshold: float = 0.3, max_dist: float = 0.045):
+    """A ``Locate`` callback for arcell.cell.executor: (part_id, slot, T_tray) -> (xy | None, info).
+
+    frame() returns the current overhead (rgb, K (3, 3), world_T_optical (4, 4)). The detection nearest
+    the presented part's nominal footprint centre (within ``max_dist`` m) is taken; its footprint centre
+    is turned back into the part frame's xy (what the executor puts into T_guess[:2, 3]).
+    """
+    model = load_tray(ckpt)
+
+    def _locate(part_id: str, slot: int, T_tray: np.ndarray):
+        verts = product.part(part_id).mesh.vertices
+        c = centre_of(verts, T_tray)
+        rgb, K, T = frame()
+        dets = locate(model, rgb, K, T, table_z, score_threshold=score_threshold, centre_z=float(c[2]))
+        d = nearest(dets, c[:2], max_dist)
+        info = {"detections": len(dets), "slot": slot}
+        if d is None:
+            return None, info
+        xy = pose_at_located(T_tray, verts, d["xy_world"])[:2, 3]
+        return xy, {**info, "score": d["score"], "label": d["label"], "centre_xy": d["xy_world"], "box": d["box"]}
+
+    return _locate
+
+
+# ----------------------------------------------------------------------------- evaluation
+def evaluate_tray(ckpt: str | Path, product, n: int = 60, seed: int = 1000, cell_params=None,
+                  yaw_range: float = 0.15, xy_jitter: float = 0.004, use_centre_z: bool = False) -> dict:
+    """Held-out presentations as the executor makes them (one part, yaw +-0.15 rad, +-4 mm), each part
+    in a random axis-aligned posture: detection rate and xy error (mm) of the detection nearest the slot."""
+    model = load_tray(ckpt)
+    classes, part_class = part_classes(product, model.meta["grouping"])
+    cfg = TrayConfig(**model.meta["config"])
+    scene = TrayScene(product, classes, part_class, cfg, cell_params, seed=seed)
+    errs, per_part, t_inf = [], {}, []
+    found = 0
+    try:
+        for i in range(n):
+            p = scene.parts[i % len(scene.parts)]
+            s = scene.sample(yaw_range=yaw_range, xy_jitter=xy_jitter, recolor=0.0, arm_jitter=0.0, parts=[p])
+            if not s["objects"]:
+                continue
+            o = s["objects"][0]
+            t = time.perf_counter()
+            dets = locate(model, s["rgb"], scene.K, scene.T_cam, scene.region["z"],
+                          centre_z=float(o["centre"][2]) if use_centre_z else None)
+            t_inf.append(time.perf_counter() - t)
+            d = nearest(dets, o["centre"][:2])
+            rec = per_part.setdefault(p.id, {"n": 0, "found": 0, "err_mm": []})
+            rec["n"] += 1
+            if d is not None and d["score"] >= 0.3:
+                found += 1
+                rec["found"] += 1
+                e = 1000 * math.hypot(d["xy_world"][0] - o["centre"][0], d["xy_world"][1] - o["centre"][1])
+                errs.append(e)
+                rec["err_mm"].append(e)
+    finally:
+        scene.close()
+    e = np.asarray(errs)
+    return {
+        "n": int(sum(r["n"] for r in per_part.values())), "found": found,
+        "detection_rate": found / max(1, sum(r["n"] for r in per_part.values())),
+        "err_mm_mean": float(e.mean()) if e.size else None, "err_mm_median": float(np.median(e)) if e.size else None,
+        "err_mm_p95": float(np.percentile(e, 95)) if e.size else None, "err_mm_max": float(e.max()) if e.size else None,
+        "infer_ms": 1000 * float(np.mean(t_inf)) if t_inf else None,
+        "per_part": {k: {"n": v["n"], "found": v["found"],
+                         "err_mm_mean": float(np.mean(v["err_mm"])) if v["err_mm"] else None}
+                     for k, v in per_part.items()},
+    }

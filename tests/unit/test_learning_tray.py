@@ -1,0 +1,167 @@
+"""Tray detector (arcell.learning.tray): geometry, classes, cache keyed by product content, a tiny
+training run in the cell's renderer, locate() output and its errors."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from arcell.learning import tray
+from arcell.learning.checkpoint import CheckpointError
+from arcell.products.builtin import builtin_product, copy_product
+
+TINY = dict(budget_s=8.0, render_share=0.5, max_frames=6, input_size=96, width=4, batch=2)
+
+
+@pytest.fixture(scope="module")
+def product():
+    return builtin_product("motor_plate_bolts")
+
+
+@pytest.fixture(scope="module")
+def tiny(product, tmp_path_factory):
+    cache = tmp_path_factory.mktemp("tray")
+    cfg = tray.TrayConfig(**TINY)
+    path = tray.ensure_tray_detector(product, cache, budget_s=cfg.budget_s, config=cfg)
+    return cache, cfg, path
+
+
+def test_axis_rotations_and_plane_projection():
+    Rs = tray.axis_rotations()
+    assert len(Rs) == 24 and np.allclose(Rs[0], np.eye(3))
+    assert all(np.allclose(R @ R.T, np.eye(3)) and np.linalg.det(R) == pytest.approx(1.0) for R in Rs)
+    assert len({R.tobytes() for R in Rs}) == 24
+    from sim.cameras import look_at
+
+    K = np.array([[554.0, 0, 320], [0, 554.0, 240], [0, 0, 1]])
+    T = look_at([0.5, 0.0, 1.3], [0.5, 0.0, 0.0], [1.0, 0, 0])
+    for p in ([0.4, 0.4, 0.03], [0.6, -0.2, 0.0]):
+        uv = tray.project(K, T, np.array([p]))[0]
+        assert np.allclose(tray.pixel_to_plane(K, T, uv, p[2]), p, atol=1e-9)
+    # a plane behind the camera has no intersection
+    assert tray.pixel_to_plane(K, T, (320, 240), 2.0) is None
+
+
+def test_pose_at_located_moves_the_footprint_centre(product):
+    part = product.parts[0]
+    T = np.eye(4)
+    T[:3, 3] = [0.4, 0.3, 0.05]
+    moved = tray.pose_at_located(T, part.mesh.vertices, [0.41, 0.29])
+    assert np.allclose(tray.centre_of(part.mesh.vertices, moved)[:2], [0.41, 0.29])
+    assert moved[2, 3] == T[2, 3] and np.allclose(moved[:3, :3], T[:3, :3])
+
+
+def test_classes_and_content_hash():
+    p = builtin_product("belt_drive")
+    classes, mapping = tray.part_classes(p, "part")
+    assert classes == ["part"] and set(mapping) == set(p.ids)
+    classes, mapping = tray.part_classes(p, "shape")
+    assert len(classes) < len(p.ids)  # identical washers and screws share a class
+    assert mapping["motor_washer_1"] == mapping["motor_washer_2"] == "motor_washer_1"
+    assert mapping["motor_pulley"] != mapping["motor_washer_1"]
+    cfg = tray.TrayConfig()
+    q = copy_product(p)
+    assert tray.product_hash(q, cfg) == tray.product_hash(p, cfg)
+    q.parts[3].mesh = q.parts[3].mesh.copy()
+    q.parts[3].mesh.apply_scale(1.1)
+    assert tray.product_hash(q, cfg) != tray.product_hash(p, cfg)
+    assert tray.product_hash(p, tray.TrayConfig(seed=1)) != tray.product_hash(p, cfg)
+    with pytest.raises(ValueError):
+        tray.TrayConfig(grouping="colour")
+    with pytest.raises(ValueError):
+        tray.TrayConfig(input_size=100)
+
+
+def test_scene_labels_come_from_the_renderer(product):
+    classes, mapping = tray.part_classes(product, "part")
+    scene = tray.TrayScene(product, classes, mapping, tray.TrayConfig(), seed=4)
+    try:
+        s = scene.sample(n_parts=2, arm_jitter=0.0)
+        assert s["rgb"].shape == (480, 640, 3)
+        assert s["objects"], "no part visible in the tray"
+        for o in s["objects"]:
+            x0, y0, x1, y1 = o["box"]
+            assert x1 > x0 and y1 > y0 and o["pixels"] >= 3
+            # the keypoint (projected world centre) lies near the mask box
+            assert x0 - 10 <= o["keypoint"][0] <= x1 + 10 and y0 - 10 <= o["keypoint"][1] <= y1 + 10
+            slot = scene.cell.tray_slot_pose(o["slot"])
+            assert math.hypot(*(o["centre"][:2] - slot[:2, 3])) <= 0.0125  # xy_jitter * sqrt(2) + margin
+    finally:
+        scene.close()
+
+
+def test_tiny_training_locate_and_cache(product, tiny, monkeypatch):
+    cache, cfg, path = tiny
+    assert path.is_file() and path.parent == cache
+    model = tray.load_tray(path)
+    assert model.classes == ["part"] and model.meta["frames"] >= 1 and model.meta["steps"] >= 1
+    # the second call is a cache hit: no training
+    monkeypatch.setattr(tray, "train_tray_detector", lambda *a, **k: pytest.fail("trained again"))
+    assert tray.ensure_tray_detector(product, cache, budget_s=cfg.budget_s, config=cfg) == path
+    from sim.cell import Cell
+
+    cell = Cell(render_only=True)
+    try:
+        rgb, _, _ = cell.render("overhead")
+        K, T = cell.camera_model("overhead").K, cell.camera_pose("overhead")
+        z = float(cell.tray_slot_pose(0)[2, 3])
+    finally:
+        cell.close()
+    dets = tray.locate(path, rgb, K, T, z, score_threshold=0.0)
+    assert dets and dets == sorted(dets, key=lambda d: -d["score"])
+    for d in dets[:5]:
+        assert d["label"] == "part" and 0 <= d["score"] <= 1 and len(d["box"]) == 4
+        x, y = d["xy_world"]
+        assert 0.2 < x < 0.6 and 0.15 < y < 0.65  # on the tray region
+    near = tray.nearest(dets, dets[0]["xy_world"])
+    assert near is dets[0]
+    assert tray.nearest(dets, [5.0, 5.0]) is None
+    # the executor's Locate callback: nearest detection to the presented part, back to the part frame's xy
+    loc = tray.executor_locate(path, lambda: (rgb, K, T), z, product, score_threshold=0.0, max_dist=1.0)
+    T_tray = np.eye(4)
+    T_tray[:3, 3] = cell_slot = [0.4, 0.4, 0.05]
+    xy, info = loc(product.parts[0].id, 1, T_tray)
+    assert info["slot"] == 1 and info["detections"] == len(dets)
+    assert xy is not None and len(xy) == 2 and abs(xy[0] - cell_slot[0]) < 1.0
+    with pytest.raises(ValueError, match="uint8"):
+        tray.locate(path, rgb.astype(np.float32), K, T, z)
+    with pytest.raises(ValueError, match="uint8"):
+        tray.locate(path, rgb[:, :, 0], K, T, z)
+    away = T.copy()
+    away[:3, 3] += [5.0, 0, 0]  # the tray is out of view
+    with pytest.raises(ValueError, match="not in this image"):
+        tray.locate(path, rgb, K, away, z)
+
+
+def test_bad_checkpoints(tmp_path, product, tiny):
+    from arcell.learning.train import save_untrained
+
+    with pytest.raises(CheckpointError, match="does not exist"):
+        tray.load_tray(tmp_path / "none.pt")
+    plain = save_untrained(tmp_path / "plain.pt", ["a"], width=4, orientation_width=4)
+    with pytest.raises(CheckpointError, match="not a tray detector"):
+        tray.load_tray(plain)
+    # a corrupt cache entry is trained again (here: replaced by a stub training)
+    cache, cfg, path = tiny
+    other = tmp_path / "cache"
+    other.mkdir()
+    key_path = other / path.name
+    key_path.write_bytes(b"garbage")
+    calls = []
+
+    def fake_train(prod, out, config, cell_params=None, progress=None):
+        calls.append(out)
+        out.write_bytes(path.read_bytes())
+
+    import arcell.learning.tray as mod
+
+    orig = mod.train_tray_detector
+    mod.train_tray_detector = fake_train
+    try:
+        assert tray.ensure_tray_detector(product, other, budget_s=cfg.budget_s, config=cfg) == key_path
+    finally:
+        mod.train_tray_detector = orig
+    assert calls == [key_path]
+    assert tray.load_tray(key_path).classes == ["part"]
