@@ -1,0 +1,105 @@
+"""The detector node in its own process: images in, arcell.detections/1 + markers out; bad images and bad
+checkpoints (missing, corrupt, other classes) are rejected with a reason and the last good model stays."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import pytest
+
+from tests.ros.graph import REPO, call, start_node, stop, wait_for
+
+pytestmark = pytest.mark.ros
+
+CLASSES = ["PB-A", "C-A"]
+
+
+def _set(node, name: str, value: str):
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    client = node.create_client(SetParameters, "/detector/set_parameters")
+    req = SetParameters.Request(parameters=[Parameter(
+        name=name, value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value))])
+    return call(node, client, req, timeout=30.0).results[0]
+
+
+def test_detector_node_detects_rejects_bad_input_and_keeps_the_last_good_model(ros_node, tmp_path):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import String
+    from visualization_msgs.msg import MarkerArray
+
+    from arcell.learning.train import save_untrained
+    from arcell_msgs_py import detections, images, names
+    from arcell_msgs_py.stamps import header
+
+    ckpt = tmp_path / "model.pt"  # does not exist yet: the node starts without a model
+    proc = start_node("detector", tmp_path, REPO / "params" / "detector.yaml",
+                      {"checkpoint": str(ckpt), "score_threshold": 0.0, "watch_period_s": 0.3, "camera": "overhead"})
+    try:
+        node = ros_node
+        pub = node.create_publisher(Image, names.image_topic("overhead"), names.QOS_SENSOR)
+        got: dict[str, list] = {"det": [], "markers": [], "diag": []}
+        node.create_subscription(String, names.DETECTIONS, lambda m: got["det"].append(m), names.QOS_SENSOR)
+        node.create_subscription(MarkerArray, names.DETECTION_MARKERS, lambda m: got["markers"].append(m), 10)
+        node.create_subscription(DiagnosticArray, names.SIM_DIAGNOSTICS,
+                                 lambda m: got["diag"].extend(s for s in m.status if s.name == names.DETECTOR), 10)
+
+        def diag() -> dict:
+            return {kv.key: kv.value for kv in got["diag"][-1].values} if got["diag"] else {}
+
+        assert wait_for(lambda: pub.get_subscription_count() > 0, 30.0, node), "detector never subscribed"
+        h = header(names.camera_frame("overhead"), 2_000_000_000)
+        frame = np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+        # no model yet: skipped, reported as an error in diagnostics
+        pub.publish(images.image_to_msg(frame, "rgb8", h))
+        assert wait_for(lambda: diag().get("no_model") == "1", 15.0, node), diag()
+        assert got["diag"][-1].level in (b"\x02", 2)  # ERROR
+        # the checkpoint file appears: picked up by the file watch
+        save_untrained(ckpt, CLASSES, width=4, orientation_width=4)
+        assert wait_for(lambda: diag().get("classes") == ",".join(CLASSES), 15.0, node), diag()
+
+        # bad frames: wrong encoding, too small; the node keeps running
+        pub.publish(images.image_to_msg(np.zeros((120, 160), np.uint16), "mono16", h))
+        pub.publish(images.image_to_msg(np.zeros((8, 8, 3), np.uint8), "rgb8", h))
+        assert wait_for(lambda: diag().get("wrong_encoding") == "1" and diag().get("bad_images") == "1",
+                        15.0, node), diag()
+        # good frames (rgb8 and bgr8) are detected
+        pub.publish(images.image_to_msg(frame, "rgb8", h))
+        pub.publish(images.image_to_msg(frame[:, :, ::-1].copy(), "bgr8", h))
+        assert wait_for(lambda: len(got["det"]) >= 2, 20.0, node), diag()
+        data = detections.loads(got["det"][-1].data)
+        assert data["header"]["frame_id"] == "overhead_optical" and data["header"]["stamp"]["sec"] == 2
+        assert data["detections"], "score_threshold 0 gives the top-k peaks"
+        for d in data["detections"]:
+            assert d["results"][0]["hypothesis"]["class_id"] in CLASSES
+        assert wait_for(lambda: got["markers"], 5.0, node)
+
+        # bad checkpoints: rejected with the reason, the loaded model stays
+        res = _set(node, "checkpoint", str(tmp_path / "missing.pt"))
+        assert not res.successful and "does not exist" in res.reason
+        corrupt = tmp_path / "corrupt.pt"
+        corrupt.write_bytes(b"not a checkpoint")
+        res = _set(node, "checkpoint", str(corrupt))
+        assert not res.successful and "not readable" in res.reason
+        other = save_untrained(tmp_path / "other.pt", ["P-A", "P-B", "C-B"], width=4, orientation_width=4)
+        assert _set(node, "expected_classes", ",".join(CLASSES)).successful
+        res = _set(node, "checkpoint", str(other))
+        assert not res.successful and "is for classes" in res.reason
+        n = len(got["det"])
+        pub.publish(images.image_to_msg(frame, "rgb8", h))
+        assert wait_for(lambda: len(got["det"]) > n, 20.0, node), "stopped detecting after rejected checkpoints"
+        assert wait_for(lambda: diag().get("rejected_checkpoints") == "3" and diag().get("checkpoint") == str(ckpt),
+                        10.0, node), diag()
+        # a rewritten file at the same path that no longer fits is refused too; a good one is reloaded
+        ckpt.write_bytes(b"truncated")
+        os.utime(ckpt, (time.time() + 5, time.time() + 5))  # a newer mtime even on coarse clocks
+        assert wait_for(lambda: "not readable" in got["diag"][-1].message if got["diag"] else False, 15.0, node)
+        assert diag().get("classes") == ",".join(CLASSES)  # still the last good model
+        assert proc.poll() is None, "the detector died"
+    finally:
+        rc = stop(proc)
+    assert rc == 0, (tmp_path / "detector.log").read_text()[-3000:]
