@@ -76,6 +76,7 @@ class SceneConfig:
     camera_pitch_deg: float = -58.0
     camera_jitter: float = 0.25  # 1.0: +-20 mm target, +-5 % distance, +-4 deg; the cell's cameras are fixed
     classes: tuple[str, ...] = field(default=CLASSES)
+    table_rgb: tuple[float, float, float] | None = None  # fixed table colour (e.g. a green collection backdrop)
 
     def __post_init__(self):
         if self.light not in ("train", "test"):
@@ -186,23 +187,14 @@ class SynthScene:
         for b in self.distractor_ids[:n_distr]:
             g = r.uniform(0.2, 0.9)
             c.changeVisualShape(b, -1, rgbaColor=[g * r.uniform(0.7, 1.1), g, g * r.uniform(0.7, 1.1), 1])
-        t = r.uniform(0.35, 0.75)
-        c.changeVisualShape(self.table, -1, rgbaColor=[t * r.uniform(0.85, 1.15), t, t * r.uniform(0.85, 1.15), 1])
+        self._color_table()
         view, proj = self.camera()
-        if cfg.light == "train":
-            light = dict(lightDirection=[r.uniform(-1, 1), r.uniform(-1, 1), r.uniform(0.8, 1.5)],
-                         lightColor=[r.uniform(0.85, 1.0)] * 3, lightAmbientCoeff=r.uniform(0.5, 0.7),
-                         lightDiffuseCoeff=r.uniform(0.3, 0.5), lightSpecularCoeff=r.uniform(0.0, 0.1))
-        else:  # held-out light: warmer, lower and from other directions
-            light = dict(lightDirection=[r.uniform(1.0, 2.0) * r.choice([-1, 1]), r.uniform(-2, 2),
-                                         r.uniform(0.5, 0.9)],
-                         lightColor=[1.0, r.uniform(0.8, 0.9), r.uniform(0.65, 0.8)],
-                         lightAmbientCoeff=r.uniform(0.35, 0.5), lightDiffuseCoeff=r.uniform(0.5, 0.7),
-                         lightSpecularCoeff=r.uniform(0.05, 0.2))
+        light = self._light()
         _, _, rgba, _, seg = c.getCameraImage(cfg.width, cfg.height, viewMatrix=view, projectionMatrix=proj,
                                                renderer=p.ER_TINY_RENDERER, shadow=1, **light)
         rgb = np.asarray(rgba, np.uint8).reshape(cfg.height, cfg.width, 4)[:, :, :3].copy()
         seg = np.asarray(seg, np.int64).reshape(cfg.height, cfg.width)
+        self.last_seg = seg  # body ids per pixel (-1 none), for background substitution
         anns = []
         for body in chosen:
             if body not in truth:
@@ -215,6 +207,43 @@ class SynthScene:
                          "bbox": [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)],
                          "azimuth": az, "position": [x, y], "area": int(xs.size)})
         return rgb, anns
+
+    def scene_bodies(self) -> set[int]:
+        """Body ids that are table or floor (not objects or distractors)."""
+        return {self.table, self.floor}
+
+    def background(self) -> np.ndarray:
+        """An empty-table frame (objects parked) from the nominal camera: rgb (h, w, 3) uint8."""
+        cfg, c, p = self.config, self.client, self.p
+        self._park()
+        self._color_table()
+        view, proj = self.camera()
+        _, _, rgba, _, _ = c.getCameraImage(cfg.width, cfg.height, viewMatrix=view, projectionMatrix=proj,
+                                            renderer=p.ER_TINY_RENDERER, shadow=1, **self._light())
+        return np.asarray(rgba, np.uint8).reshape(cfg.height, cfg.width, 4)[:, :, :3].copy()
+
+    def _color_table(self) -> None:
+        r, c, cfg = self.rng, self.client, self.config
+        if cfg.table_rgb is not None:
+            g = r.uniform(0.9, 1.1)
+            c.changeVisualShape(self.table, -1, rgbaColor=[*(min(1.0, v * g) for v in cfg.table_rgb), 1])
+            return
+        t = r.uniform(0.35, 0.75)
+        c.changeVisualShape(self.table, -1, rgbaColor=[t * r.uniform(0.85, 1.15), t, t * r.uniform(0.85, 1.15), 1])
+
+    def _light(self) -> dict:
+        cfg, r = self.config, self.rng
+        if cfg.light == "train":
+            light = dict(lightDirection=[r.uniform(-1, 1), r.uniform(-1, 1), r.uniform(0.8, 1.5)],
+                         lightColor=[r.uniform(0.85, 1.0)] * 3, lightAmbientCoeff=r.uniform(0.5, 0.7),
+                         lightDiffuseCoeff=r.uniform(0.3, 0.5), lightSpecularCoeff=r.uniform(0.0, 0.1))
+        else:  # held-out light: warmer, lower and from other directions
+            light = dict(lightDirection=[r.uniform(1.0, 2.0) * r.choice([-1, 1]), r.uniform(-2, 2),
+                                         r.uniform(0.5, 0.9)],
+                         lightColor=[1.0, r.uniform(0.8, 0.9), r.uniform(0.65, 0.8)],
+                         lightAmbientCoeff=r.uniform(0.35, 0.5), lightDiffuseCoeff=r.uniform(0.5, 0.7),
+                         lightSpecularCoeff=r.uniform(0.05, 0.2))
+        return light
 
 
 def write_coco(out_dir: str | Path, n: int, seed: int, config: SceneConfig = SceneConfig()) -> Path:
