@@ -12,13 +12,14 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from diagnostic_msgs.srv import AddDiagnostics
+from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from arcell_msgs_py import names, schemas
 from arcell_msgs_py.detections import detections_from_msg
 from arcell_msgs_py.diagnostics import OK, WARN, Status, diagnostics_to_msg
-from arcell_msgs_py.stamps import header
+from arcell_msgs_py.stamps import header, time_from_msg
 
 
 def pedestal_spawn_requests(obj, dictionary: str, x: float, y: float, yaw_deg: float,
@@ -58,6 +59,11 @@ PEDESTAL_SUFFIX = "__pedestal"
 MARKERS_SUFFIX = "__markers"
 
 
+def _stamp_ns(data: dict) -> int:
+    st = data.get("header", {}).get("stamp", {})
+    return int(st.get("sec", 0)) * 1_000_000_000 + int(st.get("nanosec", 0))
+
+
 class CollectionSession:
     """One rclpy node driving a session; counts in ``counts``."""
 
@@ -74,6 +80,9 @@ class CollectionSession:
         self.progress_pub = self.node.create_publisher(DiagnosticArray, names.COLLECTION_PROGRESS, 10)
         self._inbox: deque[dict] = deque(maxlen=50)
         self.node.create_subscription(String, names.ANNOTATIONS, self._on_annotations, names.QOS_SENSOR)
+        self._clock: list[int] = []  # sim times (ns) received since the last placement
+        self.node.create_subscription(Clock, names.CLOCK, lambda m: self._clock.append(time_from_msg(m.clock)),
+                                      10)
         self.placed: list[str] = []
         self.counts: Counter[str] = Counter()
 
@@ -141,17 +150,31 @@ class CollectionSession:
             self.counts["objects_placed"] += 1
 
     def capture(self, scene, timeout: float, settle: int = 1) -> dict:
-        """Place a scene, wait for the annotations of a frame rendered after it; offer them to coverage."""
+        """Place a scene, wait for the annotations of a frame rendered after it; offer them to coverage.
+
+        "After" is decided on the sim clock: the frame's stamp must be later than a /clock message
+        received after the last spawn answered (frames still in the render/annotate pipeline carry
+        older stamps). Without /clock, the first ``settle`` annotation messages are dropped instead.
+        """
         self.place(scene)
+        self._clock.clear()
         self._inbox.clear()
-        # Frames rendered before the placement may still be in flight: drop ``settle`` of them.
-        need = settle + 1
-        got = self._spin_until(lambda: len(self._inbox) >= need, timeout)
+        # The 2nd clock tick after the spawn answers: surely published after the spawn ran.
+        have_clock = self._spin_until(lambda: len(self._clock) >= 2, 2.0)
+        if have_clock:
+            t_placed = self._clock[1]
+
+            def fresh():
+                return next((d for d in self._inbox if _stamp_ns(d) > t_placed), None)
+        else:
+            def fresh():
+                return self._inbox[settle] if len(self._inbox) > settle else None
+        got = self._spin_until(lambda: fresh() is not None, timeout)
         self.counts["scenes"] += 1
         if not got:
             self.counts["missed_scenes"] += 1
             return {"detections": [], "kept": False, "missed": True}
-        data = self._inbox[-1]
+        data = fresh()
         dets = data.get("detections", [])
         wanted = {p.label for p in scene}
         dets = [d for d in dets if d["results"][0]["hypothesis"]["class_id"] in wanted]

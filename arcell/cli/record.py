@@ -57,9 +57,10 @@ def _bar(done: int, total: int, width: int = 30) -> str:
 class _Nodes:
     """cell_sim + annotator + recorder as processes: the supervisor when present, else subprocesses."""
 
-    def __init__(self, run_dir: Path, ros_args: dict[str, list[str]]):
+    def __init__(self, run_dir: Path, ros_args: dict[str, list[str]], nodes: tuple[str, ...] = NODES):
         self.run_dir = run_dir
         self.ros_args = ros_args
+        self.nodes = tuple(nodes)
         self.sup = None
         self.procs: dict[str, subprocess.Popen] = {}
 
@@ -74,13 +75,13 @@ class _Nodes:
             cfg = sspec.load_config()
             specs = [sspec.replace(s, ros_args=tuple(s.ros_args) + tuple(self.ros_args.get(s.name, ())),
                                    readiness=_with_timeout(s.readiness, timeout))
-                     for s in sspec.specs_from_config(cfg, only=list(NODES))]
+                     for s in sspec.specs_from_config(cfg, only=list(self.nodes))]
             self.sup = CellSupervisor(specs, self.run_dir)
             if not self.sup.start():
                 raise RuntimeError(f"nodes did not come up: {self.sup.failure} (logs in {self.run_dir / 'logs'})")
             return
         repo = Path(__file__).resolve().parents[2]
-        for name in NODES:
+        for name in self.nodes:
             cmd = [sys.executable, "-m", f"arcell_nodes.{name}", "--ros-args",
                    "--params-file", str(repo / "params" / f"{name}.yaml"), *self.ros_args.get(name, ())]
             log = open(self.run_dir / f"{name}.log", "w")
@@ -169,6 +170,7 @@ def run(args) -> int:
         print(f"note: the {args.camera} camera moves; annotations carry no table positions", file=sys.stderr)
 
     import rclpy
+    from rclpy.executors import ExternalShutdownException
 
     from arcell.cli._collection import CollectionSession
 
@@ -202,10 +204,9 @@ def run(args) -> int:
         print(f"\narcell record: {exc}", file=sys.stderr)
         if session is not None:
             session.recorder("stop")
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, ExternalShutdownException):
+        # rclpy turns SIGINT/SIGTERM into a shutdown: the recorder closes its bag when the nodes stop.
         print("\narcell record: interrupted; closing the bag", file=sys.stderr)
-        if session is not None:
-            session.recorder("stop")
         rc = 130
     finally:
         if session is not None:

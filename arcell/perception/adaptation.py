@@ -298,9 +298,12 @@ def adapt_image(rgb: np.ndarray, region: np.ndarray, bbox_xywh, method: str, sce
         x1, y1 = min(x + w, out.shape[1]), min(y + h, out.shape[0])
         if x1 > x0 and y1 > y0:
             box = out[y0:y1, x0:x1]
-            box = histogram_match(box, scene.object_crop)
             if method == "BS+HM+EQ":
+                # CLAHE first spreads the box's jagged histogram, so the matching LUT leaves fewer gaps;
+                # equalising after matching (the dissertation's order) undid the match in the sim
+                # (BD 0.88 vs 0.50 per crop, work-scene crops of arcell adapt)
                 box = clahe(box)
+            box = histogram_match(box, scene.object_crop)
             out = out.copy()
             out[y0:y1, x0:x1] = box
     return out
