@@ -135,7 +135,7 @@ class GraphProbe:
                     st["last"] = now
                 st["future"] = fut = None
             client = self._clients.get(spec.name)
-            if client is not None and (fut is None or now - st["sent"] > PING_RESEND_S):
+            if client is not None and now - st["sent"] >= PING_RESEND_S:  # one ping a second, answered or not
                 if fut is not None:
                     fut.cancel()
                 st["future"] = client.call_async(ListParameters.Request(depth=1))

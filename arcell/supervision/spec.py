@@ -140,7 +140,8 @@ class SupervisorParams:
     stable_after_s: float = doc("a node up this long gets its restart budget back", default=30.0)
     start_retries: int = doc("retries of a node that fails its very first start", default=0)
     ping: bool = doc("ready only once the node answers ~/list_parameters", default=True)
-    liveness_timeout_s: float = doc("restart a ready node that answers no ping this long (0: off)", default=0.0)
+    liveness_timeout_s: float = doc("restart a ready node that answers no ping this long (0: off; "
+                                 "one ping a second, so use >= 3)", default=0.0)
     poll_period_s: float = doc("how often processes and probes are checked", default=0.05)
     chaos_targets: list[str] = doc("nodes --chaos SIGKILLs, once each", default_factory=list)
     chaos_first_after_s: float = doc("seconds after bring-up of the first chaos kill", default=5.0)
