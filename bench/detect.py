@@ -207,6 +207,97 @@ def format_2_10(res: dict) -> str:
     return "\n".join(lines)
 
 
+# ----------------------------------------------------------------------------- auto vs ground-truth labels
+def label_sets(root: Path, n_train: int, n_test: int, seed: int) -> dict[str, Path]:
+    """Overhead frames of the six objects on marker pedestals (perception.accuracy's scene), pedestals
+    masked by the annotator: one COCO set with the annotator's labels (automatic annotation), one with
+    the simulator's labels (mask boxes, true azimuth and position) on the same images, and a test set."""
+    import math
+
+    from arcell.perception.accuracy import OVERHEAD_EYE, _spread_cells, mask_box
+    from arcell.perception.annotator import Annotator, AnnotatorParams
+    from arcell.perception.objects import load_db
+    from sim.cameras import CameraModel, look_at
+    from sim.pedestal import PedestalScene
+
+    paths = {k: root / k for k in ("auto", "sim_gt", "test")}
+    if all((p / "annotations.json").is_file() for p in paths.values()):
+        return paths
+    db = load_db()
+    cam = CameraModel(640, 480, 554.0, 554.0, 320.0, 240.0)
+    T_wc = look_at(OVERHEAD_EYE, (OVERHEAD_EYE[0], OVERHEAD_EYE[1], 0.0), up=(1.0, 0.0, 0.0))
+    ann = Annotator(db, cam, AnnotatorParams(method="multi", mask_mode="background"))
+    scene = PedestalScene(renderer="egl")
+    grid = [(0.25 + 0.12 * i, -0.42 + 0.12 * j) for i in range(3) for j in range(8)]
+    rng = np.random.default_rng(seed)
+    out: dict[str, tuple[list, list]] = {k: ([], []) for k in paths}
+    stats = {"objects": 0, "annotated": 0, "iou_sum": 0.0}
+    try:
+        bg, _, _ = scene.render(cam, T_wc)
+        for f in range(n_train + n_test):
+            objs = [db.get(lb) for lb in rng.permutation(db.labels)[:6]]
+            cells = _spread_cells(rng, grid, len(objs), 2 * max(o.pedestal.radius for o in objs) + 0.005)
+            objs = objs[:len(cells)]
+            yaws = [float(rng.uniform(0, 360)) for _ in objs]
+            placed = [scene.place(o, x, y, yaw, db.dictionary) for o, (x, y), yaw in zip(objs, cells, yaws)]
+            rgb, seg, _ = scene.render(cam, T_wc)
+            res = ann.annotate(rgb, camera_in_table=T_wc, background=bg)
+            found = res.by_label()
+            gt, auto = [], []
+            for o, b, (x, y), yaw in zip(objs, placed, cells, yaws):
+                box = mask_box(seg == b.object)
+                if box is None:
+                    continue
+                gt.append({"label": o.label, "bbox": list(box), "azimuth": yaw % 360.0, "position": [x, y]})
+                a = found.get(o.label)
+                stats["objects"] += 1
+                if a is not None:
+                    stats["annotated"] += 1
+                    from arcell.perception.accuracy import iou
+
+                    stats["iou_sum"] += iou(a.bbox, box)
+                    pos = a.table_position_mm or (math.nan, math.nan)
+                    auto.append({"label": o.label, "bbox": list(a.bbox), "azimuth": float(a.azimuth_deg),
+                                 "position": [pos[0] / 1000.0, pos[1] / 1000.0]})
+            sets = ("auto", "sim_gt") if f < n_train else ("test",)
+            for k in sets:
+                out[k][0].append(res.masked)
+                out[k][1].append(auto if k == "auto" else gt)
+            scene.clear()
+    finally:
+        scene.close()
+    for k, (imgs, anns) in out.items():
+        _write_set(paths[k], imgs, anns, list(db.labels))
+    (root / "annotation_stats.json").write_text(json.dumps(
+        {**stats, "mean_iou": stats["iou_sum"] / max(stats["annotated"], 1),
+         "annotated_share": stats["annotated"] / max(stats["objects"], 1)}, indent=1))
+    return paths
+
+
+def labels_study(out: Path, n_train: int, n_test: int, minutes: float, threads: int, seed: int) -> dict:
+    from arcell.learning.data import CocoDataset
+    from arcell.learning.eval import evaluate
+    from arcell.learning.infer import Detector
+    from arcell.learning.train import TrainConfig, train
+
+    t0 = time.perf_counter()
+    paths = label_sets(out / "label_sets", n_train, n_test, seed)
+    res = {"train_images": n_train, "test_images": n_test, "minutes_per_model": minutes,
+           "generation_s": time.perf_counter() - t0,
+           "annotation": json.loads((out / "label_sets" / "annotation_stats.json").read_text()), "models": {}}
+    test = CocoDataset(paths["test"])
+    for k in ("auto", "sim_gt"):
+        ck = out / f"labels_{k}.pt"
+        if not ck.is_file():
+            train(paths[k], ck, TrainConfig(minutes=minutes, threads=threads, device="cpu", seed=seed))
+        m = evaluate(Detector.load(ck), test, out / f"eval_labels_{k}")
+        res["models"][k] = {"f": {c: v["f"] for c, v in m["per_class"].items()}, "mean_f": m["mean"]["f"],
+                            "AP": m["coco"]["AP"], "orientation_accuracy": m["orientation_accuracy"],
+                            "position_error_mm": m["position_error_mm"]}
+        print(f"labels {k:7s} mean F {100 * m['mean']['f']:.1f}  AP {100 * m['coco']['AP']:.1f}", flush=True)
+    return res
+
+
 # ----------------------------------------------------------------------------- tray
 def tray_bench(product_name: str, cache: Path, budget_s: float, n: int) -> dict:
     from arcell.learning import tray
@@ -235,6 +326,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--images", type=int, default=300, help="training images per Table 2.10 set")
     ap.add_argument("--minutes", type=float, default=3.0, help="training minutes per Table 2.10 model")
     ap.add_argument("--test", default="sim:150:1000:test", help="held-out work-scene test set")
+    ap.add_argument("--labels", action="store_true", help="automatic annotation vs sim ground-truth labels")
+    ap.add_argument("--label-images", type=int, default=120, help="training frames of the --labels study")
     ap.add_argument("--tray", nargs="*", default=None, metavar="PRODUCT", help="tray detector study of products")
     ap.add_argument("--tray-budget", type=float, default=240.0)
     ap.add_argument("--tray-n", type=int, default=66, help="held-out presentations per product")
@@ -243,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("runs/bench_detect"))
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
-    if not (a.table_2_10 or a.tray is not None):
+    if not (a.table_2_10 or a.labels or a.tray is not None):
         a.speed = True
     if a.speed:
         r = speed(a.checkpoint, a.frames, a.threads, a.tray_ckpt)
@@ -257,6 +350,11 @@ def main(argv: list[str] | None = None) -> int:
         r = table_2_10(a.out, a.images, a.minutes, a.test, a.threads, a.seed)
         (a.out / "table_2_10.json").write_text(json.dumps(r, indent=1))
         print(format_2_10(r))
+    if a.labels:
+        r = labels_study(a.out, a.label_images, max(20, a.label_images // 4), a.minutes, a.threads, a.seed)
+        (a.out / "labels.json").write_text(json.dumps(r, indent=1))
+        print(f"annotator on the training frames: {100 * r['annotation']['annotated_share']:.1f} % of the objects "
+              f"annotated, mean IoU {r['annotation']['mean_iou']:.3f} with the sim's boxes")
     if a.tray is not None:
         for name in a.tray or ["case_study_1", "belt_drive"]:
             r = tray_bench(name, a.cache, a.tray_budget, a.tray_n)

@@ -221,6 +221,9 @@ class TrayScene:
         for i, p in enumerate(self.parts):
             self.bodies[p.id] = self.cell.spawn_part(p.id, p.mesh, self._park(i))
         self.home = np.asarray(self.cell.params.arm_home, np.float64)
+        # large parts (plates, motor) vary most with posture: drawn more often than screws and washers
+        w = np.array([math.sqrt(float(max(p.mesh.extents))) for p in self.parts])
+        self.weights = w / w.sum()
 
     def _park(self, i: int) -> np.ndarray:
         T = np.eye(4)
@@ -249,7 +252,7 @@ class TrayScene:
         if parts is None:
             k = n_parts or int(r.choice(np.arange(1, cfg.max_parts + 1), p=_decay(cfg.max_parts)))
             k = min(k, len(self.parts), self.n_slots)
-            parts = [self.parts[j] for j in r.choice(len(self.parts), size=k, replace=False)]
+            parts = [self.parts[j] for j in r.choice(len(self.parts), size=k, replace=False, p=self.weights)]
         slots = r.choice(self.n_slots, size=len(parts), replace=False)
         placed = []
         for p, slot in zip(parts, slots):
