@@ -105,11 +105,11 @@ def run_mode(mode: str, params, seconds: float) -> dict:
     close_all(workers.values())
     cell.close()
     sim_s = n_steps / hz
-    # CPU seconds per simulated second, whatever else the machine runs: with n free cores the pipeline
-    # cannot beat min(n / total, 1 / busiest process)
-    cpu_total, cpu_max = sum(cpu) / sim_s, max(cpu) / sim_s
+    # CPU seconds per simulated second, whatever else the machine runs: n idle cores allow at most an RTF
+    # of n / that (a ceiling, not a promise: the physics process waits for the frames it needs)
+    cpu_total = sum(cpu) / sim_s
     return {"mode": mode, "sim_s": sim_s, "wall_s": wall, "rtf": sim_s / wall, "frames": frames,
-            "cpu_per_sim_s": cpu_total, "rtf_bound_2_cores": min(2.0 / cpu_total, 1.0 / cpu_max),
+            "cpu_per_sim_s": cpu_total, "rtf_ceiling_2_cores": 2.0 / cpu_total,
             "fps": frames / wall, "render_ms": 1000 * float(np.mean(render_s)) if render_s else float("nan"),
             "physics_ms_per_step": 1000 * physics_s / n_steps}
 
@@ -144,15 +144,15 @@ def main(argv: list[str]) -> int:
     print("cell simulator: both arms moving, 240 Hz physics, hand_eye + overhead at 10 Hz, 640x480, "
           f"robot_visual={args.robot_visual}, mask={'no' if args.no_mask else 'every frame'}")
     print(f"{'renderer':8s} {'mode':8s} {'sim s':>6s} {'wall s':>7s} {'RTF':>5s} {'frames':>6s} {'fps':>6s} "
-          f"{'ms/frame':>8s} {'physics ms/step':>15s} {'CPU s/sim s':>11s} {'2-core bound':>12s}")
+          f"{'ms/frame':>8s} {'physics ms/step':>15s} {'CPU s/sim s':>11s} {'2-core ceiling':>14s}")
     for r in rows:
         print(f"{r['renderer']:8s} {r['mode']:8s} {r['sim_s']:6.1f} {r['wall_s']:7.2f} {r['rtf']:5.2f} {r['frames']:6d} "
               f"{r['fps']:6.1f} {r['render_ms']:8.1f} {r['physics_ms_per_step']:15.3f} {r['cpu_per_sim_s']:11.2f} "
-              f"{r['rtf_bound_2_cores']:12.2f}")
+              f"{r['rtf_ceiling_2_cores']:14.2f}")
     print(f"peak RSS: physics process {peak_self:.0f} MiB, largest render worker {peak_children:.0f} MiB")
     ok = any(r["rtf"] >= 1.0 for r in rows if r["mode"] == "workers")
     print(f"goal RTF >= 1.0 with workers: {'met' if ok else 'NOT met'} (load average now "
-          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; '2-core bound' = RTF the CPU use allows on 2 idle cores)")
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; '2-core ceiling' = the most RTF this CPU use allows on 2 idle cores)")
     return 0
 
 
