@@ -20,7 +20,9 @@ M_FIG["-z"] = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0]])
 
 @pytest.fixture(scope="module")
 def planner():
-    return service.JigPlanner()
+    from tests.unit.test_relations_products import relations  # extracted once per test session
+
+    return service.JigPlanner(relations=lambda product: service.relation_arrays(relations(product.name)))
 
 
 def _reorder(ids, A, order):

@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
-from arcell.planning.ga import SequenceProblem
+from arcell.planning.ga import SequenceProblem, evaluate
 from arcell.planning.nsga import GAParams, optimise
 from arcell.planning.planner import plan_product, plan_to_dict
-from arcell.planning.recheck import recheck_sequence
-from arcell.planning.relations import RelationCache
+from arcell.planning.recheck import SweepChecker, recheck_sequence
+from arcell.planning.relations import DIRECTIONS, RelationCache
 from arcell.products import list_products, load_product
 from tests.unit.test_relations_products import relations
 
@@ -23,6 +24,12 @@ def test_case_study_1_plan_has_max_cstd_16():
     res = optimise(SequenceProblem.from_relations(R), GAParams(generations=40, iterations=3, seed=0))
     b = res.best
     assert b.feasible and b.max_cstd == 16  # §3.7.2: from 24 down to 16
+    # Fig 3.1 / §3.7.2 on the extracted relations: the bolt last into p2, p3, p5 has CSTD 8 + 8 + 8
+    sp = SequenceProblem.from_relations(R)
+    ids = list(R.ids)
+    bolt_late = np.asarray([[ids.index(p) for p in ("p2", "p3", "p5", "p1", "p4")]])
+    ev = evaluate(sp, bolt_late, np.full((1, 5), DIRECTIONS.index("-y")))
+    assert int(ev["cstd"][0, 3]) == 24 and int(ev["H"][0]) == 24
     assert recheck_sequence(load_product("case_study_1"), b.order, b.directions) == []
     # the bolt never goes in last into all three of p2, p3, p5
     k = b.order.index("p1")
@@ -33,12 +40,17 @@ def test_belt_drive_ten_seeds_all_feasible_and_rechecked():
     product = load_product("belt_drive")
     R = relations("belt_drive")
     sp = SequenceProblem.from_relations(R)
+    checker = SweepChecker(product, ring_scale=R.ring_scale)  # the independent fcl sweep
+    checked = 0
     for seed in range(10):
         res = optimise(sp, GAParams(generations=15, iterations=1, seed=seed))
-        for s in [res.best]:
+        assert res.pareto and res.best in res.pareto
+        for s in res.pareto:  # every returned sequence, not only the best
             assert s.feasible, seed
-            problems = recheck_sequence(product, s.order, s.directions, ring_scale=R.ring_scale)
+            problems = checker.check(s.order, s.directions)
             assert problems == [], (seed, problems)
+            checked += 1
+    assert checked >= 10
 
 
 def test_recheck_catches_an_infeasible_sequence():
@@ -55,7 +67,9 @@ def test_every_variant_plans_a_feasible_sequence(name):
     R = relations(name)
     res = optimise(SequenceProblem.from_relations(R), SMALL)
     assert res.best.feasible
-    assert recheck_sequence(product, res.best.order, res.best.directions, ring_scale=R.ring_scale) == []
+    checker = SweepChecker(product, ring_scale=R.ring_scale)
+    for s in res.pareto:
+        assert s.feasible and checker.check(s.order, s.directions) == [], (s.order, s.directions)
 
 
 def test_replan_after_swap_recomputes_only_touching_pairs():
