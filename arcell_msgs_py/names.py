@@ -89,6 +89,7 @@ JIG_VACUUM = "/cell/jig/vacuum"  # std_srvs/SetBool: true evacuates (holds)
 SPAWN_PART = "/cell/spawn_part"
 REMOVE_PART = "/cell/remove_part"
 RESET_CELL = "/cell/reset"  # std_srvs/Trigger
+CELL_COMMAND = "/cell/command"  # AddDiagnostics, arcell.cell_command/1: queries, IK paths, assembly primitives
 
 # --- perception / recording / learning ---
 ANNOTATIONS = "/perception/annotations"  # std_msgs/String, schema arcell.detections/1

@@ -129,3 +129,32 @@ REMOVE_PART = register(
         "additionalProperties": False,
     },
 )
+
+CELL_COMMAND = register(
+    "arcell.cell_command",
+    1,
+    {
+        "type": "object",
+        "required": ["op"],
+        "properties": {
+            "op": {"type": "string", "minLength": 1},
+            "part": {"type": "string"},
+            "to": {"type": "string"},
+            "arm": {"type": "string"},
+            "camera": {"type": "string"},
+            "index": {"type": "integer"},
+            "pose": _MAT4,
+            "linear": {"type": "boolean"},
+            "speed": {"type": "number"},
+            "enabled": {"type": "boolean"},
+            "hold": {"type": "boolean"},
+            "mesh": {"type": "string", "minLength": 1},
+            "poses": {"type": "object", "additionalProperties": _MAT4},
+        },
+        "additionalProperties": False,
+    },
+)
+"""A request to the cell simulator's command service (sim.commands lists the ops)."""
+
+CELL_COMMAND_RESULT = register("arcell.cell_command_result", 1, {"type": "object"})
+"""Its answer (in the AddDiagnostics response message when success is true)."""

@@ -335,7 +335,7 @@ class CellSimNode(Node):
             res.success, res.message = False, f"cell command failed: {type(exc).__name__}: {exc}"
             self.get_logger().error(res.message)
             return res
-        if d["op"] in ("place", "forget"):
+        if d["op"] in ("spawn", "forget"):
             self._publish_part_ids()
         res.success = True
         return res

@@ -81,6 +81,23 @@ class Assembly:
         self.fasteners[part_id] = cid
         self.join(part_id)
 
+    def rebase(self, new_base: str, poses: dict) -> None:
+        """In one go (no physics step between): teleport the assembly's parts to ``poses`` {id: 4x4},
+        make ``new_base`` (already lying on the jig) the base and fasten every part straight to it.
+
+        What the executor needs when a sub-assembly is lowered onto a new base part (Table 4.2, Case 2).
+        """
+        self.cell.body_id(new_base)
+        for pid, T in poses.items():
+            self.release_from_tray(pid)
+            self.cell.set_part_pose(pid, T)
+        self.join(new_base)
+        self.set_base(new_base)
+        for pid in poses:
+            if pid != new_base:
+                self.unfasten(pid)
+                self.fasten(pid, new_base)
+
     def set_arm_contact(self, arm: str, enabled: bool) -> None:
         """Let the arm's hand and fingers pass through the assembly's parts (or collide again).
 

@@ -31,6 +31,8 @@ class StepRecord:
     detected: bool | None = None
     detection_error_mm: float | None = None
     plan: str = "initial"
+    jig_lost: bool = False
+    arm_hold: bool = False  # the second arm held the assembly (the jig could not in this posture)
     note: str = ""
     duration_s: float = 0.0
     frame: str | None = None  # PNG file name inside the run folder
@@ -61,6 +63,7 @@ class RunReport:
     images: dict[str, str] = field(default_factory=dict)  # caption -> PNG file name in run folder
     notes: list[str] = field(default_factory=list)
     bag: str | None = None
+    bag_messages: dict[str, int] = field(default_factory=dict)  # per topic, read back after the run
     success: bool = False
 
     def summary(self) -> dict[str, Any]:

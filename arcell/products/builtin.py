@@ -196,7 +196,8 @@ def motor_plate_bolts(motor_r: float = 18.0, motor_len: float = 50.0, plate_t: f
 
 
 @register("case_study_1", "5 parts of §3.6.2 / Fig 3.1: cross-pinned bolt through two plates into a block")
-def case_study_1(plate_t: float = 5.0, block_h: float = 30.0, bolt_r: float = 4.0, pin_r: float = 2.0) -> Product:
+def case_study_1(plate_t: float = 5.0, block_h: float = 30.0, bolt_r: float = 4.0, pin_r: float = 2.0,
+                 pin_extra: float = 6.0, name: str = "case_study_1") -> Product:
     """Bolt (p1) through plates p2, p3 into block p5; pin p4 through p5's cross hole and p1's.
 
     Axes as in Table 3.2: the bolt's axis is y (it comes down along -y), the pin's is z, the
@@ -209,7 +210,7 @@ def case_study_1(plate_t: float = 5.0, block_h: float = 30.0, bolt_r: float = 4.
     y3, y2, ytop = block_h, block_h + plate_t, block_h + 2 * plate_t
     cross_y = 10.0  # off the block's hole centre so a box at that centre meets only the bolt
     head_r, head_h, head_gap, tip_gap = 7.0, 5.0, 1.0, 2.0
-    pin_len = D + 6.0
+    pin_len = D + pin_extra
 
     bolt = union(cyl(bolt_r, tip_gap, ytop, "y"), cyl(head_r, ytop + head_gap, ytop + head_gap + head_h, "y"),
                  cyl(bolt_r, ytop - 0.5, ytop + head_gap + 0.5, "y"))
@@ -234,7 +235,12 @@ def case_study_1(plate_t: float = 5.0, block_h: float = 30.0, bolt_r: float = 4.
         "degree_of_constraint": {"p1-p2": 8, "p1-p3": 8, "p1-p5": 8, "p2-p3": 5, "p3-p5": 5,
                                  "p1-p4": 8, "p4-p5": 8},
     }
-    return Product(name="case_study_1", parts=parts, truth=truth)
+    return Product(name=name, parts=parts, truth=truth)
+
+
+@register("case_study_1_long_pin", "surprise swap of case_study_1: a longer cross pin p4 (only its mesh differs)")
+def case_study_1_long_pin() -> Product:
+    return case_study_1(pin_extra=16.0, name="case_study_1_long_pin")
 
 
 # ---------------------------------------------------------------------------------------------

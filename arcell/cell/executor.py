@@ -1,0 +1,472 @@
+"""Executes an assembly plan and its fixing plan with the cell's arms, step by step (ROS-free core).
+
+The executor talks to the cell through a :class:`CellPort`: :class:`DirectPort` drives a
+``sim.Cell`` in-process (tests, benchmarks); ``arcell_nodes.cell_port.RosPort`` drives the
+running ``cell_sim`` node over its topics and services. Per step:
+
+1. the part arrives in a kitting-tray holder in the orientation it will be assembled in;
+   the camera arm looks at it and the detector locates it (``locate``), the pick uses the
+   detected position (the nominal slot when the detector misses it: reported per step);
+2. the assembly arm picks it top-down, lifts it, measures the in-hand pose at the
+   pre-insertion pose (the cell's part pose stands in for in-hand vision), and lowers it along
+   the planned direction, which the fixing plan has turned to point down (jig -z);
+3. the part joins the assembly and is fastened (sim.assembly explains why), the gripper opens
+   and the arm retreats along the same line;
+4. the pose error of the part in the product frame is measured from the simulator.
+
+Scripted primitives, reported as such: loading a part that the gripper cannot hold (wider
+than its opening, e.g. a base plate) straight onto its place, laying a deformable ring (belt)
+around its pulleys, and re-fixing the sub-assembly in a new posture when the fixing plan
+changes the part on the jig or the up axis.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from arcell.cell import assembly as asm
+from arcell.cell.report import StepRecord
+from arcell.products.model import Product
+
+log = logging.getLogger(__name__)
+
+
+class CellPort(Protocol):
+    """What the executor needs from the cell (real or simulated)."""
+
+    def spawn(self, part_id: str, mesh_file: str, pose: np.ndarray, hold: bool = False) -> None: ...
+    def remove(self, part_id: str) -> None: ...
+    def part_pose(self, part_id: str) -> np.ndarray: ...
+    def ee_pose(self, arm: str) -> np.ndarray: ...
+    def move(self, arm: str, T: np.ndarray, linear: bool = False, speed: float = 0.1) -> bool: ...
+    def gripper(self, arm: str, closed: bool) -> str | None: ...
+    def vacuum(self, on: bool) -> list[str]: ...
+    def primitive(self, op: str, **kw) -> None: ...
+    def jig_top(self) -> np.ndarray: ...
+    def tray_slot(self, i: int) -> np.ndarray: ...
+    def tray_slots(self) -> int: ...
+    def wait(self, seconds: float) -> None: ...
+    def home(self, arm: str) -> bool: ...
+
+
+@dataclass(frozen=True)
+class ExecParams:
+    """Motion and tolerance settings of the executor (metres, seconds, m/s)."""
+
+    approach: float = 0.08  # pre-insertion distance along the assembly direction
+    lift: float = 0.02  # tray holder post height
+    free_speed: float = 0.25
+    insert_speed: float = 0.04
+    grasp_depth: float = 0.012
+    settle_s: float = 0.25
+    tolerance_mm: float = 2.0
+    tolerance_deg: float = 2.0
+    assembly_arm: str = "left"
+    camera_arm: str = "right"
+    tray_yaw_jitter: float = 0.15  # rad: parts arrive turned a little, the detector must see it
+    tray_xy_jitter: float = 0.004
+    seed: int = 0
+
+
+@dataclass
+class ExecState:
+    members: list[str] = field(default_factory=list)  # parts in the assembly, base first
+    T_world_product: np.ndarray | None = None
+    rotation: np.ndarray | None = None
+    fixed: tuple[str, ...] = ()
+    slot: int = 0
+    arm_hold: bool = False  # the jig cannot hold this posture: the camera arm holds the assembly
+
+
+Locate = Callable[[str, int, np.ndarray], "tuple[np.ndarray | None, dict]"]
+
+
+class Executor:
+    """Runs steps of an assembly plan on a CellPort."""
+
+    def __init__(self, port: CellPort, product: Product, mesh_files: dict[str, str],
+                 params: ExecParams = ExecParams(), locate: Locate | None = None,
+                 frame: Callable[[str], str | None] | None = None):
+        self.port = port
+        self.product = product
+        self.mesh_files = mesh_files
+        self.p = params
+        self.locate = locate
+        self.frame = frame
+        self.rng = np.random.default_rng(params.seed)
+        self.state = ExecState()
+
+    # ------------------------------------------------------------------ helpers
+    def set_product(self, product: Product, mesh_files: dict[str, str]) -> None:
+        """After a surprise part: same ids, possibly new meshes."""
+        self.product = product
+        self.mesh_files = mesh_files
+
+    def _refresh_product_frame(self) -> None:
+        base = self.state.members[0]
+        self.state.T_world_product = self.port.part_pose(base) @ np.linalg.inv(self.product.part(base).pose)
+
+    def part_error(self, part_id: str) -> tuple[float, float]:
+        base = self.state.members[0]
+        return asm.relative_error(self.product, part_id, self.port.part_pose(part_id), base,
+                                  self.port.part_pose(base))
+
+    def _graspable(self, part_id: str, R_world: np.ndarray) -> asm.Grasp:
+        v = self.product.part(part_id).mesh.vertices @ R_world.T
+        return asm.top_grasp(v, depth=self.p.grasp_depth)
+
+    # ------------------------------------------------------------------ the base
+    def start(self, base_id: str, fixing_step: dict) -> StepRecord:
+        """Put the first part on the jig in the posture of the first fixing step and evacuate."""
+        t0 = time.monotonic()
+        R = np.asarray(fixing_step["rotation"], dtype=float)
+        fixed = tuple(fixing_step["fixed_parts"])
+        if base_id not in fixed:
+            fixed = (base_id,)
+        T_wp = asm.mount_pose(self.product, R, [base_id], self.port.jig_top())
+        target = asm.part_target(self.product, base_id, T_wp)
+        rec = StepRecord(index=0, part=base_id, direction="-z", arm=self.p.assembly_arm,
+                         fixed_part=base_id, posture=fixing_step.get("posture"))
+        self.port.vacuum(False)
+        placed_by_arm = self._pick_and_place(base_id, target, rec, join=False)
+        if not placed_by_arm:
+            self.port.spawn(base_id, self.mesh_files[base_id], asm.translation([0, 0, 0.003]) @ target)
+            rec.note = (rec.note + "; " if rec.note else "") + "scripted base loading (not graspable)"
+            self.port.wait(1.0)
+        self.port.wait(0.5)
+        held = self.port.vacuum(True)
+        self.port.wait(self.p.settle_s)
+        self.state = ExecState(members=[base_id], rotation=R, fixed=fixed, slot=self.state.slot)
+        self.port.primitive("set_base", part=base_id)
+        self._refresh_product_frame()
+        rec.success = base_id in held
+        if not rec.success:
+            rec.note += "; the jig did not take the base part"
+        rec.position_error_mm, rec.angle_error_deg = 0.0, 0.0
+        rec.duration_s = time.monotonic() - t0
+        if self.frame:
+            rec.frame = self.frame(f"step_{0:02d}_{base_id}")
+        return rec
+
+    # ------------------------------------------------------------------ one part
+    def _present(self, part_id: str, R_world: np.ndarray) -> tuple[int, np.ndarray]:
+        slot = self.state.slot % self.port.tray_slots()
+        self.state.slot += 1
+        yaw = float(self.rng.uniform(-self.p.tray_yaw_jitter, self.p.tray_yaw_jitter))
+        off = self.rng.uniform(-self.p.tray_xy_jitter, self.p.tray_xy_jitter, 2)
+        T = asm.tray_presentation(self.product, part_id, R_world, self.port.tray_slot(slot), lift=self.p.lift,
+                                  yaw=yaw, offset_xy=off)
+        self.port.spawn(part_id, self.mesh_files[part_id], T, hold=True)
+        return slot, T
+
+    def _pick_and_place(self, part_id: str, target: np.ndarray, rec: StepRecord, join: bool = True) -> bool:
+        """Tray -> target along -z (world). False when the part cannot be grasped (caller scripts it).
+
+        A grasp that fails is retried once with a new presentation; after that the step is
+        marked failed and the part is placed by the scripted primitive so the run can go on.
+        """
+        R_world = target[:3, :3]
+        g0 = self._graspable(part_id, R_world)
+        if not g0.feasible:
+            rec.note = g0.reason
+            return False
+        for attempt in range(2):
+            grasped = self._pick(part_id, R_world, rec)
+            if grasped:
+                break
+            rec.note = (rec.note + "; " if rec.note else "") + f"grasp {attempt + 1} failed"
+        else:
+            rec.note += "; placed by the scripted primitive so the run can go on"
+            if join:
+                self._scripted_place(part_id, target, rec, "after failed grasps", success=False)
+            else:
+                self.port.spawn(part_id, self.mesh_files[part_id], asm.translation([0, 0, 0.003]) @ target)
+            rec.success = False
+            return True
+        return self._insert(part_id, target, rec, join)
+
+    def _pick(self, part_id: str, R_world: np.ndarray, rec: StepRecord) -> bool:
+        arm = self.p.assembly_arm
+        slot, T_tray = self._present(part_id, R_world)
+        T_guess = T_tray
+        if self.locate is not None:
+            xy, info = self.locate(part_id, slot, T_tray)
+            rec.detected = xy is not None
+            if xy is not None:
+                rec.detection_error_mm = float(np.linalg.norm(np.asarray(xy) - T_tray[:2, 3]) * 1000)
+                T_guess = T_tray.copy()
+                T_guess[:2, 3] = xy
+        # grasp from the believed pose; the fingers centre the part as they close
+        verts = self.product.part(part_id).mesh.vertices
+        g = asm.top_grasp(verts @ T_guess[:3, :3].T + T_guess[:3, 3], depth=self.p.grasp_depth)
+        pre = asm.translation([0, 0, self.p.approach]) @ g.T_world_ee
+        self.port.gripper(arm, False)
+        self.port.move(arm, pre, linear=False, speed=self.p.free_speed)
+        self.port.move(arm, g.T_world_ee, linear=True, speed=self.p.free_speed / 2)
+        grasped = self.port.gripper(arm, True)
+        if grasped != part_id:
+            self.port.gripper(arm, False)
+            self.port.move(arm, pre, linear=True, speed=self.p.free_speed)
+            self.port.primitive("forget", part=part_id)
+            self.port.remove(part_id)
+            return False
+        self._pre = pre
+        return True
+
+    def _insert(self, part_id: str, target: np.ndarray, rec: StepRecord, join: bool) -> bool:
+        arm = self.p.assembly_arm
+        pre = self._pre
+        ok = True
+        self.port.primitive("settle_grip", arm=arm)
+        self.port.primitive("release_from_tray", part=part_id)
+        self.port.move(arm, pre, linear=True, speed=self.p.free_speed / 2)
+        # in-hand pose -> hand pose above the target, then measure again there (the part may have settled)
+        T_ee_part = np.linalg.inv(self.port.ee_pose(arm)) @ self.port.part_pose(part_id)
+        above = asm.translation([0, 0, self.p.approach])
+        self.port.move(arm, above @ asm.hand_target(target, T_ee_part), linear=False, speed=self.p.free_speed)
+        T_ee_part = np.linalg.inv(self.port.ee_pose(arm)) @ self.port.part_pose(part_id)
+        Th = asm.hand_target(target, T_ee_part)
+        self.port.move(arm, above @ Th, linear=True, speed=self.p.insert_speed)
+        if join:
+            self.port.primitive("join", part=part_id)
+            self.port.primitive("set_arm_contact", arm=arm, enabled=False)
+        ok &= self.port.move(arm, Th, linear=True, speed=self.p.insert_speed)
+        self.port.wait(self.p.settle_s)
+        if join:
+            self.port.primitive("fasten", part=part_id)
+        self.port.gripper(arm, False)
+        self.port.primitive("unsettle_grip", arm=arm, part=part_id)
+        self.port.move(arm, above @ Th, linear=True, speed=self.p.free_speed / 2)
+        if join:
+            self.port.primitive("set_arm_contact", arm=arm, enabled=True)
+        rec.success = bool(ok)
+        return True
+
+    def _scripted_place(self, part_id: str, target: np.ndarray, rec: StepRecord, why: str,
+                        success: bool = True) -> None:
+        self.port.spawn(part_id, self.mesh_files[part_id], target)
+        self.port.primitive("join", part=part_id)
+        self.port.primitive("fasten", part=part_id)
+        rec.note = (rec.note + "; " if rec.note else "") + f"scripted placement ({why})"
+        rec.success = success
+
+    def _refix(self, fixing_step: dict, rec: StepRecord) -> None:
+        """Turn the sub-assembly to the step's posture on the jig (scripted primitive)."""
+        R = np.asarray(fixing_step["rotation"], dtype=float)
+        members = self.state.members
+        T_new = asm.mount_pose(self.product, R, [m for m in fixing_step["fixed_parts"] if m in members] or members,
+                               self.port.jig_top())
+        self._unhold()
+        self.port.vacuum(False)
+        self.port.primitive("place_all", poses={m: T_new @ self.product.part(m).pose for m in members})
+        self._secure(rec)
+        self.state.rotation = R
+        self.state.fixed = tuple(fixing_step["fixed_parts"])
+        self._refresh_product_frame()
+        rec.note = (rec.note + "; " if rec.note else "") + f"scripted re-fix to posture up={fixing_step.get('up')}"
+
+    def _secure(self, rec: StepRecord) -> None:
+        """Evacuate the jig under the assembly just placed on it; if the jig cannot hold it in this
+        posture (a tall, narrow stance: sim.jig's holding model), the camera arm holds it instead.
+
+        The hold is scripted: a fixed constraint on the base part stands in for the second arm's grasp.
+        """
+        base = self.state.members[0]
+        self.port.primitive("hold_in_tray", part=base)  # held while the bed jams around it
+        self.port.wait(0.01)
+        self.port.vacuum(True)
+        self.port.wait(self.p.settle_s)
+        held = self.port.vacuum(True)
+        if base in held:
+            self.port.primitive("release_from_tray", part=base)
+            self.state.arm_hold = False
+        else:
+            self.state.arm_hold = True
+            rec.arm_hold = True
+            rec.note = (rec.note + "; " if rec.note else "") + (
+                f"the jig cannot hold {base} in this posture: the {self.p.camera_arm} arm holds the assembly (scripted)")
+
+    def _unhold(self) -> None:
+        if self.state.arm_hold and self.state.members:
+            self.port.primitive("release_from_tray", part=self.state.members[0])
+        self.state.arm_hold = False
+
+    def _new_base(self, part_id: str, fixing_step: dict, rec: StepRecord) -> None:
+        """The new part lies on the jig and the sub-assembly is lowered onto it (Table 4.2, Case 2).
+
+        The arm puts the new part on the jig; the sub-assembly is parked, turned and lowered by a
+        scripted primitive (a single top-down gripper cannot turn it over).
+        """
+        R = np.asarray(fixing_step["rotation"], dtype=float)
+        members = list(self.state.members)
+        self._unhold()
+        self.port.vacuum(False)
+        park = asm.translation([0.0, -0.9, 0.5])  # out of the arms' way
+        # lift the sub-assembly clear of the jig and hold it there
+        self.port.primitive("place_all", poses={m: park @ self.port.part_pose(m) for m in members})
+        for m in members:
+            self.port.primitive("hold_in_tray", part=m)
+        T_wp = asm.mount_pose(self.product, R, [part_id], self.port.jig_top())
+        target = asm.part_target(self.product, part_id, T_wp)
+        if not self._pick_and_place(part_id, target, rec, join=False):
+            self.port.spawn(part_id, self.mesh_files[part_id], asm.translation([0, 0, 0.003]) @ target)
+            rec.note = (rec.note + "; " if rec.note else "") + "scripted base loading (not graspable)"
+        self.port.wait(0.5)
+        self.port.vacuum(True)
+        self.port.wait(self.p.settle_s)
+        T_wp = self.port.part_pose(part_id) @ np.linalg.inv(self.product.part(part_id).pose)
+        self.port.vacuum(False)
+        # down onto the new base, every member fastened straight to it (a chain of fasteners would sag)
+        self.port.primitive("rebase", part=part_id, poses={m: T_wp @ self.product.part(m).pose for m in members})
+        self.state.members = [part_id, *members]
+        self._secure(rec)
+        self.state.rotation = R
+        self.state.fixed = tuple(fixing_step["fixed_parts"])
+        self._refresh_product_frame()
+        rec.note = (rec.note + "; " if rec.note else "") + "sub-assembly lowered onto the new base by a scripted primitive"
+
+    def step(self, index: int, part_id: str, direction: str, fixing_step: dict | None, plan: str = "initial"
+             ) -> StepRecord:
+        """Assemble one part with the assembly on the jig."""
+        t0 = time.monotonic()
+        rec = StepRecord(index=index, part=part_id, direction=direction, arm=self.p.assembly_arm, plan=plan)
+        part = self.product.part(part_id)
+        placed = False
+        if fixing_step is not None:
+            rec.fixed_part, rec.posture = fixing_step.get("fixed_part"), fixing_step.get("posture")
+            if part_id in fixing_step.get("fixed_parts", ()):
+                self._new_base(part_id, fixing_step, rec)
+                placed = True
+                rec.success = part_id in self._known_parts()
+            else:
+                R = np.asarray(fixing_step["rotation"], dtype=float)
+                if self.state.rotation is None or not np.allclose(R, self.state.rotation, atol=1e-6):
+                    self._refix(fixing_step, rec)
+        if not placed:
+            self._refresh_product_frame()
+            target = asm.part_target(self.product, part_id, self.state.T_world_product)
+            d_world = self.state.T_world_product[:3, :3] @ asm.direction_vector(direction)
+            if part.deformable == "ring":
+                self._scripted_place(part_id, target, rec, "deformable ring laid around its pulleys")
+            elif d_world[2] > -0.9:
+                # the fixing plan turns every motion to point down; one that does not is scripted
+                self._scripted_place(part_id, target, rec, f"direction {direction} is not downward in this posture")
+            elif not self._pick_and_place(part_id, target, rec):
+                self._scripted_place(part_id, target, rec, rec.note or "not graspable")
+            if part_id in self._known_parts():
+                self.state.members.append(part_id)
+        held = self.port.vacuum(True)
+        if self.state.members and self.state.members[0] not in held and not self.state.arm_hold:
+            rec.note = (rec.note + "; " if rec.note else "") + "the jig lost the assembly: scripted re-fix"
+            rec.jig_lost = True
+            self._refix({"rotation": self.state.rotation.tolist(), "fixed_parts": list(self.state.fixed),
+                         "up": "same"}, rec)
+        if part_id in self._known_parts():
+            rec.position_error_mm, rec.angle_error_deg = self.part_error(part_id)
+            if rec.success and (rec.position_error_mm > self.p.tolerance_mm or rec.angle_error_deg > self.p.tolerance_deg):
+                rec.success = False
+                rec.note = (rec.note + "; " if rec.note else "") + "outside 2 mm / 2 deg"
+        rec.duration_s = time.monotonic() - t0
+        if self.frame:
+            rec.frame = self.frame(f"step_{index:02d}_{part_id}")
+        return rec
+
+    def _known_parts(self) -> set[str]:
+        getter = getattr(self.port, "part_ids", None)
+        return set(getter()) if getter else set(self.product.ids)
+
+    def final_errors(self) -> dict[str, tuple[float, float]]:
+        """Pose error of every assembled part, measured at the end (parts may move later)."""
+        return {m: self.part_error(m) for m in self.state.members}
+
+
+class DirectPort:
+    """A CellPort over an in-process ``sim.Cell`` (physics stepped by the calls themselves)."""
+
+    def __init__(self, cell):
+        from sim.assembly import Assembly  # sim is optional for users of the core
+
+        self.cell = cell
+        self.asm = Assembly(cell)
+
+    def spawn(self, part_id, mesh_file, pose, hold=False):
+        self.cell.spawn_part(part_id, mesh_file, pose)
+        if hold:
+            self.asm.hold_in_tray(part_id)
+
+    def remove(self, part_id):
+        self.asm.forget(part_id)
+        self.cell.remove_part(part_id)
+
+    def part_ids(self):
+        return self.cell.part_ids()
+
+    def part_pose(self, part_id):
+        return self.cell.part_pose(part_id)
+
+    def ee_pose(self, arm):
+        return self.cell.ee_pose(arm)
+
+    def move(self, arm, T, linear=False, speed=0.1):
+        if linear:
+            return self.cell.move_arm_linear(arm, T, speed=speed, tol=0.002)
+        return self.cell.move_arm_to(arm, T, tol=0.003)
+
+    def gripper(self, arm, closed):
+        self.cell.set_gripper(arm, closed)
+        self.cell.step(int(0.4 * self.cell.params.physics_hz))
+        return self.cell.grasped_part(arm)
+
+    def vacuum(self, on):
+        self.cell.set_vacuum(on)
+        self.cell.step(int(0.1 * self.cell.params.physics_hz))
+        return self.cell.held_parts()
+
+    def primitive(self, op, **kw):
+        a = self.asm
+        if op == "place":
+            self.cell.set_part_pose(kw["part"], np.asarray(kw["pose"]))
+            return
+        if op == "rebase":
+            self.asm.rebase(kw["part"], {k: np.asarray(v) for k, v in kw["poses"].items()})
+            return
+        if op == "place_all":
+            for pid, T in kw["poses"].items():  # as sim.commands does: holders of these parts go
+                self.asm.release_from_tray(pid)
+                self.cell.set_part_pose(pid, np.asarray(T))
+            return
+        fn = {"hold_in_tray": a.hold_in_tray, "release_from_tray": a.release_from_tray, "set_base": a.set_base,
+              "join": a.join, "forget": a.forget, "unfasten": a.unfasten}.get(op)
+        if fn is not None:
+            fn(kw["part"])
+        elif op == "fasten":
+            a.fasten(kw["part"], kw.get("to"))
+        elif op == "set_arm_contact":
+            a.set_arm_contact(kw["arm"], kw["enabled"])
+        elif op == "settle_grip":
+            a.settle_grip(kw["arm"])
+        elif op == "unsettle_grip":
+            a.unsettle_grip(kw["arm"], kw["part"])
+        else:
+            raise ValueError(f"unknown primitive {op!r}")
+
+    def jig_top(self):
+        return self.cell.jig_top_pose()
+
+    def tray_slot(self, i):
+        return self.cell.tray_slot_pose(i)
+
+    def tray_slots(self):
+        return self.cell.params.tray_rows * self.cell.params.tray_cols
+
+    def wait(self, seconds):
+        self.cell.step(max(1, int(seconds * self.cell.params.physics_hz)))
+
+    def home(self, arm):
+        return self.cell.move_arm_to(arm, self.cell.fk(arm, self.cell.params.arm_home))

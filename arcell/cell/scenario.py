@@ -1,0 +1,452 @@
+"""The whole cell, headless: plan, fix, assemble with the dual arm, surprise part, replan, run report.
+
+``arcell up --scenario NAME`` brings the graph up through the supervisor, then calls :func:`run`
+here. NAME is a scenario of :data:`SCENARIOS` (a product with its surprise-part variants) or any
+product (built-in name or folder; then without a surprise part). Phases, each timed in the report:
+
+1. record: the recorder writes the run as a bag (run folder ``bag/``, MCAP);
+2. perception: the tray detector for the product (trained from simulator frames, cached per
+   product in ``cache/``) is loaded into the detector node, which watches the overhead camera;
+3. plan: the sequence planner's latched plan and the jig planner's fixing plan for it;
+4. execute: every part is presented in the kitting tray, located by the detector, picked and
+   assembled by the arms through the cell_sim node (``arcell_nodes.cell_link.RosPort``);
+5. surprise: after ``swap_after`` of the steps one not-yet-placed part is swapped for its
+   variant: the planner's ``product`` parameter is set (SetParameters), it replans, the jig
+   planner follows, and the remaining steps continue with the new plan (placed parts stay);
+6. report: report.json + report.html in the run folder (arcell.cell.report).
+
+With ``--chaos`` the detector and the sequence planner are SIGKILLed once each during execution;
+the supervisor restarts them and the report lists the faults and recovery times.
+
+This module is ROS-free except for what it imports lazily from ``arcell_nodes.cell_link``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from arcell.cell import report as rpt
+from arcell.cell.executor import ExecParams, Executor
+from arcell.cell.sequence import executable_order
+from arcell.params import PARAMS_DIR, doc, load
+
+log = logging.getLogger(__name__)
+
+EXIT_OK, EXIT_STEPS_FAILED, EXIT_ABORTED = 0, 3, 4
+
+
+@dataclass(frozen=True)
+class ScenarioSpec:
+    product: str
+    swaps: tuple[str, ...] = ()  # variants of the product (same part ids, one part's mesh differs)
+    swap_after: float = 0.4  # fraction of the steps done when the surprise part arrives
+
+
+SCENARIOS: dict[str, ScenarioSpec] = {
+    "belt_drive": ScenarioSpec("belt_drive", ("belt_drive_big_pulley", "belt_drive_long_shaft")),
+    "case_study_1": ScenarioSpec("case_study_1", ("case_study_1_long_pin",)),
+    "motor_plate_bolts": ScenarioSpec("motor_plate_bolts"),
+}
+
+
+@dataclass
+class ScenarioParams:
+    """Scenario settings (params/scenario.yaml, node name ``scenario``); cell_sim live parameters while it runs."""
+
+    camera_rate_hz: float = doc("cell camera frames per sim second while assembling (the bag records them)",
+                                default=2.0)
+    real_time: bool = doc("pace physics to the wall clock (false: flat out, every camera tick rendered)",
+                          default=False)
+    plan_timeout_s: float = doc("longest wait for the planners' latched plans", default=180.0)
+    detector_budget_s: float = doc("training budget of the tray detector when none is cached", default=240.0)
+    detector_cache: str = doc("folder of cached tray detectors (keyed by product content)", default="cache/detectors")
+    use_detector: bool = doc("locate tray parts with the detector (false: nominal slot poses)", default=True)
+    record_topics: list[str] = doc("topics the run's bag records", default_factory=lambda: [
+        "/clock", "/cell/joint_states", "/cell/part_poses", "/cell/part_ids", "/cell/ground_truth/part_poses",
+        "/cell/overhead/image_raw", "/cell/overhead/camera_info", "/planning/assembly_plan",
+        "/planning/fixing_plan", "/perception/detections", "/diagnostics"])
+    chaos_first_after_s: float = doc("--chaos: first kill this long after execution starts", default=3.0)
+    chaos_interval_s: float = doc("--chaos: seconds between a recovery and the next kill", default=8.0)
+
+
+def load_params(args) -> ScenarioParams:
+    d = Path(getattr(args, "params_dir", None) or PARAMS_DIR)
+    f = d / "scenario.yaml"
+    return load(ScenarioParams, "scenario", f) if f.is_file() else ScenarioParams()
+
+
+def spec_for(name: str) -> ScenarioSpec:
+    return SCENARIOS.get(name) or ScenarioSpec(name)
+
+
+def _ros_list(values) -> str:
+    return "[" + ", ".join(str(v) for v in values) + "]"
+
+
+def prepare(name: str, specs, args):
+    """Node settings for the scenario: the planner's product, the recorder's bag, the cell's pace."""
+    spec, P = spec_for(name), load_params(args)
+    if getattr(args, "run_dir", None) is None:
+        from arcell.cli.up import default_run_dir
+
+        args.run_dir = default_run_dir()
+    run_dir = Path(args.run_dir).resolve()
+    args.run_dir = run_dir
+    extra = {
+        "sequence_planner": ["-p", f"product:={spec.product}"],
+        "recorder": ["-p", f"output:={run_dir / 'bag'}", "-p", f"topics:={_ros_list(P.record_topics)}"],
+        "cell_sim": ["-p", f"camera_rate_hz:={P.camera_rate_hz}", "-p", f"real_time:={str(P.real_time).lower()}"],
+    }
+    return [dataclasses.replace(s, ros_args=(*s.ros_args, *extra.get(s.name, ()))) for s in specs]
+
+
+class _Phases:
+    def __init__(self, report: rpt.RunReport):
+        self.report = report
+
+    @contextmanager
+    def __call__(self, name: str):
+        t0 = time.monotonic()
+        print(f"arcell up: [{name}] ...", flush=True)
+        try:
+            yield
+        finally:
+            dt = time.monotonic() - t0
+            self.report.phases[name] = round(self.report.phases.get(name, 0.0) + dt, 3)
+            print(f"arcell up: [{name}] {dt:.1f} s", flush=True)
+
+
+def _export(product_name: str, folder: Path):
+    """The product and its meshes in metres (what the cell spawns)."""
+    from arcell.products import load_product
+    from arcell.products.format import save_product
+
+    product = load_product(product_name)
+    save_product(product, folder, units="m")
+    meshes = {p.id: str(folder / "meshes" / f"{''.join(c if c.isalnum() or c in '-_.' else '_' for c in p.id)}.stl")
+              for p in product.parts}
+    return product, meshes
+
+
+def _wait_for(pred, timeout: float, period: float = 0.2):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(period)
+    return None
+
+
+def _fixing_for(product, order, directions) -> dict:
+    """Algorithm 1 (arcell.fixing, the jig planner's core) for the order the cell executes."""
+    from arcell.fixing.service import JigPlanner, request_from_assembly_plan
+
+    jp = JigPlanner(load_product=lambda _n: product)
+    req = request_from_assembly_plan({"product": product.name, "order": list(order), "directions": list(directions)})
+    return jp.plan_request(req).to_dict()
+
+
+def _executable(product, plan: dict, placed: list[str]) -> tuple[list[str], list[str], dict]:
+    """The planner's order, placed parts first, repaired so every part joins the one assembly."""
+    from arcell.planning.relations import extract_relations
+
+    rel = extract_relations(product)
+    dirs = dict(zip(plan["order"], plan["directions"]))
+    order = placed + [p for p in plan["order"] if p not in placed]
+    rep = executable_order(rel, order, [dirs[p] for p in order], base=order[0])
+    info = {"planned": order, "executed": rep.order, "moved": rep.moved, "disconnected": rep.disconnected}
+    if rep.order[:len(placed)] != placed:  # the repair must not reorder what is already built
+        return order, [dirs[p] for p in order], {**info, "executed": order, "note": "repair would reorder placed parts"}
+    return rep.order, rep.directions, info
+
+
+def run(name: str, supervisor, args) -> int:
+    from arcell_nodes.cell_link import CellLink, LinkError, RosPort
+
+    spec, P = spec_for(name), load_params(args)
+    run_dir = Path(args.run_dir)
+    report = rpt.RunReport(product=spec.product, started=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+    phase = _Phases(report)
+    link = CellLink()
+    chaos = None
+    rc = EXIT_ABORTED
+    t_run = time.monotonic()
+    try:
+        with phase("record"):
+            ok, msg = link.trigger("/recorder/start")
+            report.bag = str(run_dir / "bag") if ok else None
+            if not ok:
+                report.notes.append(f"recorder did not start: {msg}")
+        with phase("plan"):
+            plan = _wait_for(lambda: next((p for p in reversed(link.assembly_plans) if p.get("product") == spec.product),
+                                          None), P.plan_timeout_s)
+            if plan is None:
+                raise LinkError(f"no assembly plan for {spec.product} within {P.plan_timeout_s:.0f} s")
+            report.plans["initial"] = plan
+            node_fix = _wait_for(lambda: next((f for f in reversed(link.fixing_plans)
+                                               if f.get("sequence") == plan["order"]), None), 60.0)
+            report.fixing_plans["jig_planner_node_initial"] = node_fix
+            product, meshes = _export(spec.product, run_dir / "product")
+            order, dirs, info = _executable(product, plan, [])
+            fixing = _fixing_for(product, order, dirs)
+            report.plans["executed_initial"] = {"order": order, "directions": dirs, **info}
+            report.fixing_plans["initial"] = fixing
+        with phase("perception"):
+            ckpt = _setup_detector(product, report, P) if P.use_detector else None
+        port = RosPort(link)
+        frames = _FrameGrabber(link, run_dir)
+        ex_ref: list = []
+        ex = Executor(port, product, meshes, ExecParams(), locate=_Locator(link, report, ckpt, ex_ref), frame=frames.grab)
+        ex_ref.append(ex)
+        if getattr(args, "chaos", False):
+            from arcell.supervision import Chaos
+
+            targets = [t for t in ("detector", "sequence_planner") if t in supervisor.nodes]
+            chaos = Chaos(supervisor, targets, first_after_s=P.chaos_first_after_s,
+                          interval_s=P.chaos_interval_s).start()
+        with phase("execute"):
+            steps = list(zip(order, dirs))
+            fix_steps = fixing["steps"]
+            report.steps.append(ex.start(order[0], fix_steps[0]))
+            swap_at = max(1, int(round(spec.swap_after * len(steps)))) if spec.swaps else None
+            k, label = 1, "initial"
+            while k < len(steps):
+                if swap_at is not None and k == swap_at:
+                    with phase("surprise_replan"):
+                        new = _surprise(link, spec, ex, report, run_dir, [s[0] for s in steps[:k]], P)
+                    if new is not None:
+                        product, steps, fix_steps = new
+                        label = "after_surprise"
+                    swap_at = None
+                part, d = steps[k]
+                fstep = fix_steps[k - 1] if k - 1 < len(fix_steps) else None
+                rec = ex.step(k, part, d, fstep, plan=label)
+                report.steps.append(rec)
+                print(f"arcell up: step {k + 1}/{len(steps)} {part} {d}: {'ok' if rec.success else 'FAILED'} "
+                      f"({rec.position_error_mm or 0:.2f} mm, {rec.angle_error_deg or 0:.2f} deg) {rec.note}", flush=True)
+                k += 1
+        with phase("verify"):
+            final = ex.final_errors()
+            report.detection["final_errors"] = {p: [round(e, 3), round(a, 3)] for p, (e, a) in final.items()}
+            bad = [p for p, (e, a) in final.items() if e > ex.p.tolerance_mm or a > ex.p.tolerance_deg]
+            for st in report.steps:  # what counts is where the part is at the end
+                if st.part in final:
+                    st.position_error_mm, st.angle_error_deg = final[st.part]
+                    if st.part in bad and st.success:
+                        st.success = False
+                        st.note = (st.note + "; " if st.note else "") + "moved out of tolerance later in the run"
+            report.images["final assembly (overhead camera)"] = frames.grab("final") or ""
+        report.success = all(s.success for s in report.steps) and len(report.steps) == len(product.ids)
+        rc = EXIT_OK if report.success else EXIT_STEPS_FAILED
+    except (LinkError, ValueError, KeyError) as exc:
+        report.notes.append(f"run aborted: {type(exc).__name__}: {exc}")
+        print(f"arcell up: run aborted: {exc}", flush=True)
+    finally:
+        if chaos is not None:
+            chaos.done.wait(timeout=60.0)
+            chaos.cancel()
+        try:
+            link.trigger("/recorder/stop", timeout=30.0)
+        except Exception as exc:  # noqa: BLE001 - the report must still be written
+            report.notes.append(f"recorder stop failed: {exc}")
+        link.close()
+        report.phases["total"] = round(time.monotonic() - t_run, 3)
+        _faults(supervisor, report)
+        _bag_check(report)
+        _plots(report, run_dir)
+        j, h = rpt.write(report, run_dir)
+        s = report.summary()
+        print(f"arcell up: {s['succeeded']}/{s['steps']} steps ok, max error {s['max_position_error_mm']} mm / "
+              f"{s['max_angle_error_deg']} deg; report {h}", flush=True)
+    return rc
+
+
+def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run_dir: Path, placed: list[str], P):
+    """Swap a not-yet-placed part for its variant; replan through the nodes; the rest of the steps."""
+    from arcell.products import load_product
+
+    base = load_product(spec.product)
+    for variant in spec.swaps:
+        vp = load_product(variant)
+        changed = [p.id for p in vp.parts
+                   if not np.allclose(p.mesh.vertices.shape, base.part(p.id).mesh.vertices.shape)
+                   or not np.allclose(p.mesh.bounds, base.part(p.id).mesh.bounds)]
+        if changed and not set(changed) & set(placed):
+            break
+    else:
+        report.surprise = {"skipped": "every variant changes a part that is already placed"}
+        return None
+    t0 = time.monotonic()
+    n_before = len(link.assembly_plans)
+    rejected = link.set_params("sequence_planner", product=variant)
+    if rejected:
+        report.surprise = {"variant": variant, "error": rejected}
+        return None
+    plan = None
+    t_end = time.monotonic() + P.plan_timeout_s
+    while plan is None and time.monotonic() < t_end:  # a restarted planner starts with its old product: ask again
+        plan = _wait_for(lambda: next((p for p in link.assembly_plans[n_before:] if p.get("product") == variant),
+                                      None), 20.0)
+        if plan is None:
+            try:
+                link.set_params("sequence_planner", timeout=10.0, product=variant)
+            except Exception:  # noqa: BLE001 - restarting: try again
+                pass
+    if plan is None:
+        report.surprise = {"variant": variant, "error": "no plan for the variant"}
+        return None
+    t_plan = time.monotonic() - t0
+    node_fix = _wait_for(lambda: next((f for f in reversed(link.fixing_plans) if f.get("sequence") == plan["order"]),
+                                      None), 60.0)
+    t_fix = time.monotonic() - t0
+    product, meshes = _export(variant, run_dir / "product_after_surprise")
+    ex.set_product(product, meshes)
+    order, dirs, info = _executable(product, plan, placed)
+    fixing = _fixing_for(product, order, dirs)
+    report.plans["after_surprise"] = plan
+    report.plans["executed_after_surprise"] = {"order": order, "directions": dirs, **info}
+    report.fixing_plans["jig_planner_node_after_surprise"] = node_fix
+    report.fixing_plans["after_surprise"] = fixing
+    report.surprise = {"variant": variant, "swapped_parts": changed, "after_step": len(placed),
+                       "replan_s": round(t_plan, 3), "fixing_plan_s": round(t_fix, 3),
+                       "planner_timing_s": plan.get("timing_s"), "placed_kept": placed}
+    print(f"arcell up: surprise part: {changed} of {variant}; replanned in {t_plan:.2f} s", flush=True)
+    return product, list(zip(order, dirs)), fixing["steps"]
+
+
+class _FrameGrabber:
+    """Saves the latest overhead frame (from the cell's image topic) as a PNG in the run folder."""
+
+    def __init__(self, link, run_dir: Path):
+        self.link = link
+        self.dir = run_dir / "frames"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        link.watch_image("overhead")
+
+    def grab(self, name: str) -> str | None:
+        import cv2
+
+        img = self.link.latest_image("overhead")
+        if img is None:
+            return None
+        path = self.dir / f"{name}.png"
+        cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        return str(path.relative_to(self.dir.parent))
+
+
+class _Locator:
+    """Tray location by the tray detector (arcell.learning.tray) on the overhead camera's frames.
+
+    The frame is the first one the cell publishes after the part was presented; the detection
+    nearest the slot gives the part's position (the pick uses it; None: the nominal slot is used).
+    """
+
+    def __init__(self, link, report: rpt.RunReport, ckpt, executor_ref):
+        self.link = link
+        self.report = report
+        self.ckpt = ckpt
+        self.ex = executor_ref  # a one-item list: the executor (its product changes at the surprise)
+        self.errors: list[float] = []
+        self.misses = 0
+        self.cam = None
+
+    def __call__(self, part_id: str, slot: int, T_tray):
+        if self.ckpt is None or not self.ex:
+            return None, {}
+        from arcell.learning import tray
+
+        if self.cam is None:
+            c = self.link.cmd("camera", camera="overhead")
+            fx, fy, cx, cy = c["K"]
+            self.cam = (np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), np.asarray(c["pose"]))
+        img = self.link.image_after("overhead", self.link.sim_time() + 1e-3)
+        if img is None:
+            self.misses += 1
+            return None, {"error": "no overhead frame"}
+        K, T_cam = self.cam
+        table_z = float(self.ex[0].port.tray_slot(slot)[2, 3])
+        fn = tray.executor_locate(self.ckpt, lambda: (img, K, T_cam), table_z, self.ex[0].product)
+        xy, info = fn(part_id, slot, T_tray)
+        if xy is None:
+            self.misses += 1
+        else:
+            self.errors.append(float(np.linalg.norm(np.asarray(xy) - T_tray[:2, 3]) * 1000))
+        self.report.detection.update(located=len(self.errors), missed=self.misses,
+                                     mean_error_mm=round(float(np.mean(self.errors)), 3) if self.errors else None,
+                                     max_error_mm=round(float(np.max(self.errors)), 3) if self.errors else None)
+        return xy, info
+
+
+def _setup_detector(product, report: rpt.RunReport, P):
+    """The tray detector's checkpoint for ``product`` (trained on first use, then from cache/)."""
+    try:
+        from arcell.learning import tray
+
+        t0 = time.monotonic()
+        ckpt = tray.ensure_tray_detector(product, Path(P.detector_cache), budget_s=P.detector_budget_s)
+        report.detection.update(active=True, checkpoint=str(ckpt), ready_s=round(time.monotonic() - t0, 2),
+                                classes="one generic 'part' class: the cell knows which part it presented")
+        return ckpt
+    except Exception as exc:  # noqa: BLE001 - the run goes on with nominal tray poses
+        report.detection.update(active=False, note=f"tray detector unavailable: {type(exc).__name__}: {exc}")
+        report.notes.append(report.detection["note"])
+        return None
+
+
+def _faults(supervisor, report: rpt.RunReport) -> None:
+    for f in supervisor.events.faults():
+        report.faults.append(rpt.Fault(node=f["node"], signal=str(f.get("signal") or f.get("returncode")),
+                                       at_s=float(f.get("t") or 0.0), recovered=f.get("recovery_s") is not None,
+                                       recovery_s=f.get("recovery_s")))
+
+
+def _bag_check(report: rpt.RunReport) -> None:
+    if not report.bag or not Path(report.bag).exists():
+        return
+    try:
+        from arcell.recording.bag import ReadReport, read_bag
+
+        counts: dict[str, int] = {}
+        rr = ReadReport()
+        for m in read_bag(report.bag, rr):
+            counts[m.topic] = counts.get(m.topic, 0) + 1
+        report.notes.append(f"bag readable: {sum(counts.values())} messages on {len(counts)} topics")
+        report.bag_messages = counts
+    except Exception as exc:  # noqa: BLE001
+        report.notes.append(f"bag check failed: {type(exc).__name__}: {exc}")
+
+
+def _plots(report: rpt.RunReport, run_dir: Path) -> None:
+    plan = report.plans.get("initial")
+    if not plan or not plan.get("pareto"):
+        return
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(4, 3))
+        for key, mark in (("initial", "o"), ("after_surprise", "x")):
+            pl = report.plans.get(key)
+            if pl and pl.get("pareto"):
+                ax.scatter([s["A"] for s in pl["pareto"]], [s["C"] for s in pl["pareto"]], marker=mark, label=key)
+        ax.set_xlabel("fitness A (Eq 3.3)")
+        ax.set_ylabel("fitness C (Eq 3.5)")
+        ax.set_title("Pareto front")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(run_dir / "pareto.png", dpi=100)
+        plt.close(fig)
+        report.images["Pareto front (NSGA-II)"] = "pareto.png"
+    except Exception as exc:  # noqa: BLE001
+        report.notes.append(f"pareto plot failed: {exc}")

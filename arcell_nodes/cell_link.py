@@ -1,0 +1,311 @@
+"""The scenario's rclpy side: a CellPort over the running cell_sim node, and clients of the other nodes.
+
+:class:`CellLink` owns one rclpy node (own context, spun in a background thread) and gives the
+whole-cell scenario (``arcell.cell.scenario``) what it needs from the graph, all over standard
+interfaces:
+
+- :class:`RosPort` (the executor's CellPort): arm motion as ``trajectory_msgs/JointTrajectory``
+  planned by the simulator's IK (``/cell/command`` plan_move), grippers and vacuum as
+  ``std_srvs/SetBool``, spawn/remove as ``AddDiagnostics``, waits in sim time from ``/clock``;
+- the latched assembly and fixing plans, the planner's ``~/replan`` (Trigger) and its product
+  parameter (SetParameters), the detector's detections and checkpoint parameter, the cell_sim's
+  live parameters (camera rate, real-time), the recorder's start/stop.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.srv import AddDiagnostics
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+from rclpy.executors import MultiThreadedExecutor
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+from std_srvs.srv import SetBool, Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from arcell_msgs_py import detections, names, schemas
+from arcell_msgs_py.fixing import FIXING_PLAN
+from arcell_msgs_py.images import image_from_msg
+from arcell_msgs_py.joints import Trajectory, trajectory_to_msg
+from arcell_msgs_py.plan import plan_from_msg
+from arcell_msgs_py.stamps import header
+
+
+class LinkError(RuntimeError):
+    """A node did not answer, or answered success=False (the message says which and why)."""
+
+
+def _param(name: str, value) -> Parameter:
+    if isinstance(value, bool):
+        v = ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
+    elif isinstance(value, int):
+        v = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
+    elif isinstance(value, float):
+        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+    else:
+        v = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(value))
+    return Parameter(name=name, value=v)
+
+
+class CellLink:
+    def __init__(self, node_name: str = "cell_scenario", service_timeout_s: float = 30.0):
+        self.timeout = service_timeout_s
+        self.context = rclpy.Context()
+        rclpy.init(args=[], context=self.context)
+        self.node = rclpy.create_node(node_name, context=self.context, start_parameter_services=False)
+        self._lock = threading.Lock()
+        self._sim_t = None
+        self._clock_cv = threading.Condition()
+        self.assembly_plans: list[dict] = []
+        self.fixing_plans: list[dict] = []
+        self.bad_messages = 0
+        self.detections: list[tuple[float, dict]] = []
+        n = self.node
+        n.create_subscription(Clock, names.CLOCK, self._on_clock, 10)
+        n.create_subscription(String, names.ASSEMBLY_PLAN, self._on_plan, names.QOS_LATCHED)
+        n.create_subscription(String, names.FIXING_PLAN, self._on_fixing, names.QOS_LATCHED)
+        n.create_subscription(String, names.DETECTIONS, self._on_detections, 10)
+        self.cmd_client = n.create_client(AddDiagnostics, names.CELL_COMMAND)
+        self.spawn_client = n.create_client(AddDiagnostics, names.SPAWN_PART)
+        self.remove_client = n.create_client(AddDiagnostics, names.REMOVE_PART)
+        self.vacuum_client = n.create_client(SetBool, names.JIG_VACUUM)
+        self.gripper_clients = {a: n.create_client(SetBool, names.gripper_service(a)) for a in names.ARMS}
+        self.traj_pubs = {a: n.create_publisher(JointTrajectory, names.arm_trajectory_topic(a), names.QOS_COMMAND)
+                          for a in names.ARMS}
+        self._clients: dict[tuple[str, str], object] = {}
+        self.executor = MultiThreadedExecutor(num_threads=3, context=self.context)
+        self.executor.add_node(n)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------ plumbing
+    def _spin(self) -> None:
+        try:
+            self.executor.spin()
+        except Exception:  # noqa: BLE001 - the context was shut down
+            pass
+
+    def close(self) -> None:
+        try:
+            self.executor.shutdown(timeout_sec=1.0)
+        finally:
+            self.node.destroy_node()
+            rclpy.try_shutdown(context=self.context)
+
+    def call(self, client, request, timeout: float | None = None):
+        timeout = self.timeout if timeout is None else timeout
+        if not client.wait_for_service(timeout_sec=timeout):
+            raise LinkError(f"service {client.srv_name} is not available")
+        done = threading.Event()
+        fut = client.call_async(request)
+        fut.add_done_callback(lambda _f: done.set())
+        if not done.wait(timeout):
+            fut.cancel()
+            raise LinkError(f"service {client.srv_name} did not answer in {timeout:.0f} s")
+        if fut.exception() is not None:
+            raise LinkError(f"service {client.srv_name} failed: {fut.exception()}")
+        return fut.result()
+
+    def client(self, srv_type, service: str):
+        key = (srv_type.__name__, service)
+        with self._lock:
+            if key not in self._clients:
+                self._clients[key] = self.node.create_client(srv_type, service)
+            return self._clients[key]
+
+    def trigger(self, service: str, timeout: float | None = None) -> tuple[bool, str]:
+        res = self.call(self.client(Trigger, service), Trigger.Request(), timeout)
+        return bool(res.success), res.message
+
+    def set_params(self, node: str, timeout: float | None = None, **values) -> list[str]:
+        """SetParameters on ``node``; returns the reasons of rejected ones (empty: all taken)."""
+        req = SetParameters.Request(parameters=[_param(k, v) for k, v in values.items()])
+        res = self.call(self.client(SetParameters, names.private_service(node, "set_parameters")), req, timeout)
+        return [f"{k}: {r.reason}" for k, r in zip(values, res.results) if not r.successful]
+
+    # ------------------------------------------------------------------ subscriptions
+    def _on_clock(self, msg: Clock) -> None:
+        with self._clock_cv:
+            self._sim_t = msg.clock.sec + msg.clock.nanosec * 1e-9
+            self._clock_cv.notify_all()
+
+    def _on_plan(self, msg: String) -> None:
+        try:
+            self.assembly_plans.append(plan_from_msg(msg))
+        except ValueError:
+            self.bad_messages += 1
+
+    def _on_fixing(self, msg: String) -> None:
+        try:
+            self.fixing_plans.append(schemas.from_msg(FIXING_PLAN, msg))
+        except ValueError:
+            self.bad_messages += 1
+
+    def _on_detections(self, msg: String) -> None:
+        try:
+            d = detections.detections_from_msg(msg)
+        except ValueError:
+            self.bad_messages += 1
+            return
+        with self._lock:
+            self.detections.append((time.monotonic(), d))
+            del self.detections[:-50]
+
+    def watch_image(self, camera: str) -> None:
+        """Keep the latest frame of ``camera`` (for the report's per-step frames)."""
+        self._images = getattr(self, "_images", {})
+
+        def on_image(msg, cam=camera):
+            self._images[cam] = msg
+
+        self.node.create_subscription(Image, names.image_topic(camera), on_image, names.QOS_SENSOR)
+
+    def image_after(self, camera: str, t_sim: float, timeout: float = 30.0):
+        """The first frame of ``camera`` stamped at or after sim time ``t_sim`` (RGB array), or None."""
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            msg = getattr(self, "_images", {}).get(camera)
+            if msg is not None and msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9 >= t_sim:
+                try:
+                    return image_from_msg(msg)
+                except ValueError:
+                    return None
+            time.sleep(0.02)
+        return None
+
+    def latest_image(self, camera: str):
+        msg = getattr(self, "_images", {}).get(camera)
+        if msg is None:
+            return None
+        try:
+            return image_from_msg(msg)
+        except ValueError:
+            return None
+
+    def detection_after(self, t_mono: float) -> dict | None:
+        """The first detector output received after monotonic time ``t_mono`` (None if none yet)."""
+        with self._lock:
+            for t, d in self.detections:
+                if t >= t_mono:
+                    return d
+        return None
+
+    # ------------------------------------------------------------------ sim time
+    def sim_time(self, timeout: float = 30.0) -> float:
+        with self._clock_cv:
+            if self._sim_t is None:
+                self._clock_cv.wait_for(lambda: self._sim_t is not None, timeout)
+            if self._sim_t is None:
+                raise LinkError(f"no {names.CLOCK} from the cell simulator")
+            return self._sim_t
+
+    def wait_sim(self, seconds: float, wall_timeout: float | None = None) -> None:
+        t_end = self.sim_time() + seconds
+        limit = wall_timeout if wall_timeout is not None else 30.0 + 20.0 * seconds
+        with self._clock_cv:
+            if not self._clock_cv.wait_for(lambda: self._sim_t >= t_end, limit):
+                raise LinkError(f"sim time did not advance {seconds:.2f} s in {limit:.0f} s (is cell_sim paused?)")
+
+    # ------------------------------------------------------------------ the cell's command service
+    def cmd(self, op: str, **kw) -> dict:
+        req = {"op": op, **{k: v for k, v in kw.items() if v is not None}}
+        text = schemas.dumps(schemas.CELL_COMMAND, req)
+        res = self.call(self.cmd_client, AddDiagnostics.Request(load_namespace=text))
+        if not res.success:
+            raise LinkError(res.message)
+        return schemas.loads(schemas.CELL_COMMAND_RESULT, res.message)
+
+
+class RosPort:
+    """arcell.cell.executor.CellPort over the cell_sim node (see module doc)."""
+
+    def __init__(self, link: CellLink, physics_hz: float = 240.0):
+        self.link = link
+        self.hz = physics_hz
+        self._n_slots = None
+
+    def spawn(self, part_id, mesh_file, pose, hold=False):
+        if hold:
+            self.link.cmd("spawn", part=part_id, mesh=str(mesh_file), pose=np.asarray(pose, dtype=float).tolist(),
+                          hold=True)
+            return
+        text = schemas.dumps(schemas.SPAWN_PART, {"id": part_id, "mesh": str(mesh_file),
+                                                  "pose": np.asarray(pose, dtype=float).tolist()})
+        res = self.link.call(self.link.spawn_client, AddDiagnostics.Request(load_namespace=text))
+        if not res.success:
+            raise LinkError(res.message)
+
+    def remove(self, part_id):
+        text = schemas.dumps(schemas.REMOVE_PART, {"id": part_id})
+        res = self.link.call(self.link.remove_client, AddDiagnostics.Request(load_namespace=text))
+        if not res.success:
+            raise LinkError(res.message)
+
+    def part_ids(self):
+        return self.link.cmd("part_ids")["ids"]
+
+    def part_pose(self, part_id):
+        return np.asarray(self.link.cmd("part_pose", part=part_id)["pose"])
+
+    def ee_pose(self, arm):
+        return np.asarray(self.link.cmd("ee_pose", arm=arm)["pose"])
+
+    def move(self, arm, T, linear=False, speed=0.1):
+        T = np.asarray(T, dtype=float)
+        path = self.link.cmd("plan_move", arm=arm, pose=T.tolist(), linear=bool(linear),
+                             speed=float(speed if linear else 1.0))
+        traj = Trajectory(tuple(path["names"]), np.asarray(path["positions"]), np.asarray(path["times"]))
+        self.link.traj_pubs[arm].publish(trajectory_to_msg(traj, header("", 0)))
+        self.link.wait_sim(float(path["duration"]))
+        tol = 0.002 if linear else 0.003
+        st = {}
+        for _ in range(int(1.0 * self.hz / 8)):  # then settle, as Cell._settle does
+            st = self.link.cmd("arm_status", arm=arm, pose=T.tolist())
+            if not st["active"] and st["error"] < tol and st["speed"] < 0.01:
+                return True
+            self.link.wait_sim(8.0 / self.hz)
+        return bool(st.get("error", 1.0) < tol)
+
+    def gripper(self, arm, closed):
+        res = self.link.call(self.link.gripper_clients[arm], SetBool.Request(data=bool(closed)))
+        if not res.success:
+            raise LinkError(res.message)
+        self.link.wait_sim(0.4)
+        return self.link.cmd("grasped", arm=arm)["part"]
+
+    def vacuum(self, on):
+        res = self.link.call(self.link.vacuum_client, SetBool.Request(data=bool(on)))
+        if not res.success:
+            raise LinkError(res.message)
+        self.link.wait_sim(0.1)
+        return self.link.cmd("held_parts")["parts"]
+
+    def primitive(self, op, **kw):
+        if "pose" in kw:
+            kw["pose"] = np.asarray(kw["pose"], dtype=float).tolist()
+        if "poses" in kw:
+            kw["poses"] = {k: np.asarray(v, dtype=float).tolist() for k, v in kw["poses"].items()}
+        self.link.cmd(op, **kw)
+
+    def jig_top(self):
+        return np.asarray(self.link.cmd("jig_top")["pose"])
+
+    def tray_slot(self, i):
+        return np.asarray(self.link.cmd("tray_slot", index=int(i))["pose"])
+
+    def tray_slots(self):
+        if self._n_slots is None:
+            self._n_slots = int(self.link.cmd("tray_slots")["n"])
+        return self._n_slots
+
+    def wait(self, seconds):
+        self.link.wait_sim(max(seconds, 1.0 / self.hz))
+
+    def home(self, arm):
+        return True

@@ -1,0 +1,23 @@
+# arcell whole-cell scenario (`arcell up --scenario NAME`): not a node, but the same ROS 2 params form.
+scenario:
+  ros__parameters:
+    camera_rate_hz: 2.0        # cell camera rate while assembling (the bag records the overhead camera)
+    real_time: false           # physics flat out; every camera tick still rendered
+    plan_timeout_s: 180.0
+    detector_budget_s: 240.0   # tray detector training budget when none is cached for the product
+    detector_cache: cache/detectors
+    use_detector: true
+    chaos_first_after_s: 3.0
+    chaos_interval_s: 8.0
+    record_topics:
+      - /clock
+      - /cell/joint_states
+      - /cell/part_poses
+      - /cell/part_ids
+      - /cell/ground_truth/part_poses
+      - /cell/overhead/image_raw
+      - /cell/overhead/camera_info
+      - /planning/assembly_plan
+      - /planning/fixing_plan
+      - /perception/detections
+      - /diagnostics

@@ -1,0 +1,189 @@
+"""Cell commands beyond the plain topics: queries, motion planning by the simulator's IK, assembly primitives.
+
+The cell_sim node serves these through one standard service (diagnostic_msgs/AddDiagnostics carrying
+an ``arcell.cell_command/1`` JSON request; the reply's message is ``arcell.cell_command_result/1``),
+so that an executor in another process can drive the cell with the same operations as
+``arcell.cell.executor.DirectPort`` does in-process. Nothing here steps physics: motion is planned
+here and executed by sending the returned joint path as a ``trajectory_msgs/JointTrajectory``.
+
+Every handler raises ValueError with a reason on bad input; the node answers success=False with it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sim.assembly import Assembly
+from sim.cell import Cell, as_pose
+from sim.names import CAMERAS
+
+OPS_QUERY = ("part_pose", "ee_pose", "jig_top", "tray_slot", "tray_slots", "grasped", "held_parts", "part_ids",
+             "plan_move", "arm_status", "camera", "sim_time")
+OPS_PRIMITIVE = ("hold_in_tray", "release_from_tray", "set_base", "join", "fasten", "unfasten", "forget",
+                 "set_arm_contact", "settle_grip", "unsettle_grip", "place", "place_all", "rebase", "spawn", "reset_assembly")
+OPS = OPS_QUERY + OPS_PRIMITIVE
+
+
+def plan_move(cell: Cell, arm: str, T_world_ee, linear: bool = False, speed: float = 0.1,
+              step_m: float = 0.005) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Joint path (names, (k, 7) positions, (k,) times from now) to T_world_ee, as Cell.move_arm_* would.
+
+    Joint-space: one waypoint at the IK solution, timed by the arm's maximum joint speed.
+    linear: IK every ``step_m`` along the straight line of the grasp target, at ``speed`` m/s.
+    """
+    T = as_pose(T_world_ee, "T_world_ee")
+    if not (math.isfinite(speed) and speed > 0):
+        raise ValueError("speed must be a finite number > 0")
+    names = list(cell.arms[arm].joint_names) if arm in cell.arms else None
+    if names is None:
+        raise ValueError(f"unknown arm {arm!r} (have {sorted(cell.arms)})")
+    q0 = cell.arm_positions(arm)
+    if not linear:
+        q = cell.arm_ik(arm, T, q_seed=q0)
+        duration = float(np.max(np.abs(q - q0))) / cell.params.arm_max_speed + 0.05
+        return names, q[None, :], np.array([duration])
+    T0 = cell.ee_pose(arm)
+    length = float(np.linalg.norm(T[:3, 3] - T0[:3, 3]))
+    n = max(2, int(math.ceil(length / step_m)) + 1)
+    rows, q = [], q0
+    for s in np.linspace(0, 1, n)[1:]:
+        Ti = T.copy()
+        Ti[:3, 3] = (1 - s) * T0[:3, 3] + s * T[:3, 3]
+        q = cell.arm_ik(arm, Ti, q_seed=q)
+        rows.append(q)
+    duration = max(length / speed, 0.05)
+    return names, np.array(rows), np.linspace(0, duration, n)[1:]
+
+
+class CommandServer:
+    """Executes cell command requests (dicts) on one Cell; keeps the assembly book-keeping."""
+
+    def __init__(self, cell: Cell):
+        self.cell = cell
+        self.assembly = Assembly(cell)
+
+    def reset(self) -> None:
+        self.assembly = Assembly(self.cell)
+
+    def part_removed(self, part_id: str) -> None:
+        """Call before the cell removes a part (holders and fasteners go with it)."""
+        try:
+            self.assembly.forget(part_id)
+        except Exception:  # noqa: BLE001 - the part may never have been in the assembly
+            pass
+
+    # ------------------------------------------------------------------ helpers
+    def _part(self, req: dict) -> str:
+        pid = req.get("part")
+        if not isinstance(pid, str) or pid not in self.cell.part_ids():
+            raise ValueError(f"unknown part {pid!r}")
+        return pid
+
+    def _arm(self, req: dict) -> str:
+        arm = req.get("arm")
+        if arm not in self.cell.arms:
+            raise ValueError(f"unknown arm {arm!r} (have {sorted(self.cell.arms)})")
+        return arm
+
+    @staticmethod
+    def _pose(req: dict, key: str = "pose") -> np.ndarray:
+        if key not in req:
+            raise ValueError(f"missing {key!r}")
+        T = np.asarray(req[key], dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"{key!r} must be a finite 4x4 matrix")
+        return as_pose(T, key)
+
+    # ------------------------------------------------------------------ dispatch
+    def handle(self, req: dict) -> dict:
+        op = req.get("op")
+        if op not in OPS:
+            raise ValueError(f"unknown op {op!r} (ops: {', '.join(OPS)})")
+        c, a = self.cell, self.assembly
+        if op == "part_pose":
+            return {"pose": c.part_pose(self._part(req)).tolist()}
+        if op == "ee_pose":
+            return {"pose": c.ee_pose(self._arm(req)).tolist()}
+        if op == "jig_top":
+            return {"pose": c.jig_top_pose().tolist()}
+        if op == "tray_slot":
+            i = req.get("index")
+            n = c.params.tray_rows * c.params.tray_cols
+            if not isinstance(i, int) or not 0 <= i < n:
+                raise ValueError(f"tray slot index must be an integer in [0, {n}), got {i!r}")
+            return {"pose": c.tray_slot_pose(i).tolist()}
+        if op == "tray_slots":
+            return {"n": int(c.params.tray_rows * c.params.tray_cols)}
+        if op == "grasped":
+            return {"part": c.grasped_part(self._arm(req))}
+        if op == "held_parts":
+            return {"parts": list(c.held_parts())}
+        if op == "part_ids":
+            return {"ids": list(c.part_ids())}
+        if op == "sim_time":
+            return {"t": float(c.time_s)}
+        if op == "camera":
+            cam = req.get("camera")
+            if cam not in CAMERAS:
+                raise ValueError(f"unknown camera {cam!r}")
+            w, h, fx, fy, cx, cy = c.intrinsics(cam)
+            return {"pose": c.camera_pose(cam).tolist(), "width": w, "height": h, "K": [fx, fy, cx, cy]}
+        if op == "plan_move":
+            arm = self._arm(req)
+            names, q, t = plan_move(c, arm, self._pose(req), linear=bool(req.get("linear", False)),
+                                    speed=float(req.get("speed", 0.1)))
+            return {"names": names, "positions": q.tolist(), "times": t.tolist(), "duration": float(t[-1])}
+        if op == "arm_status":
+            arm = self._arm(req)
+            arm_obj = c.arms[arm]
+            speed = max(abs(s[1]) for s in c.client.getJointStates(arm_obj.body, arm_obj.joints))
+            out = {"active": bool(c.trajectory_active(arm)), "speed": float(speed)}
+            if "pose" in req:
+                out["error"] = float(np.linalg.norm(c.ee_pose(arm)[:3, 3] - self._pose(req)[:3, 3]))
+            return out
+        # ------------------------------------------------------------ primitives
+        if op == "reset_assembly":
+            self.reset()
+        elif op == "place":
+            c.set_part_pose(self._part(req), self._pose(req))
+        elif op == "place_all":  # several parts in one go: no physics step between them
+            poses = req.get("poses")
+            if not isinstance(poses, dict) or not poses:
+                raise ValueError("place_all needs poses: {part id: 4x4}")
+            checked = {self._part({"part": k}): self._pose({"pose": v}) for k, v in poses.items()}
+            for pid, T in checked.items():
+                a.release_from_tray(pid)
+                c.set_part_pose(pid, T)
+        elif op == "rebase":
+            poses = req.get("poses")
+            if not isinstance(poses, dict) or not poses:
+                raise ValueError("rebase needs poses: {part id: 4x4}")
+            checked = {self._part({"part": k}): self._pose({"pose": v}) for k, v in poses.items()}
+            a.rebase(self._part(req), checked)
+        elif op == "spawn":  # spawn and (hold) put it in a tray holder in the same physics step
+            pid = req.get("part")
+            if not isinstance(pid, str) or not pid:
+                raise ValueError("spawn needs a part id")
+            if not isinstance(req.get("mesh"), str):
+                raise ValueError("spawn needs a mesh file")
+            c.spawn_part(pid, req["mesh"], self._pose(req))
+            if req.get("hold", False):
+                a.hold_in_tray(pid)
+        elif op == "fasten":
+            to = req.get("to")
+            if to is not None:
+                self._part({"part": to})
+            elif not a.members:
+                raise ValueError("fasten: no base part set (set_base first) and no 'to'")
+            a.fasten(self._part(req), to)
+        elif op in ("set_arm_contact",):
+            a.set_arm_contact(self._arm(req), bool(req.get("enabled", True)))
+        elif op == "settle_grip":
+            a.settle_grip(self._arm(req))
+        elif op == "unsettle_grip":
+            a.unsettle_grip(self._arm(req), self._part(req))
+        else:  # one-part primitives
+            getattr(a, op)(self._part(req))
+        return {"members": list(a.members)}
