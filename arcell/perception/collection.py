@@ -121,6 +121,9 @@ class ViewCoverage:
     def __init__(self, n_views: int, n_bins: int, per_bin: int, flt: ViewpointFilter):
         self.counts = np.zeros((n_views, n_bins), int)
         self.pending = np.zeros((n_views, n_bins), int)
+        self.slot_filled = np.zeros((n_views, n_bins, per_bin), bool)  # the closed loop's plan
+        self.slot_pending = np.zeros((n_views, n_bins, per_bin), bool)
+        self.slot_dead = np.zeros((n_views, n_bins, per_bin), bool)
         self.per_bin = per_bin
         self.filter = flt
 
@@ -384,31 +387,53 @@ class Collector:
         w = 360.0 / self.p.azimuth_bins
         return int(math.floor(((az_deg % 360.0) + w / 2) / w)) % self.p.azimuth_bins
 
-    def _next_closed(self, cov: ViewCoverage, tried: np.ndarray, cur_angle: float) -> tuple[int, int] | None:
-        """(viewpoint, angle index) filling the least-covered bin, current viewpoint first."""
+    def _slot_rel(self, b: int, j: int) -> float:
+        """Relative azimuth of slot j of sector b: per_bin slots evenly spaced over the circle, so
+        frames filling them are 360 / (bins x per_bin) degrees apart (novel under appendix A.2)."""
+        sep = 360.0 / (self.p.azimuth_bins * self.p.per_bin)
+        return (self._bin_centre(b) + (j - (self.p.per_bin - 1) / 2.0) * sep) % 360.0
+
+    def _next_closed(self, cov: ViewCoverage, tried: np.ndarray, cur_angle: float):
+        """(viewpoint, angle index, slot) for the next frame, or None when nothing is left to try.
+
+        The current viewpoint while it has open sectors (arm moves are the expensive ones), else the
+        least-covered one; in it the open slot (of a sector short of per_bin) nearest to the stage's
+        angle, at the untried stage angle nearest to that slot.
+        """
         angles = self._angles()
-        bins = np.array([self._predicted_bin(a) for a in angles])
+        sep = 360.0 / (self.p.azimuth_bins * self.p.per_bin)
         have = cov.counts + cov.pending
-        views = list(range(len(self.p.elevations_deg)))
-        open_views = [v for v in views if np.any((have[v] < cov.per_bin) & self._bin_has_untried(tried[v], bins))]
-        if not open_views:
+        nv = len(self.p.elevations_deg)
+        open_slots = ~cov.slot_filled & ~cov.slot_pending & ~cov.slot_dead
+        wanted = (have < cov.per_bin)[:, :, None] & open_slots
+        views = [v for v in range(nv) if wanted[v].any()]
+        if not views:
             return None
-        if self._view in open_views:
-            v = self._view
-        else:
-            v = min(open_views, key=lambda u: (int(np.sum(np.minimum(have[u], cov.per_bin))), u))
-        cand_bins = [b for b in range(self.p.azimuth_bins)
-                     if have[v, b] < cov.per_bin and np.any(~tried[v] & (bins == b))]
-        b = min(cand_bins, key=lambda x: (have[v, x], _ang_dist(self._bin_centre(x), self._rel(cur_angle))))
-        idx = np.nonzero(~tried[v] & (bins == b))[0]
-        done = np.nonzero(tried[v])[0]
-        if len(done):
-            spread = np.array([np.min(_ang_dist(angles[i], angles[done])) for i in idx])
-        else:
-            spread = np.zeros(len(idx))
-        travel = np.array([_ang_dist(angles[i], cur_angle) for i in idx])
-        i = idx[np.lexsort((travel, -np.round(spread, 6)))[0]]
-        return v, int(i)
+        v = self._view if self._view in views else min(views, key=lambda u: (int(np.minimum(have[u], cov.per_bin).sum()), u))
+        cur_rel = self._rel(cur_angle)
+        cands = [(_ang_dist(self._slot_rel(b, j), cur_rel), b, j)
+                 for b in range(self.p.azimuth_bins) for j in range(self.p.per_bin) if wanted[v, b, j]]
+        for _, b, j in sorted(cands):
+            target = (self.p.view_azimuth_deg - self._slot_rel(b, j)) % 360.0  # the stage angle
+            d = _ang_dist(angles, target)
+            d[tried[v]] = np.inf
+            i = int(np.argmin(d))
+            if d[i] <= sep / 2:
+                return v, i, (b, j)
+            cov.slot_dead[v, b, j] = True  # no untried angle near it: give the slot up
+        return self._next_closed(cov, tried, cur_angle) if wanted.any() else None
+
+    def _fill_slot(self, cov: ViewCoverage, job: dict, measured: tuple[int, int]) -> None:
+        """A kept frame fills its planned slot, or (measured elsewhere) the nearest open slot there."""
+        if job["slot"] is not None and measured == (job["v"], job["slot"][0]):
+            cov.slot_filled[job["v"], job["slot"][0], job["slot"][1]] = True
+            return
+        mv, mb = measured
+        free = [j for j in range(self.p.per_bin) if not cov.slot_filled[mv, mb, j]]
+        if free:
+            rel = self._rel(job["stage_deg"])
+            j = min(free, key=lambda k: _ang_dist(self._slot_rel(mb, k), rel))
+            cov.slot_filled[mv, mb, j] = True
 
     def _bin_has_untried(self, tried_v: np.ndarray, bins: np.ndarray) -> np.ndarray:
         return np.array([np.any(~tried_v & (bins == b)) for b in range(self.p.azimuth_bins)])
@@ -443,10 +468,14 @@ class Collector:
             while True:
                 stop = rep.stopped
                 while not stop and self._free_worker() and rep.frames + len(jobs) < limit:
+                    slot = None
                     if self.p.plan == "sweep":
                         nxt = next(sweep, None)
                     else:
                         nxt = self._next_closed(cov, tried, math.degrees(self.cell.stage_angle()))
+                        if nxt is not None:
+                            v, i, slot = nxt
+                            nxt = (v, i)
                     if nxt is None:
                         break
                     v, i = nxt
@@ -461,7 +490,9 @@ class Collector:
                     self._follow_stage(label, rel)
                     b = self._predicted_bin(angle)
                     cov.pending[v, b] += 1
-                    self._render_async(jobs, {"v": v, "i": i, "pred": b, "index": index})
+                    if slot is not None:
+                        cov.slot_pending[v, slot[0], slot[1]] = True
+                    self._render_async(jobs, {"v": v, "i": i, "pred": b, "index": index, "slot": slot})
                     index += 1
                     if not self.workers:
                         break
@@ -472,10 +503,14 @@ class Collector:
                     break
                 for job in self._collect_done(jobs, block=True):
                     cov.pending[job["v"], job["pred"]] -= 1
+                    if job["slot"] is not None:
+                        cov.slot_pending[job["v"], job["slot"][0], job["slot"][1]] = False
                     rep.frames += 1
                     if job["rgb"] is None:
                         continue
                     frame = self._finish(job, obj, cov, rep)
+                    if frame.kept:
+                        self._fill_slot(cov, job, frame.bin)
                     misses = 0 if frame.result.by_label().get(label) else misses + 1
                     if rep.frames_to_full is None and cov.full():
                         rep.frames_to_full = rep.frames

@@ -1,0 +1,40 @@
+"""`arcell collect` end to end: the collector publishes, the real recorder node records a readable bag."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from tests.ros.graph import REPO
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+
+def test_collect_records_a_bag_and_reports_bad_objects(tmp_path):
+    from arcell.recording.bag import ReadReport, read_bag
+
+    bag = tmp_path / "collect"
+    r = subprocess.run([sys.executable, "-m", "arcell.cli.main", "collect", "--objects", "C-B,P-A",
+                        "--hide-markers", "P-A", "--orientations", "8", "--per-bin", "1", "-o", str(bag),
+                        "--dataset", str(tmp_path / "ds")], cwd=REPO, env=os.environ.copy(),
+                       capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    summary = json.loads((tmp_path / "collect.collection.json").read_text())
+    cb, pa = summary["objects"]
+    assert cb["coverage"] == 1.0 and cb["stopped"] == "full coverage"
+    assert pa["annotated"] == 0 and "never seen" in pa["stopped"]
+    assert summary["counts"]["objects_without_annotations"] == 1
+    report = ReadReport()
+    counts: dict[str, int] = {}
+    for m in read_bag(bag, report):
+        counts[m.topic] = counts.get(m.topic, 0) + 1
+    assert report.closed and report.skipped == 0
+    assert counts["/cell/hand_eye/image_raw"] == summary["frames"] == summary["published"]
+    for t in ("/cell/hand_eye/camera_info", "/perception/annotations", "/cell/joint_states"):
+        assert counts[t] == summary["frames"], t
+    assert counts["/recording/progress"] == 2
+    assert summary["dataset_counts"]["images"] == cb["kept"] == 40
