@@ -14,12 +14,23 @@ def add_arguments(p) -> None:
     p.add_argument("--sequence", help="assembly order as comma-separated part ids (default: plan it first)")
     p.add_argument("--json", type=Path, help="write the fixing plan (arcell.fixing_plan/1 data) to FILE")
     p.add_argument("--params", type=Path, help="jig_planner params file (default params/jig_planner.yaml)")
+    p.add_argument("--pick", choices=("fewest-refix", "best"), default="fewest-refix",
+                   help="without --sequence: the planned Pareto sequence needing the fewest jig re-fix / "
+                        "new-base events (default), or the planner's best-sum sequence")
 
 
 def run(args) -> int:
     from arcell import params as params_mod
     from arcell.fixing.planner import FixingError
-    from arcell.fixing.service import NODE_NAME, JigPlanner, JigPlannerParams, planned_sequence
+    from arcell.fixing.service import (
+        NODE_NAME,
+        JigPlanner,
+        JigPlannerParams,
+        fixing_events,
+        planned_assembly,
+        rank_by_fixing,
+        request_from_assembly_plan,
+    )
 
     try:
         p = params_mod.load(JigPlannerParams, NODE_NAME, args.params)
@@ -35,7 +46,18 @@ def run(args) -> int:
             removal = None
             print(f"{args.product}: given sequence {', '.join(seq) or '(empty)'}")
         else:
-            seq, removal = planned_sequence(product)
+            data = planned_assembly(product)
+            chosen = data
+            if args.pick == "fewest-refix" and data["pareto"]:
+                ranked = rank_by_fixing(args.product, data["pareto"], planner)
+                chosen = ranked[0][0]
+                best_n = next((n for s, n in ranked
+                               if s["order"] == data["order"] and s["directions"] == data["directions"]), None)
+                print(f"{args.product}: {len(ranked)} Pareto sequences, jig events {ranked[0][1]} (fewest) .. "
+                      f"{ranked[-1][1]}; the best-sum sequence: {best_n if best_n is not None else '?'}")
+            req = request_from_assembly_plan({"product": args.product, "order": chosen["order"],
+                                              "directions": chosen["directions"]})
+            seq, removal = list(req.sequence), list(req.removal_directions)
             print(f"{args.product}: planned sequence {', '.join(seq)}")
         plan = planner.plan(args.product, seq, removal)
     except FixingError as exc:
@@ -54,6 +76,8 @@ def run(args) -> int:
               f"{s.down} face down, CoG {s.cog_height * 1e3:.1f} mm; lower {moving} onto it")
     if not plan.complete:
         print(f"  stopped: {plan.stop_reason}")
+    ev = fixing_events(plan)
+    print(f"  jig events: {ev['new']} new subassembly base(s), {ev['refix']} re-fix(es)")
     if args.json is not None:
         from arcell_msgs_py.fixing import plan_to_data
 

@@ -215,8 +215,8 @@ class JigPlanner:
         return self.plan(req.product, req.sequence, req.removal_directions)
 
 
-def planned_sequence(product, ga_params=None) -> tuple[list[str], list[str | None]]:
-    """An assembly order and per-step removal directions from the sequence planner (arcell.planning).
+def planned_assembly(product, ga_params=None) -> dict:
+    """The sequence planner's arcell.assembly_plan/1 payload for ``product`` (order, directions, pareto, ...).
 
     ga_params : arcell.planning GAParams; default: those of params/sequence_planner.yaml.
     """
@@ -227,8 +227,74 @@ def planned_sequence(product, ga_params=None) -> tuple[list[str], list[str | Non
 
         ga_params = load(SequencePlannerParams, "sequence_planner").ga()
     try:
-        data = plan_to_dict(plan_product(product, ga_params))
+        return plan_to_dict(plan_product(product, ga_params))
     except ValueError as exc:  # the sequence planner's ProductError
         raise FixingError(f"sequence planning failed: {exc}") from None
+
+
+def planned_sequence(product, ga_params=None) -> tuple[list[str], list[str | None]]:
+    """An assembly order and per-step removal directions from the sequence planner (its best-sum sequence)."""
+    data = planned_assembly(product, ga_params)
     req = request_from_assembly_plan({**data, "product": product.name})
     return list(req.sequence), list(req.removal_directions or [None] * len(req.sequence))
+
+
+# ---------------------------------------------------------------------------------------------
+# ranking assembly sequences by the fixing work they cause (for executing plans in the cell)
+
+
+def fixing_events(plan: FixingPlan) -> dict[str, int]:
+    """How often the jig setup changes during ``plan``.
+
+    new : steps that start a subassembly on an empty jig place (the part touches nothing placed)
+    refix : assembling steps whose fixed configuration (part on the jig, up axis) differs from the
+        previous step's: the (sub)assembly is taken off and put back in another posture
+    unplanned : steps after an incomplete plan's stop (Algorithm 1 lines 6-7)
+    """
+    new = sum(s.kind == "new" for s in plan.steps)
+    refix = sum(1 for a, b in zip(plan.steps, plan.steps[1:])
+                if b.kind != "new" and (a.bottom_part, a.up) != (b.bottom_part, b.up))
+    unplanned = max(0, len(plan.sequence) - 1 - len(plan.steps))
+    return {"new": new, "refix": refix, "unplanned": unplanned, "total": new + refix + unplanned}
+
+
+def _order_and_removal(seq) -> tuple[list[str], list[str | None] | None]:
+    """(order, removal directions) of a Solution, a Pareto entry {order, directions}, [{part, direction}] or [ids]."""
+    if hasattr(seq, "order"):
+        seq = {"order": list(seq.order), "directions": list(getattr(seq, "directions", []) or []) or None}
+    if isinstance(seq, Mapping):
+        order = seq.get("order")
+        dirs = seq.get("directions")
+        if order is None and "sequence" in seq:
+            return _order_and_removal(seq["sequence"])
+    elif seq and all(isinstance(s, Mapping) for s in seq):
+        order, dirs = [s["part"] for s in seq], [s.get("direction") for s in seq]
+    else:
+        order, dirs = list(seq), None
+    req = request_from_assembly_plan({"product": "_", "order": list(order or []),
+                                      **({"directions": list(dirs)} if dirs else {})})
+    return list(req.sequence), (list(req.removal_directions) if req.removal_directions else None)
+
+
+def rank_by_fixing(product, sequences, planner: JigPlanner | None = None) -> list[tuple[object, int]]:
+    """Sequences (e.g. a Pareto set) ranked by how few jig re-fix / new-base events their fixing plans need.
+
+    product : a built-in product name or folder, or a Product
+    sequences : Solutions, Pareto entries {order, directions}, lists of {part, direction} or of part ids
+    Returns [(sequence as given, n_events)] ascending, ties in the given order (for a Pareto set from
+    the planner: by A then C). n_events = fixing_events(plan)['total']. Raises FixingError for a
+    sequence that names unknown parts or repeats one.
+    """
+    if isinstance(product, str):
+        name = product
+        planner = planner or JigPlanner()
+    else:
+        name = product.name
+        planner = planner or JigPlanner(load_product=lambda _: product)
+    scored = []
+    for k, seq in enumerate(sequences):
+        order, removal = _order_and_removal(seq)
+        plan = planner.plan(name, order, removal)
+        scored.append((fixing_events(plan)["total"], k, seq))
+    scored.sort(key=lambda x: (x[0], x[1]))
+    return [(seq, n) for n, _, seq in scored]

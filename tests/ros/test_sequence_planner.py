@@ -68,6 +68,15 @@ def test_plan_swap_replan_and_bad_product(ros_node, tmp_path):
         res = call(node, replan_cli, Trigger.Request(), timeout=60.0)
         assert not res.success
         assert "no_such_product" in res.message and "keeping the last good plan" in res.message
+        # a corrupt mesh in a product folder: the message names the part
+        from arcell.products import save_product
+
+        folder = tmp_path / "corrupt"
+        save_product(load_product("motor_plate_bolts"), folder)
+        (folder / "meshes" / "plate.stl").write_bytes(b"solid garbage\n not a mesh \x00\x01")
+        assert _set_product(node, str(folder)).successful
+        res = call(node, replan_cli, Trigger.Request(), timeout=60.0)
+        assert not res.success and "plate" in res.message and "keeping the last good plan" in res.message
         wait_for(lambda: False, 1.0, node)
         assert len(plans) == n_before
         late = []

@@ -162,3 +162,29 @@ def test_belt_drive_every_step_planned_and_reachable(planner):
         assert s.direction == removal[n], f"step {s.index}: planned {removal[n]}, fixed for {s.direction}"
         # the moving part is lowered from above: up is the direction it leaves the fixed part in
         assert s.up == (s.direction if s.moving_parts == (s.added_part,) else fx.opposite(s.direction))
+
+
+def test_fixing_events_and_rank_by_fixing(planner):
+    # Table 4.2: Case 1 keeps the motor +z up throughout, Case 2 re-fixes (plate, then motor)
+    case1 = planner.plan("motor_plate_bolts", ["motor", "plate", "bolts"])
+    case2 = planner.plan("motor_plate_bolts", ["plate", "bolts", "motor"])
+    assert service.fixing_events(case1) == {"new": 0, "refix": 0, "unplanned": 0, "total": 0}
+    assert service.fixing_events(case2)["refix"] == 1
+    seqs = [["plate", "bolts", "motor"], [{"part": "motor", "direction": "-z"}, {"part": "plate", "direction": "-z"},
+                                          {"part": "bolts", "direction": "-z"}]]
+    ranked = service.rank_by_fixing("motor_plate_bolts", seqs, planner)
+    assert [n for _, n in ranked] == [0, 1] and ranked[0][0] is seqs[1]
+    with pytest.raises(fx.FixingError, match="unknown"):
+        service.rank_by_fixing("motor_plate_bolts", [["motor", "gear"]], planner)
+
+
+def test_rank_by_fixing_on_a_belt_drive_pareto_set(planner):
+    from arcell.planning.nsga import GAParams
+
+    data = service.planned_assembly(load_product("belt_drive"), GAParams(generations=10, iterations=2, seed=1))
+    ranked = service.rank_by_fixing("belt_drive", data["pareto"], planner)
+    counts = [n for _, n in ranked]
+    assert len(ranked) == len(data["pareto"]) and counts == sorted(counts)
+    best = ranked[0][0]
+    plan = planner.plan_request(service.request_from_assembly_plan({"product": "belt_drive", **best}))
+    assert plan.complete and service.fixing_events(plan)["total"] == counts[0]

@@ -1,0 +1,90 @@
+"""Bad input for the sequence planner's service core (what the node answers on ~/plan, ~/replan) and `arcell plan`:
+success=False naming the part and the problem, the last good plan kept; the CLI exits non-zero."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import trimesh
+import yaml
+
+from arcell.planning.planner import SequencePlanner, SequencePlannerParams
+from arcell.products import load_product, save_product
+
+
+def _break(folder, problem: str) -> None:
+    """Damage a saved motor_plate_bolts folder in one way."""
+    spec = yaml.safe_load((folder / "product.yaml").read_text())
+    mesh = folder / "meshes" / "plate.stl"
+    if problem == "missing mesh":
+        mesh.unlink()
+    elif problem == "corrupt mesh":
+        mesh.write_bytes(b"solid garbage\n not a mesh \x00\x01")
+    elif problem == "not watertight":
+        m = trimesh.load(str(mesh))
+        trimesh.Trimesh(m.vertices, m.faces[:-3], process=False).export(str(mesh))
+    elif problem == "NaN vertices":
+        m = trimesh.load(str(mesh))
+        v = np.asarray(m.vertices).copy()
+        v[0, 0] = np.nan
+        (folder / "meshes" / "plate.obj").write_text(
+            "".join(f"v {a} {b} {c}\n" for a, b, c in v) + "".join(f"f {i + 1} {j + 1} {k + 1}\n" for i, j, k in m.faces))
+        spec["parts"][1]["mesh"] = "meshes/plate.obj"
+    elif problem == "zero parts":
+        spec["parts"] = []
+    elif problem == "duplicate ids":
+        spec["parts"][1]["id"] = "motor"
+    elif problem == "interpenetrating":
+        spec["parts"][1]["pose"][2][3] = -20.0  # the plate sunk deep into the motor
+    elif problem == "unknown units":
+        spec["units"] = "inch"
+    (folder / "product.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
+
+
+PROBLEMS = {  # problem -> what the message must name
+    "missing mesh": "plate",
+    "corrupt mesh": "plate",
+    "not watertight": "plate",
+    "NaN vertices": "plate",
+    "zero parts": "zero parts",
+    "duplicate ids": "motor",
+    "interpenetrating": "interpenetrate",
+    "unknown units": "inch",
+}
+
+
+@pytest.fixture(scope="module")
+def good_core():
+    core = SequencePlanner(SequencePlannerParams(product="motor_plate_bolts", generations=5, iterations=1))
+    ok, msg = core.plan()
+    assert ok, msg
+    return core
+
+
+@pytest.mark.parametrize("problem", list(PROBLEMS))
+def test_bad_product_keeps_the_last_good_plan(good_core, tmp_path, problem):
+    folder = tmp_path / "product"
+    save_product(load_product("motor_plate_bolts"), folder)
+    _break(folder, problem)
+    before = good_core.data
+    good_core.set_params(dataclasses.replace(good_core.params, product=str(folder)))
+    ok, msg = good_core.plan(warm_start=True)
+    assert not ok
+    assert PROBLEMS[problem] in msg, msg
+    assert "keeping the last good plan (motor_plate_bolts)" in msg
+    assert good_core.data is before
+    assert not good_core.stale  # a failed folder is not retried until it changes on disk
+    good_core.set_params(dataclasses.replace(good_core.params, product="motor_plate_bolts"))
+
+
+@pytest.mark.parametrize("problem", ["corrupt mesh", "interpenetrating", "unknown units"])
+def test_cli_plan_exits_non_zero_with_the_message(tmp_path, capsys, problem):
+    from arcell.cli.main import main
+
+    folder = tmp_path / "product"
+    save_product(load_product("motor_plate_bolts"), folder)
+    _break(folder, problem)
+    assert main(["plan", str(folder), "--quiet", "--generations", "2", "--iterations", "1"]) != 0
+    assert PROBLEMS[problem] in capsys.readouterr().err
