@@ -58,6 +58,17 @@ def time_planner(n: int = 33, repeats: int = 50) -> dict:
     return {"parts": n, "median_ms": 1e3 * float(np.median(times)), "max_ms": 1e3 * float(np.max(times))}
 
 
+def time_belt_drive(planner, seq, removal, repeats: int = 50) -> dict:
+    """Algorithm 1 on belt_drive once its relations and mass properties are known (planner's cache warm)."""
+    planner.plan("belt_drive", seq, removal)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        planner.plan("belt_drive", seq, removal)
+        times.append(time.perf_counter() - t)
+    return {"parts": len(seq), "median_ms": 1e3 * float(np.median(times)), "max_ms": 1e3 * float(np.max(times))}
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="arcell bench jig", description=__doc__.splitlines()[0])
     ap.add_argument("--place", type=int, default=10, help="placement trials per posture (default 10)")
@@ -149,6 +160,11 @@ def main(argv: list[str]) -> int:
           f"max {timing['max_ms']:.2f} ms (target <= 100 ms; shared machine, other load)")
     ok &= timing["median_ms"] <= 100.0
     result["timing"] = timing
+    real = time_belt_drive(planner, seq, removal)
+    print(f"planner timing, belt_drive ({real['parts']} parts, extracted relations, planned sequence): median "
+          f"{real['median_ms']:.2f} ms, max {real['max_ms']:.2f} ms (target <= 100 ms)")
+    ok &= real["median_ms"] <= 100.0
+    result["timing_belt_drive"] = real
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=1) + "\n")
