@@ -256,6 +256,9 @@ class RosPort:
     def ee_pose(self, arm):
         return np.asarray(self.link.cmd("ee_pose", arm=arm)["pose"])
 
+    def in_hand(self, arm, part_id):
+        return np.asarray(self.link.cmd("in_hand", arm=arm, part=part_id)["pose"])
+
     def move(self, arm, T, linear=False, speed=0.1):
         T = np.asarray(T, dtype=float)
         path = self.link.cmd("plan_move", arm=arm, pose=T.tolist(), linear=bool(linear),

@@ -21,7 +21,7 @@ from sim.cell import Cell, pose_from_pq, pq_from_pose
 log = logging.getLogger(__name__)
 
 _HOLDER_FORCE = 2.0e3
-_FASTEN_FORCE = 5.0e3
+_FASTEN_FORCE = 5.0e4
 
 
 class Assembly:

@@ -19,7 +19,7 @@ from sim.assembly import Assembly
 from sim.cell import Cell, as_pose
 from sim.names import CAMERAS
 
-OPS_QUERY = ("part_pose", "ee_pose", "jig_top", "tray_slot", "tray_slots", "grasped", "held_parts", "part_ids",
+OPS_QUERY = ("part_pose", "ee_pose", "in_hand", "jig_top", "tray_slot", "tray_slots", "grasped", "held_parts", "part_ids",
              "plan_move", "arm_status", "camera", "sim_time")
 OPS_PRIMITIVE = ("hold_in_tray", "release_from_tray", "set_base", "join", "fasten", "unfasten", "forget",
                  "set_arm_contact", "settle_grip", "unsettle_grip", "place", "place_all", "rebase", "spawn", "reset_assembly")
@@ -106,6 +106,9 @@ class CommandServer:
             return {"pose": c.part_pose(self._part(req)).tolist()}
         if op == "ee_pose":
             return {"pose": c.ee_pose(self._arm(req)).tolist()}
+        if op == "in_hand":  # hand and part at the same instant: the part's pose in the grasp frame
+            T = np.linalg.inv(c.ee_pose(self._arm(req))) @ c.part_pose(self._part(req))
+            return {"pose": T.tolist()}
         if op == "jig_top":
             return {"pose": c.jig_top_pose().tolist()}
         if op == "tray_slot":

@@ -44,6 +44,7 @@ class CellPort(Protocol):
     def remove(self, part_id: str) -> None: ...
     def part_pose(self, part_id: str) -> np.ndarray: ...
     def ee_pose(self, arm: str) -> np.ndarray: ...
+    def in_hand(self, arm: str, part_id: str) -> np.ndarray: ...
     def move(self, arm: str, T: np.ndarray, linear: bool = False, speed: float = 0.1) -> bool: ...
     def gripper(self, arm: str, closed: bool) -> str | None: ...
     def vacuum(self, on: bool) -> list[str]: ...
@@ -82,6 +83,7 @@ class ExecState:
     fixed: tuple[str, ...] = ()
     slot: int = 0
     arm_hold: bool = False  # the jig cannot hold this posture: the camera arm holds the assembly
+    arm_hold_part: str | None = None
 
 
 Locate = Callable[[str, int, np.ndarray], "tuple[np.ndarray | None, dict]"]
@@ -227,10 +229,10 @@ class Executor:
         self.port.primitive("release_from_tray", part=part_id)
         self.port.move(arm, pre, linear=True, speed=self.p.free_speed / 2)
         # in-hand pose -> hand pose above the target, then measure again there (the part may have settled)
-        T_ee_part = np.linalg.inv(self.port.ee_pose(arm)) @ self.port.part_pose(part_id)
+        T_ee_part = self.port.in_hand(arm, part_id)
         above = asm.translation([0, 0, self.p.approach])
         self.port.move(arm, above @ asm.hand_target(target, T_ee_part), linear=False, speed=self.p.free_speed)
-        T_ee_part = np.linalg.inv(self.port.ee_pose(arm)) @ self.port.part_pose(part_id)
+        T_ee_part = self.port.in_hand(arm, part_id)
         Th = asm.hand_target(target, T_ee_part)
         self.port.move(arm, above @ Th, linear=True, speed=self.p.insert_speed)
         if join:
@@ -278,24 +280,30 @@ class Executor:
         The hold is scripted: a fixed constraint on the base part stands in for the second arm's grasp.
         """
         base = self.state.members[0]
-        self.port.primitive("hold_in_tray", part=base)  # held while the bed jams around it
+        grip = self._hold_part()
+        self.port.primitive("hold_in_tray", part=grip)  # held while the bed jams around it
         self.port.wait(0.01)
         self.port.vacuum(True)
         self.port.wait(self.p.settle_s)
         held = self.port.vacuum(True)
         if base in held:
-            self.port.primitive("release_from_tray", part=base)
+            self.port.primitive("release_from_tray", part=grip)
             self.state.arm_hold = False
         else:
             self.state.arm_hold = True
+            self.state.arm_hold_part = grip
             rec.arm_hold = True
             rec.note = (rec.note + "; " if rec.note else "") + (
                 f"the jig cannot hold {base} in this posture: the {self.p.camera_arm} arm holds the assembly (scripted)")
 
+    def _hold_part(self) -> str:
+        """The member the holding arm grasps: the heaviest (the load does not hang on a small part)."""
+        return max(self.state.members, key=lambda m: self.product.part(m).resolved_mass)
+
     def _unhold(self) -> None:
-        if self.state.arm_hold and self.state.members:
-            self.port.primitive("release_from_tray", part=self.state.members[0])
-        self.state.arm_hold = False
+        if self.state.arm_hold and self.state.arm_hold_part:
+            self.port.primitive("release_from_tray", part=self.state.arm_hold_part)
+        self.state.arm_hold, self.state.arm_hold_part = False, None
 
     def _new_base(self, part_id: str, fixing_step: dict, rec: StepRecord) -> None:
         """The new part lies on the jig and the sub-assembly is lowered onto it (Table 4.2, Case 2).
@@ -412,6 +420,9 @@ class DirectPort:
 
     def ee_pose(self, arm):
         return self.cell.ee_pose(arm)
+
+    def in_hand(self, arm, part_id):
+        return np.linalg.inv(self.cell.ee_pose(arm)) @ self.cell.part_pose(part_id)
 
     def move(self, arm, T, linear=False, speed=0.1):
         if linear:
