@@ -284,9 +284,9 @@ def _run_fast(sp, params: GAParams, pop: int, seeds, rng: np.random.Generator):
     X = encode(*initial_population(sp, pop, rng, params.init, seeds))
     X = X[_first_unique(X)]
     F, ev = _objectives(sp, X, params.objective)
+    rank, crowd = rank_and_crowding(F)
     rows = []
     for _ in range(params.generations):
-        rank, crowd = rank_and_crowding(F)
         # binary tournament: lower rank, then larger crowding distance
         cand = rng.integers(0, len(X), size=(2 * ((pop + 1) // 2), 2))
         a, b = cand[:, 0], cand[:, 1]
@@ -304,6 +304,7 @@ def _run_fast(sp, params: GAParams, pop: int, seeds, rng: np.random.Generator):
         rank, crowd = rank_and_crowding(Fall)
         order = np.lexsort((-crowd, rank))[:pop]
         X, F = Xall[order], Fall[order]
+        rank, crowd = rank[order], crowd[order]  # the survivors keep them for the next tournament (as pymoo)
         rows.append((float(evall["A"][order].mean()), float(evall["Cfit"][order].mean()),
                      int(evall["feasible"][order].sum())))
     return X, rows
