@@ -62,7 +62,8 @@ class _Publisher:
 
         self.rclpy = rclpy
         self.node = rclpy.create_node("collector")
-        q = names.QOS_SENSOR
+        q = names.QOS_RECORD  # reliable with a deep writer history: a recorder stalled for seconds
+        # (a loaded machine) gets the samples re-sent instead of the middleware reporting them lost
         self.image = self.node.create_publisher(Image, names.image_topic("hand_eye"), q)
         self.info = self.node.create_publisher(CameraInfo, names.camera_info_topic("hand_eye"), q)
         self.joints = self.node.create_publisher(JointState, names.JOINT_STATES, q)
