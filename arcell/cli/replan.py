@@ -65,8 +65,10 @@ def run(args) -> int:
             print(f"arcell replan: {res.message}", file=sys.stderr)
             return 1
         print(res.message)
+        # the latched plan from before the replan may arrive first: wait for the one just made
+        product = res.message.split(":", 1)[0]
         deadline = time.monotonic() + 10.0
-        while time.monotonic() < deadline and not plans:
+        while time.monotonic() < deadline and not (plans and plans[-1]["product"] == product):
             rclpy.spin_once(node, timeout_sec=0.1)
         if plans:
             data = plans[-1]

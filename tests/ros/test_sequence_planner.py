@@ -85,6 +85,17 @@ def test_plan_swap_replan_and_bad_product(ros_node, tmp_path):
         assert wait_for(lambda: late, 20.0, node)
         assert late[-1]["product"] == "belt_drive_big_pulley"
         assert proc.poll() is None
+
+        # `arcell replan` (there is no ros2 CLI here): set the product, call ~/replan, print the sequence
+        import os
+        import subprocess
+        import sys
+
+        out = subprocess.run([sys.executable, "-m", "arcell.cli.main", "replan", "--product", "belt_drive_long_shaft"],
+                             env=os.environ.copy(), cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.startswith("belt_drive_long_shaft: 33 parts, feasible") and "output_shaft" in out.stdout
+        assert wait_for(lambda: plans[-1]["product"] == "belt_drive_long_shaft", 20.0, node)
     finally:
         rc = stop(proc)
     assert rc in (0, -2), (tmp_path / "sequence_planner.log").read_text()
