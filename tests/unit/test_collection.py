@@ -28,17 +28,20 @@ def test_measured_view_of_a_camera_above():
 
 @pytest.mark.slow
 def test_closed_loop_needs_fewer_frames_than_the_sweep(db):
+    import dataclasses
+
     out = {}
-    for plan in ("sweep", "closed"):
-        frames = []
-        with Collector(db, CollectionParams(plan=plan, **SMALL)) as col:
+    with Collector(db, CollectionParams(plan="sweep", **SMALL)) as col:
+        for plan in ("sweep", "closed"):
+            frames = []
+            col.p = dataclasses.replace(col.p, plan=plan)  # one cell and its backgrounds for both plans
             rep = col.run(["PB-A"], frames.append)[0]
-        out[plan] = rep
-        assert rep.coverage == 1.0 and rep.frames_to_full is not None
-        assert all(f.result.by_label().get("PB-A") for f in frames)  # every frame annotated
-        assert {f.viewpoint for f in frames} == {0, 1}
-        f = frames[0]
-        assert f.result.masked.shape == (480, 640, 3) and f.board_distance == pytest.approx(0.4, abs=0.08)
+            out[plan] = rep
+            assert rep.coverage == 1.0 and rep.frames_to_full is not None
+            assert all(f.result.by_label().get("PB-A") for f in frames)  # every frame annotated
+            assert {f.viewpoint for f in frames} == {0, 1}
+            f = frames[0]
+            assert f.result.masked.shape == (480, 640, 3) and f.board_distance == pytest.approx(0.4, abs=0.08)
     assert out["sweep"].frames == 16 and out["closed"].frames == out["closed"].frames_to_full == 8
     assert out["closed"].frames_to_full < out["sweep"].frames_to_full
 
