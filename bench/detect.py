@@ -63,10 +63,11 @@ def speed(ckpt: str | None, frames: int, threads: int, tray_ckpt: str | None) ->
         imgs = _frames(frames, 7, w, h)
         det.detect(imgs[0])  # warm-up
         n_det = 0
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for img in imgs:
             n_det += len(det.detect(img, score_threshold=0.5))
         dt = (time.perf_counter() - t) / len(imgs)
+        dc = (time.process_time() - c) / len(imgs)  # CPU time: what the frame costs on an idle core
         t = time.perf_counter()
         with torch.no_grad():
             from arcell.learning.models import to_tensor
@@ -75,7 +76,8 @@ def speed(ckpt: str | None, frames: int, threads: int, tray_ckpt: str | None) ->
             for _ in range(len(imgs)):
                 det.net(x)
         dn = (time.perf_counter() - t) / len(imgs)
-        out[f"{w}x{h}"] = {"fps": 1.0 / dt, "ms_per_frame": 1000 * dt, "detections_per_frame": n_det / len(imgs),
+        out[f"{w}x{h}"] = {"fps": 1.0 / dt, "ms_per_frame": 1000 * dt, "cpu_ms_per_frame": 1000 * dc,
+                           "fps_cpu": 1.0 / max(dc, 1e-9), "detections_per_frame": n_det / len(imgs),
                            "network_only_ms": 1000 * dn}
     if tray_ckpt:
         from arcell.learning import tray
@@ -89,11 +91,13 @@ def speed(ckpt: str | None, frames: int, threads: int, tray_ckpt: str | None) ->
         finally:
             cell.close()
         tray.locate(tray_ckpt, rgb, K, T, z)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for _ in range(frames):
             tray.locate(tray_ckpt, rgb, K, T, z, threads=threads)
         dt = (time.perf_counter() - t) / frames
-        out["tray_locate_640x480"] = {"fps": 1.0 / dt, "ms_per_frame": 1000 * dt}
+        dc = (time.process_time() - c) / frames
+        out["tray_locate_640x480"] = {"fps": 1.0 / dt, "ms_per_frame": 1000 * dt, "cpu_ms_per_frame": 1000 * dc,
+                                      "fps_cpu": 1.0 / max(dc, 1e-9)}
     return out
 
 
@@ -174,21 +178,30 @@ def adapted_sets(root: Path, n: int, seed: int) -> dict[str, Path]:
     return paths
 
 
-def table_2_10(out: Path, n: int, minutes: float, test: str, threads: int, seed: int) -> dict:
+def _train_cfg(minutes: float, steps: int, width: int, threads: int, seed: int):
+    from arcell.learning.train import TrainConfig
+
+    return TrainConfig(minutes=0.0 if steps else minutes, max_steps=steps, width=width, orientation_width=width,
+                       batch=8, orientation_batch=16, threads=threads, device="cpu", seed=seed)
+
+
+def table_2_10(out: Path, n: int, minutes: float, test: str, threads: int, seed: int, steps: int = 0,
+               width: int = 16) -> dict:
     from arcell.learning.data import CocoDataset, resolve_dataset
     from arcell.learning.eval import evaluate
     from arcell.learning.infer import Detector
-    from arcell.learning.train import TrainConfig, train
+    from arcell.learning.train import train
 
     t0 = time.perf_counter()
     paths = adapted_sets(out / "adapt_sets", n, seed)
     gen_s = time.perf_counter() - t0
     test_ds = CocoDataset(resolve_dataset(test))
-    res = {"train_images": n, "minutes_per_model": minutes, "test": test, "generation_s": gen_s, "sets": {}}
+    res = {"train_images": n, "minutes_per_model": minutes if not steps else None, "steps_per_model": steps or None,
+           "width": width, "test": test, "generation_s": gen_s, "sets": {}}
     for m, path in paths.items():
         ck = out / f"table_2_10_{m.replace('+', '_')}.pt"
         if not ck.is_file():
-            train(path, ck, TrainConfig(minutes=minutes, threads=threads, device="cpu", seed=seed))
+            train(path, ck, _train_cfg(minutes, steps, width, threads, seed))
         met = evaluate(Detector.load(ck), test_ds, out / f"eval_{m.replace('+', '_')}")
         res["sets"][m] = {"f": {c: v["f"] for c, v in met["per_class"].items()}, "mean_f": met["mean"]["f"],
                           "AP": met["coco"]["AP"], "AP50": met["coco"]["AP50"]}
@@ -274,22 +287,24 @@ def label_sets(root: Path, n_train: int, n_test: int, seed: int) -> dict[str, Pa
     return paths
 
 
-def labels_study(out: Path, n_train: int, n_test: int, minutes: float, threads: int, seed: int) -> dict:
+def labels_study(out: Path, n_train: int, n_test: int, minutes: float, threads: int, seed: int, steps: int = 0,
+                 width: int = 16) -> dict:
     from arcell.learning.data import CocoDataset
     from arcell.learning.eval import evaluate
     from arcell.learning.infer import Detector
-    from arcell.learning.train import TrainConfig, train
+    from arcell.learning.train import train
 
     t0 = time.perf_counter()
     paths = label_sets(out / "label_sets", n_train, n_test, seed)
-    res = {"train_images": n_train, "test_images": n_test, "minutes_per_model": minutes,
+    res = {"train_images": n_train, "test_images": n_test, "minutes_per_model": minutes if not steps else None,
+           "steps_per_model": steps or None, "width": width,
            "generation_s": time.perf_counter() - t0,
            "annotation": json.loads((out / "label_sets" / "annotation_stats.json").read_text()), "models": {}}
     test = CocoDataset(paths["test"])
     for k in ("auto", "sim_gt"):
         ck = out / f"labels_{k}.pt"
         if not ck.is_file():
-            train(paths[k], ck, TrainConfig(minutes=minutes, threads=threads, device="cpu", seed=seed))
+            train(paths[k], ck, _train_cfg(minutes, steps, width, threads, seed))
         m = evaluate(Detector.load(ck), test, out / f"eval_labels_{k}")
         res["models"][k] = {"f": {c: v["f"] for c, v in m["per_class"].items()}, "mean_f": m["mean"]["f"],
                             "AP": m["coco"]["AP"], "orientation_accuracy": m["orientation_accuracy"],
@@ -324,7 +339,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--table-2-10", action="store_true", help="Original / BS / BS+HM+EQ / Mixed comparison")
     ap.add_argument("--images", type=int, default=300, help="training images per Table 2.10 set")
-    ap.add_argument("--minutes", type=float, default=3.0, help="training minutes per Table 2.10 model")
+    ap.add_argument("--minutes", type=float, default=3.0, help="training minutes per study model")
+    ap.add_argument("--steps", type=int, default=0, help="training steps per study model (instead of --minutes: "
+                                                          "the same work for each model on a contended CPU)")
+    ap.add_argument("--width", type=int, default=16, help="detector width of the study models")
     ap.add_argument("--test", default="sim:150:1000:test", help="held-out work-scene test set")
     ap.add_argument("--labels", action="store_true", help="automatic annotation vs sim ground-truth labels")
     ap.add_argument("--label-images", type=int, default=120, help="training frames of the --labels study")
@@ -342,16 +360,19 @@ def main(argv: list[str] | None = None) -> int:
         r = speed(a.checkpoint, a.frames, a.threads, a.tray_ckpt)
         (a.out / "speed.json").write_text(json.dumps(r, indent=1))
         for k in ("320x240", "640x480"):
-            print(f"detect {k}: {r[k]['fps']:.1f} FPS ({r[k]['ms_per_frame']:.1f} ms, network "
-                  f"{r[k]['network_only_ms']:.1f} ms) with {a.threads} thread(s)  [target >= 15 FPS]")
+            print(f"detect {k}: {r[k]['fps']:.1f} FPS wall ({r[k]['ms_per_frame']:.1f} ms), {r[k]['fps_cpu']:.1f} FPS "
+                  f"of CPU time ({r[k]['cpu_ms_per_frame']:.1f} ms), {r[k]['detections_per_frame']:.1f} detections/frame, "
+                  f"{a.threads} thread(s)  [target >= 15 FPS]")
         if "tray_locate_640x480" in r:
-            print(f"tray locate 640x480: {r['tray_locate_640x480']['fps']:.1f} FPS")
+            t = r["tray_locate_640x480"]
+            print(f"tray locate 640x480: {t['fps']:.1f} FPS wall, {t['fps_cpu']:.1f} FPS of CPU time")
     if a.table_2_10:
-        r = table_2_10(a.out, a.images, a.minutes, a.test, a.threads, a.seed)
+        r = table_2_10(a.out, a.images, a.minutes, a.test, a.threads, a.seed, a.steps, a.width)
         (a.out / "table_2_10.json").write_text(json.dumps(r, indent=1))
         print(format_2_10(r))
     if a.labels:
-        r = labels_study(a.out, a.label_images, max(20, a.label_images // 4), a.minutes, a.threads, a.seed)
+        r = labels_study(a.out, a.label_images, max(20, a.label_images // 4), a.minutes, a.threads, a.seed,
+                         a.steps, a.width)
         (a.out / "labels.json").write_text(json.dumps(r, indent=1))
         print(f"annotator on the training frames: {100 * r['annotation']['annotated_share']:.1f} % of the objects "
               f"annotated, mean IoU {r['annotation']['mean_iou']:.3f} with the sim's boxes")

@@ -183,7 +183,7 @@ def evaluate(detector, dataset, out_dir: str | Path | None = None, score_thresho
     for i in range(n):
         s = dataset[i]
         t = time.perf_counter()
-        dets = detector.detect(s["rgb"], score_threshold=0.01)
+        dets = detector.detect(s["rgb"], score_threshold=0.01, orientation_min_score=score_threshold)
         t_total += time.perf_counter() - t
         # map the dataset's class indices to the detector's class list
         gl = np.array([detector.classes.index(dataset.classes[c]) if dataset.classes[c] in detector.classes

@@ -69,10 +69,13 @@ class Detector:
                    tuple(size) if size else None, pick_device(device), str(path))
 
     @torch.no_grad()
-    def detect_batch(self, images: list[np.ndarray], score_threshold: float = 0.5) -> list[list[dict]]:
+    def detect_batch(self, images: list[np.ndarray], score_threshold: float = 0.5,
+                     orientation_min_score: float = 0.0) -> list[list[dict]]:
         """images : list of (h, w, 3) uint8 RGB -> per image a list of detection dicts:
         label, class_index, score, bbox [x0, y0, x1, y1] px, azimuth_bin, azimuth_deg, azimuth_score,
-        position_mm [x, y] (None when the regressor is not fitted)."""
+        position_mm [x, y] (None when the regressor is not fitted). The azimuth classifier runs only on
+        detections scoring >= ``orientation_min_score`` (others get azimuth_bin -1): evaluation at a low
+        threshold need not classify 50 crops per frame."""
         batch = []
         for img in images:
             if not isinstance(img, np.ndarray) or img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
@@ -89,23 +92,24 @@ class Detector:
         for img, d in zip(images, decoded):
             h, w = img.shape[:2]
             boxes = d["boxes"] * np.array([w, h, w, h]) / INPUT_SIZE
-            results.append(self._describe(img, boxes, d["scores"], d["classes"]))
+            results.append(self._describe(img, boxes, d["scores"], d["classes"], orientation_min_score))
         return results
 
-    def detect(self, rgb: np.ndarray, score_threshold: float = 0.5) -> list[dict]:
-        return self.detect_batch([rgb], score_threshold)[0]
+    def detect(self, rgb: np.ndarray, score_threshold: float = 0.5, orientation_min_score: float = 0.0) -> list[dict]:
+        return self.detect_batch([rgb], score_threshold, orientation_min_score)[0]
 
-    def _describe(self, img, boxes, scores, classes) -> list[dict]:
+    def _describe(self, img, boxes, scores, classes, orientation_min_score: float = 0.0) -> list[dict]:
         labels = [self.classes[int(c)] for c in classes]
         n = len(labels)
         az_bin = np.full(n, -1, np.int64)
         az_score = np.zeros(n)
-        if n and self.orientation is not None:
-            crops = np.stack([crop_square(img, b, CROP_SIZE) for b in boxes])
+        sel = np.flatnonzero(np.asarray(scores) >= orientation_min_score) if n else np.zeros(0, np.int64)
+        if sel.size and self.orientation is not None:
+            crops = np.stack([crop_square(img, boxes[i], CROP_SIZE) for i in sel])
             logits = self.orientation(to_tensor(crops).to(self.device),
-                                      torch.as_tensor(classes, device=self.device))
+                                      torch.as_tensor(np.asarray(classes)[sel], device=self.device))
             prob = torch.softmax(logits.float(), 1).cpu().numpy()
-            az_bin, az_score = prob.argmax(1), prob.max(1)
+            az_bin[sel], az_score[sel] = prob.argmax(1), prob.max(1)
         pos = None
         if n and self.position.coef:
             b = boxes

@@ -143,7 +143,10 @@ def test_checkpoint_errors_are_clear(tmp_path):
 def test_detect_rejects_bad_images(tmp_path):
     det = Detector.load(save_untrained(tmp_path / "u.pt", CLASSES, width=4, orientation_width=4))
     ok = det.detect(np.zeros((120, 160, 3), np.uint8), score_threshold=0.0)
-    assert isinstance(ok, list)
+    assert ok and all(d["azimuth_bin"] >= 0 for d in ok)
+    # the azimuth classifier can be limited to confident detections (evaluation at a low threshold)
+    few = det.detect(np.zeros((120, 160, 3), np.uint8), score_threshold=0.0, orientation_min_score=2.0)
+    assert len(few) == len(ok) and all(d["azimuth_bin"] == -1 and d["azimuth_deg"] is None for d in few)
     for bad in (np.zeros((120, 160), np.uint8), np.zeros((120, 160, 3), np.float32),
                 np.zeros((120, 160, 4), np.uint8), np.zeros((4, 4, 3), np.uint8), "image"):
         with pytest.raises(ValueError):
