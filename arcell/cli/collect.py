@@ -225,18 +225,29 @@ def run(args) -> int:
     except (RuntimeError, TimeoutError) as exc:
         print(f"\narcell collect: {exc}", file=sys.stderr)
         counts = {}
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # rclpy's SIGINT handler may also shut the context down (below)
         print("\narcell collect: interrupted; closing the bag", file=sys.stderr)
+        counts, rc = {}, 130
+    except Exception as exc:
+        if type(exc).__name__ != "ExternalShutdownException":
+            raise
+        print("\narcell collect: shut down by a signal; closing the bag", file=sys.stderr)
         counts, rc = {}, 130
     finally:
         wall = time.perf_counter() - t0
         if pub is not None:
-            pub.spin_until(lambda: False, 1.5)  # the last frames reach the recorder
-            ok, msg = pub.recorder("stop")
+            try:
+                pub.spin_until(lambda: False, 1.5)  # the last frames reach the recorder
+                ok, msg = pub.recorder("stop")
+            except Exception as exc:  # the context is gone after a signal: stopping the node closes the bag
+                ok, msg = False, f"{type(exc).__name__}: {exc}"
             print(msg if ok else f"recorder stop failed: {msg}")
             if not ok and rc == 0:
                 rc = 1
-            pub.destroy()
+            try:
+                pub.destroy()
+            except Exception:  # context already shut down
+                pass
         if nodes is not None:
             nodes.stop()
             import rclpy

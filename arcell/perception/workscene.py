@@ -245,7 +245,7 @@ def read_target(folder: str | Path) -> TargetScene:
     """A TargetScene from a captured folder; whatever is missing is named in ``notes``."""
     d = Path(folder)
     scene = TargetScene(source=str(d))
-    bg = cv2.imread(str(d / "background.png"), cv2.IMREAD_COLOR)
+    bg = cv2.imread(str(d / "background.png"), cv2.IMREAD_COLOR) if (d / "background.png").is_file() else None
     if bg is None:
         scene.notes.append("no background.png")
     else:
