@@ -223,8 +223,10 @@ def run(args) -> int:
             counts = dict(col.counts)
         rc = 0
     except (RuntimeError, TimeoutError) as exc:
-        print(f"\narcell collect: {exc}", file=sys.stderr)
-        counts = {}
+        interrupted = pub is not None and not pub.rclpy.ok()  # SIGINT/SIGTERM shut the context down
+        print("\narcell collect: interrupted; closing the bag" if interrupted else f"\narcell collect: {exc}",
+              file=sys.stderr)
+        counts, rc = {}, 130 if interrupted else 1
     except KeyboardInterrupt:  # rclpy's SIGINT handler may also shut the context down (below)
         print("\narcell collect: interrupted; closing the bag", file=sys.stderr)
         counts, rc = {}, 130
@@ -241,7 +243,8 @@ def run(args) -> int:
                 ok, msg = pub.recorder("stop")
             except Exception as exc:  # the context is gone after a signal: stopping the node closes the bag
                 ok, msg = False, f"{type(exc).__name__}: {exc}"
-            print(msg if ok else f"recorder stop failed: {msg}")
+            if ok or rc != 130:
+                print(msg if ok else f"recorder stop failed: {msg}")
             if not ok and rc == 0:
                 rc = 1
             try:
