@@ -150,6 +150,8 @@ CELL_COMMAND = register(
             "hold": {"type": "boolean"},
             "mesh": {"type": "string", "minLength": 1},
             "poses": {"type": "object", "additionalProperties": _MAT4},
+            "eye": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},
+            "target": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},
         },
         "additionalProperties": False,
     },

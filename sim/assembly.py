@@ -22,6 +22,7 @@ log = logging.getLogger(__name__)
 
 _HOLDER_FORCE = 2.0e3
 _FASTEN_FORCE = 5.0e4
+_ERP = 0.9  # error reduction of the fixed constraints: the default lets a loaded assembly creep
 
 
 class Assembly:
@@ -41,7 +42,7 @@ class Assembly:
         pos, quat = c.getBasePositionAndOrientation(body)
         cid = c.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos,
                                  childFrameOrientation=quat)
-        c.changeConstraint(cid, maxForce=_HOLDER_FORCE)
+        c.changeConstraint(cid, maxForce=_HOLDER_FORCE, erp=_ERP)
         self.holders[part_id] = cid
 
     def release_from_tray(self, part_id: str) -> None:
@@ -77,7 +78,7 @@ class Assembly:
         pos, quat = pq_from_pose(np.linalg.inv(Ta) @ Tb)
         cid = c.createConstraint(a, -1, b, -1, p.JOINT_FIXED, [0, 0, 0], pos, [0, 0, 0],
                                  parentFrameOrientation=quat)
-        c.changeConstraint(cid, maxForce=_FASTEN_FORCE)
+        c.changeConstraint(cid, maxForce=_FASTEN_FORCE, erp=_ERP)
         self.fasteners[part_id] = cid
         self.join(part_id)
 

@@ -20,7 +20,7 @@ from sim.cell import Cell, as_pose
 from sim.names import CAMERAS
 
 OPS_QUERY = ("part_pose", "ee_pose", "in_hand", "jig_top", "tray_slot", "tray_slots", "grasped", "held_parts", "part_ids",
-             "plan_move", "arm_status", "camera", "sim_time")
+             "plan_move", "arm_status", "camera", "sim_time", "snapshot")
 OPS_PRIMITIVE = ("hold_in_tray", "release_from_tray", "set_base", "join", "fasten", "unfasten", "forget",
                  "set_arm_contact", "settle_grip", "unsettle_grip", "place", "place_all", "rebase", "spawn", "reset_assembly")
 OPS = OPS_QUERY + OPS_PRIMITIVE
@@ -55,6 +55,36 @@ def plan_move(cell: Cell, arm: str, T_world_ee, linear: bool = False, speed: flo
         rows.append(q)
     duration = max(length / speed, 0.05)
     return names, np.array(rows), np.linspace(0, duration, n)[1:]
+
+
+def snapshot_png(cell: Cell, eye=None, target=None, width: int = 480, height: int = 360) -> str:
+    """A view of the jig (default: from the front, above the table) as a base64 PNG, for run reports.
+
+    Rendered in the physics process with TinyRenderer (a fraction of a second), not on a camera topic.
+    """
+    import base64
+
+    import cv2
+    import pybullet as pb
+
+    from sim.cameras import CameraModel, look_at, view_matrix
+
+    jig = cell.jig_top_pose()[:3, 3]
+    target = np.asarray(target if target is not None else jig + [0.0, 0.0, 0.03], dtype=float)
+    eye = np.asarray(eye if eye is not None else jig + [0.26, -0.19, 0.19], dtype=float)
+    if target.shape != (3,) or eye.shape != (3,) or not (np.all(np.isfinite(eye)) and np.all(np.isfinite(target))):
+        raise ValueError("snapshot eye and target must be 3 finite numbers each")
+    f = 0.9 * width
+    m = CameraModel(width=width, height=height, fx=f, fy=f, cx=width / 2, cy=height / 2,
+                    near=cell.params.camera_near, far=cell.params.camera_far)
+    _, _, rgba, _, _ = cell.client.getCameraImage(width, height, view_matrix(look_at(eye, target)),
+                                                  m.projection_matrix(), renderer=pb.ER_TINY_RENDERER,
+                                                  flags=pb.ER_NO_SEGMENTATION_MASK)
+    rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return base64.b64encode(buf.tobytes()).decode()
 
 
 class CommandServer:
@@ -133,6 +163,8 @@ class CommandServer:
                 raise ValueError(f"unknown camera {cam!r}")
             w, h, fx, fy, cx, cy = c.intrinsics(cam)
             return {"pose": c.camera_pose(cam).tolist(), "width": w, "height": h, "K": [fx, fy, cx, cy]}
+        if op == "snapshot":
+            return {"png_b64": snapshot_png(c, req.get("eye"), req.get("target"))}
         if op == "plan_move":
             arm = self._arm(req)
             names, q, t = plan_move(c, arm, self._pose(req), linear=bool(req.get("linear", False)),

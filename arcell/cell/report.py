@@ -28,6 +28,8 @@ class StepRecord:
     success: bool = False
     position_error_mm: float | None = None
     angle_error_deg: float | None = None
+    step_position_error_mm: float | None = None  # measured right after the step (the fields above: at the end)
+    step_angle_error_deg: float | None = None
     detected: bool | None = None
     detection_error_mm: float | None = None
     plan: str = "initial"

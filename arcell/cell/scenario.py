@@ -240,11 +240,12 @@ def run(name: str, supervisor, args) -> int:
             bad = [p for p, (e, a) in final.items() if e > ex.p.tolerance_mm or a > ex.p.tolerance_deg]
             for st in report.steps:  # what counts is where the part is at the end
                 if st.part in final:
+                    st.step_position_error_mm, st.step_angle_error_deg = st.position_error_mm, st.angle_error_deg
                     st.position_error_mm, st.angle_error_deg = final[st.part]
                     if st.part in bad and st.success:
                         st.success = False
                         st.note = (st.note + "; " if st.note else "") + "moved out of tolerance later in the run"
-            report.images["final assembly (overhead camera)"] = frames.grab("final") or ""
+            report.images["the assembly at the end of the run"] = frames.grab("final") or ""
         report.success = all(s.success for s in report.steps) and len(report.steps) == len(product.ids)
         rc = EXIT_OK if report.success else EXIT_STEPS_FAILED
     except (LinkError, ValueError, KeyError) as exc:
@@ -324,7 +325,10 @@ def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run
 
 
 class _FrameGrabber:
-    """Saves the latest overhead frame (from the cell's image topic) as a PNG in the run folder."""
+    """A rendered view of the jig after each step (the cell's snapshot command), as PNGs in the run folder.
+
+    The overhead camera's own frames are in the bag; its view of the jig is mostly the arm's.
+    """
 
     def __init__(self, link, run_dir: Path):
         self.link = link
@@ -333,13 +337,15 @@ class _FrameGrabber:
         link.watch_image("overhead")
 
     def grab(self, name: str) -> str | None:
-        import cv2
+        import base64
 
-        img = self.link.latest_image("overhead")
-        if img is None:
+        try:
+            png = base64.b64decode(self.link.cmd("snapshot")["png_b64"])
+        except Exception as exc:  # noqa: BLE001 - a missing picture must not stop the run
+            log.warning("snapshot failed: %s", exc)
             return None
         path = self.dir / f"{name}.png"
-        cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        path.write_bytes(png)
         return str(path.relative_to(self.dir.parent))
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import sys
 from pathlib import Path
@@ -16,7 +17,7 @@ def available() -> list[str]:
 
 def add_arguments(p) -> None:
     p.add_argument("name", help=f"one of: all, {', '.join(available())}")
-    p.add_argument("args", nargs="*", help="passed to the benchmark")
+    p.add_argument("args", nargs=argparse.REMAINDER, help="passed to the benchmark (e.g. --renderer egl)")
 
 
 def _load(name: str):
