@@ -148,6 +148,7 @@ CELL_COMMAND = register(
             "speed": {"type": "number"},
             "enabled": {"type": "boolean"},
             "hold": {"type": "boolean"},
+            "grip": {"type": "string", "minLength": 1},
             "mesh": {"type": "string", "minLength": 1},
             "poses": {"type": "object", "additionalProperties": _MAT4},
             "eye": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},

@@ -69,9 +69,11 @@ class Assembly:
             self.members.append(part_id)
 
     def fasten(self, part_id: str, to_id: str | None = None) -> None:
-        """Fix the part to ``to_id`` (default: the base part) at their current relative pose."""
+        """Fix the part to ``to_id`` (default: the hub, the heaviest member) at their current relative pose."""
         c = self.cell.client
-        to_id = to_id or self.members[0]
+        if to_id is None:
+            hub = self.hub()
+            to_id = hub if hub != part_id else self.members[0]
         a, b = self.cell.body_id(to_id), self.cell.body_id(part_id)
         Ta = pose_from_pq(*c.getBasePositionAndOrientation(a))
         Tb = pose_from_pq(*c.getBasePositionAndOrientation(b))
@@ -84,7 +86,7 @@ class Assembly:
 
     def rebase(self, new_base: str, poses: dict) -> None:
         """In one go (no physics step between): teleport the assembly's parts to ``poses`` {id: 4x4},
-        make ``new_base`` (already lying on the jig) the base and fasten every part straight to it.
+        make ``new_base`` (already lying on the jig) the base and fasten every part straight to the hub.
 
         What the executor needs when a sub-assembly is lowered onto a new base part (Table 4.2, Case 2).
         """
@@ -94,10 +96,16 @@ class Assembly:
             self.cell.set_part_pose(pid, T)
         self.join(new_base)
         self.set_base(new_base)
-        for pid in poses:
-            if pid != new_base:
+        hub = self.hub()
+        self.unfasten(hub)
+        for pid in self.members:
+            if pid != hub:
                 self.unfasten(pid)
-                self.fasten(pid, new_base)
+                self.fasten(pid, hub)
+
+    def hub(self) -> str:
+        """The part every other is fastened to: the heaviest (a star on a small part would sag)."""
+        return max(self.members, key=self.cell.part_mass)
 
     def set_arm_contact(self, arm: str, enabled: bool) -> None:
         """Let the arm's hand and fingers pass through the assembly's parts (or collide again).

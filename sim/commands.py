@@ -191,12 +191,16 @@ class CommandServer:
             for pid, T in checked.items():
                 a.release_from_tray(pid)
                 c.set_part_pose(pid, T)
+            if req.get("grip"):  # held where it was put, in the same physics step
+                a.hold_in_tray(self._part({"part": req["grip"]}))
         elif op == "rebase":
             poses = req.get("poses")
             if not isinstance(poses, dict) or not poses:
                 raise ValueError("rebase needs poses: {part id: 4x4}")
             checked = {self._part({"part": k}): self._pose({"pose": v}) for k, v in poses.items()}
             a.rebase(self._part(req), checked)
+            if req.get("grip"):
+                a.hold_in_tray(self._part({"part": req["grip"]}))
         elif op == "spawn":  # spawn and (hold) put it in a tray holder in the same physics step
             pid = req.get("part")
             if not isinstance(pid, str) or not pid:

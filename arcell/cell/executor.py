@@ -266,14 +266,15 @@ class Executor:
                                self.port.jig_top())
         self._unhold()
         self.port.vacuum(False)
-        self.port.primitive("place_all", poses={m: T_new @ self.product.part(m).pose for m in members})
-        self._secure(rec)
+        self.port.primitive("place_all", poses={m: T_new @ self.product.part(m).pose for m in members},
+                            grip=self._hold_part())
+        self._secure(rec, gripped=True)
         self.state.rotation = R
         self.state.fixed = tuple(fixing_step["fixed_parts"])
         self._refresh_product_frame()
         rec.note = (rec.note + "; " if rec.note else "") + f"scripted re-fix to posture up={fixing_step.get('up')}"
 
-    def _secure(self, rec: StepRecord) -> None:
+    def _secure(self, rec: StepRecord, gripped: bool = False) -> None:
         """Evacuate the jig under the assembly just placed on it; if the jig cannot hold it in this
         posture (a tall, narrow stance: sim.jig's holding model), the camera arm holds it instead.
 
@@ -281,7 +282,8 @@ class Executor:
         """
         base = self.state.members[0]
         grip = self._hold_part()
-        self.port.primitive("hold_in_tray", part=grip)  # held while the bed jams around it
+        if not gripped:  # held while the bed jams around it
+            self.port.primitive("hold_in_tray", part=grip)
         self.port.wait(0.01)
         self.port.vacuum(True)
         self.port.wait(self.p.settle_s)
@@ -331,9 +333,10 @@ class Executor:
         T_wp = self.port.part_pose(part_id) @ np.linalg.inv(self.product.part(part_id).pose)
         self.port.vacuum(False)
         # down onto the new base, every member fastened straight to it (a chain of fasteners would sag)
-        self.port.primitive("rebase", part=part_id, poses={m: T_wp @ self.product.part(m).pose for m in members})
+        self.port.primitive("rebase", part=part_id, poses={m: T_wp @ self.product.part(m).pose for m in members},
+                            grip=max([part_id, *members], key=lambda m: self.product.part(m).resolved_mass))
         self.state.members = [part_id, *members]
-        self._secure(rec)
+        self._secure(rec, gripped=True)
         self.state.rotation = R
         self.state.fixed = tuple(fixing_step["fixed_parts"])
         self._refresh_product_frame()
@@ -446,11 +449,15 @@ class DirectPort:
             return
         if op == "rebase":
             self.asm.rebase(kw["part"], {k: np.asarray(v) for k, v in kw["poses"].items()})
+            if kw.get("grip"):
+                self.asm.hold_in_tray(kw["grip"])
             return
         if op == "place_all":
             for pid, T in kw["poses"].items():  # as sim.commands does: holders of these parts go
                 self.asm.release_from_tray(pid)
                 self.cell.set_part_pose(pid, np.asarray(T))
+            if kw.get("grip"):
+                self.asm.hold_in_tray(kw["grip"])
             return
         fn = {"hold_in_tray": a.hold_in_tray, "release_from_tray": a.release_from_tray, "set_base": a.set_base,
               "join": a.join, "forget": a.forget, "unfasten": a.unfasten}.get(op)
