@@ -12,9 +12,10 @@ Two plans:
 - ``closed``: the collector picks the next (viewpoint, stage angle) itself. Coverage bins are
   (viewpoint pattern, object azimuth seen from the camera in ``azimuth_bins`` sectors), filled
   from the annotator's measured pose, a frame counting only when its viewpoint is new (appendix
-  A.2). The next frame fills the least-covered bin of the current viewpoint (arm moves are the
-  expensive ones), at the untried stage angle farthest from those tried there; a viewpoint whose
-  bins are full is left for the least-covered one. It stops when every bin holds ``per_bin``.
+  A.2). Each sector gets ``per_bin`` evenly spaced slots (so the frames filling them are novel);
+  the next frame fills the open slot nearest the stage angle in the current viewpoint (arm moves
+  are the expensive ones); a viewpoint whose bins are full is left for the least-covered one. It
+  stops when every bin holds ``per_bin``.
 
 Rendering runs in ``workers`` processes mirroring the physics cell (sim.render_worker), so two
 cores render while this process steps physics and annotates; the closed loop plans up to one
@@ -434,9 +435,6 @@ class Collector:
             rel = self._rel(job["stage_deg"])
             j = min(free, key=lambda k: _ang_dist(self._slot_rel(mb, k), rel))
             cov.slot_filled[mv, mb, j] = True
-
-    def _bin_has_untried(self, tried_v: np.ndarray, bins: np.ndarray) -> np.ndarray:
-        return np.array([np.any(~tried_v & (bins == b)) for b in range(self.p.azimuth_bins)])
 
     def _bin_centre(self, b: int) -> float:
         return b * 360.0 / self.p.azimuth_bins

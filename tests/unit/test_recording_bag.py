@@ -148,11 +148,21 @@ def test_sigkill_loses_only_unflushed_tail_then_repair(tmp_path, storage):
     path = tmp_path / "k"
     proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(path), storage],
                             stdout=subprocess.PIPE, text=True)
-    time.sleep(2.0)
+    # kill once it has been writing for 1.5 s (its start-up time varies with the machine's load)
+    written: dict[int, int] = {}
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        parts = proc.stdout.readline().split()
+        if len(parts) == 2:
+            written[int(parts[0])] = int(parts[1])
+            if max(written.values()) - min(written.values()) > 1_500_000_000:
+                break
     proc.kill()
     proc.wait()
-    lines = proc.stdout.read().split()
-    written = {int(lines[k]): int(lines[k + 1]) for k in range(0, len(lines) - 1, 2)}
+    for line in proc.stdout.read().splitlines():  # what it printed before the kill landed
+        parts = line.split()
+        if len(parts) == 2 and len(parts[1]) == 19:  # a whole time_ns, not a line cut short
+            written[int(parts[0])] = int(parts[1])
     last_ns = max(written.values())
     report = ReadReport()
     got = {int(deserialize_message(m.data, String).data) for m in read_bag(path, report)}
