@@ -28,6 +28,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="closed: next-best view until coverage is full; sweep: every viewpoint x orientation")
     p.add_argument("--orientations", type=int, default=120, help="stage angles per viewpoint (default 120)")
     p.add_argument("--per-bin", type=int, default=3, help="kept frames per (viewpoint, azimuth sector)")
+    p.add_argument("--viewpoints", type=int, default=5, help="viewpoint patterns, elevations 15-75° (default 5)")
+    p.add_argument("--sectors", type=int, default=8, help="azimuth sectors of the coverage bins (default 8)")
+    p.add_argument("--max-misses", type=int, default=24,
+                   help="frames in a row without the object's annotation before it is given up")
     p.add_argument("--workers", type=int, default=2, help="render processes (default 2: both cores)")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
     p.add_argument("--no-bag", action="store_true", help="no ROS nodes, no bag (needs --dataset)")
@@ -157,7 +161,14 @@ def run(args) -> int:
     try:
         db = load_db()
         labels = _labels(args, db)
-        params = CollectionParams(orientations=args.orientations, per_bin=args.per_bin, workers=args.workers,
+        if args.viewpoints < 1:
+            raise ValueError("--viewpoints must be >= 1")
+        import numpy as np
+
+        elevations = tuple(float(e) for e in np.linspace(15.0, 75.0, args.viewpoints)) if args.viewpoints > 1 \
+            else (45.0,)
+        params = CollectionParams(elevations_deg=elevations, orientations=args.orientations, per_bin=args.per_bin,
+                                  azimuth_bins=args.sectors, max_misses=args.max_misses, workers=args.workers,
                                   plan=args.plan, stage_timeout_s=args.stage_timeout)
     except ValueError as exc:
         print(f"arcell collect: {exc}", file=sys.stderr)

@@ -19,7 +19,8 @@ def test_collect_records_a_bag_and_reports_bad_objects(tmp_path):
 
     bag = tmp_path / "collect"
     r = subprocess.run([sys.executable, "-m", "arcell.cli.main", "collect", "--objects", "C-B,P-A",
-                        "--hide-markers", "P-A", "--orientations", "8", "--per-bin", "1", "-o", str(bag),
+                        "--hide-markers", "P-A", "--orientations", "8", "--per-bin", "1", "--viewpoints", "2",
+                        "--sectors", "4", "--max-misses", "4", "-o", str(bag),
                         "--dataset", str(tmp_path / "ds")], cwd=REPO, env=os.environ.copy(),
                        capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -37,4 +38,5 @@ def test_collect_records_a_bag_and_reports_bad_objects(tmp_path):
     for t in ("/cell/hand_eye/camera_info", "/perception/annotations", "/cell/joint_states"):
         assert counts[t] == summary["frames"], t
     assert counts["/recording/progress"] == 2
-    assert summary["dataset_counts"]["images"] == cb["kept"] == 40
+    assert summary["dataset_counts"]["images"] == cb["kept"] == cb["frames"] == 8  # 2 viewpoints x 4 sectors
+    assert 4 <= pa["frames"] <= 6  # given up after 4 misses; up to one frame per render worker in flight
