@@ -220,6 +220,8 @@ def run(name: str, supervisor, args) -> int:
             swap_at = max(1, int(round(spec.swap_after * len(steps)))) if spec.swaps else None
             k, label = 1, "initial"
             while k < len(steps):
+                if _stopping(supervisor):
+                    raise _Interrupted(f"interrupted (SIGINT/SIGTERM) before step {k + 1}")
                 if swap_at is not None and k == swap_at:
                     with phase("surprise_replan"):
                         new = _surprise(link, spec, ex, report, run_dir, [s[0] for s in steps[:k]], P)
@@ -248,7 +250,7 @@ def run(name: str, supervisor, args) -> int:
             report.images["the assembly at the end of the run"] = frames.grab("final") or ""
         report.success = all(s.success for s in report.steps) and len(report.steps) == len(product.ids)
         rc = EXIT_OK if report.success else EXIT_STEPS_FAILED
-    except (LinkError, ValueError, KeyError) as exc:
+    except (LinkError, ValueError, KeyError, _Interrupted) as exc:
         report.notes.append(f"run aborted: {type(exc).__name__}: {exc}")
         print(f"arcell up: run aborted: {exc}", flush=True)
     finally:
@@ -269,6 +271,16 @@ def run(name: str, supervisor, args) -> int:
         print(f"arcell up: {s['succeeded']}/{s['steps']} steps ok, max error {s['max_position_error_mm']} mm / "
               f"{s['max_angle_error_deg']} deg; report {h}", flush=True)
     return rc
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def _stopping(supervisor) -> bool:
+    """The supervisor was asked to stop (SIGINT/SIGTERM to arcell up) or a node failed for good."""
+    ev = getattr(supervisor, "_stop_requested", None)
+    return bool((ev is not None and ev.is_set()) or getattr(supervisor, "failure", None))
 
 
 def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run_dir: Path, placed: list[str], P):
