@@ -53,12 +53,15 @@ GENERIC = "part"
 
 @dataclass(frozen=True)
 class TrayConfig:
-    """How a tray detector is trained. ``budget_s`` is split: ``render_share`` rendering, the rest training."""
+    """How a tray detector is trained. ``budget_s`` (wall) is split: ``render_share`` rendering, the rest
+    training; ``min_frames`` / ``min_steps`` are done even when that takes longer (a busy CPU)."""
 
     grouping: str = "part"  # 'part' (one generic class) or 'shape' (identical meshes share a class)
     budget_s: float = 240.0
     render_share: float = 0.35
     max_frames: int = 600
+    min_frames: int = 200  # rendered even past the budget (a contended CPU must not leave a 50-frame model)
+    min_steps: int = 300  # trained even past the budget, for the same reason
     input_size: int = 192
     width: int = 12
     batch: int = 8
@@ -341,7 +344,8 @@ def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfi
         roi = roi_of(scene.K, scene.T_cam, scene.region, (scene.cell.params.overhead_width,
                                                            scene.cell.params.overhead_height))
         render_budget = config.budget_s * config.render_share
-        while len(frames) < config.max_frames and (time.monotonic() - t0 < render_budget or len(frames) < 8):
+        while len(frames) < config.max_frames and (time.monotonic() - t0 < render_budget
+                                                     or len(frames) < max(config.min_frames, 1)):
             s = scene.sample()
             ox, oy, side = roi
             s["rgb"] = s["rgb"][oy:oy + side, ox:ox + side].copy()  # keep only the ROI (memory)
@@ -365,7 +369,7 @@ def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfi
     side = roi[2]
     local_roi = (0, 0, side)
     net.train()
-    while time.monotonic() - t1 < train_budget:
+    while time.monotonic() - t1 < train_budget or step < config.min_steps:
         frac = (time.monotonic() - t1) / train_budget
         lr = config.lr * min(1.0, (step + 1) / 30) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
         for g in opt.param_groups:

@@ -12,7 +12,7 @@ from arcell.learning import tray
 from arcell.learning.checkpoint import CheckpointError
 from arcell.products.builtin import builtin_product, copy_product
 
-TINY = dict(budget_s=8.0, render_share=0.5, max_frames=6, input_size=96, width=4, batch=2)
+TINY = dict(budget_s=8.0, render_share=0.5, max_frames=6, min_frames=2, min_steps=2, input_size=96, width=4, batch=2)
 
 
 @pytest.fixture(scope="module")
