@@ -17,10 +17,8 @@ from collections import Counter
 
 import cv2
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import String
@@ -33,6 +31,7 @@ from arcell_msgs_py.geometry import pose_stamped_from_msg
 from arcell_msgs_py.images import camera_info_from_msg, image_from_msg, image_to_msg
 from arcell_msgs_py.params import ParamBinding
 from arcell_msgs_py.stamps import header, time_from_msg
+from arcell_nodes._main import run_node
 
 PARAMS_CLASS = AnnotatorParams
 ACCEPTED_ENCODINGS = ("rgb8", "bgr8", "rgba8")
@@ -193,22 +192,7 @@ class AnnotatorNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    rc = 0
-    try:
-        node = AnnotatorNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, RuntimeError, OSError) as exc:  # invalid parameters, unreadable object database
-        print(f"annotator: {exc}", file=sys.stderr)
-        rc = 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return rc
+    return run_node(AnnotatorNode, names.ANNOTATOR, args, start_errors=(ValueError, RuntimeError, OSError), exit_code=1)
 
 
 if __name__ == "__main__":

@@ -21,11 +21,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from diagnostic_msgs.srv import AddDiagnostics
 from geometry_msgs.msg import PoseArray
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
@@ -39,6 +37,7 @@ from arcell_msgs_py.images import Intrinsics, camera_info_to_msg, image_to_msg
 from arcell_msgs_py.joints import JointSample, joint_state_to_msg, trajectory_from_msg
 from arcell_msgs_py.params import ParamBinding
 from arcell_msgs_py.stamps import header, time_to_msg
+from arcell_nodes._main import run_node
 from sim.cell import Cell
 from sim.commands import CommandServer
 from sim.params import CellParams
@@ -352,27 +351,7 @@ class CellSimNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    rc = 0
-    try:
-        node = CellSimNode()
-    except Exception as exc:  # invalid parameters (ValueError, rclpy's parameter type errors)
-        print(f"{names.CELL_SIM}: {exc}", file=sys.stderr)
-        rc = 1
-    try:
-        if node is not None:
-            rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        if rclpy.ok():  # a real failure; after SIGTERM a timer may still try to publish: that is no error
-            raise
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return rc
+    return run_node(CellSimNode, names.CELL_SIM, args, start_errors=(Exception,), exit_code=1)
 
 
 if __name__ == "__main__":

@@ -17,10 +17,8 @@ from collections import Counter, deque
 from pathlib import Path
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
@@ -34,6 +32,7 @@ from arcell_msgs_py.diagnostics import ERROR, OK, WARN, Status, diagnostics_to_m
 from arcell_msgs_py.images import image_from_msg
 from arcell_msgs_py.params import ParamBinding
 from arcell_msgs_py.stamps import header, time_from_msg
+from arcell_nodes._main import run_node
 
 PARAMS_CLASS = DetectorParams
 ACCEPTED_ENCODINGS = ("rgb8", "bgr8", "rgba8")
@@ -250,22 +249,7 @@ class DetectorNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    rc = 0
-    try:
-        node = DetectorNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:  # invalid parameters at start
-        print(f"detector: invalid parameters: {exc}", file=sys.stderr)
-        rc = 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return rc
+    return run_node(DetectorNode, names.DETECTOR, args, start_errors=(ValueError,), exit_code=2)
 
 
 if __name__ == "__main__":

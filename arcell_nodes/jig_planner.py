@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import sys
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -20,6 +18,7 @@ from arcell.fixing.service import JigPlanner, JigPlannerParams, request_from_ass
 from arcell_msgs_py import names, schemas
 from arcell_msgs_py.fixing import plan_to_msg
 from arcell_msgs_py.params import ParamBinding
+from arcell_nodes._main import run_node
 
 PARAMS_CLASS = JigPlannerParams
 
@@ -93,22 +92,7 @@ class JigPlannerNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    rc = 0
-    try:
-        node = JigPlannerNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:  # invalid parameters
-        print(f"{names.JIG_PLANNER}: {exc}", file=sys.stderr)
-        rc = 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return rc
+    return run_node(JigPlannerNode, names.JIG_PLANNER, args, start_errors=(ValueError,), exit_code=1)
 
 
 if __name__ == "__main__":

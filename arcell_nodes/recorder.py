@@ -15,10 +15,8 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile
 from std_srvs.srv import Trigger
@@ -29,6 +27,7 @@ from arcell_msgs_py import names
 from arcell_msgs_py.diagnostics import WARN, Status, diagnostics_to_msg
 from arcell_msgs_py.params import ParamBinding
 from arcell_msgs_py.stamps import header
+from arcell_nodes._main import run_node
 
 PARAMS_CLASS = RecorderParams
 
@@ -206,22 +205,7 @@ class RecorderNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    rc = 0
-    try:
-        node = RecorderNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, RuntimeError) as exc:  # invalid parameters, autostart failed
-        print(f"recorder: {exc}", file=sys.stderr)
-        rc = 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return rc
+    return run_node(RecorderNode, names.RECORDER, args, start_errors=(ValueError, RuntimeError), exit_code=1)
 
 
 if __name__ == "__main__":

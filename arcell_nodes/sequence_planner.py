@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import sys
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -25,6 +23,7 @@ from arcell.planning.planner import SequencePlanner, SequencePlannerParams
 from arcell_msgs_py import names
 from arcell_msgs_py.params import ParamBinding
 from arcell_msgs_py.plan import plan_markers, plan_to_msg
+from arcell_nodes._main import run_node
 
 PARAMS_CLASS = SequencePlannerParams
 
@@ -88,22 +87,7 @@ class SequencePlannerNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    rc = 0
-    try:
-        node = SequencePlannerNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:  # invalid parameters
-        print(f"{names.SEQUENCE_PLANNER}: {exc}", file=sys.stderr)
-        rc = 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return rc
+    return run_node(SequencePlannerNode, names.SEQUENCE_PLANNER, args, start_errors=(ValueError,), exit_code=1)
 
 
 if __name__ == "__main__":
