@@ -68,6 +68,8 @@ class ExecParams:
     settle_s: float = 0.25
     tolerance_mm: float = 2.0
     tolerance_deg: float = 2.0
+    correct_mm: float = 0.3  # at the seat: a larger in-hand slip gets one corrective move
+    correct_deg: float = 0.3
     assembly_arm: str = "left"
     camera_arm: str = "right"
     tray_yaw_jitter: float = 0.15  # rad: parts arrive turned a little, the detector must see it
@@ -240,6 +242,16 @@ class Executor:
             self.port.primitive("set_arm_contact", arm=arm, enabled=False)
         ok &= self.port.move(arm, Th, linear=True, speed=self.p.insert_speed)
         self.port.wait(self.p.settle_s)
+        # in-hand pose measured once more at the seat: one corrective move if the part slipped in the grasp
+        if join:  # the target in the product frame as the base lies now
+            self._refresh_product_frame()
+            target = asm.part_target(self.product, part_id, self.state.T_world_product)
+        Th2 = asm.hand_target(target, self.port.in_hand(arm, part_id))
+        e_mm, e_deg = asm.pose_error(Th2, self.port.ee_pose(arm))
+        if e_mm > self.p.correct_mm or e_deg > self.p.correct_deg:
+            self.port.move(arm, Th2, linear=True, speed=self.p.insert_speed / 2)
+            self.port.wait(self.p.settle_s)
+            rec.note = (rec.note + "; " if rec.note else "") + f"corrected {e_mm:.1f} mm / {e_deg:.1f} deg at the seat"
         if join:
             self.port.primitive("fasten", part=part_id)
         self.port.gripper(arm, False)
