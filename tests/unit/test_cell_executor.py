@@ -1,0 +1,99 @@
+"""The whole-cell executor's ROS-free parts: executable-order repair, the cell command server, a run in-process."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from arcell.cell.executor import DirectPort, Executor
+from arcell.cell.scenario import _executable, _export, _fixing_for
+from arcell.cell.sequence import executable_order
+from arcell.planning.relations import DIRECTIONS, extract_relations
+from arcell.products import load_product
+
+
+@pytest.fixture(scope="module")
+def cs1_relations():
+    return extract_relations(load_product("case_study_1"))
+
+
+def _check_executable(rel, order, dirs):
+    ids = list(rel.ids)
+    touch = np.asarray(rel.contact, bool) | (np.asarray(rel.C) > 0)
+    for k in range(1, len(order)):
+        i = ids.index(order[k])
+        placed = [ids.index(p) for p in order[:k]]
+        assert touch[i, placed].any(), f"{order[k]} touches nothing placed before it"
+        assert all(rel.M[dirs[k]][i, j] for j in placed), f"{order[k]} collides along {dirs[k]}"
+
+
+def test_repair_keeps_a_connected_feasible_order(cs1_relations):
+    rel = cs1_relations
+    # planned: a disconnected start (plate p2 then the pin p4, which touch nothing of each other)
+    order = ["p2", "p4", "p3", "p5", "p1"]
+    rep = executable_order(rel, order, ["-y"] * 5)
+    assert rep.order[0] == "p2" and sorted(rep.order) == sorted(rel.ids)
+    assert not rep.disconnected
+    assert all(d in DIRECTIONS for d in rep.directions)
+    _check_executable(rel, rep.order, rep.directions)
+    assert rep.moved  # p4 had to wait
+
+
+def test_repair_rejects_a_sequence_that_is_not_a_permutation(cs1_relations):
+    with pytest.raises(ValueError):
+        executable_order(cs1_relations, ["p1", "p2"], ["-y", "-y"])
+
+
+def test_command_server_queries_primitives_and_bad_input(tmp_path):
+    from sim.cell import Cell
+    from sim.commands import CommandServer
+
+    product, meshes = _export("motor_plate_bolts", tmp_path / "p")
+    cell = Cell()
+    try:
+        srv = CommandServer(cell)
+        T = cell.tray_slot_pose(0)
+        T[2, 3] += 0.05
+        pid = product.ids[0]
+        srv.handle({"op": "spawn", "part": pid, "mesh": meshes[pid], "pose": T.tolist(), "hold": True})
+        assert pid in srv.handle({"op": "part_ids"})["ids"]
+        cell.step(48)
+        assert np.allclose(srv.handle({"op": "part_pose", "part": pid})["pose"], T, atol=1e-3)  # held
+        path = srv.handle({"op": "plan_move", "arm": "left", "pose": cell.ee_pose("left").tolist(),
+                           "linear": True, "speed": 0.1})
+        assert len(path["names"]) == 7 and path["duration"] > 0
+        assert srv.handle({"op": "snapshot"})["png_b64"]
+        for bad in ({"op": "nope"}, {"op": "part_pose", "part": "ghost"}, {"op": "ee_pose", "arm": "middle"},
+                    {"op": "plan_move", "arm": "left", "pose": [[float("nan")] * 4] * 4},
+                    {"op": "tray_slot", "index": 99}, {"op": "place_all", "poses": {}}):
+            with pytest.raises(ValueError):
+                srv.handle(bad)
+        srv.part_removed(pid)
+        cell.remove_part(pid)
+        assert pid not in srv.handle({"op": "part_ids"})["ids"]
+    finally:
+        cell.close()
+
+
+def test_motor_plate_bolts_assembled_in_process_within_tolerance(tmp_path):
+    """Plan -> repair -> Algorithm 1 -> the arms, in-process: every part within 2 mm / 2 deg at the end."""
+    from arcell.planning.planner import plan_product, plan_to_dict
+    from sim.cell import Cell
+
+    product, meshes = _export("motor_plate_bolts", tmp_path / "p")
+    plan = plan_to_dict(plan_product(product))
+    order, dirs, _ = _executable(product, plan, [])
+    fixing = _fixing_for(product, order, dirs)
+    cell = Cell()
+    try:
+        ex = Executor(DirectPort(cell), product, meshes)
+        recs = [ex.start(order[0], fixing["steps"][0])]
+        for k in range(1, len(order)):
+            recs.append(ex.step(k, order[k], dirs[k], fixing["steps"][k - 1]))
+        final = ex.final_errors()
+    finally:
+        cell.close()
+    assert sorted(final) == sorted(product.ids)
+    for part, (mm, deg) in final.items():
+        assert mm <= 2.0 and deg <= 2.0, (part, mm, deg, [r.note for r in recs])
+    assert all(r.success for r in recs), [(r.part, r.note) for r in recs]
