@@ -149,6 +149,7 @@ CELL_COMMAND = register(
             "enabled": {"type": "boolean"},
             "hold": {"type": "boolean"},
             "grip": {"type": "string", "minLength": 1},
+            "join": {"type": "boolean"},
             "mesh": {"type": "string", "minLength": 1},
             "poses": {"type": "object", "additionalProperties": _MAT4},
             "eye": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},

@@ -230,10 +230,10 @@ class RosPort:
         self.hz = physics_hz
         self._n_slots = None
 
-    def spawn(self, part_id, mesh_file, pose, hold=False):
-        if hold:
+    def spawn(self, part_id, mesh_file, pose, hold=False, join=False):
+        if hold or join:
             self.link.cmd("spawn", part=part_id, mesh=str(mesh_file), pose=np.asarray(pose, dtype=float).tolist(),
-                          hold=True)
+                          hold=bool(hold), join=bool(join))
             return
         text = schemas.dumps(schemas.SPAWN_PART, {"id": part_id, "mesh": str(mesh_file),
                                                   "pose": np.asarray(pose, dtype=float).tolist()})
@@ -255,6 +255,10 @@ class RosPort:
 
     def ee_pose(self, arm):
         return np.asarray(self.link.cmd("ee_pose", arm=arm)["pose"])
+
+    def part_poses(self, part_ids):
+        poses = self.link.cmd("part_poses")["poses"]
+        return {p: np.asarray(poses[p]) for p in part_ids}
 
     def in_hand(self, arm, part_id):
         return np.asarray(self.link.cmd("in_hand", arm=arm, part=part_id)["pose"])

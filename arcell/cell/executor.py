@@ -40,7 +40,8 @@ log = logging.getLogger(__name__)
 class CellPort(Protocol):
     """What the executor needs from the cell (real or simulated)."""
 
-    def spawn(self, part_id: str, mesh_file: str, pose: np.ndarray, hold: bool = False) -> None: ...
+    def spawn(self, part_id: str, mesh_file: str, pose: np.ndarray, hold: bool = False, join: bool = False) -> None: ...
+    def part_poses(self, part_ids) -> dict[str, np.ndarray]: ...
     def remove(self, part_id: str) -> None: ...
     def part_pose(self, part_id: str) -> np.ndarray: ...
     def ee_pose(self, arm: str) -> np.ndarray: ...
@@ -264,9 +265,7 @@ class Executor:
 
     def _scripted_place(self, part_id: str, target: np.ndarray, rec: StepRecord, why: str,
                         success: bool = True) -> None:
-        self.port.spawn(part_id, self.mesh_files[part_id], target)
-        self.port.primitive("join", part=part_id)
-        self.port.primitive("fasten", part=part_id)
+        self.port.spawn(part_id, self.mesh_files[part_id], target, join=True)  # joined + fastened at once
         rec.note = (rec.note + "; " if rec.note else "") + f"scripted placement ({why})"
         rec.success = success
 
@@ -276,10 +275,12 @@ class Executor:
         members = self.state.members
         T_new = asm.mount_pose(self.product, R, [m for m in fixing_step["fixed_parts"] if m in members] or members,
                                self.port.jig_top())
+        self._refresh_product_frame()
+        now = self.port.part_poses(members)
+        move = T_new @ np.linalg.inv(self.state.T_world_product)  # rigid: the parts keep their errors
         self._unhold()
         self.port.vacuum(False)
-        self.port.primitive("place_all", poses={m: T_new @ self.product.part(m).pose for m in members},
-                            grip=self._hold_part())
+        self.port.primitive("place_all", poses={m: move @ now[m] for m in members}, grip=self._hold_part())
         self._secure(rec, gripped=True)
         self.state.rotation = R
         self.state.fixed = tuple(fixing_step["fixed_parts"])
@@ -331,9 +332,8 @@ class Executor:
         self.port.vacuum(False)
         park = asm.translation([0.0, -0.9, 0.5])  # out of the arms' way
         # lift the sub-assembly clear of the jig and hold it there
-        self.port.primitive("place_all", poses={m: park @ self.port.part_pose(m) for m in members})
-        for m in members:
-            self.port.primitive("hold_in_tray", part=m)
+        now = self.port.part_poses(members)
+        self.port.primitive("place_all", poses={m: park @ now[m] for m in members}, grip=self._hold_part())
         T_wp = asm.mount_pose(self.product, R, [part_id], self.port.jig_top())
         target = asm.part_target(self.product, part_id, T_wp)
         if not self._pick_and_place(part_id, target, rec, join=False):
@@ -343,9 +343,13 @@ class Executor:
         self.port.vacuum(True)
         self.port.wait(self.p.settle_s)
         T_wp = self.port.part_pose(part_id) @ np.linalg.inv(self.product.part(part_id).pose)
+        parked = self.port.part_poses(members)
+        T_sub = parked[members[0]] @ np.linalg.inv(self.product.part(members[0]).pose)
+        move = T_wp @ np.linalg.inv(T_sub)  # rigid: the sub-assembly keeps its errors
+        self._unhold()
         self.port.vacuum(False)
-        # down onto the new base, every member fastened straight to it (a chain of fasteners would sag)
-        self.port.primitive("rebase", part=part_id, poses={m: T_wp @ self.product.part(m).pose for m in members},
+        # down onto the new base, every member fastened to the hub (the heaviest part)
+        self.port.primitive("rebase", part=part_id, poses={m: move @ parked[m] for m in members},
                             grip=max([part_id, *members], key=lambda m: self.product.part(m).resolved_mass))
         self.state.members = [part_id, *members]
         self._secure(rec, gripped=True)
@@ -418,10 +422,15 @@ class DirectPort:
         self.cell = cell
         self.asm = Assembly(cell)
 
-    def spawn(self, part_id, mesh_file, pose, hold=False):
+    def spawn(self, part_id, mesh_file, pose, hold=False, join=False):
         self.cell.spawn_part(part_id, mesh_file, pose)
         if hold:
             self.asm.hold_in_tray(part_id)
+        if join:
+            self.asm.fasten(part_id)
+
+    def part_poses(self, part_ids):
+        return {p: self.cell.part_pose(p) for p in part_ids}
 
     def remove(self, part_id):
         self.asm.forget(part_id)

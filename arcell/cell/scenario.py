@@ -217,7 +217,7 @@ def run(name: str, supervisor, args) -> int:
             steps = list(zip(order, dirs))
             fix_steps = fixing["steps"]
             report.steps.append(ex.start(order[0], fix_steps[0]))
-            swap_at = max(1, int(round(spec.swap_after * len(steps)))) if spec.swaps else None
+            swap_at = _swap_step(spec, [p for p, _ in steps])
             k, label = 1, "initial"
             while k < len(steps):
                 if _stopping(supervisor):
@@ -283,16 +283,33 @@ def _stopping(supervisor) -> bool:
     return bool((ev is not None and ev.is_set()) or getattr(supervisor, "failure", None))
 
 
-def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run_dir: Path, placed: list[str], P):
-    """Swap a not-yet-placed part for its variant; replan through the nodes; the rest of the steps."""
+def _changed_parts(product: str, variant: str) -> list[str]:
+    """Ids of the parts whose mesh differs between a product and its variant."""
     from arcell.products import load_product
 
-    base = load_product(spec.product)
+    base, vp = load_product(product), load_product(variant)
+    return [p.id for p in vp.parts
+            if p.mesh.vertices.shape != base.part(p.id).mesh.vertices.shape
+            or not np.allclose(p.mesh.bounds, base.part(p.id).mesh.bounds)]
+
+
+def _swap_step(spec: ScenarioSpec, order: list[str]) -> int | None:
+    """When the surprise part arrives: after ``swap_after`` of the steps, but before the latest-placed
+    changed part of any variant is assembled (else the surprise would come too late to matter)."""
+    if not spec.swaps:
+        return None
+    latest = max((min(order.index(p) for p in ch) for v in spec.swaps if (ch := _changed_parts(spec.product, v))),
+                 default=None)
+    if latest is None or latest < 1:
+        return None
+    return max(1, min(int(round(spec.swap_after * len(order))), latest))
+
+
+def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run_dir: Path, placed: list[str], P):
+    """Swap a not-yet-placed part for its variant; replan through the nodes; the rest of the steps."""
+
     for variant in spec.swaps:
-        vp = load_product(variant)
-        changed = [p.id for p in vp.parts
-                   if not np.allclose(p.mesh.vertices.shape, base.part(p.id).mesh.vertices.shape)
-                   or not np.allclose(p.mesh.bounds, base.part(p.id).mesh.bounds)]
+        changed = _changed_parts(spec.product, variant)
         if changed and not set(changed) & set(placed):
             break
     else:
