@@ -256,8 +256,8 @@ class Executor:
         if join:
             self.port.primitive("fasten", part=part_id)
         self.port.gripper(arm, False)
-        self.port.primitive("unsettle_grip", arm=arm, part=part_id)
         self.port.move(arm, above @ Th, linear=True, speed=self.p.free_speed / 2)
+        self.port.primitive("unsettle_grip", arm=arm, part=part_id)  # fingers clear: they collide again
         if join:
             self.port.primitive("set_arm_contact", arm=arm, enabled=True)
         rec.success = bool(ok)
