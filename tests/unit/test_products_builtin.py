@@ -13,8 +13,8 @@ import trimesh
 from arcell.products import list_products, load_product
 from arcell.products.geometry import CONTACT_TOL_M, MIN_GAP_M
 
-SMALL = ["motor_plate_bolts", "case_study_1"]
-COUNTS = {"motor_plate_bolts": 3, "case_study_1": 5, "belt_drive": 33, "belt_drive_wires": 36,
+SMALL = ["motor_plate_bolts", "case_study_1", "case_study_1_long_pin"]
+COUNTS = {"motor_plate_bolts": 3, "case_study_1": 5, "case_study_1_long_pin": 5, "belt_drive": 33, "belt_drive_wires": 36,
           "belt_drive_ratio": 33, "flat_belt_drive": 27, "chain_drive": 27, "belt_drive_big_pulley": 33,
           "belt_drive_long_shaft": 33}
 SWAPS = {"belt_drive_big_pulley": "output_pulley", "belt_drive_long_shaft": "output_shaft"}
