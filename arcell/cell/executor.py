@@ -244,11 +244,15 @@ class Executor:
         ok &= self.port.move(arm, Th, linear=True, speed=self.p.insert_speed)
         self.port.wait(self.p.settle_s)
         # in-hand pose measured once more at the seat: one corrective move if the part slipped in the grasp
+        e_mm = e_deg = 0.0
         if join:  # the target in the product frame as the base lies now
             self._refresh_product_frame()
             target = asm.part_target(self.product, part_id, self.state.T_world_product)
-        Th2 = asm.hand_target(target, self.port.in_hand(arm, part_id))
-        e_mm, e_deg = asm.pose_error(Th2, self.port.ee_pose(arm))
+            Th2 = asm.hand_target(target, self.port.in_hand(arm, part_id))
+            e_mm, e_deg = asm.pose_error(Th2, self.port.ee_pose(arm))
+            if e_mm > 5.0 or e_deg > 10.0:  # not a slip in the grasp: leave it to the error check
+                rec.note = (rec.note + "; " if rec.note else "") + f"off by {e_mm:.1f} mm / {e_deg:.1f} deg at the seat"
+                e_mm = e_deg = 0.0
         if e_mm > self.p.correct_mm or e_deg > self.p.correct_deg:
             self.port.move(arm, Th2, linear=True, speed=self.p.insert_speed / 2)
             self.port.wait(self.p.settle_s)
