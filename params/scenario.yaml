@@ -1,7 +1,7 @@
 # arcell whole-cell scenario (`arcell up --scenario NAME`): not a node, but the same ROS 2 params form.
 scenario:
   ros__parameters:
-    camera_rate_hz: 2.0        # cell camera rate while assembling (the bag records the overhead camera)
+    camera_rate_hz: 0.5        # cell camera rate while assembling (the bag records the overhead camera)
     real_time: false           # physics flat out; every camera tick still rendered
     plan_timeout_s: 180.0
     detector_budget_s: 240.0   # tray detector training budget when none is cached for the product

@@ -168,7 +168,36 @@ def pose_error(T_actual, T_target) -> tuple[float, float]:
     return dp, ang
 
 
+_SYMMETRY: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
+
+
+def radial_symmetry(mesh) -> tuple[np.ndarray, np.ndarray] | None:
+    """(axis unit vector, centre of mass) in the part frame when the mesh is radially symmetric (trimesh)."""
+    key = id(mesh)
+    if key not in _SYMMETRY:
+        try:
+            sym = mesh.symmetry if mesh.symmetry in ("radial", "spherical") else None
+            _SYMMETRY[key] = (np.asarray(mesh.symmetry_axis, float), np.asarray(mesh.center_mass, float)) \
+                if sym == "radial" else None
+        except Exception:  # noqa: BLE001 - no symmetry information: the plain pose error
+            _SYMMETRY[key] = None
+    return _SYMMETRY[key]
+
+
 def relative_error(product: Product, part_id: str, T_world_part, base_id: str, T_world_base) -> tuple[float, float]:
-    """Pose error of a part in the product frame, the product frame taken from the base part's actual pose."""
+    """Pose error of a part in the product frame, the product frame taken from the base part's actual pose.
+
+    For a radially symmetric part (a screw, a washer, a shaft: trimesh's symmetry analysis) a turn
+    about its own axis does not change the assembly: the error is the displacement of its centre of
+    mass and the angle between its axis and the assembled one.
+    """
     T_world_product = _as_pose(T_world_base) @ np.linalg.inv(product.part(base_id).pose)
-    return pose_error(T_world_part, part_target(product, part_id, T_world_product))
+    T_t = part_target(product, part_id, T_world_product)
+    T_a = _as_pose(T_world_part)
+    sym = radial_symmetry(product.part(part_id).mesh)
+    if sym is None:
+        return pose_error(T_a, T_t)
+    axis, com = sym
+    dp = float(np.linalg.norm((T_a[:3, :3] - T_t[:3, :3]) @ com + T_a[:3, 3] - T_t[:3, 3]) * 1000.0)
+    c = float(np.clip(np.dot(T_a[:3, :3] @ axis, T_t[:3, :3] @ axis), -1.0, 1.0))
+    return dp, float(np.degrees(np.arccos(c)))

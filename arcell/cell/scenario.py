@@ -62,7 +62,7 @@ class ScenarioParams:
     """Scenario settings (params/scenario.yaml, node name ``scenario``); cell_sim live parameters while it runs."""
 
     camera_rate_hz: float = doc("cell camera frames per sim second while assembling (the bag records them)",
-                                default=2.0)
+                                default=0.5)
     real_time: bool = doc("pace physics to the wall clock (false: flat out, every camera tick rendered)",
                           default=False)
     plan_timeout_s: float = doc("longest wait for the planners' latched plans", default=180.0)

@@ -79,3 +79,32 @@ def test_relative_error_uses_the_base_part_frame():
     assert pe == pytest.approx(1.5) and ae == pytest.approx(0.0, abs=1e-6)
     with pytest.raises(ValueError):
         asm.direction_vector("up")
+
+
+def test_turn_about_a_symmetry_axis_is_no_error():
+    """A screw turned about its own axis is still assembled; tilted, it is not."""
+    from arcell.cell import assembly as asm
+    from arcell.products import load_product
+
+    p = load_product("belt_drive")
+    screw, base = p.part("motor_plate_screw_1"), p.part("base_plate")
+    assert asm.radial_symmetry(base.mesh) is None
+    axis, com = asm.radial_symmetry(screw.mesh)
+    T_base = np.eye(4)
+    T_world_product = T_base @ np.linalg.inv(base.pose)
+    target = asm.part_target(p, screw.id, T_world_product)
+
+    def about(axis_part, angle):  # rotation about an axis through the centre of mass, in the part frame
+        from scipy.spatial.transform import Rotation
+
+        R = Rotation.from_rotvec(np.asarray(axis_part) * angle).as_matrix()
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = com - R @ com
+        return T
+
+    mm, deg = asm.relative_error(p, screw.id, target @ about(axis, 0.9), base.id, T_base)
+    assert mm < 1e-6 and deg < 1e-4
+    tilt = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+    mm, deg = asm.relative_error(p, screw.id, target @ about(tilt / np.linalg.norm(tilt), np.radians(5)), base.id, T_base)
+    assert deg == pytest.approx(5.0, abs=1e-4)
