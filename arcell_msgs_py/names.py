@@ -114,11 +114,11 @@ def private_service(node: str, name: str) -> str:
 # --- QoS ---
 QOS_SENSOR = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
-    depth=30,
+    depth=10,
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
-"""Images, camera info, joint states: reliable, depth 30 so a recorder stalled for a second at 30 Hz loses nothing."""
+"""Images, camera info, joint states: reliable so recorders lose nothing, depth 10."""
 
 QOS_STATE = QOS_SENSOR
 

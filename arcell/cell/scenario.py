@@ -317,20 +317,21 @@ def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run
         return None
     t0 = time.monotonic()
     n_before = len(link.assembly_plans)
-    rejected = link.set_params("sequence_planner", product=variant)
-    if rejected:
-        report.surprise = {"variant": variant, "error": rejected}
-        return None
-    plan = None
+    plan, asked, rejected = None, False, []
     t_end = time.monotonic() + P.plan_timeout_s
-    while plan is None and time.monotonic() < t_end:  # a restarted planner starts with its old product: ask again
+    # the planner may be down (restarting after a crash) and a restarted one starts with its old product:
+    # set the parameter until a plan for the variant arrives
+    while plan is None and time.monotonic() < t_end:
+        try:
+            rejected = link.set_params("sequence_planner", timeout=10.0, product=variant)
+            asked = True
+        except Exception as exc:  # noqa: BLE001 - not answering now: ask again
+            log.warning("setting the planner's product failed (%s); trying again", exc)
+        if rejected:
+            report.surprise = {"variant": variant, "error": rejected}
+            return None
         plan = _wait_for(lambda: next((p for p in link.assembly_plans[n_before:] if p.get("product") == variant),
-                                      None), 20.0)
-        if plan is None:
-            try:
-                link.set_params("sequence_planner", timeout=10.0, product=variant)
-            except Exception:  # noqa: BLE001 - restarting: try again
-                pass
+                                      None), 20.0 if asked else 2.0)
     if plan is None:
         report.surprise = {"variant": variant, "error": "no plan for the variant"}
         return None
