@@ -57,6 +57,23 @@ def image_from_msg(msg: Image) -> np.ndarray:
     return arr[:, :, 0] if ch == 1 else arr
 
 
+COLOUR_ENCODINGS = ("rgb8", "bgr8", "rgba8")
+
+
+def rgb_from_msg(msg: Image, min_size: int = 1) -> np.ndarray:
+    """(h, w, 3) uint8 RGB of an rgb8 / bgr8 / rgba8 image; ValueError naming the problem otherwise."""
+    if msg.encoding not in COLOUR_ENCODINGS:
+        raise ValueError(f"encoding {msg.encoding!r} is not one of {COLOUR_ENCODINGS}")
+    if msg.width < min_size or msg.height < min_size:
+        raise ValueError(f"image {msg.width}x{msg.height} is smaller than {min_size} px")
+    img = image_from_msg(msg)
+    if msg.encoding == "bgr8":
+        img = img[:, :, ::-1]
+    elif msg.encoding == "rgba8":
+        img = img[:, :, :3]
+    return np.ascontiguousarray(img)
+
+
 @dataclass(frozen=True)
 class Intrinsics:
     """Pinhole camera: width, height in px; fx, fy, cx, cy in px; distortion (plumb_bob, 5)."""

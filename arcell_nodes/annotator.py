@@ -28,13 +28,18 @@ from arcell.perception.objects import load_db
 from arcell_msgs_py import detections, names
 from arcell_msgs_py.diagnostics import OK, WARN, Status, diagnostics_to_msg
 from arcell_msgs_py.geometry import pose_stamped_from_msg
-from arcell_msgs_py.images import camera_info_from_msg, image_from_msg, image_to_msg
+from arcell_msgs_py.images import (
+    COLOUR_ENCODINGS,
+    camera_info_from_msg,
+    image_to_msg,
+    rgb_from_msg,
+)
 from arcell_msgs_py.params import ParamBinding
 from arcell_msgs_py.stamps import header, time_from_msg
 from arcell_nodes._main import run_node
 
 PARAMS_CLASS = AnnotatorParams
-ACCEPTED_ENCODINGS = ("rgb8", "bgr8", "rgba8")
+ACCEPTED_ENCODINGS = COLOUR_ENCODINGS
 
 
 class AnnotatorNode(Node):
@@ -133,14 +138,7 @@ class AnnotatorNode(Node):
 
     @staticmethod
     def _rgb(msg: Image) -> np.ndarray:
-        if msg.encoding not in ACCEPTED_ENCODINGS:
-            raise ValueError(f"encoding {msg.encoding!r} is not one of {ACCEPTED_ENCODINGS}")
-        img = image_from_msg(msg)
-        if msg.encoding == "bgr8":
-            img = img[:, :, ::-1]
-        elif msg.encoding == "rgba8":
-            img = img[:, :, :3]
-        return np.ascontiguousarray(img)
+        return rgb_from_msg(msg)
 
     def _on_image(self, msg: Image) -> None:
         self.counts["frames"] += 1

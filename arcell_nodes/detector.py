@@ -29,13 +29,13 @@ from arcell.learning.checkpoint import CheckpointError
 from arcell.learning.infer import Detector, DetectorParams, detections_payload
 from arcell_msgs_py import detections, names
 from arcell_msgs_py.diagnostics import ERROR, OK, WARN, Status, diagnostics_to_msg
-from arcell_msgs_py.images import image_from_msg
+from arcell_msgs_py.images import COLOUR_ENCODINGS, rgb_from_msg
 from arcell_msgs_py.params import ParamBinding
 from arcell_msgs_py.stamps import header, time_from_msg
 from arcell_nodes._main import run_node
 
 PARAMS_CLASS = DetectorParams
-ACCEPTED_ENCODINGS = ("rgb8", "bgr8", "rgba8")
+ACCEPTED_ENCODINGS = COLOUR_ENCODINGS
 # Keep only the newest frames: detection is slower than a camera can stream.
 _QOS_IMAGES = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE)
 
@@ -149,16 +149,7 @@ class DetectorNode(Node):
     # --- images ---
     @staticmethod
     def _rgb(msg: Image, min_size: int) -> np.ndarray:
-        if msg.encoding not in ACCEPTED_ENCODINGS:
-            raise ValueError(f"encoding {msg.encoding!r} is not one of {ACCEPTED_ENCODINGS}")
-        if msg.width < min_size or msg.height < min_size:
-            raise ValueError(f"image {msg.width}x{msg.height} is smaller than {min_size} px")
-        img = image_from_msg(msg)
-        if msg.encoding == "bgr8":
-            img = img[:, :, ::-1]
-        elif msg.encoding == "rgba8":
-            img = img[:, :, :3]
-        return np.ascontiguousarray(img)
+        return rgb_from_msg(msg, min_size)
 
     def _on_image(self, msg: Image) -> None:
         p = self.binding.params

@@ -157,3 +157,23 @@ def test_names_are_consistent():
         assert names.arm_trajectory_topic(arm).startswith("/cell/")
     for cam in names.CAMERAS:
         assert names.image_topic(cam) != names.gt_mask_topic(cam)
+
+
+def test_rgb_from_msg_normalises_colour_encodings():
+    import numpy as np
+
+    from arcell_msgs_py.images import image_to_msg, rgb_from_msg
+    from arcell_msgs_py.stamps import header
+
+    rgb = np.random.default_rng(0).integers(0, 255, (4, 6, 3), dtype=np.uint8)
+    h = header("cam", 0)
+    assert (rgb_from_msg(image_to_msg(rgb, "rgb8", h)) == rgb).all()
+    assert (rgb_from_msg(image_to_msg(rgb[:, :, ::-1].copy(), "bgr8", h)) == rgb).all()
+    rgba = np.dstack([rgb, np.full((4, 6), 255, np.uint8)])
+    assert (rgb_from_msg(image_to_msg(rgba, "rgba8", h)) == rgb).all()
+    import pytest
+
+    with pytest.raises(ValueError, match="encoding"):
+        rgb_from_msg(image_to_msg(rgb[:, :, 0].copy(), "mono8", h))
+    with pytest.raises(ValueError, match="smaller"):
+        rgb_from_msg(image_to_msg(rgb, "rgb8", h), min_size=10)
