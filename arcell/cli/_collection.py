@@ -122,6 +122,16 @@ class CollectionSession:
             if not self._spin_until(c.service_is_ready, timeout):
                 raise TimeoutError(f"service {c.srv_name} not available after {timeout:.0f} s")
 
+    def wait_recorded(self, topics, timeout: float) -> list[str]:
+        """Wait until the recorder subscribes every topic of ``topics`` (it discovers them periodically);
+        returns those it still does not (a bag started earlier would miss their first messages)."""
+        def missing():
+            return [t for t in topics
+                    if not any(i.node_name == names.RECORDER for i in self.node.get_subscriptions_info_by_topic(t))]
+
+        self._spin_until(lambda: not missing(), timeout)
+        return missing()
+
     def recorder(self, op: str) -> tuple[bool, str]:
         try:
             r = self._call(self.rec[op], Trigger.Request())

@@ -173,6 +173,7 @@ def run(args) -> int:
     from rclpy.executors import ExternalShutdownException
 
     from arcell.cli._collection import CollectionSession
+    from arcell_msgs_py import names
 
     nodes = _Nodes(run_dir, ros_args)
     coverage = Coverage(list(labels), grid=grid)
@@ -184,6 +185,11 @@ def run(args) -> int:
         nodes.start(args.start_timeout)
         session = CollectionSession(db, coverage, args.camera, nodes.dead)
         session.wait_ready(args.start_timeout)
+        late = session.wait_recorded([names.image_topic(args.camera), names.camera_info_topic(args.camera),
+                                      names.JOINT_STATES, names.ANNOTATIONS, names.GT_PART_POSES], args.start_timeout)
+        if late:
+            print(f"warning: the recorder does not subscribe {late} yet; their first messages may be missing",
+                  file=sys.stderr, flush=True)
         ok, msg = session.recorder("start")
         if not ok:
             raise RuntimeError(f"recorder did not start: {msg}")
