@@ -8,8 +8,8 @@ interfaces:
   planned by the simulator's IK (``/cell/command`` plan_move), grippers and vacuum as
   ``std_srvs/SetBool``, spawn/remove as ``AddDiagnostics``, waits in sim time from ``/clock``;
 - the latched assembly and fixing plans, the planner's ``~/replan`` (Trigger) and its product
-  parameter (SetParameters), the detector's detections and checkpoint parameter, the cell_sim's
-  live parameters (camera rate, real-time), the recorder's start/stop.
+  parameter (SetParameters), any node's parameters, the latest overhead frame, the recorder's
+  start/stop.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from arcell_msgs_py import detections, names, schemas
+from arcell_msgs_py import names, schemas
 from arcell_msgs_py.fixing import FIXING_PLAN
 from arcell_msgs_py.images import image_from_msg
 from arcell_msgs_py.joints import Trajectory, trajectory_to_msg
@@ -64,13 +64,12 @@ class CellLink:
         self._clock_cv = threading.Condition()
         self.assembly_plans: list[dict] = []
         self.fixing_plans: list[dict] = []
+        self._images: dict[str, Image] = {}  # camera -> latest frame, for the cameras watch_image() named
         self.bad_messages = 0
-        self.detections: list[tuple[float, dict]] = []
         n = self.node
         n.create_subscription(Clock, names.CLOCK, self._on_clock, 10)
         n.create_subscription(String, names.ASSEMBLY_PLAN, self._on_plan, names.QOS_LATCHED)
         n.create_subscription(String, names.FIXING_PLAN, self._on_fixing, names.QOS_LATCHED)
-        n.create_subscription(String, names.DETECTIONS, self._on_detections, 10)
         self.cmd_client = n.create_client(AddDiagnostics, names.CELL_COMMAND)
         self.spawn_client = n.create_client(AddDiagnostics, names.SPAWN_PART)
         self.remove_client = n.create_client(AddDiagnostics, names.REMOVE_PART)
@@ -147,19 +146,8 @@ class CellLink:
         except ValueError:
             self.bad_messages += 1
 
-    def _on_detections(self, msg: String) -> None:
-        try:
-            d = detections.detections_from_msg(msg)
-        except ValueError:
-            self.bad_messages += 1
-            return
-        with self._lock:
-            self.detections.append((time.monotonic(), d))
-            del self.detections[:-50]
-
     def watch_image(self, camera: str) -> None:
-        """Keep the latest frame of ``camera`` (for the report's per-step frames)."""
-        self._images = getattr(self, "_images", {})
+        """Keep the latest frame of ``camera`` (image_after() waits on it)."""
 
         def on_image(msg, cam=camera):
             self._images[cam] = msg
@@ -170,30 +158,13 @@ class CellLink:
         """The first frame of ``camera`` stamped at or after sim time ``t_sim`` (RGB array), or None."""
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
-            msg = getattr(self, "_images", {}).get(camera)
+            msg = self._images.get(camera)
             if msg is not None and msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9 >= t_sim:
                 try:
                     return image_from_msg(msg)
                 except ValueError:
                     return None
             time.sleep(0.02)
-        return None
-
-    def latest_image(self, camera: str):
-        msg = getattr(self, "_images", {}).get(camera)
-        if msg is None:
-            return None
-        try:
-            return image_from_msg(msg)
-        except ValueError:
-            return None
-
-    def detection_after(self, t_mono: float) -> dict | None:
-        """The first detector output received after monotonic time ``t_mono`` (None if none yet)."""
-        with self._lock:
-            for t, d in self.detections:
-                if t >= t_mono:
-                    return d
         return None
 
     # ------------------------------------------------------------------ sim time

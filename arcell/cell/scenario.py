@@ -5,9 +5,9 @@ here. NAME is a scenario of :data:`SCENARIOS` (a product with its surprise-part 
 product (built-in name or folder; then without a surprise part). Phases, each timed in the report:
 
 1. record: the recorder writes the run as a bag (run folder ``bag/``, MCAP);
-2. perception: the tray detector for the product (trained from simulator frames, cached per
-   product in ``cache/``) is loaded into the detector node, which watches the overhead camera;
-3. plan: the sequence planner's latched plan and the jig planner's fixing plan for it;
+2. plan: the sequence planner's latched plan and the jig planner's fixing plan for it;
+3. perception: the tray detector for the product (trained from simulator frames, cached per
+   product in ``cache/``); it runs here, on the overhead frames the cell publishes;
 4. execute: every part is presented in the kitting tray, located by the detector, picked and
    assembled by the arms through the cell_sim node (``arcell_nodes.cell_link.RosPort``);
 5. surprise: after ``swap_after`` of the steps one not-yet-placed part is swapped for its
@@ -364,7 +364,6 @@ class _FrameGrabber:
         self.link = link
         self.dir = run_dir / "frames"
         self.dir.mkdir(parents=True, exist_ok=True)
-        link.watch_image("overhead")
 
     def grab(self, name: str) -> str | None:
         import base64
@@ -394,6 +393,7 @@ class _Locator:
         self.errors: list[float] = []
         self.misses = 0
         self.cam = None
+        link.watch_image("overhead")
 
     def __call__(self, part_id: str, slot: int, T_tray):
         if self.ckpt is None or not self.ex:
