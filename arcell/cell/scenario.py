@@ -146,17 +146,12 @@ def _wait_for(pred, timeout: float, period: float = 0.2):
     return None
 
 
-def _fixing_for(product, order, directions) -> dict:
-    """Algorithm 1 (arcell.fixing, the jig planner's core) for the order the cell executes."""
-    from arcell.fixing.service import JigPlanner, request_from_assembly_plan
-
-    jp = JigPlanner(load_product=lambda _n: product)
-    req = request_from_assembly_plan({"product": product.name, "order": list(order), "directions": list(directions)})
-    return jp.plan_request(req).to_dict()
-
-
-def _executable(product, plan: dict, placed: list[str]) -> tuple[list[str], list[str], dict]:
-    """The planner's order, placed parts first, repaired so every part joins the one assembly."""
+def _execution_plan(product, plan: dict, placed: list[str]) -> tuple[list[str], list[str], dict, dict]:
+    """What the cell executes: the planner's order, placed parts first, repaired so every part joins
+    the one assembly, and Algorithm 1's fixing plan for that order (arcell.fixing, the jig planner's
+    core). Relations are extracted once for both. Returns (order, directions, repair info, fixing plan).
+    """
+    from arcell.fixing.service import JigPlanner, relation_arrays, request_from_assembly_plan
     from arcell.planning.relations import extract_relations
 
     rel = extract_relations(product)
@@ -164,9 +159,14 @@ def _executable(product, plan: dict, placed: list[str]) -> tuple[list[str], list
     order = placed + [p for p in plan["order"] if p not in placed]
     rep = executable_order(rel, order, [dirs[p] for p in order], base=order[0])
     info = {"planned": order, "executed": rep.order, "moved": rep.moved, "disconnected": rep.disconnected}
-    if rep.order[:len(placed)] != placed:  # the repair must not reorder what is already built
-        return order, [dirs[p] for p in order], {**info, "executed": order, "note": "repair would reorder placed parts"}
-    return rep.order, rep.directions, info
+    if rep.order[:len(placed)] == placed:
+        order, directions = rep.order, rep.directions
+    else:  # the repair must not reorder what is already built
+        directions = [dirs[p] for p in order]
+        info.update(executed=order, note="repair would reorder placed parts")
+    jp = JigPlanner(load_product=lambda _n: product, relations=lambda _p: relation_arrays(rel))
+    req = request_from_assembly_plan({"product": product.name, "order": list(order), "directions": list(directions)})
+    return order, directions, info, jp.plan_request(req).to_dict()
 
 
 def run(name: str, supervisor, args) -> int:
@@ -196,8 +196,7 @@ def run(name: str, supervisor, args) -> int:
                                                if f.get("sequence") == plan["order"]), None), 60.0)
             report.fixing_plans["jig_planner_node_initial"] = node_fix
             product, meshes = _export(spec.product, run_dir / "product")
-            order, dirs, info = _executable(product, plan, [])
-            fixing = _fixing_for(product, order, dirs)
+            order, dirs, info, fixing = _execution_plan(product, plan, [])
             report.plans["executed_initial"] = {"order": order, "directions": dirs, **info}
             report.fixing_plans["initial"] = fixing
         with phase("perception"):
@@ -341,8 +340,7 @@ def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run
     t_fix = time.monotonic() - t0
     product, meshes = _export(variant, run_dir / "product_after_surprise")
     ex.set_product(product, meshes)
-    order, dirs, info = _executable(product, plan, placed)
-    fixing = _fixing_for(product, order, dirs)
+    order, dirs, info, fixing = _execution_plan(product, plan, placed)
     report.plans["after_surprise"] = plan
     report.plans["executed_after_surprise"] = {"order": order, "directions": dirs, **info}
     report.fixing_plans["jig_planner_node_after_surprise"] = node_fix

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from arcell.cell.executor import DirectPort, Executor
-from arcell.cell.scenario import _executable, _export, _fixing_for
+from arcell.cell.scenario import _execution_plan, _export
 from arcell.cell.sequence import executable_order
 from arcell.planning.relations import DIRECTIONS, extract_relations
 from arcell.products import load_product
@@ -82,8 +82,7 @@ def test_motor_plate_bolts_assembled_in_process_within_tolerance(tmp_path):
 
     product, meshes = _export("motor_plate_bolts", tmp_path / "p")
     plan = plan_to_dict(plan_product(product))
-    order, dirs, _ = _executable(product, plan, [])
-    fixing = _fixing_for(product, order, dirs)
+    order, dirs, _, fixing = _execution_plan(product, plan, [])
     cell = Cell()
     try:
         ex = Executor(DirectPort(cell), product, meshes)
