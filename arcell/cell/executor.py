@@ -315,9 +315,9 @@ class Executor:
             rec.note = (rec.note + "; " if rec.note else "") + (
                 f"the jig cannot hold {base} in this posture: the {self.p.camera_arm} arm holds the assembly (scripted)")
 
-    def _hold_part(self) -> str:
+    def _hold_part(self, members: list[str] | None = None) -> str:
         """The member the holding arm grasps: the heaviest (the load does not hang on a small part)."""
-        return max(self.state.members, key=lambda m: self.product.part(m).resolved_mass)
+        return max(members or self.state.members, key=lambda m: self.product.part(m).resolved_mass)
 
     def _unhold(self) -> None:
         if self.state.arm_hold and self.state.arm_hold_part:
@@ -354,7 +354,7 @@ class Executor:
         self.port.vacuum(False)
         # down onto the new base, every member fastened to the hub (the heaviest part)
         self.port.primitive("rebase", part=part_id, poses={m: move @ parked[m] for m in members},
-                            grip=max([part_id, *members], key=lambda m: self.product.part(m).resolved_mass))
+                            grip=self._hold_part([part_id, *members]))
         self.state.members = [part_id, *members]
         self._secure(rec, gripped=True)
         self.state.rotation = R
@@ -418,26 +418,30 @@ class Executor:
 
 
 class DirectPort:
-    """A CellPort over an in-process ``sim.Cell`` (physics stepped by the calls themselves)."""
+    """A CellPort over an in-process ``sim.Cell`` (physics stepped by the calls themselves).
+
+    Queries and assembly primitives go through the same ``sim.commands.CommandServer`` the cell_sim
+    node serves on ``/cell/command``, so both ports run the same operations.
+    """
 
     def __init__(self, cell):
-        from sim.assembly import Assembly  # sim is optional for users of the core
+        from sim.commands import CommandServer  # sim is optional for users of the core
 
         self.cell = cell
-        self.asm = Assembly(cell)
+        self.server = CommandServer(cell)
+
+    def _cmd(self, op: str, **kw) -> dict:
+        return self.server.handle({"op": op, **kw})
 
     def spawn(self, part_id, mesh_file, pose, hold=False, join=False):
-        self.cell.spawn_part(part_id, mesh_file, pose)
-        if hold:
-            self.asm.hold_in_tray(part_id)
-        if join:
-            self.asm.fasten(part_id)
+        self._cmd("spawn", part=part_id, mesh=str(mesh_file), pose=pose, hold=hold, join=join)
 
     def part_poses(self, part_ids):
-        return {p: self.cell.part_pose(p) for p in part_ids}
+        poses = self._cmd("part_poses")["poses"]
+        return {p: np.asarray(poses[p]) for p in part_ids}
 
     def remove(self, part_id):
-        self.asm.forget(part_id)
+        self.server.part_removed(part_id)
         self.cell.remove_part(part_id)
 
     def part_ids(self):
@@ -450,7 +454,7 @@ class DirectPort:
         return self.cell.ee_pose(arm)
 
     def in_hand(self, arm, part_id):
-        return np.linalg.inv(self.cell.ee_pose(arm)) @ self.cell.part_pose(part_id)
+        return np.asarray(self._cmd("in_hand", arm=arm, part=part_id)["pose"])
 
     def move(self, arm, T, linear=False, speed=0.1):
         if linear:
@@ -468,36 +472,7 @@ class DirectPort:
         return self.cell.held_parts()
 
     def primitive(self, op, **kw):
-        a = self.asm
-        if op == "place":
-            self.cell.set_part_pose(kw["part"], np.asarray(kw["pose"]))
-            return
-        if op == "rebase":
-            self.asm.rebase(kw["part"], {k: np.asarray(v) for k, v in kw["poses"].items()})
-            if kw.get("grip"):
-                self.asm.hold_in_tray(kw["grip"])
-            return
-        if op == "place_all":
-            for pid, T in kw["poses"].items():  # as sim.commands does: holders of these parts go
-                self.asm.release_from_tray(pid)
-                self.cell.set_part_pose(pid, np.asarray(T))
-            if kw.get("grip"):
-                self.asm.hold_in_tray(kw["grip"])
-            return
-        fn = {"hold_in_tray": a.hold_in_tray, "release_from_tray": a.release_from_tray, "set_base": a.set_base,
-              "join": a.join, "forget": a.forget, "unfasten": a.unfasten}.get(op)
-        if fn is not None:
-            fn(kw["part"])
-        elif op == "fasten":
-            a.fasten(kw["part"], kw.get("to"))
-        elif op == "set_arm_contact":
-            a.set_arm_contact(kw["arm"], kw["enabled"])
-        elif op == "settle_grip":
-            a.settle_grip(kw["arm"])
-        elif op == "unsettle_grip":
-            a.unsettle_grip(kw["arm"], kw["part"])
-        else:
-            raise ValueError(f"unknown primitive {op!r}")
+        self._cmd(op, **kw)
 
     def jig_top(self):
         return self.cell.jig_top_pose()
@@ -506,7 +481,7 @@ class DirectPort:
         return self.cell.tray_slot_pose(i)
 
     def tray_slots(self):
-        return self.cell.params.tray_rows * self.cell.params.tray_cols
+        return int(self._cmd("tray_slots")["n"])
 
     def wait(self, seconds):
         self.cell.step(max(1, int(seconds * self.cell.params.physics_hz)))
