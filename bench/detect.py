@@ -81,15 +81,7 @@ def speed(ckpt: str | None, frames: int, threads: int, tray_ckpt: str | None) ->
                            "network_only_ms": 1000 * dn}
     if tray_ckpt:
         from arcell.learning import tray
-        from sim.cell import Cell
-
-        cell = Cell(render_only=True)
-        try:
-            rgb, _, _ = cell.render("overhead")
-            K, T = cell.camera_model("overhead").K, cell.camera_pose("overhead")
-            z = float(cell.tray_slot_pose(0)[2, 3])
-        finally:
-            cell.close()
+        rgb, K, T, z = tray.overhead_frame()
         tray.locate(tray_ckpt, rgb, K, T, z)
         t, c = time.perf_counter(), time.process_time()
         for _ in range(frames):

@@ -186,6 +186,18 @@ def roi_of(K: np.ndarray, T_world_cam: np.ndarray, region: dict, image_wh: tuple
     return ox, oy, side
 
 
+def overhead_frame(cell_params=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """One overhead frame of the empty cell as locate() takes it: (rgb, K, world_T_optical, tray z)."""
+    from sim.cell import Cell
+
+    cell = Cell(cell_params, render_only=True)
+    try:
+        rgb, _, _ = cell.render("overhead")
+        return rgb, cell.camera_model("overhead").K, cell.camera_pose("overhead"), float(cell.tray_slot_pose(0)[2, 3])
+    finally:
+        cell.close()
+
+
 def tray_region(cell) -> dict:
     """World box of the tray top of a sim.Cell: xy (x0, x1, y0, y1), z (surface), height above it, margin."""
     P = cell.params

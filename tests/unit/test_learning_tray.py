@@ -100,15 +100,7 @@ def test_tiny_training_locate_and_cache(product, tiny, monkeypatch):
     # the second call is a cache hit: no training
     monkeypatch.setattr(tray, "train_tray_detector", lambda *a, **k: pytest.fail("trained again"))
     assert tray.ensure_tray_detector(product, cache, budget_s=cfg.budget_s, config=cfg) == path
-    from sim.cell import Cell
-
-    cell = Cell(render_only=True)
-    try:
-        rgb, _, _ = cell.render("overhead")
-        K, T = cell.camera_model("overhead").K, cell.camera_pose("overhead")
-        z = float(cell.tray_slot_pose(0)[2, 3])
-    finally:
-        cell.close()
+    rgb, K, T, z = tray.overhead_frame()
     dets = tray.locate(path, rgb, K, T, z, score_threshold=0.0)
     assert dets and dets == sorted(dets, key=lambda d: -d["score"])
     for d in dets[:5]:
