@@ -168,20 +168,17 @@ def pose_error(T_actual, T_target) -> tuple[float, float]:
     return dp, ang
 
 
-_SYMMETRY: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
-
-
 def radial_symmetry(mesh) -> tuple[np.ndarray, np.ndarray] | None:
-    """(axis unit vector, centre of mass) in the part frame when the mesh is radially symmetric (trimesh)."""
-    key = id(mesh)
-    if key not in _SYMMETRY:
-        try:
-            sym = mesh.symmetry if mesh.symmetry in ("radial", "spherical") else None
-            _SYMMETRY[key] = (np.asarray(mesh.symmetry_axis, float), np.asarray(mesh.center_mass, float)) \
-                if sym == "radial" else None
-        except Exception:  # noqa: BLE001 - no symmetry information: the plain pose error
-            _SYMMETRY[key] = None
-    return _SYMMETRY[key]
+    """(axis unit vector, centre of mass) in the part frame when the mesh is radially symmetric.
+
+    trimesh computes the symmetry once per mesh and caches it with the mesh's data.
+    """
+    try:
+        if mesh.symmetry != "radial":
+            return None
+        return np.asarray(mesh.symmetry_axis, float), np.asarray(mesh.center_mass, float)
+    except Exception:  # noqa: BLE001 - no symmetry information: the plain pose error
+        return None
 
 
 def relative_error(product: Product, part_id: str, T_world_part, base_id: str, T_world_base) -> tuple[float, float]:
