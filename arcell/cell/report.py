@@ -62,6 +62,7 @@ class RunReport:
     surprise: dict[str, Any] = field(default_factory=dict)
     faults: list[Fault] = field(default_factory=list)
     detection: dict[str, Any] = field(default_factory=dict)
+    coverage: dict[str, Any] = field(default_factory=dict)  # the collection phase (arcell.cell.collect_phase)
     images: dict[str, str] = field(default_factory=dict)  # caption -> PNG file name in run folder
     notes: list[str] = field(default_factory=list)
     bag: str | None = None
@@ -114,6 +115,30 @@ def _plan_table(plan: dict | None) -> str:
     return head + f"<table><tr><th>step</th><th>part</th><th>direction</th><th>CSTD</th></tr>{rows}</table>"
 
 
+def _coverage_section(run_dir: Path, cov: dict) -> str:
+    """The collection phase: per part frames / kept / coverage, where the dataset is, the radar charts."""
+    if not cov:
+        return "<p>no collection in this run</p>"
+    if cov.get("error"):
+        return f"<p>collection failed: {html.escape(str(cov['error']))}</p>"
+    rows = "".join(
+        f"<tr class='{'ok' if p.get('coverage', 0) >= 1.0 else 'bad'}'><td>{html.escape(str(p['part']))}</td>"
+        f"<td>{html.escape(', '.join(p.get('same_mesh', [])[1:]))}</td><td>{p.get('frames')}</td>"
+        f"<td>{p.get('kept')}</td><td>{100 * p.get('coverage', 0):.0f}</td><td>{html.escape(str(p.get('stopped')))}"
+        f"</td></tr>" for p in cov.get("parts", []))
+    skipped = cov.get("skipped", {})
+    skip = "; ".join(f"{k.replace('_', ' ')}: {', '.join(v)}" for k, v in skipped.items() if v)
+    head = (f"<p>{cov.get('images', 0)} kept images of {len(cov.get('parts', []))} distinct parts, mean coverage "
+            f"{100 * cov.get('coverage', 0):.0f} % of the (viewpoint, azimuth sector) bins; "
+            f"{'from the cache' if cov.get('cached') else 'collected in this run'} "
+            f"({cov.get('seconds')} s here, {cov.get('collect_s')} s to collect); COCO dataset "
+            f"{html.escape(str(cov.get('dataset')))}</p>" + (f"<p>not collected: {html.escape(skip)}</p>" if skip else ""))
+    charts = "".join(f"<figure>{_img_tag(run_dir, n, 720)}<figcaption>{html.escape(n)}</figcaption></figure>"
+                     for n in cov.get("charts", []))
+    return (head + "<table><tr><th>part</th><th>same mesh</th><th>frames</th><th>kept</th><th>coverage %</th>"
+            f"<th>stopped</th></tr>{rows}</table>{charts}")
+
+
 def write(report: RunReport, run_dir: str | Path) -> tuple[Path, Path]:
     """Write report.json and report.html into ``run_dir``; returns both paths."""
     run_dir = Path(run_dir)
@@ -156,6 +181,7 @@ total {s['total_s']} s; overall {'SUCCESS' if report.success else 'FAILED'}; bag
 <h2>Fixing plans</h2><pre>{html.escape(json.dumps(report.fixing_plans, indent=1, default=str)[:20000])}</pre>
 <h2>Phases (s)</h2><table>{phase_rows}</table>
 <h2>Faults</h2><table><tr><th>node</th><th>signal</th><th>at s</th><th>recovered</th><th>recovery s</th></tr>{fault_rows}</table>
+<h2>Collection coverage (rotating stage)</h2>{_coverage_section(run_dir, report.coverage)}
 <h2>Detection</h2><pre>{html.escape(json.dumps(report.detection, indent=2, default=str))}</pre>
 <h2>Figures</h2>{images}
 <h2>Notes</h2><ul>{notes}</ul>

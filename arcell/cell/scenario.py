@@ -5,15 +5,18 @@ here. NAME is a scenario of :data:`SCENARIOS` (a product with its surprise-part 
 product (built-in name or folder; then without a surprise part). Phases, each timed in the report:
 
 1. record: the recorder writes the run as a bag (run folder ``bag/``, MCAP);
-2. plan: the sequence planner's latched plan and the jig planner's fixing plan for it;
-3. perception: the tray detector for the product (trained from simulator frames, cached per
+2. collect: a short closed-loop collection of the product's distinct parts on the rotating stage
+   (COCO set + coverage radar charts, cached per product in ``cache/collections/``;
+   arcell.cell.collect_phase); the planners plan meanwhile; a failure is a note in the report;
+3. plan: the sequence planner's latched plan and the jig planner's fixing plan for it;
+4. perception: the tray detector for the product (trained from simulator frames, cached per
    product in ``cache/``); it runs here, on the overhead frames the cell publishes;
-4. execute: every part is presented in the kitting tray, located by the detector, picked and
+5. execute: every part is presented in the kitting tray, located by the detector, picked and
    assembled by the arms through the cell_sim node (``arcell_nodes.cell_link.RosPort``);
-5. surprise: after ``swap_after`` of the steps one not-yet-placed part is swapped for its
+6. surprise: after ``swap_after`` of the steps one not-yet-placed part is swapped for its
    variant: the planner's ``product`` parameter is set (SetParameters), it replans, the jig
    planner follows, and the remaining steps continue with the new plan (placed parts stay);
-6. report: report.json + report.html in the run folder (arcell.cell.report).
+7. report: report.json + report.html in the run folder (arcell.cell.report).
 
 With ``--chaos`` the detector and the sequence planner are SIGKILLed once each during execution;
 the supervisor restarts them and the report lists the faults and recovery times.
@@ -75,6 +78,11 @@ class ScenarioParams:
         "/planning/fixing_plan", "/perception/detections", "/diagnostics"])
     chaos_first_after_s: float = doc("--chaos: first kill this long after execution starts", default=3.0)
     chaos_interval_s: float = doc("--chaos: seconds between a recovery and the next kill", default=8.0)
+    collect: bool = doc("short collection session of the product's distinct parts on the rotating stage "
+                        "(COCO set + coverage radar charts; cached per product)", default=True)
+    collect_max_parts: int = doc("distinct parts (identical meshes count once) the collection covers", default=12)
+    collect_budget_s: float = doc("wall seconds after which the collection starts no further part", default=90.0)
+    collect_cache: str = doc("folder of cached collections (keyed by product content)", default="cache/collections")
 
 
 def load_params(args) -> ScenarioParams:
@@ -186,6 +194,9 @@ def run(name: str, supervisor, args) -> int:
             report.bag = str(run_dir / "bag") if ok else None
             if not ok:
                 report.notes.append(f"recorder did not start: {msg}")
+        if P.collect:
+            with phase("collect"):
+                _collect(spec.product, report, run_dir, P, supervisor)
         with phase("plan"):
             plan = _wait_for(lambda: next((p for p in reversed(link.assembly_plans) if p.get("product") == spec.product),
                                           None), P.plan_timeout_s)
@@ -418,6 +429,30 @@ class _Locator:
                                      mean_error_mm=round(float(np.mean(self.errors)), 3) if self.errors else None,
                                      max_error_mm=round(float(np.max(self.errors)), 3) if self.errors else None)
         return xy, info
+
+
+def _collect(product: str, report: rpt.RunReport, run_dir: Path, P, supervisor) -> None:
+    """The collection phase (arcell.cell.collect_phase): a failure is a note, never the end of the run."""
+    from arcell.cell.collect_phase import collect_product
+
+    def progress(d):
+        print(f"arcell up: collected {d['part']}: {d['kept']} kept of {d['frames']} frames, "
+              f"coverage {100 * d['coverage']:.0f} %", flush=True)
+        if _stopping(supervisor):
+            raise _Interrupted("interrupted (SIGINT/SIGTERM) during the collection")
+
+    try:
+        report.coverage = collect_product(product, P.collect_cache, run_dir, max_parts=P.collect_max_parts,
+                                          budget_s=P.collect_budget_s, progress=progress)
+    except _Interrupted:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the run goes on without a collection
+        report.coverage = {"error": f"{type(exc).__name__}: {exc}"}
+        report.notes.append(f"collection failed: {report.coverage['error']}")
+        return
+    c = report.coverage
+    print(f"arcell up: collection {'from the cache' if c['cached'] else 'done'}: {c['images']} images of "
+          f"{len(c['parts'])} parts, coverage {100 * c['coverage']:.0f} %, {c['dataset']}", flush=True)
 
 
 def _setup_detector(product, report: rpt.RunReport, P):

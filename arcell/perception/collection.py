@@ -217,6 +217,7 @@ class Collector:
         self._specs_version = 0
         self._view = None
         self._backgrounds: dict[int, np.ndarray] = {}
+        self._bg_target: tuple | None = None  # the camera target the backgrounds were rendered for
 
     # ------------------------------------------------------------------ motion
     def camera_target(self, obj) -> np.ndarray:
@@ -451,8 +452,10 @@ class Collector:
         nv, na = len(self.p.elevations_deg), self.p.orientations
         cov = ViewCoverage(nv, self.p.azimuth_bins, self.p.per_bin,
                            ViewpointFilter(self.p.min_translation_mm, self.p.min_rotation_deg))
-        if not self._backgrounds:
+        target = tuple(np.round(self.camera_target(obj), 5))
+        if target != self._bg_target:  # the viewpoints look at the object's centre: per height
             self.backgrounds(obj)
+            self._bg_target = target
         self.cell.set_stage_angle(0.0)
         self.turn_stage(0.0)
         rel = self._spawn(obj)

@@ -174,38 +174,53 @@ class Coverage:
     def radar_png(self, path: str | Path, label: str | None = None, dpi: int = 80) -> Path:
         """Fig 2.7: a rows x cols grid of radar charts (one per table position) of the 8 orientation
         patterns, 0° to the right and 45° steps counter-clockwise; all objects summed unless ``label``."""
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
         labels = [label] if label else self.labels
         counts = sum((self.counts[lb] for lb in labels), np.zeros((self.grid.n, N_AZIMUTH_BINS), int))
-        top = max(int(counts.max()), self.target_per_bin, 1)
-        g = self.grid
-        fig, axes = plt.subplots(g.rows, g.cols, subplot_kw={"projection": "polar"},
-                                 figsize=(1.6 * g.cols, 1.7 * g.rows + 0.4), squeeze=False)
-        angles = np.radians(np.arange(N_AZIMUTH_BINS) * 45.0)
-        closed = np.r_[angles, angles[:1]]
-        for cell in range(g.n):
-            ax = axes[cell // g.cols][cell % g.cols]
-            v = counts[cell].astype(float)
-            ax.plot(closed, np.r_[v, v[:1]], color="tab:blue", lw=1.2)
-            ax.fill(closed, np.r_[v, v[:1]], color="tab:blue", alpha=0.3)
-            ax.plot(closed, np.full(len(closed), self.target_per_bin), color="tab:red", lw=0.6, ls="--")
-            ax.set_ylim(0, top)
-            ax.set_xticks(angles)
-            ax.set_xticklabels([f"{int(a)}" for a in np.degrees(angles)], fontsize=5)
-            ax.set_yticklabels([])
-            ax.set_title(f"pos {cell}", fontsize=6, pad=2)
         title = label or ", ".join(labels)
-        fig.suptitle(f"collection coverage ({title}): {100 * self.progress(label):.0f} %", fontsize=9)
-        fig.tight_layout()
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=dpi)
-        plt.close(fig)
-        return path
+        return radar_grid_png(path, counts, self.grid.cols, [f"pos {c}" for c in range(self.grid.n)],
+                              self.target_per_bin,
+                              f"collection coverage ({title}): {100 * self.progress(label):.0f} %", dpi=dpi)
+
+
+def radar_grid_png(path: str | Path, counts, cols: int, titles, target: int, title: str, dpi: int = 80) -> Path:
+    """A grid of radar charts, ``cols`` per row: one per row of ``counts`` ((cells, bins) int), its
+    bins as equal azimuth sectors (0° to the right, counter-clockwise), the ``target`` per bin dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    counts = np.asarray(counts)
+    if counts.ndim != 2 or counts.shape[0] < 1 or counts.shape[1] < 3 or cols < 1:
+        raise ValueError(f"radar charts need (cells >= 1, bins >= 3) counts and cols >= 1, got {counts.shape}")
+    n, nb = counts.shape
+    rows = -(-n // cols)
+    top = max(int(counts.max()), target, 1)
+    fig, axes = plt.subplots(rows, cols, subplot_kw={"projection": "polar"},
+                             figsize=(1.6 * cols, 1.7 * rows + 0.4), squeeze=False)
+    angles = np.radians(np.arange(nb) * 360.0 / nb)
+    closed = np.r_[angles, angles[:1]]
+    for cell in range(rows * cols):
+        ax = axes[cell // cols][cell % cols]
+        if cell >= n:
+            ax.set_visible(False)
+            continue
+        v = counts[cell].astype(float)
+        ax.plot(closed, np.r_[v, v[:1]], color="tab:blue", lw=1.2)
+        ax.fill(closed, np.r_[v, v[:1]], color="tab:blue", alpha=0.3)
+        ax.plot(closed, np.full(len(closed), target), color="tab:red", lw=0.6, ls="--")
+        ax.set_ylim(0, 1.1 * top)  # the dashed target stays visible on a full bin
+        ax.set_xticks(angles)
+        ax.set_xticklabels([f"{int(round(a))}" for a in np.degrees(angles)], fontsize=5)
+        ax.set_yticklabels([])
+        ax.set_title(str(titles[cell]), fontsize=6, pad=2)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
 
 
 def _fields(ann):
