@@ -79,7 +79,7 @@ class RunReport:
             "failed": len(self.steps) - len(ok),
             "max_position_error_mm": max(errs) if errs else None,
             "max_angle_error_deg": max(angs) if angs else None,
-            "total_s": round(sum(self.phases.values()), 2),
+            "total_s": round(self.phases.get("total", sum(self.phases.values())), 2),  # "total": the whole run
         }
 
     def to_dict(self) -> dict[str, Any]:

@@ -4,7 +4,8 @@ Real nodes in real processes: `arcell up --scenario case_study_1 --chaos`. Check
 every step reported with its pose error (a step out of tolerance is marked failed, never hidden),
 the surprise part (p4, a longer pin) triggered a replan through the planner's SetParameters and
 the remaining steps ran on the new plan, the detector and the planner were killed and restored,
-the bag is readable, the per-step frames and the Pareto plot exist.
+the bag is readable, the per-step frames and the Pareto plot exist, the collection phase covered the
+distinct parts and drew its radar charts.
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ def run(tmp_path_factory):
     params = tmp / "params"
     shutil.copytree(REPO / "params", params)
     sc = yaml.safe_load((params / "scenario.yaml").read_text())
-    sc["scenario"]["ros__parameters"].update(detector_budget_s=30.0, detector_cache=str(tmp / "cache"))
+    sc["scenario"]["ros__parameters"].update(detector_budget_s=30.0, detector_cache=str(tmp / "cache"),
+                                             collect_cache=str(tmp / "collections"))
     (params / "scenario.yaml").write_text(yaml.safe_dump(sc))
     run_dir = tmp / "run"
     proc = subprocess.run([sys.executable, "-m", "arcell.cli.main", "up", "--scenario", "case_study_1", "--chaos",
@@ -45,7 +47,19 @@ def test_run_completes_with_a_report(run):
     assert proc.returncode in (0, 3), proc.stdout[-3000:] + proc.stderr[-3000:]  # 3: some step out of tolerance
     assert (run_dir / "report.html").stat().st_size > 1000
     assert not any(n.startswith("run aborted") for n in report["notes"]), report["notes"]
-    assert {"record", "plan", "perception", "execute", "surprise_replan", "verify", "total"} <= set(report["phases"])
+    assert {"record", "collect", "plan", "perception", "execute", "surprise_replan", "verify", "total"} \
+        <= set(report["phases"])
+
+
+def test_collection_phase_covers_the_distinct_parts(run):
+    _, run_dir, report = run
+    cov = report["coverage"]
+    assert not cov.get("error"), cov
+    assert [p["part"] for p in cov["parts"]] == ["p1", "p2", "p4", "p5"]  # p3 has p2's mesh
+    assert cov["cached"] is False and cov["images"] == sum(p["kept"] for p in cov["parts"]) > 0
+    assert all(0 < p["coverage"] <= 1 for p in cov["parts"])
+    assert cov["charts"] and all((run_dir / c).is_file() for c in cov["charts"])
+    assert "Collection coverage" in (run_dir / "report.html").read_text()
 
 
 def test_every_part_is_assembled_and_measured(run):
