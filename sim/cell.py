@@ -415,7 +415,12 @@ class Cell:
         return pose_from_pq(s[4], s[5])
 
     def arm_ik(self, arm: str, T_world_ee, q_seed=None) -> np.ndarray:
-        """(7,) joint positions placing the grasp target at T_world_ee (4, 4); best effort if unreachable."""
+        """(7,) joint positions placing the grasp target at T_world_ee (4, 4); best effort if unreachable.
+
+        The solver starts from ``q_seed`` (default: the arm's current joints), which keeps consecutive
+        waypoints of a path on one branch; if that start does not reach the pose (position and
+        orientation), the current joints and the home pose are tried too and the closest solution wins.
+        """
         a = self._arm(arm)
         T = as_pose(T_world_ee, "T_world_ee")
         pos, quat = pq_from_pose(T)
@@ -424,28 +429,41 @@ class Cell:
         ll = a.lower.tolist() + [0.0, 0.0]
         ul = a.upper.tolist() + [0.04, 0.04]
         jr = (np.array(ul) - np.array(ll)).tolist()
-        seed = np.asarray(q_seed if q_seed is not None else self.params.arm_home, dtype=np.float64)
-        rest = seed.tolist() + [FINGER_OPEN] * 2
-        q = np.asarray([s[0] for s in saved])
+        current = np.asarray([s[0] for s in saved])
+        home = np.asarray(self.params.arm_home, dtype=np.float64)
+        seed = np.asarray(q_seed, dtype=np.float64) if q_seed is not None else current
+        rest = (seed if q_seed is not None else home).tolist() + [FINGER_OPEN] * 2
+        starts = [seed] + [q for q in (current, home) if not np.allclose(q, seed, atol=1e-6)]
+        best, best_err = seed, math.inf
         try:
-            for it in range(6):
-                if it == 0:  # null-space IK towards the seed picks the branch; plain IK then refines
-                    sol = c.calculateInverseKinematics(a.body, a.ee_link, pos, quat, lowerLimits=ll,
-                                                       upperLimits=ul, jointRanges=jr, restPoses=rest,
-                                                       maxNumIterations=200, residualThreshold=1e-6)
-                else:
-                    sol = c.calculateInverseKinematics(a.body, a.ee_link, pos, quat, maxNumIterations=200,
-                                                       residualThreshold=1e-6)
-                q = np.clip(np.asarray(sol[:7]), a.lower, a.upper)
-                for j, v in zip(a.joints, q):
+            for start in starts:
+                for j, v in zip(a.joints, start):
                     c.resetJointState(a.body, j, float(v))
-                err = np.linalg.norm(self.ee_pose(arm)[:3, 3] - T[:3, 3])
-                if err < 1e-4:
+                for it in range(6):
+                    if it == 0:  # null-space IK towards the seed picks the branch; plain IK then refines
+                        sol = c.calculateInverseKinematics(a.body, a.ee_link, pos, quat, lowerLimits=ll,
+                                                           upperLimits=ul, jointRanges=jr, restPoses=rest,
+                                                           maxNumIterations=200, residualThreshold=1e-6)
+                    else:
+                        sol = c.calculateInverseKinematics(a.body, a.ee_link, pos, quat, maxNumIterations=200,
+                                                           residualThreshold=1e-6)
+                    q = np.clip(np.asarray(sol[:7]), a.lower, a.upper)
+                    for j, v in zip(a.joints, q):
+                        c.resetJointState(a.body, j, float(v))
+                    if np.linalg.norm(self.ee_pose(arm)[:3, 3] - T[:3, 3]) < 1e-4:
+                        break
+                E = self.ee_pose(arm)
+                cos = (np.trace(E[:3, :3].T @ T[:3, :3]) - 1.0) / 2.0
+                # 1 mm of position weighs as much as about 1 degree of orientation
+                err = float(np.linalg.norm(E[:3, 3] - T[:3, 3]) + 0.06 * math.acos(max(-1.0, min(1.0, cos))))
+                if err < best_err:
+                    best, best_err = q, err
+                if err < 1e-3:
                     break
         finally:
             for j, (pos_j, vel_j) in zip(a.joints, saved):
                 c.resetJointState(a.body, j, pos_j, vel_j)
-        return q
+        return best
 
     def fk(self, arm: str, q) -> np.ndarray:
         """(4, 4) grasp-target pose for joint positions q (7,), without disturbing the state."""

@@ -213,7 +213,10 @@ class Executor:
         pre = asm.translation([0, 0, self.p.approach]) @ g.T_world_ee
         self.port.gripper(arm, False)
         self.port.move(arm, pre, linear=False, speed=self.p.free_speed)
-        self.port.move(arm, g.T_world_ee, linear=True, speed=self.p.free_speed / 2)
+        if not self.port.move(arm, g.T_world_ee, linear=True, speed=self.p.free_speed / 2):
+            # the descent stalled (a snag, an IK branch change): back up and come down once more
+            self.port.move(arm, pre, linear=False, speed=self.p.free_speed)
+            self.port.move(arm, g.T_world_ee, linear=True, speed=self.p.free_speed / 4)
         grasped = self.port.gripper(arm, True)
         if grasped != part_id:
             self.port.gripper(arm, False)
