@@ -102,7 +102,7 @@ def test_position_regressor_recovers_a_linear_map():
     A = np.array([[1.5, -0.2], [0.1, 2.0], [0.3, 0.0], [0.0, -0.4], [-100.0, 50.0]])
     Y = X @ A
     labels = ["a"] * 30 + ["b"] * 30
-    reg = M.PositionRegressor().fit(boxes, labels, Y)
+    reg = M.PositionRegressor(order=1).fit(boxes, labels, Y)
     assert np.allclose(reg.predict(boxes, labels), Y, atol=1e-6)
     back = M.PositionRegressor.from_dict(json.loads(json.dumps(reg.to_dict())))
     assert np.allclose(back.predict(boxes[:3], ["zzz"] * 3), Y[:3], atol=1e-6)  # unknown label: global fit
@@ -110,6 +110,28 @@ def test_position_regressor_recovers_a_linear_map():
         M.PositionRegressor().predict(boxes, labels)
     with pytest.raises(ValueError):
         M.PositionRegressor().fit(boxes[:3], labels[:3], Y[:3])
+    with pytest.raises(ValueError):
+        M.PositionRegressor(order=3)
+
+
+def test_second_order_regressor_fits_a_homography_better_than_eq_2_4():
+    """A tilted camera: table (x, y) -> image by a homography; order 2 beats the first-order Eq 2.4."""
+    rng = np.random.default_rng(1)
+    P = rng.uniform(-150, 150, (400, 2))  # table mm
+    H = np.array([[1.2, 0.1, 160.0], [0.05, 0.8, 120.0], [0.0, 0.0015, 1.0]])
+    q = np.c_[P, np.ones(len(P))] @ H.T
+    c = q[:, :2] / q[:, 2:]
+    size = 30.0 / q[:, 2:]  # nearer objects look bigger
+    boxes = np.hstack([c - size / 2, c + size / 2])
+    labels = ["a"] * len(P)
+    errs = {}
+    for order in (1, 2):
+        reg = M.PositionRegressor(order=order).fit(boxes[:300], labels[:300], P[:300])
+        errs[order] = np.linalg.norm(reg.predict(boxes[300:], labels[300:]) - P[300:], axis=1).mean()
+        back = M.PositionRegressor.from_dict(json.loads(json.dumps(reg.to_dict())))
+        assert back.order == order and np.allclose(back.predict(boxes[:5], labels[:5]), reg.predict(boxes[:5], labels[:5]))
+    assert errs[2] < 0.3 * errs[1], errs
+    assert M.PositionRegressor.from_dict({"coef": {"global": [[0, 0]] * 5}}).order == 1  # old checkpoints
 
 
 # ----------------------------------------------------------------------------- checkpoints
