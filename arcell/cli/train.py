@@ -25,6 +25,8 @@ def add_arguments(p) -> None:
     p.add_argument("--width", type=int, default=16, help="detector width multiplier")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto (CUDA when present)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                   help="auto: bf16 autocast where the CPU (AMX / AVX512-BF16) or GPU runs bf16 natively")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -65,7 +67,8 @@ def run(args) -> int:
     try:
         cfg = TrainConfig(minutes=minutes, max_steps=args.steps, seed=args.seed, batch=args.batch, lr=args.lr,
                           width=args.width, sim_fresh=args.sim_fresh, sim_workers=args.sim_workers,
-                          sim_fraction=args.sim_fraction, device=args.device, threads=args.threads)
+                          sim_fraction=args.sim_fraction, device=args.device, threads=args.threads,
+                          precision=args.precision)
     except ValueError as exc:
         print(f"arcell train: {exc}", file=sys.stderr)
         return 2

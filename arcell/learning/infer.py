@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +34,31 @@ def pick_device(device: str | None = None) -> torch.device:
     if device in (None, "", "auto"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(device)
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether bf16 matmuls / convolutions run natively (faster than fp32) on ``device``."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    cpu = getattr(torch, "cpu", None)
+    for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
+        fn = getattr(cpu, probe, None)
+        try:
+            if fn is not None and fn():
+                return True
+        except RuntimeError:
+            pass
+    return False
+
+
+def autocast(device: torch.device, precision: str = "auto"):
+    """(context, used): bf16 autocast for training (weights and the optimiser stay fp32) or a no-op.
+
+    precision 'auto' uses bf16 where it runs natively (:func:`native_bf16`): about 3x per detector
+    step on an AMX CPU; elsewhere fp32, since emulated bf16 is slower than fp32.
+    """
+    use = precision == "bf16" or (precision == "auto" and native_bf16(device))
+    return (torch.autocast(device.type, dtype=torch.bfloat16) if use else contextlib.nullcontext()), use
 
 
 class Detector:

@@ -15,7 +15,7 @@ import torch
 
 from arcell.learning.checkpoint import save_checkpoint
 from arcell.learning.data import CocoDataset, SimSource, orientation_crops, to_input
-from arcell.learning.infer import pick_device
+from arcell.learning.infer import autocast, pick_device
 from arcell.learning.models import (
     CenterNet,
     DetectorConfig,
@@ -48,6 +48,7 @@ class TrainConfig:
     sim_fraction: float = 0.7  # share of a batch drawn from the simulator when a dataset is given too
     buffer: int = 384
     device: str = "auto"
+    precision: str = "auto"  # auto: bf16 autocast where the CPU has native bf16 (AMX / AVX512-BF16) or on CUDA
     threads: int = 0  # 0: leave torch's default
     checkpoint_every_s: float = 60.0
     sim_scene: tuple[tuple[str, object], ...] = ()  # SceneConfig overrides for the sim workers
@@ -59,6 +60,8 @@ class TrainConfig:
             raise ValueError("batch must be >= 1 and orientation_batch >= 0")
         if not 0.0 <= self.sim_fraction <= 1.0:
             raise ValueError("sim_fraction must be in [0, 1]")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"precision must be auto, fp32 or bf16, not {self.precision!r}")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -115,8 +118,12 @@ def train(dataset: str | Path | None, out: str | Path, config: TrainConfig = Tra
 
 
 def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
-    net = CenterNet(len(classes), DetectorConfig(width=config.width)).to(device)
-    ori = OrientationNet(len(classes), width=config.orientation_width).to(device)
+    # channels_last: oneDNN's fast convolution layout on CPU (about 1.4x per step here), fine on CUDA
+    fmt = torch.channels_last
+    net = CenterNet(len(classes), DetectorConfig(width=config.width)).to(device, memory_format=fmt)
+    ori = OrientationNet(len(classes), width=config.orientation_width).to(device, memory_format=fmt)
+    amp, bf16 = autocast(device, config.precision)
+    log.info("training on %s, %s", device, "bf16 autocast" if bf16 else "fp32")
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     opt_o = torch.optim.AdamW(ori.parameters(), lr=config.lr * 0.5, weight_decay=config.weight_decay)
     budget = config.minutes * 60.0 if config.minutes > 0 else math.inf
@@ -141,8 +148,8 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
         return {
             "classes": list(classes),
             "detector_config": DetectorConfig(width=config.width).to_dict(),
-            "detector": {k: v.detach().cpu() for k, v in net.state_dict().items()},
-            "orientation": {k: v.detach().cpu() for k, v in ori.state_dict().items()},
+            "detector": {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()},
+            "orientation": {k: v.detach().cpu().contiguous() for k, v in ori.state_dict().items()},
             "orientation_width": config.orientation_width,
             "position": _fit_position(records).to_dict(),
             "position_image_size": list(size) if size else None,
@@ -172,10 +179,12 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
             g["lr"] = config.lr * 0.5 * f
         # --- detector step
         imgs, boxes, labels = zip(*(to_input(s, rng) for s in samples))
-        x = to_tensor(np.stack(imgs)).to(device)
+        x = to_tensor(np.stack(imgs)).to(device, memory_format=fmt)
         tgt = {k: v.to(device) for k, v in gaussian_targets(list(boxes), list(labels), len(classes)).items()}
         net.train()
-        loss, parts = centernet_loss(net(x), tgt)
+        with amp:
+            pred = net(x)
+        loss, parts = centernet_loss({k: v.float() for k, v in pred.items()}, tgt)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
@@ -193,8 +202,10 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
             if len(crops):
                 pick = rng.permutation(len(crops))[:config.orientation_batch]
                 ori.train()
-                logits = ori(to_tensor(crops[pick]).to(device), torch.as_tensor(clabels[pick], device=device))
-                lo = torch.nn.functional.cross_entropy(logits, torch.as_tensor(cbins[pick], device=device))
+                with amp:
+                    logits = ori(to_tensor(crops[pick]).to(device, memory_format=fmt),
+                                 torch.as_tensor(clabels[pick], device=device))
+                lo = torch.nn.functional.cross_entropy(logits.float(), torch.as_tensor(cbins[pick], device=device))
                 opt_o.zero_grad(set_to_none=True)
                 lo.backward()
                 opt_o.step()
@@ -214,7 +225,7 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
     wall = time.monotonic() - t0
     log.info("trained %d steps in %.0f s (%d fresh sim frames) -> %s", step, wall, seen_fresh, out)
     return {"checkpoint": str(out), "steps": step, "seconds": wall, "sim_frames": seen_fresh,
-            "final_loss": ema, "classes": list(classes), "device": str(device)}
+            "final_loss": ema, "classes": list(classes), "device": str(device), "bf16": bf16}
 
 
 def save_untrained(path: str | Path, classes: list[str], width: int = 8, orientation_width: int = 8,

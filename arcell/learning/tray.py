@@ -36,6 +36,7 @@ import torch
 
 from arcell.learning.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from arcell.learning.data import color_jitter
+from arcell.learning.infer import autocast
 from arcell.learning.models import (
     CenterNet,
     DetectorConfig,
@@ -373,7 +374,9 @@ def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfi
     finally:
         scene.close()
     render_s = time.monotonic() - t0
-    net = CenterNet(len(classes), DetectorConfig(width=config.width, head=2 * config.width))
+    fmt = torch.channels_last  # oneDNN's fast layout; with bf16 where native (arcell.learning.infer.autocast)
+    net = CenterNet(len(classes), DetectorConfig(width=config.width, head=2 * config.width)).to(memory_format=fmt)
+    amp, _bf16 = autocast(torch.device("cpu"))
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=1e-4)
     train_budget = max(config.budget_s - render_s, 10.0)
     t1 = time.monotonic()
@@ -397,7 +400,9 @@ def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfi
             boxes.append(b)
             labels.append(lab)
         tgt = gaussian_targets(boxes, labels, len(classes), size=config.input_size)
-        loss, parts = centernet_loss(net(to_tensor(np.stack(imgs))), tgt)
+        with amp:
+            pred = net(to_tensor(np.stack(imgs)).contiguous(memory_format=fmt))
+        loss, parts = centernet_loss({k: v.float() for k, v in pred.items()}, tgt)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
@@ -413,11 +418,11 @@ def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfi
         "train_camera_pose": np.asarray(T_cam).tolist(), "train_image_wh": list(cam_wh),
         "centre_height": {classes[k]: float(np.median(v)) for k, v in heights.items()},
         "config": asdict(config), "frames": len(frames), "steps": step, "render_s": render_s, "seconds": wall,
-        "final_loss": ema,
+        "final_loss": ema, "bf16": _bf16,
     }
     save_checkpoint(out, {
         "classes": classes, "detector_config": DetectorConfig(width=config.width, head=2 * config.width).to_dict(),
-        "detector": {k: v.detach().cpu() for k, v in net.state_dict().items()}, "orientation": None,
+        "detector": {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}, "orientation": None,
         "position": None, "position_image_size": None, "tray": meta})
     if config.threads > 0:
         torch.set_num_threads(old_threads)
