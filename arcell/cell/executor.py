@@ -66,6 +66,7 @@ class ExecParams:
     free_speed: float = 0.25
     insert_speed: float = 0.04
     grasp_depth: float = 0.012
+    arm_hold_lift: float = 0.02  # how far the holding arm lifts an assembly the jig cannot hold
     settle_s: float = 0.25
     tolerance_mm: float = 2.0
     tolerance_deg: float = 2.0
@@ -312,11 +313,20 @@ class Executor:
             self.port.primitive("release_from_tray", part=grip)
             self.state.arm_hold = False
         else:
+            # The arm lifts it clear of the bed, vented: a bed that froze only some members (not the
+            # base) or pushed on the others would fight the arm's hold and pull fastened parts out of place.
+            self.port.vacuum(False)
+            members = list(self.state.members)
+            up = asm.translation([0.0, 0.0, self.p.arm_hold_lift])
+            now = self.port.part_poses(members)
+            self.port.primitive("place_all", poses={m: up @ now[m] for m in members}, grip=grip)
+            self.port.wait(self.p.settle_s)
             self.state.arm_hold = True
             self.state.arm_hold_part = grip
             rec.arm_hold = True
             rec.note = (rec.note + "; " if rec.note else "") + (
-                f"the jig cannot hold {base} in this posture: the {self.p.camera_arm} arm holds the assembly (scripted)")
+                f"the jig cannot hold {base} in this posture: the {self.p.camera_arm} arm holds the assembly "
+                f"{self.p.arm_hold_lift * 1000:.0f} mm above the jig (scripted)")
 
     def _hold_part(self, members: list[str] | None = None) -> str:
         """The member the holding arm grasps: the heaviest (the load does not hang on a small part)."""
