@@ -22,7 +22,7 @@ import rclpy
 from diagnostic_msgs.srv import AddDiagnostics
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
@@ -78,7 +78,9 @@ class CellLink:
         self.traj_pubs = {a: n.create_publisher(JointTrajectory, names.arm_trajectory_topic(a), names.QOS_COMMAND)
                           for a in names.ARMS}
         self._clients: dict[tuple[str, str], object] = {}
-        self.executor = MultiThreadedExecutor(num_threads=3, context=self.context)
+        # every callback here only stores a message: one thread answers service responses fastest
+        # (a multi-threaded executor doubled the round trip of a /cell/command call under /clock traffic)
+        self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(n)
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
@@ -286,4 +288,4 @@ class RosPort:
         self.link.wait_sim(max(seconds, 1.0 / self.hz))
 
     def home(self, arm):
-        return True
+        return self.move(arm, np.asarray(self.link.cmd("home_pose", arm=arm)["pose"], dtype=float))

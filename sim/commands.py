@@ -19,7 +19,7 @@ from sim.assembly import Assembly
 from sim.cell import Cell, as_pose
 from sim.names import CAMERAS
 
-OPS_QUERY = ("part_pose", "part_poses", "ee_pose", "in_hand", "jig_top", "tray_slot", "tray_slots", "grasped", "held_parts", "part_ids",
+OPS_QUERY = ("part_pose", "part_poses", "ee_pose", "home_pose", "in_hand", "jig_top", "tray_slot", "tray_slots", "grasped", "held_parts", "part_ids",
              "plan_move", "arm_status", "camera", "sim_time", "snapshot")
 OPS_PRIMITIVE = ("hold_in_tray", "release_from_tray", "set_base", "join", "fasten", "unfasten", "forget",
                  "set_arm_contact", "settle_grip", "unsettle_grip", "place", "place_all", "rebase", "spawn", "reset_assembly")
@@ -136,6 +136,8 @@ class CommandServer:
             return {"pose": c.part_pose(self._part(req)).tolist()}
         if op == "ee_pose":
             return {"pose": c.ee_pose(self._arm(req)).tolist()}
+        if op == "home_pose":  # grasp-frame pose of the arm's home joints
+            return {"pose": c.fk(self._arm(req), c.params.arm_home).tolist()}
         if op == "part_poses":  # every part at the same instant
             return {"poses": {pid: c.part_pose(pid).tolist() for pid in c.part_ids()}}
         if op == "in_hand":  # hand and part at the same instant: the part's pose in the grasp frame

@@ -68,6 +68,7 @@ class ExecParams:
     grasp_depth: float = 0.012
     arm_hold_lift: float = 0.02  # how far the holding arm lifts an assembly the jig cannot hold
     settle_s: float = 0.25
+    rest_s: float = 2.0  # longest wait for the assembly to come to rest before a step's error is judged
     tolerance_mm: float = 2.0
     tolerance_deg: float = 2.0
     correct_mm: float = 0.3  # at the seat: a larger in-hand slip gets one corrective move
@@ -412,7 +413,9 @@ class Executor:
             self._refix({"rotation": self.state.rotation.tolist(), "fixed_parts": list(self.state.fixed),
                          "up": "same"}, rec)
         if part_id in self._known_parts():
-            rec.position_error_mm, rec.angle_error_deg = self.part_error(part_id)
+            # the arm goes home first: hovering over a tall assembly its wrist links can lean on it
+            self.port.home(self.p.assembly_arm)
+            rec.position_error_mm, rec.angle_error_deg = self._error_at_rest(part_id)
             if rec.success and (rec.position_error_mm > self.p.tolerance_mm or rec.angle_error_deg > self.p.tolerance_deg):
                 rec.success = False
                 rec.note = (rec.note + "; " if rec.note else "") + "outside 2 mm / 2 deg"
@@ -420,6 +423,18 @@ class Executor:
         if self.frame:
             rec.frame = self.frame(f"step_{index:02d}_{part_id}")
         return rec
+
+    def _error_at_rest(self, part_id: str) -> tuple[float, float]:
+        """The step's pose error once the assembly has stopped rocking on the soft bed after the
+        insertion (re-measured every settle_s until it changes by < 0.05 mm / 0.05 deg, at most rest_s)."""
+        e = self.part_error(part_id)
+        for _ in range(max(1, int(round(self.p.rest_s / self.p.settle_s)))):
+            self.port.wait(self.p.settle_s)
+            e2 = self.part_error(part_id)
+            if abs(e2[0] - e[0]) < 0.05 and abs(e2[1] - e[1]) < 0.05:
+                return e2
+            e = e2
+        return e
 
     def _known_parts(self) -> set[str]:
         getter = getattr(self.port, "part_ids", None)
