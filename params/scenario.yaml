@@ -3,6 +3,7 @@ scenario:
   ros__parameters:
     camera_rate_hz: 0.5        # cell camera rate while assembling (the bag records the overhead camera)
     real_time: false           # physics flat out; every camera tick still rendered
+    clock_rate_hz: 25.0        # /clock per sim second (100 flat out floods every client)
     plan_timeout_s: 180.0
     detector_budget_s: 240.0   # tray detector training budget when none is cached for the product
     detector_cache: cache/detectors

@@ -68,6 +68,8 @@ class ScenarioParams:
                                 default=0.5)
     real_time: bool = doc("pace physics to the wall clock (false: flat out, every camera tick rendered)",
                           default=False)
+    clock_rate_hz: float = doc("cell /clock rate (sim time) while assembling: flat out, 100 Hz sim is ~600 "
+                               "messages per wall second that every client must take in", default=25.0)
     plan_timeout_s: float = doc("longest wait for the planners' latched plans", default=180.0)
     detector_budget_s: float = doc("training budget of the tray detector when none is cached", default=240.0)
     detector_cache: str = doc("folder of cached tray detectors (keyed by product content)", default="cache/detectors")
@@ -111,7 +113,8 @@ def prepare(name: str, specs, args):
     extra = {
         "sequence_planner": ["-p", f"product:={spec.product}"],
         "recorder": ["-p", f"output:={run_dir / 'bag'}", "-p", f"topics:={_ros_list(P.record_topics)}"],
-        "cell_sim": ["-p", f"camera_rate_hz:={P.camera_rate_hz}", "-p", f"real_time:={str(P.real_time).lower()}"],
+        "cell_sim": ["-p", f"camera_rate_hz:={P.camera_rate_hz}", "-p", f"real_time:={str(P.real_time).lower()}",
+                     "-p", f"clock_rate_hz:={P.clock_rate_hz}"],
     }
     return [dataclasses.replace(s, ros_args=(*s.ros_args, *extra.get(s.name, ()))) for s in specs]
 
