@@ -23,6 +23,8 @@ def add_arguments(p) -> None:
     p.add_argument("--batch", type=int, default=12)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--width", type=int, default=16, help="detector width multiplier")
+    p.add_argument("--orientation-batch", type=int, default=None,
+                   help="azimuth-classifier crops per step (default: TrainConfig's)")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto (CUDA when present)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
@@ -68,7 +70,8 @@ def run(args) -> int:
         cfg = TrainConfig(minutes=minutes, max_steps=args.steps, seed=args.seed, batch=args.batch, lr=args.lr,
                           width=args.width, sim_fresh=args.sim_fresh, sim_workers=args.sim_workers,
                           sim_fraction=args.sim_fraction, device=args.device, threads=args.threads,
-                          precision=args.precision)
+                          precision=args.precision,
+                          **({"orientation_batch": args.orientation_batch} if args.orientation_batch is not None else {}))
     except ValueError as exc:
         print(f"arcell train: {exc}", file=sys.stderr)
         return 2
