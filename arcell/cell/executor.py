@@ -67,6 +67,7 @@ class ExecParams:
     insert_speed: float = 0.04
     grasp_depth: float = 0.012
     arm_hold_lift: float = 0.02  # how far the holding arm lifts an assembly the jig cannot hold
+    jig_radius: float = 0.08  # the jig bed's radius (sim.params.CellParams.jig_radius)
     settle_s: float = 0.25
     rest_s: float = 2.0  # longest wait for the assembly to come to rest before a step's error is judged
     tolerance_mm: float = 2.0
@@ -314,20 +315,43 @@ class Executor:
             self.port.primitive("release_from_tray", part=grip)
             self.state.arm_hold = False
         else:
-            # The arm lifts it clear of the bed, vented: a bed that froze only some members (not the
-            # base) or pushed on the others would fight the arm's hold and pull fastened parts out of place.
-            self.port.vacuum(False)
-            members = list(self.state.members)
-            up = asm.translation([0.0, 0.0, self.p.arm_hold_lift])
-            now = self.port.part_poses(members)
-            self.port.primitive("place_all", poses={m: up @ now[m] for m in members}, grip=grip)
-            self.port.wait(self.p.settle_s)
-            self.state.arm_hold = True
-            self.state.arm_hold_part = grip
-            rec.arm_hold = True
-            rec.note = (rec.note + "; " if rec.note else "") + (
-                f"the jig cannot hold {base} in this posture: the {self.p.camera_arm} arm holds the assembly "
-                f"{self.p.arm_hold_lift * 1000:.0f} mm above the jig (scripted)")
+            self._arm_lift(rec, self.p.arm_hold_lift, f"the jig cannot hold {base} in this posture")
+
+    def _arm_lift(self, rec: StepRecord, lift: float, why: str) -> None:
+        """The camera arm holds the assembly ``lift`` above the jig, vented (scripted: a fixed constraint
+        on the heaviest member). A bed that froze only some members, or pushed on the others, would
+        fight the arm's hold and pull fastened parts out of place."""
+        grip = self._hold_part()
+        self.port.vacuum(False)
+        members = list(self.state.members)
+        up = asm.translation([0.0, 0.0, lift])
+        now = self.port.part_poses(members)
+        self.port.primitive("place_all", poses={m: up @ now[m] for m in members}, grip=grip)
+        self.port.wait(self.p.settle_s)
+        self.state.arm_hold = True
+        self.state.arm_hold_part = grip
+        rec.arm_hold = True
+        rec.note = (rec.note + "; " if rec.note else "") + (
+            f"{why}: the {self.p.camera_arm} arm holds the assembly {lift * 1000:.0f} mm above the jig (scripted)")
+
+    def _protrusion(self, part_id: str, target: np.ndarray) -> float:
+        """How far (m) the part at ``target`` reaches into the jig's bed, over the bed's footprint: below
+        the assembly's lowest point there, or below the bed's surface when the assembly is held above it
+        (Algorithm 1 does not model the bed: a long shaft inserted downwards hits it)."""
+        top = self.port.jig_top()
+        radius = self.p.jig_radius
+
+        def over_bed(v: np.ndarray) -> np.ndarray:
+            return v[np.linalg.norm(v[:, :2] - top[:2, 3], axis=1) < radius]
+
+        now = self.port.part_poses(self.state.members)
+        low = float(top[2, 3])
+        for m in self.state.members:
+            v = over_bed(self.product.part(m).mesh.vertices @ now[m][:3, :3].T + now[m][:3, 3])
+            if len(v):
+                low = min(low, float(v[:, 2].min()))
+        v = over_bed(self.product.part(part_id).mesh.vertices @ target[:3, :3].T + target[:3, 3])
+        return low - float(v[:, 2].min()) if len(v) else 0.0
 
     def _hold_part(self, members: list[str] | None = None) -> str:
         """The member the holding arm grasps: the heaviest (the load does not hang on a small part)."""
@@ -402,8 +426,15 @@ class Executor:
             elif d_world[2] > -0.9:
                 # the fixing plan turns every motion to point down; one that does not is scripted
                 self._scripted_place(part_id, target, rec, f"direction {direction} is not downward in this posture")
-            elif not self._pick_and_place(part_id, target, rec):
-                self._scripted_place(part_id, target, rec, rec.note or "not graspable")
+            else:
+                below = self._protrusion(part_id, target)
+                if below > 0.001:
+                    self._arm_lift(rec, below + self.p.arm_hold_lift,
+                                   f"{part_id} reaches {below * 1000:.0f} mm below the assembly into the bed")
+                    self._refresh_product_frame()
+                    target = asm.part_target(self.product, part_id, self.state.T_world_product)
+                if not self._pick_and_place(part_id, target, rec):
+                    self._scripted_place(part_id, target, rec, rec.note or "not graspable")
             if part_id in self._known_parts():
                 self.state.members.append(part_id)
         held = self.port.vacuum(True)
