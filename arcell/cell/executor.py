@@ -197,7 +197,21 @@ class Executor:
                 self.port.spawn(part_id, self.mesh_files[part_id], asm.translation([0, 0, 0.003]) @ target)
             rec.success = False
             return True
-        return self._insert(part_id, target, rec, join)
+        if self._insert(part_id, target, rec, join) != "jig_let_go":
+            return True
+        # the jig let go under the insertion: fix the assembly again, the camera arm holds it, retry once
+        rec.jig_lost = True
+        self._refix({"rotation": self.state.rotation.tolist(), "fixed_parts": list(self.state.fixed), "up": "same"},
+                    rec)
+        if not self.state.arm_hold:
+            self._arm_lift(rec, self.p.arm_hold_lift, "the jig let go under the insertion")
+        self._refresh_product_frame()
+        target = asm.part_target(self.product, part_id, self.state.T_world_product)
+        if not self._pick(part_id, R_world, rec):
+            self._scripted_place(part_id, target, rec, "after the jig let go and the grasp failed", success=False)
+            return True
+        self._insert(part_id, target, rec, join)  # the arm holds now: the jig cannot let go again
+        return True
 
     def _pick(self, part_id: str, R_world: np.ndarray, rec: StepRecord) -> bool:
         arm = self.p.assembly_arm
@@ -230,7 +244,9 @@ class Executor:
         self._pre = pre
         return True
 
-    def _insert(self, part_id: str, target: np.ndarray, rec: StepRecord, join: bool) -> bool:
+    def _insert(self, part_id: str, target: np.ndarray, rec: StepRecord, join: bool) -> bool | str:
+        """Bring the grasped part to ``target`` and fasten it. True, or "jig_let_go" when the jig lost the
+        assembly under the push (nothing fastened, the part removed: the caller re-fixes and retries)."""
         arm = self.p.assembly_arm
         pre = self._pre
         ok = True
@@ -259,6 +275,16 @@ class Executor:
             if e_mm > 5.0 or e_deg > 10.0:  # not a slip in the grasp: leave it to the error check
                 rec.note = (rec.note + "; " if rec.note else "") + f"off by {e_mm:.1f} mm / {e_deg:.1f} deg at the seat"
                 e_mm = e_deg = 0.0
+        if join and not self.state.arm_hold and self.state.members[0] not in self.port.vacuum(True):
+            # the push broke the jig's hold (a tall stance): back out before anything is fastened
+            rec.note = (rec.note + "; " if rec.note else "") + "the jig let go under the insertion"
+            self.port.gripper(arm, False)
+            self.port.move(arm, above @ Th, linear=True, speed=self.p.free_speed / 2)
+            self.port.primitive("unsettle_grip", arm=arm, part=part_id)
+            self.port.primitive("set_arm_contact", arm=arm, enabled=True)
+            self.port.primitive("forget", part=part_id)
+            self.port.remove(part_id)
+            return "jig_let_go"
         if e_mm > self.p.correct_mm or e_deg > self.p.correct_deg:
             self.port.move(arm, Th2, linear=True, speed=self.p.insert_speed / 2)
             self.port.wait(self.p.settle_s)
@@ -384,12 +410,15 @@ class Executor:
         self.port.wait(0.5)
         self.port.vacuum(True)
         self.port.wait(self.p.settle_s)
+        self._unhold()
+        self.port.vacuum(False)
+        # measured after venting: freed from the bed's hold, the new base springs back a little (1.4 deg on
+        # belt_drive's motor), and the sub-assembly is placed on it as it lies now
+        self.port.wait(self.p.settle_s)
         T_wp = self.port.part_pose(part_id) @ np.linalg.inv(self.product.part(part_id).pose)
         parked = self.port.part_poses(members)
         T_sub = parked[members[0]] @ np.linalg.inv(self.product.part(members[0]).pose)
         move = T_wp @ np.linalg.inv(T_sub)  # rigid: the sub-assembly keeps its errors
-        self._unhold()
-        self.port.vacuum(False)
         # down onto the new base, every member fastened to the hub (the heaviest part)
         self.port.primitive("rebase", part=part_id, poses={m: move @ parked[m] for m in members},
                             grip=self._hold_part([part_id, *members]))
