@@ -11,8 +11,8 @@ scenario:
     chaos_first_after_s: 3.0
     chaos_interval_s: 8.0
     collect: true              # short collection of the product's distinct parts on the rotating stage (radar charts)
-    collect_max_parts: 12      # distinct parts collected (identical meshes once)
-    collect_budget_s: 90.0     # no further part is started after this many seconds
+    collect_max_parts: 40      # distinct parts collected (identical meshes once): all of belt_drive's 25
+    collect_budget_s: 180.0    # no further part is started after this many seconds
     collect_cache: cache/collections
     record_topics:
       - /clock

@@ -82,8 +82,8 @@ class ScenarioParams:
     chaos_interval_s: float = doc("--chaos: seconds between a recovery and the next kill", default=8.0)
     collect: bool = doc("short collection session of the product's distinct parts on the rotating stage "
                         "(COCO set + coverage radar charts; cached per product)", default=True)
-    collect_max_parts: int = doc("distinct parts (identical meshes count once) the collection covers", default=12)
-    collect_budget_s: float = doc("wall seconds after which the collection starts no further part", default=90.0)
+    collect_max_parts: int = doc("distinct parts (identical meshes count once) the collection covers", default=40)
+    collect_budget_s: float = doc("wall seconds after which the collection starts no further part", default=180.0)
     collect_cache: str = doc("folder of cached collections (keyed by product content)", default="cache/collections")
 
 
