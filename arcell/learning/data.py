@@ -331,7 +331,7 @@ def resolve_dataset(spec: str, cache_dir: str | Path = "runs/sim_sets") -> Path:
     written once into ``cache_dir`` and reused."""
     if not spec.startswith("sim:"):
         return Path(spec)
-    from arcell.learning.synth import SceneConfig, write_coco
+    from arcell.learning.synth import SceneConfig, objects_hash, write_coco
 
     parts = spec.split(":")
     try:
@@ -340,7 +340,7 @@ def resolve_dataset(spec: str, cache_dir: str | Path = "runs/sim_sets") -> Path:
     except (IndexError, ValueError):
         raise ValueError(f"dataset spec {spec!r}: expected sim:N[:SEED[:LIGHT]]") from None
     light = parts[3] if len(parts) > 3 else "test"
-    out = Path(cache_dir) / f"sim_{n}_{seed}_{light}"
+    out = Path(cache_dir) / f"sim_{n}_{seed}_{light}_{objects_hash()}"
     if not (out / "annotations.json").is_file():
         write_coco(out, n, seed, SceneConfig(light=light))
     return out

@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 # bottom centre on the table, z up, x = azimuth 0. Shapes: ("box", half extents) or ("cyl", (r, length)).
 _WHITE = (0.92, 0.92, 0.9, 1)
 OBJECTS: dict[str, list[tuple]] = {
-    "PB-A": [  # tall round bottle, blue label facing +x, offset cap
+    "PB-A": [  # tall round bottle, blue label facing +x (the only azimuth cue: hidden from behind)
         ("cyl", (0.032, 0.15), (0, 0, 0.075), (0.75, 0.85, 0.95, 1)),
         ("cyl", (0.022, 0.04), (0, 0, 0.17), (0.75, 0.85, 0.95, 1)),
         ("cyl", (0.014, 0.02), (0.0, 0, 0.2), (0.1, 0.5, 0.1, 1)),
@@ -54,6 +54,13 @@ OBJECTS: dict[str, list[tuple]] = {
     ],
 }
 CLASSES = tuple(OBJECTS)
+
+
+def objects_hash() -> str:
+    """Short hash of the object shapes: cached synthetic sets are keyed by it (a shape change makes new ones)."""
+    import hashlib
+
+    return hashlib.sha1(json.dumps(OBJECTS, sort_keys=True).encode()).hexdigest()[:8]
 
 # Table area where objects stand (table frame, m): the 24 positions of §2.3.1 span this area.
 TABLE_X = (-0.2, 0.2)
