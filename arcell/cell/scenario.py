@@ -331,6 +331,7 @@ def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run
     t0 = time.monotonic()
     n_before = len(link.assembly_plans)
     plan, asked, rejected = None, False, []
+    replan_called, replan_msg = False, None
     t_end = time.monotonic() + P.plan_timeout_s
     # the planner may be down (restarting after a crash) and a restarted one starts with its old product:
     # set the parameter until a plan for the variant arrives
@@ -343,6 +344,13 @@ def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run
         if rejected:
             report.surprise = {"variant": variant, "error": rejected}
             return None
+        if asked and not replan_called:
+            # the replanning service (std_srvs/Trigger), as `arcell replan` or `ros2 service call` would:
+            # it answers once the new plan is published (the parameter's watch would also replan, later)
+            try:
+                replan_called, replan_msg = link.trigger("/sequence_planner/replan", timeout=60.0)
+            except Exception as exc:  # noqa: BLE001 - a planner that is restarting: the loop asks again
+                log.warning("the planner's replan service failed (%s); trying again", exc)
         plan = _wait_for(lambda: next((p for p in link.assembly_plans[n_before:] if p.get("product") == variant),
                                       None), 20.0 if asked else 2.0)
     if plan is None:
@@ -361,7 +369,8 @@ def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run
     report.fixing_plans["after_surprise"] = fixing
     report.surprise = {"variant": variant, "swapped_parts": changed, "after_step": len(placed),
                        "replan_s": round(t_plan, 3), "fixing_plan_s": round(t_fix, 3),
-                       "planner_timing_s": plan.get("timing_s"), "placed_kept": placed}
+                       "planner_timing_s": plan.get("timing_s"), "placed_kept": placed,
+                       "replan_service": replan_msg if replan_called else "not answered (the parameter's watch replanned)"}
     print(f"arcell up: surprise part: {changed} of {variant}; replanned in {t_plan:.2f} s", flush=True)
     return product, list(zip(order, dirs)), fixing["steps"]
 

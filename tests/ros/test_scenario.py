@@ -80,6 +80,7 @@ def test_surprise_part_replans_the_rest(run):
     sp = report["surprise"]
     assert sp["variant"] == "case_study_1_long_pin" and sp["swapped_parts"] == ["p4"]
     assert sp["replan_s"] > 0
+    assert isinstance(sp["replan_service"], str) and sp["replan_service"]  # ~/replan's answer (or why none)
     assert report["plans"]["after_surprise"]["product"] == "case_study_1_long_pin"
     after = [s for s in report["steps"] if s["plan"] == "after_surprise"]
     assert after and all(s["index"] >= sp["after_step"] for s in after)
