@@ -150,6 +150,9 @@ def _load_cached(folder: Path) -> dict | None:
         if summary.get("format") != FORMAT or not (folder / "annotations.json").is_file() \
                 or not all((folder / n).is_file() for n in summary.get("chart_files", [])):
             raise ValueError("incomplete cache folder")
+        if (summary.get("skipped") or {}).get("budget"):
+            # a session the time budget cut short is kept for its run, not reused: the next run collects again
+            raise ValueError(f"{len(summary['skipped']['budget'])} part(s) were left out for time")
         return summary
     except (OSError, ValueError) as exc:
         log.warning("cached collection %s unusable (%s); collecting again", folder, exc)

@@ -80,3 +80,12 @@ def test_a_failed_collection_is_a_note_not_an_abort(tmp_path):
     r = rpt.RunReport(product="case_study_1", started="now")
     scenario._collect("case_study_1", r, tmp_path, P, supervisor=None)
     assert "ValueError" in r.coverage["error"] and r.notes and r.notes[0].startswith("collection failed")
+
+
+def test_a_session_cut_short_by_the_budget_is_not_reused(product, tmp_path):
+    s = cp.collect_product(product, tmp_path / "cache", tmp_path / "run1", max_parts=2, max_frames=6,
+                           params=_tiny(), budget_s=1e-3)
+    assert s["skipped"]["budget"] == ["p1", "p2"], s["skipped"]  # the budget ran out before the first part
+    again = cp.collect_product(product, tmp_path / "cache", tmp_path / "run2", max_parts=2, max_frames=6,
+                               params=_tiny(), budget_s=1e-3)
+    assert not again["cached"]  # collected again, not the partial set
