@@ -75,12 +75,12 @@ def test_command_server_queries_primitives_and_bad_input(tmp_path):
         cell.close()
 
 
-def test_motor_plate_bolts_assembled_in_process_within_tolerance(tmp_path):
-    """Plan -> repair -> Algorithm 1 -> the arms, in-process: every part within 2 mm / 2 deg at the end."""
+def _assemble_in_process(name: str, tmp_path):
+    """Plan -> repair -> Algorithm 1 -> the arms on an in-process cell: (product, step records, final errors)."""
     from arcell.planning.planner import plan_product, plan_to_dict
     from sim.cell import Cell
 
-    product, meshes = _export("motor_plate_bolts", tmp_path / "p")
+    product, meshes = _export(name, tmp_path / "p")
     plan = plan_to_dict(plan_product(product))
     order, dirs, _, fixing = _execution_plan(product, plan, [])
     cell = Cell()
@@ -93,6 +93,12 @@ def test_motor_plate_bolts_assembled_in_process_within_tolerance(tmp_path):
     finally:
         cell.close()
     assert sorted(final) == sorted(product.ids)
+    return product, recs, final
+
+
+def test_motor_plate_bolts_assembled_in_process_within_tolerance(tmp_path):
+    """Plan -> repair -> Algorithm 1 -> the arms, in-process: every part within 2 mm / 2 deg at the end."""
+    _, recs, final = _assemble_in_process("motor_plate_bolts", tmp_path)
     for part, (mm, deg) in final.items():
         assert mm <= 2.0 and deg <= 2.0, (part, mm, deg, [r.note for r in recs])
     assert all(r.success for r in recs), [(r.part, r.note) for r in recs]
@@ -102,22 +108,7 @@ def test_motor_plate_bolts_assembled_in_process_within_tolerance(tmp_path):
 def test_belt_drive_long_shaft_assembled_in_process_within_tolerance(tmp_path):
     """33 parts with re-fixes, new bases, the belt, arm holds and the long shaft that would reach into
     the jig's bed in Algorithm 1's posture: every step passes, every part within 2 mm / 2 deg."""
-    from arcell.planning.planner import plan_product, plan_to_dict
-    from sim.cell import Cell
-
-    product, meshes = _export("belt_drive_long_shaft", tmp_path / "p")
-    plan = plan_to_dict(plan_product(product))
-    order, dirs, _, fixing = _execution_plan(product, plan, [])
-    cell = Cell()
-    try:
-        ex = Executor(DirectPort(cell), product, meshes)
-        recs = [ex.start(order[0], fixing["steps"][0])]
-        for k in range(1, len(order)):
-            recs.append(ex.step(k, order[k], dirs[k], fixing["steps"][k - 1]))
-        final = ex.final_errors()
-    finally:
-        cell.close()
-    assert sorted(final) == sorted(product.ids)
+    _, recs, final = _assemble_in_process("belt_drive_long_shaft", tmp_path)
     bad = {p: e for p, e in final.items() if e[0] > 2.0 or e[1] > 2.0}
     assert not bad, (bad, [(r.part, r.note) for r in recs if not r.success])
     assert all(r.success for r in recs), [(r.part, r.note) for r in recs if not r.success]
