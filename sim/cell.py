@@ -478,35 +478,47 @@ class Cell:
             for j, (pos_j, vel_j) in zip(a.joints, saved):
                 c.resetJointState(a.body, j, pos_j, vel_j)
 
-    def move_arm_to(self, arm: str, T_world_ee, steps: int | None = None, tol: float = 0.005) -> bool:
-        """IK to T_world_ee (4, 4), move there at arm_max_speed and step until reached; True when within tol m."""
-        T = as_pose(T_world_ee, "T_world_ee")
-        q = self.arm_ik(arm, T, q_seed=self.arm_positions(arm))
-        dist = float(np.max(np.abs(q - self.arm_positions(arm))))
-        duration = dist / self.params.arm_max_speed + 0.05
-        self.follow_trajectory(arm, self.arms[arm].joint_names, [q], [duration])
-        return self._settle(arm, T, duration, steps, tol)
+    def plan_path(self, arm: str, T_world_ee, linear: bool = False, speed: float = 0.05,
+                  step_m: float = 0.005) -> tuple[np.ndarray, np.ndarray]:
+        """Joint path to T_world_ee (4, 4) from the arm's current joints: (k, 7) positions, (k,) times from now.
 
-    def move_arm_linear(self, arm: str, T_world_ee, speed: float = 0.05, steps: int | None = None,
-                        tol: float = 0.005) -> bool:
-        """Move the grasp target along a straight line (constant orientation of the target) at speed m/s."""
+        Joint-space: one waypoint at the IK solution, timed by the arm's maximum joint speed.
+        linear: IK every ``step_m`` along the straight line of the grasp target (constant orientation),
+        each seeded by the previous waypoint, at ``speed`` m/s.
+        """
         T = as_pose(T_world_ee, "T_world_ee")
-        if not speed > 0:
-            raise ValueError("speed must be > 0")
+        q0 = self.arm_positions(arm)
+        if not linear:
+            q = self.arm_ik(arm, T, q_seed=q0)
+            return q[None, :], np.array([float(np.max(np.abs(q - q0))) / self.params.arm_max_speed + 0.05])
+        if not (math.isfinite(speed) and speed > 0):
+            raise ValueError("speed must be a finite number > 0")
         T0 = self.ee_pose(arm)
         length = float(np.linalg.norm(T[:3, 3] - T0[:3, 3]))
-        n = max(2, int(math.ceil(length / 0.005)) + 1)
-        q = self.arm_positions(arm)
-        rows = []
+        n = max(2, int(math.ceil(length / step_m)) + 1)
+        rows, q = [], q0
         for s in np.linspace(0, 1, n)[1:]:
             Ti = T.copy()
             Ti[:3, 3] = (1 - s) * T0[:3, 3] + s * T[:3, 3]
             q = self.arm_ik(arm, Ti, q_seed=q)
             rows.append(q)
-        duration = max(length / speed, 0.05)
-        times = np.linspace(0, duration, n)[1:]
-        self.follow_trajectory(arm, self.arms[arm].joint_names, np.array(rows), times)
-        return self._settle(arm, T, duration, steps, tol)
+        return np.array(rows), np.linspace(0, max(length / speed, 0.05), n)[1:]
+
+    def _move_along(self, arm: str, T_world_ee, linear: bool, speed: float, steps: int | None, tol: float) -> bool:
+        q, times = self.plan_path(arm, T_world_ee, linear=linear, speed=speed)
+        self.follow_trajectory(arm, self.arms[arm].joint_names, q, times)
+        return self._settle(arm, as_pose(T_world_ee, "T_world_ee"), float(times[-1]), steps, tol)
+
+    def move_arm_to(self, arm: str, T_world_ee, steps: int | None = None, tol: float = 0.005) -> bool:
+        """IK to T_world_ee (4, 4), move there at arm_max_speed and step until reached; True when within tol m."""
+        return self._move_along(arm, T_world_ee, False, 1.0, steps, tol)
+
+    def move_arm_linear(self, arm: str, T_world_ee, speed: float = 0.05, steps: int | None = None,
+                        tol: float = 0.005) -> bool:
+        """Move the grasp target along a straight line (constant orientation of the target) at speed m/s."""
+        if not speed > 0:
+            raise ValueError("speed must be > 0")
+        return self._move_along(arm, T_world_ee, True, speed, steps, tol)
 
     def gripper_push(self, arm: str, start, end, speed: float = 0.1, approach_height: float = 0.08) -> bool:
         """Push with the closed fingertips along the straight line start (3,) -> end (3,), world metres.

@@ -28,33 +28,15 @@ OPS = OPS_QUERY + OPS_PRIMITIVE
 
 def plan_move(cell: Cell, arm: str, T_world_ee, linear: bool = False, speed: float = 0.1,
               step_m: float = 0.005) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """Joint path (names, (k, 7) positions, (k,) times from now) to T_world_ee, as Cell.move_arm_* would.
-
-    Joint-space: one waypoint at the IK solution, timed by the arm's maximum joint speed.
-    linear: IK every ``step_m`` along the straight line of the grasp target, at ``speed`` m/s.
-    """
+    """Joint path (names, (k, 7) positions, (k,) times from now) to T_world_ee: Cell.plan_path, the path
+    Cell.move_arm_* follow, for an arm that is commanded with a JointTrajectory."""
     T = as_pose(T_world_ee, "T_world_ee")
     if not (math.isfinite(speed) and speed > 0):
         raise ValueError("speed must be a finite number > 0")
-    names = list(cell.arms[arm].joint_names) if arm in cell.arms else None
-    if names is None:
+    if arm not in cell.arms:
         raise ValueError(f"unknown arm {arm!r} (have {sorted(cell.arms)})")
-    q0 = cell.arm_positions(arm)
-    if not linear:
-        q = cell.arm_ik(arm, T, q_seed=q0)
-        duration = float(np.max(np.abs(q - q0))) / cell.params.arm_max_speed + 0.05
-        return names, q[None, :], np.array([duration])
-    T0 = cell.ee_pose(arm)
-    length = float(np.linalg.norm(T[:3, 3] - T0[:3, 3]))
-    n = max(2, int(math.ceil(length / step_m)) + 1)
-    rows, q = [], q0
-    for s in np.linspace(0, 1, n)[1:]:
-        Ti = T.copy()
-        Ti[:3, 3] = (1 - s) * T0[:3, 3] + s * T[:3, 3]
-        q = cell.arm_ik(arm, Ti, q_seed=q)
-        rows.append(q)
-    duration = max(length / speed, 0.05)
-    return names, np.array(rows), np.linspace(0, duration, n)[1:]
+    q, times = cell.plan_path(arm, T, linear=linear, speed=speed, step_m=step_m)
+    return list(cell.arms[arm].joint_names), q, times
 
 
 def snapshot_png(cell: Cell, eye=None, target=None, width: int = 480, height: int = 360) -> str:
