@@ -276,6 +276,9 @@ class RosPort:
     def jig_top(self):
         return np.asarray(self.link.cmd("jig_top")["pose"])
 
+    def jig_radius(self):
+        return float(self.link.cmd("jig_top")["radius"])
+
     def tray_slot(self, i):
         return np.asarray(self.link.cmd("tray_slot", index=int(i))["pose"])
 

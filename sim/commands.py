@@ -126,7 +126,7 @@ class CommandServer:
             T = np.linalg.inv(c.ee_pose(self._arm(req))) @ c.part_pose(self._part(req))
             return {"pose": T.tolist()}
         if op == "jig_top":
-            return {"pose": c.jig_top_pose().tolist()}
+            return {"pose": c.jig_top_pose().tolist(), "radius": float(c.params.jig_radius)}
         if op == "tray_slot":
             i = req.get("index")
             n = c.params.tray_rows * c.params.tray_cols

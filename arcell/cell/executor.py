@@ -22,6 +22,7 @@ changes the part on the jig or the up axis.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from collections.abc import Callable
@@ -51,6 +52,7 @@ class CellPort(Protocol):
     def vacuum(self, on: bool) -> list[str]: ...
     def primitive(self, op: str, **kw) -> None: ...
     def jig_top(self) -> np.ndarray: ...
+    def jig_radius(self) -> float: ...
     def tray_slot(self, i: int) -> np.ndarray: ...
     def tray_slots(self) -> int: ...
     def wait(self, seconds: float) -> None: ...
@@ -67,7 +69,6 @@ class ExecParams:
     insert_speed: float = 0.04
     grasp_depth: float = 0.012
     arm_hold_lift: float = 0.02  # how far the holding arm lifts an assembly the jig cannot hold
-    jig_radius: float = 0.08  # the jig bed's radius (sim.params.CellParams.jig_radius)
     settle_s: float = 0.25
     rest_s: float = 2.0  # longest wait for the assembly to come to rest before a step's error is judged
     tolerance_mm: float = 2.0
@@ -360,12 +361,16 @@ class Executor:
         rec.note = (rec.note + "; " if rec.note else "") + (
             f"{why}: the {self.p.camera_arm} arm holds the assembly {lift * 1000:.0f} mm above the jig (scripted)")
 
+    @functools.cached_property
+    def _jig_radius(self) -> float:
+        return self.port.jig_radius()
+
     def _protrusion(self, part_id: str, target: np.ndarray) -> float:
         """How far (m) the part at ``target`` reaches into the jig's bed, over the bed's footprint: below
         the assembly's lowest point there, or below the bed's surface when the assembly is held above it
         (Algorithm 1 does not model the bed: a long shaft inserted downwards hits it)."""
         top = self.port.jig_top()
-        radius = self.p.jig_radius
+        radius = self._jig_radius
 
         def over_bed(v: np.ndarray) -> np.ndarray:
             return v[np.linalg.norm(v[:, :2] - top[:2, 3], axis=1) < radius]
@@ -564,6 +569,9 @@ class DirectPort:
 
     def jig_top(self):
         return self.cell.jig_top_pose()
+
+    def jig_radius(self):
+        return float(self.cell.params.jig_radius)
 
     def tray_slot(self, i):
         return self.cell.tray_slot_pose(i)
