@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from arcell.products.format import file_stem
+
 log = logging.getLogger(__name__)
 
 FORMAT = "arcell.collection_cache/1"
@@ -67,10 +69,6 @@ def cache_key(product, part_ids, params, max_frames: int, cell_params=None) -> s
     if cell_params is not None:
         h.update(json.dumps(dataclasses.asdict(cell_params), sort_keys=True, default=str).encode())
     return h.hexdigest()[:16]
-
-
-def _safe(name: str) -> str:
-    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)[:40]
 
 
 def radar_charts(folder: Path, parts: list[dict], elevations, bins: int, per_bin: int) -> list[str]:
@@ -118,7 +116,7 @@ def collect_product(product, cache_dir: str | Path, out_dir: str | Path | None =
     firsts, same = distinct_parts(product)
     chosen, over_cap = firsts[:max_parts], firsts[max_parts:]
     key = cache_key(product, chosen, params, max_frames, cell_params)
-    folder = Path(cache_dir) / f"{_safe(product.name)}_{key}"
+    folder = Path(cache_dir) / f"{file_stem(product.name, keep='-_', limit=40)}_{key}"
     summary = _load_cached(folder)
     if summary is not None:
         summary["cached"] = True

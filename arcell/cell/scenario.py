@@ -138,12 +138,11 @@ class _Phases:
 def _export(product_name: str, folder: Path):
     """The product and its meshes in metres (what the cell spawns)."""
     from arcell.products import load_product
-    from arcell.products.format import save_product
+    from arcell.products.format import mesh_file, save_product
 
     product = load_product(product_name)
     save_product(product, folder, units="m")
-    meshes = {p.id: str(folder / "meshes" / f"{''.join(c if c.isalnum() or c in '-_.' else '_' for c in p.id)}.stl")
-              for p in product.parts}
+    meshes = {p.id: str(folder / mesh_file(p.id)) for p in product.parts}
     return product, meshes
 
 

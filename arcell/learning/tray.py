@@ -45,6 +45,7 @@ from arcell.learning.models import (
     gaussian_targets,
     to_tensor,
 )
+from arcell.products.format import file_stem
 
 log = logging.getLogger(__name__)
 
@@ -437,7 +438,7 @@ def ensure_tray_detector(product, cache_dir: str | Path, *, budget_s: float = 24
     product content, settings and camera exists, else trained (about ``budget_s`` seconds on CPU)."""
     config = TrayConfig(**{**asdict(config or TrayConfig()), "budget_s": float(budget_s)})
     key = product_hash(product, config, cell_params)
-    path = Path(cache_dir) / f"tray_{_safe(product.name)}_{key}.pt"
+    path = Path(cache_dir) / f"tray_{file_stem(product.name, keep='-_', limit=40)}_{key}.pt"
     if path.is_file():
         try:
             load_tray(path)
@@ -447,10 +448,6 @@ def ensure_tray_detector(product, cache_dir: str | Path, *, budget_s: float = 24
             log.warning("cached tray detector unusable (%s); training again", exc)
     train_tray_detector(product, path, config, cell_params, progress)
     return path
-
-
-def _safe(name: str) -> str:
-    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)[:40]
 
 
 # ----------------------------------------------------------------------------- inference

@@ -252,6 +252,17 @@ def _plain(obj):
     return obj
 
 
+def file_stem(name: str, keep: str = "-_.", limit: int | None = None) -> str:
+    """``name`` as a file-name stem: characters other than alphanumerics and ``keep`` become '_'."""
+    stem = "".join(ch if ch.isalnum() or ch in keep else "_" for ch in name)
+    return stem[:limit] if limit else stem
+
+
+def mesh_file(part_id: str, mesh_ext: str = "stl") -> str:
+    """Where save_product writes a part's mesh, relative to the product folder."""
+    return f"meshes/{file_stem(part_id)}.{mesh_ext}"
+
+
 def save_product(product: Product, folder: str | Path, units: str = "mm", pose_format: str = "matrix",
                  mesh_ext: str = "stl") -> Path:
     """Write ``product`` as folder/product.yaml + folder/meshes/<id>.<mesh_ext>; returns the yaml path.
@@ -269,8 +280,7 @@ def save_product(product: Product, folder: str | Path, units: str = "mm", pose_f
     inv = 1.0 / UNITS[units]
     parts = []
     for p in product.parts:
-        safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in p.id)
-        rel = f"meshes/{safe}.{mesh_ext}"
+        rel = mesh_file(p.id, mesh_ext)
         mesh = p.mesh.copy()
         mesh.apply_scale(inv)
         mesh.export(str(folder / rel))
