@@ -12,6 +12,7 @@ import math
 import multiprocessing as mp
 import os
 import queue
+import threading
 from pathlib import Path
 
 import cv2
@@ -275,6 +276,12 @@ class SimSource:
         self.image_size: tuple[int, int] | None = None  # (w, h)
         self._next = 0
         self.fresh = 0
+        # A frame is larger than the pipe's buffer, so the worker's feeder thread can only hand one over
+        # while this process reads. Reading only at refresh() (once per training step) held the workers to
+        # about 2 frames a step (3 fps instead of 25); this thread reads all the time.
+        self._inbox: queue.Queue = queue.Queue(maxsize=64)
+        self._reader = threading.Thread(target=self._read, name="sim-source-reader", daemon=True)
+        self._reader.start()
         deadline = warm_timeout
         import time
 
@@ -289,7 +296,7 @@ class SimSource:
         n = 0
         while True:
             try:
-                rgb, anns = self._q.get(timeout=block) if (block and n == 0) else self._q.get_nowait()
+                rgb, anns = self._inbox.get(timeout=block) if (block and n == 0) else self._inbox.get_nowait()
             except queue.Empty:
                 break
             s = sim_sample(rgb, anns, self.classes)
@@ -305,11 +312,27 @@ class SimSource:
         del self.records[:-20000]
         return n
 
+    def _read(self) -> None:
+        while not self._stop.is_set():
+            try:
+                item = self._q.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            except (EOFError, OSError, ValueError):  # the queue was closed under us
+                return
+            while not self._stop.is_set():
+                try:
+                    self._inbox.put(item, timeout=0.2)
+                    break
+                except queue.Full:
+                    continue
+
     def sample(self, rng: np.random.Generator) -> dict:
         return self.buffer[int(rng.integers(len(self.buffer)))]
 
     def close(self) -> None:
         self._stop.set()
+        self._reader.join(timeout=2)
         for p in self._procs:
             p.join(timeout=5)
             if p.is_alive():
