@@ -192,6 +192,26 @@ def test_tiny_training_run_is_deterministic_and_loads(fixture_set, tiny_ckpt, tm
     assert [r["loss"] for r in h1] == [r["loss"] for r in h2]
 
 
+def test_sim_source_hands_over_frames_while_the_trainer_is_busy():
+    """A 320 x 240 frame is larger than a pipe's buffer: frames rendered while the trainer computes (no
+    refresh) must still reach the buffer, not wait one by one for the next refresh."""
+    import time
+
+    from arcell.learning.data import SimSource
+
+    with SimSource(CLASSES, workers=1, capacity=64, seed=2, warm=1,
+                   scene={"width": 320, "height": 240, "max_objects": 2, "distractors": 0}) as src:
+        deadline = time.monotonic() + 60.0
+        while src._inbox.qsize() < 6 and time.monotonic() < deadline:
+            time.sleep(0.1)  # the trainer is "busy": nothing calls refresh
+        n0 = len(src.buffer)
+        got = src.refresh()
+        assert got >= 6, f"only {got} frames arrived while the consumer was busy"
+        assert len(src.buffer) == min(64, n0 + got) and src.fresh == n0 + got
+        s = src.sample(np.random.default_rng(0))
+        assert s["rgb"].shape == (240, 320, 3) and s["boxes"].shape[1] == 4
+
+
 def test_train_config_validation():
     with pytest.raises(ValueError):
         TrainConfig(minutes=0, max_steps=0)
