@@ -199,15 +199,13 @@ def to_input(sample: dict, rng: np.random.Generator | None = None, size: int = I
 
 def orientation_crops(sample: dict, rng: np.random.Generator | None = None, size: int = CROP_SIZE,
                       box_jitter: float = 0.08) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Crops of the annotated objects with known azimuth: (k, size, size, 3) uint8, labels (k,), bins (k,).
+    """Crops of the annotated objects with known azimuth: (k, size, size, 3) uint8, labels (k,), azimuths (k,) deg.
 
     With rng the box is jittered by ``box_jitter`` of its size (a detector's box is not exact) and the
     crop colour-jittered.
     """
-    from arcell.learning.models import azimuth_bin
-
     rgb = sample["rgb"]
-    crops, labels, bins = [], [], []
+    crops, labels, azimuths = [], [], []
     for box, lab, az in zip(np.asarray(sample["boxes"]).reshape(-1, 4), sample["labels"], sample["azimuth"]):
         if not np.isfinite(az):
             continue
@@ -220,10 +218,10 @@ def orientation_crops(sample: dict, rng: np.random.Generator | None = None, size
             c = color_jitter(c, rng)
         crops.append(c)
         labels.append(int(lab))
-        bins.append(azimuth_bin(az))
+        azimuths.append(float(az) % 360.0)
     if not crops:
-        return np.zeros((0, size, size, 3), np.uint8), np.zeros(0, np.int64), np.zeros(0, np.int64)
-    return np.stack(crops), np.array(labels, np.int64), np.array(bins, np.int64)
+        return np.zeros((0, size, size, 3), np.uint8), np.zeros(0, np.int64), np.zeros(0)
+    return np.stack(crops), np.array(labels, np.int64), np.array(azimuths)
 
 
 # ----------------------------------------------------------------------------- on-line simulator source

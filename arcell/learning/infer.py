@@ -86,9 +86,11 @@ class Detector:
             net.load_state_dict(ck["detector"])
             ori = None
             if ck.get("orientation") is not None:
-                ori = OrientationNet(len(classes), width=int(ck.get("orientation_width", 16)))
+                # checkpoints without the key have the plain 8-way head
+                ori = OrientationNet(len(classes), width=int(ck.get("orientation_width", 16)),
+                                     fine_bins=int(ck.get("orientation_fine_bins", N_AZIMUTH)))
                 ori.load_state_dict(ck["orientation"])
-        except (RuntimeError, TypeError, KeyError) as exc:
+        except (RuntimeError, TypeError, KeyError, ValueError) as exc:
             raise CheckpointError(f"checkpoint {path}: weights do not fit the model: {exc}") from None
         size = ck.get("position_image_size")
         return cls(classes, net, ori, PositionRegressor.from_dict(ck.get("position")),
@@ -134,7 +136,7 @@ class Detector:
             crops = np.stack([crop_square(img, boxes[i], CROP_SIZE) for i in sel])
             logits = self.orientation(to_tensor(crops).to(self.device),
                                       torch.as_tensor(np.asarray(classes)[sel], device=self.device))
-            prob = torch.softmax(logits.float(), 1).cpu().numpy()
+            prob = self.orientation.class_probs(logits).cpu().numpy()
             az_bin[sel], az_score[sel] = prob.argmax(1), prob.max(1)
         pos = None
         if n and self.position.coef:

@@ -151,6 +151,7 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
             "detector": {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()},
             "orientation": {k: v.detach().cpu().contiguous() for k, v in ori.state_dict().items()},
             "orientation_width": config.orientation_width,
+            "orientation_fine_bins": ori.fine_bins,
             "position": _fit_position(records).to_dict(),
             "position_image_size": list(size) if size else None,
             "train_config": config.to_dict(),
@@ -192,20 +193,20 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
         # --- orientation step on jittered crops of the same frames
         o_loss = float("nan")
         if config.orientation_batch:
-            cs, cl, cb = [], [], []
+            cs, cl, ca = [], [], []
             for s in samples:
-                c, lab, b = orientation_crops(s, rng)
+                c, lab, az = orientation_crops(s, rng)
                 cs.append(c)
                 cl.append(lab)
-                cb.append(b)
-            crops, clabels, cbins = np.concatenate(cs), np.concatenate(cl), np.concatenate(cb)
+                ca.append(az)
+            crops, clabels, cazim = np.concatenate(cs), np.concatenate(cl), np.concatenate(ca)
             if len(crops):
                 pick = rng.permutation(len(crops))[:config.orientation_batch]
                 ori.train()
                 with amp:
                     logits = ori(to_tensor(crops[pick]).to(device, memory_format=fmt),
                                  torch.as_tensor(clabels[pick], device=device))
-                lo = torch.nn.functional.cross_entropy(logits.float(), torch.as_tensor(cbins[pick], device=device))
+                lo = torch.nn.functional.cross_entropy(logits.float(), ori.soft_targets(cazim[pick]).to(device))
                 opt_o.zero_grad(set_to_none=True)
                 lo.backward()
                 opt_o.step()
@@ -237,5 +238,6 @@ def save_untrained(path: str | Path, classes: list[str], width: int = 8, orienta
     return save_checkpoint(path, {
         "classes": list(classes), "detector_config": DetectorConfig(width=width).to_dict(),
         "detector": net.state_dict(), "orientation": ori.state_dict(), "orientation_width": orientation_width,
+        "orientation_fine_bins": ori.fine_bins,
         "position": PositionRegressor().to_dict(), "position_image_size": None, "train_config": {},
         "history": [], "steps": 0, "sim_frames": 0, "dataset": None})

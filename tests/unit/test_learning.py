@@ -89,7 +89,22 @@ def test_orientation_net_and_centernet_shapes():
     out = net(torch.zeros(1, 3, 300, 300))
     assert out["hm"].shape == (1, 2, 75, 75) and out["wh"].shape == (1, 2, 75, 75)
     ori = M.OrientationNet(2, width=4).eval()
-    assert ori(torch.zeros(3, 3, 128, 128), torch.tensor([0, 1, 1])).shape == (3, 8)
+    logits = ori(torch.zeros(3, 3, 128, 128), torch.tensor([0, 1, 1]))
+    assert logits.shape == (3, M.N_FINE)
+    probs = ori.class_probs(logits)
+    assert probs.shape == (3, 8) and torch.allclose(probs.sum(1), torch.ones(3))
+    # each fine bin's centre belongs to the azimuth class azimuth_bin names; targets peak at the true azimuth
+    centres = np.arange(M.N_FINE) * 360.0 / M.N_FINE
+    assert ori.fine_to_class.tolist() == M.azimuth_bin(centres).tolist()
+    t = ori.soft_targets(np.array([0.0, 100.0, 359.0]))
+    assert torch.allclose(t.sum(1), torch.ones(3)) and t.argmax(1).tolist() == [0, 11, 0]
+    assert t[0, 1] == pytest.approx(t[0, -1])  # circular
+    # a plain 8-way head (checkpoints from before the fine bins) reads out unchanged
+    plain = M.OrientationNet(2, width=4, fine_bins=8).eval()
+    lg = plain(torch.zeros(1, 3, 128, 128), torch.tensor([0]))
+    assert torch.allclose(plain.class_probs(lg), torch.softmax(lg, 1))
+    with pytest.raises(ValueError):
+        M.OrientationNet(2, fine_bins=16)  # two fine bins per class would straddle the class boundaries
     with pytest.raises(ValueError):
         M.CenterNet(0)
 
@@ -156,6 +171,17 @@ def test_checkpoint_errors_are_clear(tmp_path):
     save_checkpoint(tmp_path / "misfit.pt", ck)
     with pytest.raises(CheckpointError, match="do not fit"):
         Detector.load(tmp_path / "misfit.pt")
+    # a checkpoint from before the fine azimuth bins (plain 8-way head, no orientation_fine_bins) still loads
+    old = load_checkpoint(good)
+    old.pop("format")
+    old.pop("orientation_fine_bins")
+    old["orientation"] = M.OrientationNet(len(CLASSES), width=4, fine_bins=8).state_dict()
+    save_checkpoint(tmp_path / "old.pt", old)
+    assert Detector.load(tmp_path / "old.pt").orientation.fine_bins == 8
+    old["orientation_fine_bins"] = 12  # not an odd multiple of the 8 classes
+    save_checkpoint(tmp_path / "odd.pt", old)
+    with pytest.raises(CheckpointError, match="do not fit"):
+        Detector.load(tmp_path / "odd.pt")
     truncated = tmp_path / "trunc.pt"
     truncated.write_bytes(good.read_bytes()[:2000])
     with pytest.raises(CheckpointError, match="not readable"):
