@@ -2,8 +2,11 @@
 
 Labels come from the renderer's segmentation mask (tight box of the visible pixels), so these are the
 simulator's ground-truth labels. Each object carries an asymmetric feature (label patch, cap, tab,
-spout) so its azimuth is visible from the camera. Used as the on-line "fresh sample" source while
-training and to write small held-out COCO sets (a different light profile for test scenes).
+spout) so its azimuth is visible from the camera. The bottles, whose bodies are round or square, carry
+a front label and a different back label as real bottles do: with the front label alone their azimuth
+could not be seen from behind (76-78 % azimuth accuracy on them against 89-95 % on the other four).
+Used as the on-line "fresh sample" source while training and to write small held-out COCO sets (a
+different light profile for test scenes).
 """
 
 from __future__ import annotations
@@ -22,16 +25,18 @@ log = logging.getLogger(__name__)
 # bottom centre on the table, z up, x = azimuth 0. Shapes: ("box", half extents) or ("cyl", (r, length)).
 _WHITE = (0.92, 0.92, 0.9, 1)
 OBJECTS: dict[str, list[tuple]] = {
-    "PB-A": [  # tall round bottle, blue label facing +x (the only azimuth cue: hidden from behind)
+    "PB-A": [  # tall round bottle, blue front label facing +x, smaller red back label on -x
         ("cyl", (0.032, 0.15), (0, 0, 0.075), (0.75, 0.85, 0.95, 1)),
         ("cyl", (0.022, 0.04), (0, 0, 0.17), (0.75, 0.85, 0.95, 1)),
         ("cyl", (0.014, 0.02), (0.0, 0, 0.2), (0.1, 0.5, 0.1, 1)),
         ("box", (0.006, 0.022, 0.035), (0.031, 0, 0.08), (0.1, 0.2, 0.85, 1)),
+        ("box", (0.006, 0.014, 0.02), (-0.031, 0, 0.06), (0.85, 0.15, 0.1, 1)),
     ],
-    "PB-B": [  # tall square bottle, orange cap, red stripe on +x
+    "PB-B": [  # tall square bottle, orange cap, red stripe on +x, dark blue back label on -x
         ("box", (0.03, 0.03, 0.08), (0, 0, 0.08), (0.95, 0.9, 0.6, 1)),
         ("cyl", (0.015, 0.03), (0.0, 0, 0.175), (0.95, 0.5, 0.05, 1)),
         ("box", (0.004, 0.026, 0.02), (0.031, 0, 0.1), (0.8, 0.1, 0.1, 1)),
+        ("box", (0.004, 0.016, 0.016), (-0.031, 0, 0.06), (0.1, 0.15, 0.5, 1)),
     ],
     "P-A": [  # flat pouch, yellow, spout at +x
         ("box", (0.06, 0.045, 0.012), (0, 0, 0.012), (0.95, 0.8, 0.15, 1)),
