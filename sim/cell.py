@@ -515,9 +515,8 @@ class Cell:
 
     def move_arm_linear(self, arm: str, T_world_ee, speed: float = 0.05, steps: int | None = None,
                         tol: float = 0.005) -> bool:
-        """Move the grasp target along a straight line (constant orientation of the target) at speed m/s."""
-        if not speed > 0:
-            raise ValueError("speed must be > 0")
+        """Move the grasp target along a straight line (constant orientation of the target) at speed m/s
+        (ValueError from plan_path unless speed is finite and > 0)."""
         return self._move_along(arm, T_world_ee, True, speed, steps, tol)
 
     def gripper_push(self, arm: str, start, end, speed: float = 0.1, approach_height: float = 0.08) -> bool:
