@@ -15,7 +15,8 @@ from __future__ import annotations
 
 from std_msgs.msg import String
 
-from arcell.fixing.planner import DIRECTIONS, FixingPlan
+from arcell.fixing.planner import FixingPlan
+from arcell.frames import DIRECTIONS
 from arcell_msgs_py import schemas
 
 _DIR = {"type": "string", "enum": list(DIRECTIONS)}

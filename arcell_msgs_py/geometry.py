@@ -6,48 +6,11 @@ import numpy as np
 from geometry_msgs.msg import Point, Pose, PoseArray, PoseStamped, Quaternion, Transform, Vector3
 from std_msgs.msg import Header
 
+from arcell.frames import as_pose, matrix_from_quat, quat_from_matrix
+
 
 def _as_matrix(T) -> np.ndarray:
-    T = np.asanyarray(T, dtype=np.float64)
-    if T.shape != (4, 4):
-        raise ValueError(f"pose must be (4, 4), got {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise ValueError("pose contains NaN or inf")
-    return T
-
-
-def quat_from_matrix(R: np.ndarray) -> np.ndarray:
-    """(x, y, z, w) unit quaternion of a (3, 3) rotation matrix, w >= 0."""
-    R = np.asarray(R, dtype=np.float64)
-    m = R
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = np.sqrt(tr + 1.0) * 2
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-        q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-        q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
-    else:
-        s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
-
-
-def matrix_from_quat(q) -> np.ndarray:
-    """(3, 3) rotation of an (x, y, z, w) quaternion (normalised here)."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    return as_pose(T, "pose", rotation=False)
 
 
 def pose_to_msg(T) -> Pose:

@@ -15,9 +15,10 @@ from geometry_msgs.msg import Point
 from std_msgs.msg import ColorRGBA, String
 from visualization_msgs.msg import Marker, MarkerArray
 
+from arcell.frames import DIRECTIONS
 from arcell_msgs_py import names, schemas
 
-_DIRS = ["+x", "-x", "+y", "-y", "+z", "-z"]
+_DIRS = list(DIRECTIONS)
 _NUM = {"type": "number"}
 _STR_LIST = {"type": "array", "items": {"type": "string"}}
 _DIR_LIST = {"type": "array", "items": {"enum": _DIRS}}

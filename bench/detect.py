@@ -308,7 +308,7 @@ def labels_study(out: Path, n_train: int, n_test: int, minutes: float, threads: 
 # ----------------------------------------------------------------------------- tray
 def tray_bench(product_name: str, cache: Path, budget_s: float, n: int) -> dict:
     from arcell.learning import tray
-    from arcell.products.builtin import builtin_product
+    from arcell.products.registry import builtin_product
 
     product = builtin_product(product_name)
     t = time.perf_counter()

@@ -22,6 +22,7 @@ import pybullet_data
 import trimesh
 from pybullet_utils import bullet_client
 
+from arcell.frames import as_pose, rotation_angle, translation
 from sim import jig as jigmodel
 from sim.cameras import CameraModel, look_at, view_matrix
 from sim.names import ARMS, CAMERAS, HAND_EYE_ARM, STAGE_JOINT
@@ -81,19 +82,6 @@ class _Trajectory:
     indices: np.ndarray  # into the arm's 9 targets
     times: np.ndarray  # (k,) absolute sim time
     positions: np.ndarray  # (k, n)
-
-
-def as_pose(T, name: str = "pose") -> np.ndarray:
-    """Validate a (4, 4) homogeneous pose with a rotation block; ValueError naming the problem."""
-    T = np.asanyarray(T, dtype=np.float64)
-    if T.shape != (4, 4):
-        raise ValueError(f"{name} must be (4, 4), got {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise ValueError(f"{name} contains NaN or inf")
-    R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
-        raise ValueError(f"{name} rotation block is not a rotation")
-    return T
 
 
 def pose_from_pq(pos, quat) -> np.ndarray:
@@ -453,9 +441,8 @@ class Cell:
                     if np.linalg.norm(self.ee_pose(arm)[:3, 3] - T[:3, 3]) < 1e-4:
                         break
                 E = self.ee_pose(arm)
-                cos = (np.trace(E[:3, :3].T @ T[:3, :3]) - 1.0) / 2.0
                 # 1 mm of position weighs as much as about 1 degree of orientation
-                err = float(np.linalg.norm(E[:3, 3] - T[:3, 3]) + 0.06 * math.acos(max(-1.0, min(1.0, cos))))
+                err = float(np.linalg.norm(E[:3, 3] - T[:3, 3]) + 0.06 * rotation_angle(E[:3, :3].T @ T[:3, :3]))
                 if err < best_err:
                     best, best_err = q, err
                 if err < 1e-3:
@@ -626,12 +613,12 @@ class Cell:
         """(4, 4) frame on the turntable's top surface centre; turns with the stage."""
         s = self.client.getLinkState(self.stage, 0, computeForwardKinematics=True)
         T = pose_from_pq(s[4], s[5])
-        return T @ _translation([0, 0, 0.005])
+        return T @ translation([0, 0, 0.005])
 
     def jig_top_pose(self) -> np.ndarray:
         """(4, 4) frame at the centre of the jig bed surface (z up); moves with a sliding jig."""
         s = self.client.getLinkState(self.jig, 0, computeForwardKinematics=True)
-        return pose_from_pq(s[4], s[5]) @ _translation([0, 0, self._jig_bed_half])
+        return pose_from_pq(s[4], s[5]) @ translation([0, 0, self._jig_bed_half])
 
     def tray_slot_pose(self, i: int) -> np.ndarray:
         """(4, 4) frame on the tray surface at slot i (row-major)."""
@@ -642,7 +629,7 @@ class Cell:
         row, col = divmod(int(i), P.tray_cols)
         x = P.tray_xy[0] + (row - (P.tray_rows - 1) / 2) * P.tray_pitch
         y = P.tray_xy[1] + (col - (P.tray_cols - 1) / 2) * P.tray_pitch
-        return _translation([x, y, self._tray_top])
+        return translation([x, y, self._tray_top])
 
     # ------------------------------------------------------------------ parts
     def spawn_part(self, part_id: str, mesh, pose, mass: float | None = None, fixed: bool = False,
@@ -701,7 +688,7 @@ class Cell:
                                   rgbaColor=[1, 1, 1, 1] if spec.get("texture") else spec["rgba"])
         if vis < 0:
             raise ValueError("pybullet could not build a visual shape for the mesh")
-        T_com = T @ _translation(com)
+        T_com = T @ translation(com)
         pos, quat = pq_from_pose(T_com)
         body = c.createMultiBody(baseMass=mass, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
                                  basePosition=pos, baseOrientation=quat, baseInertialFramePosition=com.tolist())
@@ -747,12 +734,12 @@ class Cell:
     def part_pose(self, part_id: str) -> np.ndarray:
         """(4, 4) world pose of the part's local (mesh) frame."""
         part = self._get(part_id)
-        return self._com_pose(part) @ _translation(-part.com)
+        return self._com_pose(part) @ translation(-part.com)
 
     def set_part_pose(self, part_id: str, pose) -> None:
         """Teleport a part (zero velocity)."""
         part = self._get(part_id)
-        self._reset_com(part.body, as_pose(pose) @ _translation(part.com))
+        self._reset_com(part.body, as_pose(pose) @ translation(part.com))
         self.client.resetBaseVelocity(part.body, [0, 0, 0], [0, 0, 0])
 
     def part_velocity(self, part_id: str) -> tuple[np.ndarray, np.ndarray]:
@@ -935,7 +922,7 @@ class Cell:
         self._camera(camera)
         P = self.params
         if camera == "hand_eye":
-            return self.hand_pose(HAND_EYE_ARM) @ _translation(P.hand_eye_offset)
+            return self.hand_pose(HAND_EYE_ARM) @ translation(P.hand_eye_offset)
         up = np.array([1.0, 0.0, 0.0])
         d = np.asarray(P.overhead_target) - np.asarray(P.overhead_eye)
         if abs(np.dot(d / np.linalg.norm(d), up)) > 0.99:
@@ -1020,9 +1007,3 @@ def _obj_cache(mesh: trimesh.Trimesh) -> str:
         tmp.write_text(trimesh.exchange.obj.export_obj(mesh, include_texture=False, include_color=False))
         tmp.replace(path)
     return str(path)
-
-
-def _translation(xyz) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, 3] = np.asarray(xyz, dtype=np.float64)
-    return T

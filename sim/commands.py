@@ -15,8 +15,9 @@ import math
 
 import numpy as np
 
+from arcell.frames import as_pose
 from sim.assembly import Assembly
-from sim.cell import Cell, as_pose
+from sim.cell import Cell
 from sim.names import CAMERAS
 
 OPS_QUERY = ("part_pose", "part_poses", "ee_pose", "home_pose", "in_hand", "jig_top", "tray_slot", "tray_slots", "grasped", "held_parts", "part_ids",

@@ -19,43 +19,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from arcell.frames import AXES, as_pose, direction_vector, pose_error, rot_z, translation
+from arcell.frames import angle_between as _angle_between
 from arcell.products.model import Product
 
-AXES = {
-    "+x": np.array([1.0, 0, 0]), "-x": np.array([-1.0, 0, 0]),
-    "+y": np.array([0, 1.0, 0]), "-y": np.array([0, -1.0, 0]),
-    "+z": np.array([0, 0, 1.0]), "-z": np.array([0, 0, -1.0]),
-}
+__all__ = ["AXES", "Grasp", "direction_vector", "hand_target", "mount_pose", "part_target", "pose_error",
+           "radial_symmetry", "relative_error", "rot_z", "top_grasp", "translation", "tray_presentation"]
 
 GRIPPER_MAX_OPENING = 0.078  # Panda: 2 x 40 mm, less a margin
-
-
-def _as_pose(T, name="pose") -> np.ndarray:
-    T = np.asanyarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ValueError(f"{name} must be a finite (4, 4) matrix")
-    return T
-
-
-def translation(xyz) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, 3] = xyz
-    return T
-
-
-def rot_z(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    T = np.eye(4)
-    T[:2, :2] = [[c, -s], [s, c]]
-    return T
-
-
-def direction_vector(direction: str) -> np.ndarray:
-    """(3,) unit vector of '+x' ... '-z'."""
-    try:
-        return AXES[direction].copy()
-    except KeyError:
-        raise ValueError(f"unknown direction {direction!r}; one of {sorted(AXES)}") from None
 
 
 def _points(product: Product, ids: Sequence[str]) -> np.ndarray:
@@ -71,7 +42,7 @@ def mount_pose(product: Product, rotation, fixed_parts: Sequence[str], jig_top, 
     R = np.asarray(rotation, dtype=np.float64)
     if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
         raise ValueError("rotation must be a (3, 3) rotation matrix")
-    J = _as_pose(jig_top, "jig_top")
+    J = as_pose(jig_top, "jig_top")
     pts = _points(product, fixed_parts) @ R.T  # fixed parts in the jig frame, before translation
     if len(pts) == 0:
         raise ValueError("no fixed parts to mount")
@@ -85,7 +56,7 @@ def mount_pose(product: Product, rotation, fixed_parts: Sequence[str], jig_top, 
 
 def part_target(product: Product, part_id: str, T_world_product) -> np.ndarray:
     """(4, 4) world pose of a part at its assembled place."""
-    return _as_pose(T_world_product) @ product.part(part_id).pose
+    return as_pose(T_world_product) @ product.part(part_id).pose
 
 
 def tray_presentation(product: Product, part_id: str, R_world_part, slot_pose, lift: float = 0.02,
@@ -96,7 +67,7 @@ def tray_presentation(product: Product, part_id: str, R_world_part, slot_pose, l
     turned by ``yaw`` about the vertical, its lowest point ``lift`` above the slot surface
     (the holder's post), its footprint centred on the slot plus ``offset_xy``.
     """
-    S = _as_pose(slot_pose, "slot_pose")
+    S = as_pose(slot_pose, "slot_pose")
     part = product.part(part_id)
     R = rot_z(yaw)[:3, :3] @ np.asarray(R_world_part, dtype=np.float64)
     v = part.mesh.vertices @ R.T
@@ -156,16 +127,7 @@ def top_grasp(mesh_world_vertices: np.ndarray, depth: float = 0.012) -> Grasp:
 
 def hand_target(T_world_part_target, T_ee_part) -> np.ndarray:
     """Grasp-frame pose that puts a part held with in-hand pose T_ee_part at its target."""
-    return _as_pose(T_world_part_target) @ np.linalg.inv(_as_pose(T_ee_part))
-
-
-def pose_error(T_actual, T_target) -> tuple[float, float]:
-    """(position error mm, rotation error deg) between two poses."""
-    A, B = _as_pose(T_actual), _as_pose(T_target)
-    dp = float(np.linalg.norm(A[:3, 3] - B[:3, 3]) * 1000.0)
-    R = A[:3, :3].T @ B[:3, :3]
-    ang = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
-    return dp, ang
+    return as_pose(T_world_part_target) @ np.linalg.inv(as_pose(T_ee_part))
 
 
 def radial_symmetry(mesh) -> tuple[np.ndarray, np.ndarray] | None:
@@ -188,13 +150,12 @@ def relative_error(product: Product, part_id: str, T_world_part, base_id: str, T
     about its own axis does not change the assembly: the error is the displacement of its centre of
     mass and the angle between its axis and the assembled one.
     """
-    T_world_product = _as_pose(T_world_base) @ np.linalg.inv(product.part(base_id).pose)
+    T_world_product = as_pose(T_world_base) @ np.linalg.inv(product.part(base_id).pose)
     T_t = part_target(product, part_id, T_world_product)
-    T_a = _as_pose(T_world_part)
+    T_a = as_pose(T_world_part)
     sym = radial_symmetry(product.part(part_id).mesh)
     if sym is None:
         return pose_error(T_a, T_t)
     axis, com = sym
     dp = float(np.linalg.norm((T_a[:3, :3] - T_t[:3, :3]) @ com + T_a[:3, 3] - T_t[:3, 3]) * 1000.0)
-    c = float(np.clip(np.dot(T_a[:3, :3] @ axis, T_t[:3, :3] @ axis), -1.0, 1.0))
-    return dp, float(np.degrees(np.arccos(c)))
+    return dp, float(np.degrees(_angle_between(T_a[:3, :3] @ axis, T_t[:3, :3] @ axis)))

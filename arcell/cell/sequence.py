@@ -22,7 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from arcell.planning.relations import DIRECTIONS, Relations
+from arcell.frames import DIRECTIONS
+from arcell.planning.relations import Relations
 
 
 @dataclass

@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from arcell.products import ProductError, load_product, save_product, save_scene
-    from arcell.products.builtin import builtin_product, describe, list_products
+    from arcell.products.registry import builtin_product, describe, list_products
 
     action = getattr(args, "action", None) or "list"
     try:

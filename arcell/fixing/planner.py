@@ -6,6 +6,8 @@ Conventions (product frame, the frame the parts are assembled in):
 * ``C[i, k] = 1``: parts i and k touch in the assembled product (Fig 4.3 (b); C + Cᵀ is used).
 * ``M[j][i, k] = 1``: part k can be translated along direction j away from part i without
   interference (Fig 4.3 (c): M[+z][motor, plate] = 1 because the plate leaves the motor upwards).
+  This is the sequence planner's interference-free matrix under its one meaning, read through
+  ``Relations.free_to_leave(j)`` (arcell.planning.relations); nothing is transposed or flipped.
 * ``W[j] = (C + Cᵀ) ⊙ M[j]`` (Eq 4.1); ``A(P_t, P_i)`` is the 6-vector of W[j](P_t, P_i) (Eq 4.2).
   For a combined part P_t the entry is 1 when P_i touches some member of P_t and leaves every
   member along j (pairwise translation sweeps: free from the union iff free from each member).
@@ -30,31 +32,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from arcell.frames import AXES, DIRECTIONS, check_direction, direction_index, opposite
+
 log = logging.getLogger(__name__)
-
-DIRECTIONS: tuple[str, ...] = ("+x", "-x", "+y", "-y", "+z", "-z")
-AXES: dict[str, np.ndarray] = {
-    "+x": np.array([1.0, 0.0, 0.0]),
-    "-x": np.array([-1.0, 0.0, 0.0]),
-    "+y": np.array([0.0, 1.0, 0.0]),
-    "-y": np.array([0.0, -1.0, 0.0]),
-    "+z": np.array([0.0, 0.0, 1.0]),
-    "-z": np.array([0.0, 0.0, -1.0]),
-}
-_DIR_INDEX = {d: n for n, d in enumerate(DIRECTIONS)}
-
-
-def opposite(direction: str) -> str:
-    """'-z' for '+z' and so on."""
-    check_direction(direction)
-    return ("-" if direction[0] == "+" else "+") + direction[1]
-
-
-def check_direction(direction: str) -> str:
-    if direction not in _DIR_INDEX:
-        raise ValueError(f"unknown direction {direction!r}; one of {', '.join(DIRECTIONS)}")
-    return direction
-
 
 class FixingError(ValueError):
     """Input the planner cannot use (unknown parts, empty sequence, bad matrices)."""
@@ -463,7 +443,7 @@ def _ups(direction: str, natural_up: str | None) -> tuple[str, ...]:
 
 
 def _candidate(direction, fixed, moving, up, cog, combined, props) -> Candidate:
-    k = _DIR_INDEX[up]
+    k = direction_index(up)
     lows = [props[p].lowest[k] for p in fixed]
     n = int(np.argmin(lows))
     ground = min(props[p].lowest[k] for p in combined)

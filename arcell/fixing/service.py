@@ -13,16 +13,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from arcell.fixing.planner import (
-    DIRECTIONS,
     FixingError,
     FixingPlan,
     MassProps,
     Tolerances,
-    check_direction,
     mass_props_from_product,
-    opposite,
     plan_fixing,
 )
+from arcell.frames import DIRECTIONS, check_direction, opposite
 from arcell.params import doc
 
 log = logging.getLogger(__name__)
@@ -60,30 +58,16 @@ class RelationArrays:
 
 
 def relation_arrays(rel) -> RelationArrays:
-    """Adapt the sequence planner's Relations (arcell.planning.relations) to RelationArrays.
+    """What Algorithm 1 reads from the sequence planner's Relations (arcell.planning.relations).
 
-    Its ``contact`` (bool, symmetric) is the contact matrix of Eq 4.1 (its ``C`` is the degree of
-    constraint of Eq 3.1, non-zero only on contacts, used when ``contact`` is absent). Its
-    ``M[d][i, j]`` (i assembled along d with j in place) is Fig 4.3 (c)'s layout: j leaves i along d.
+    ``rel.contact`` (bool, symmetric) is the contact matrix of Eq 4.1 (``rel.C`` is Eq 3.1's degree
+    of constraint, a different quantity); ``rel.free_to_leave(d)`` is Fig 4.3 (c)'s M[d]: [i, k] iff
+    part k leaves part i along d. Relations are stored once; this only casts them to int8.
     """
     ids = tuple(rel.ids)
-    contact = getattr(rel, "contact", None)
-    C = np.asarray(contact if contact is not None else rel.C)
-    C = (C > 0).astype(np.int8)
-    M = {d: (np.asarray(_direction_entry(rel.M, d)) > 0).astype(np.int8) for d in DIRECTIONS}
+    C = (np.asarray(rel.contact) > 0).astype(np.int8)
+    M = {d: np.asarray(rel.free_to_leave(d)).astype(np.int8) for d in DIRECTIONS}
     return RelationArrays(ids, C, M)
-
-
-def _direction_entry(M_raw, d: str):
-    if isinstance(M_raw, Mapping):
-        for key in (d, d[1] + d[0], d.replace("+", "")):
-            if key in M_raw:
-                return M_raw[key]
-        raise FixingError(f"relations give no interference-free matrix for {d}: keys {sorted(M_raw)}")
-    arr = np.asarray(M_raw)  # (6, n, n) in DIRECTIONS order
-    if arr.ndim != 3 or arr.shape[0] != len(DIRECTIONS):
-        raise FixingError(f"relations M must map directions or be (6, n, n), got shape {arr.shape}")
-    return arr[DIRECTIONS.index(d)]
 
 
 def extract_relations(product) -> RelationArrays:

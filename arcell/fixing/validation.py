@@ -32,7 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from arcell.fixing.planner import AXES, FixingPlan, rotation_up
+from arcell.fixing.planner import FixingPlan, rotation_up
+from arcell.frames import AXES, angle_between
 from arcell.params import doc
 
 log = logging.getLogger(__name__)
@@ -130,7 +131,7 @@ def _extent(cell, pid: str) -> tuple[np.ndarray, np.ndarray]:
 
 def _tilt_deg(cell, pid: str, up_local: np.ndarray) -> float:
     R = (np.linalg.inv(cell.jig_top_pose()) @ cell.part_pose(pid))[:3, :3]
-    return float(np.degrees(np.arccos(np.clip((R @ up_local)[2], -1.0, 1.0))))
+    return float(np.degrees(angle_between(R @ up_local, AXES["+z"])))
 
 
 def _clear(cell) -> None:

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from arcell.frames import translation
 from arcell.perception.annotator import AnnotationResult, Annotator
 from arcell.perception.coverage import ViewpointFilter
 from arcell.perception.objects import ObjectDB
@@ -233,10 +234,8 @@ class Collector:
 
     def move_to_view(self, v: int, obj) -> float:
         """Move the hand-eye arm to viewpoint v; the camera position error in metres."""
-        from sim.cell import _translation
-
         T_cam = self.viewpoint_pose(v, obj)
-        T_hand = T_cam @ np.linalg.inv(_translation(self.cell_params.hand_eye_offset))
+        T_hand = T_cam @ np.linalg.inv(translation(self.cell_params.hand_eye_offset))
         self.cell.move_arm_to(self.arm, T_hand @ self.T_hand_ee, tol=0.004)
         err = float(np.linalg.norm(self.cell.camera_pose("hand_eye")[:3, 3] - T_cam[:3, 3]))
         if err > 0.01:  # IK took a bad branch from the last posture: again from the home posture
@@ -315,9 +314,8 @@ class Collector:
             ids.append(f"chart_{k}")
             self.cell.spawn_part(ids[-1], _tile_mesh(), T, fixed=True, rgba=[*rgb, 1.0])
         T_cam = orbit_camera(centre, self.p.distance, 60.0, self.p.view_azimuth_deg)
-        from sim.cell import _translation
 
-        T_hand = T_cam @ np.linalg.inv(_translation(self.cell_params.hand_eye_offset))
+        T_hand = T_cam @ np.linalg.inv(translation(self.cell_params.hand_eye_offset))
         self.cell.move_arm_to(self.arm, T_hand @ self.T_hand_ee, tol=0.004)
         self._view = None
         rgb, _, _ = self.cell.render("hand_eye", mask=False)

@@ -14,7 +14,8 @@ from functools import cached_property
 
 import numpy as np
 
-from arcell.planning.relations import DIRECTIONS, Relations
+from arcell.frames import DIRECTIONS
+from arcell.planning.relations import Relations
 
 OPERATOR_RATES = {"crossover": 0.2, "mutation": 0.1, "cut_and_paste": 0.35, "break_and_join": 0.35}
 """§3.5.2: each offspring comes from exactly one operator, drawn with these probabilities."""

@@ -29,6 +29,7 @@ from pymoo.operators.mutation.nom import NoMutation
 from pymoo.optimize import minimize
 from pymoo.util.nds.non_dominated_sorting import NonDominatedSorting
 
+from arcell.frames import DIRECTIONS
 from arcell.params import doc
 from arcell.planning.ga import (
     OPERATOR_RATES,
@@ -39,7 +40,6 @@ from arcell.planning.ga import (
     initial_population,
     vary,
 )
-from arcell.planning.relations import DIRECTIONS
 
 log = logging.getLogger(__name__)
 

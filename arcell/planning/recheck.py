@@ -13,7 +13,8 @@ import fcl
 import numpy as np
 import trimesh
 
-from arcell.planning.relations import Tolerances, direction_vector, stretch_ring, string_tips
+from arcell.frames import direction_vector
+from arcell.planning.relations import Tolerances, stretch_ring, string_tips
 from arcell.products.model import Product
 
 

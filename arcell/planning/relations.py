@@ -36,29 +36,11 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
-from arcell.products.format import ProductError as _ProductError
+from arcell.frames import DIRECTIONS, check_direction
+from arcell.products.format import ProductError
 from arcell.products.model import DEFORMABLE_KINDS, Product
 
 log = logging.getLogger(__name__)
-
-DIRECTIONS: tuple[str, ...] = ("+x", "-x", "+y", "-y", "+z", "-z")
-"""Assembly directions: the axis along which a part moves while it is assembled ('-z' = down from above)."""
-
-_AXIS = {"x": 0, "y": 1, "z": 2}
-
-
-def direction_vector(d: str) -> np.ndarray:
-    """(3,) unit vector of direction ``d`` ('+x' ... '-z')."""
-    if d not in DIRECTIONS:
-        raise ValueError(f"unknown direction {d!r}; one of {DIRECTIONS}")
-    v = np.zeros(3)
-    v[_AXIS[d[1]]] = 1.0 if d[0] == "+" else -1.0
-    return v
-
-
-def opposite(d: str) -> str:
-    return ("-" if d[0] == "+" else "+") + d[1]
-
 
 @dataclass(frozen=True)
 class Tolerances:
@@ -78,14 +60,6 @@ class Tolerances:
 
     def key(self) -> str:
         return repr(tuple(getattr(self, f.name) for f in fields(self)))
-
-
-class ProductError(_ProductError):
-    """A product that relations cannot be extracted from; ``part`` names the culprit when known."""
-
-    def __init__(self, message: str, part: str | None = None):
-        super().__init__(message)
-        self.part = part
 
 
 @dataclass
@@ -120,6 +94,18 @@ class Relations:
     def free(self, d: str, moving: str, present: str) -> bool:
         """Can ``moving`` be assembled along ``d`` with ``present`` in place?"""
         return bool(self.M[d][self.index(moving), self.index(present)])
+
+    def free_to_leave(self, d: str) -> np.ndarray:
+        """(n, n) bool, Fig 4.3 (c)'s reading of M, the one Algorithm 1 uses: [i, k] is True iff part k
+        can be translated along ``d`` away from part i in the assembled product.
+
+        It is ``M[d]`` itself, not a copy under another meaning: i arriving along d with k in place
+        and k leaving i along d are the same relative motion (i at ``-t d`` from k, t from infinity
+        to 0). Read-only view.
+        """
+        v = self.M[check_direction(d)].view()
+        v.setflags(write=False)
+        return v
 
     def stacked(self) -> np.ndarray:
         """(6, n, n) bool, M in DIRECTIONS order."""

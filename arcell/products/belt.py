@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 import manifold3d as mf
 import numpy as np
 
-from arcell.products.builtin import ALUMINIUM, BRASS, PLASTIC, RUBBER, STEEL, make_part, register
+from arcell.products.builtin import ALUMINIUM, BRASS, PLASTIC, RUBBER, STEEL, make_part
 from arcell.products.geometry import (
     BELT_GAP,
     FIT_CLEARANCE,
@@ -31,7 +31,7 @@ from arcell.products.geometry import (
     tube,
     union,
 )
-from arcell.products.model import Part, Product
+from arcell.products.model import Catalogue, Part, Product
 
 C = FIT_CLEARANCE
 PANEL_T = 5.0  # side plate thickness (panel at y in [-PANEL_T, 0])
@@ -371,9 +371,7 @@ VARIANTS: dict[str, tuple[str, DriveConfig]] = {
 }
 
 
-def _register_all() -> None:
-    for name, (desc, cfg) in VARIANTS.items():
-        register(name, desc)(lambda cfg=cfg: drive(cfg))
-
-
-_register_all()
+PRODUCTS = Catalogue()
+"""The belt-drive family's generators, one per :data:`VARIANTS` entry."""
+for _name, (_desc, _cfg) in VARIANTS.items():
+    PRODUCTS.register(_name, _desc)(lambda cfg=_cfg: drive(cfg))

@@ -17,15 +17,11 @@ Every truth pair is in contact; the tests check that on the meshes.
 
 from __future__ import annotations
 
-import copy
-from collections.abc import Callable
-from dataclasses import dataclass
-from functools import lru_cache
-
 import manifold3d as mf
 import numpy as np
 import trimesh
 
+from arcell.frames import translation
 from arcell.products.geometry import (
     FIT_CLEARANCE,
     box,
@@ -35,7 +31,7 @@ from arcell.products.geometry import (
     to_trimesh,
     union,
 )
-from arcell.products.model import Part, Product
+from arcell.products.model import Catalogue, Part, Product, copy_product
 
 STEEL = 7850.0
 ALUMINIUM = 2700.0
@@ -46,60 +42,9 @@ PLASTIC = 1200.0
 C = FIT_CLEARANCE
 
 
-@dataclass(frozen=True)
-class BuiltinSpec:
-    name: str
-    description: str
-    make: Callable[[], Product]
-
-
-_REGISTRY: dict[str, BuiltinSpec] = {}
-
-
-def register(name: str, description: str):
-    """Decorator adding a zero-argument generator to the built-in registry."""
-    def deco(fn: Callable[[], Product]) -> Callable[[], Product]:
-        _REGISTRY[name] = BuiltinSpec(name, description, fn)
-        return fn
-    return deco
-
-
-def list_products() -> list[str]:
-    """Names of the built-in products, in registration order."""
-    _ensure_loaded()
-    return list(_REGISTRY)
-
-
-def describe(name: str) -> str:
-    _ensure_loaded()
-    return _REGISTRY[name].description
-
-
-@lru_cache(maxsize=None)
-def _generate(name: str) -> Product:
-    return _REGISTRY[name].make()
-
-
-def builtin_product(name: str) -> Product:
-    """A fresh copy of built-in product ``name`` (generated once per process, then copied)."""
-    _ensure_loaded()
-    if name not in _REGISTRY:
-        raise KeyError(name)
-    return copy_product(_generate(name))
-
-
-def copy_product(p: Product) -> Product:
-    parts = [
-        Part(id=q.id, name=q.name, mesh=q.mesh.copy(), pose=q.pose.copy(), deformable=q.deformable,
-             density=q.density, mass=q.mass, mesh_file=q.mesh_file)
-        for q in p.parts
-    ]
-    return Product(name=p.name, parts=parts, truth=copy.deepcopy(p.truth), source=p.source)
-
-
-def _ensure_loaded() -> None:
-    # the belt-drive family lives in its own module; importing it registers its generators
-    from arcell.products import belt  # noqa: F401
+PRODUCTS = Catalogue()
+"""This module's generators (arcell.products.registry lists them with the belt-drive family)."""
+register = PRODUCTS.register
 
 
 # ---------------------------------------------------------------------------------------------
@@ -127,12 +72,6 @@ def make_part(pid: str, name: str, pose_mm: np.ndarray, *, world: mf.Manifold | 
     pose = T.copy()
     pose[:3, 3] *= 1e-3
     return Part(id=pid, name=name, mesh=mesh, pose=pose, deformable=deformable, density=density, mass=mass)
-
-
-def translation(x: float, y: float, z: float) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, 3] = (x, y, z)
-    return T
 
 
 def screw_local(shank_r: float, shank_len: float, head_r: float, head_h: float,
@@ -173,10 +112,10 @@ def motor_plate_bolts(motor_r: float = 18.0, motor_len: float = 50.0, plate_t: f
         for xy in holes_xy
     ])
     parts = [
-        make_part("motor", "geared DC motor with shaft", translation(0, 0, -motor_len / 2), world=motor,
+        make_part("motor", "geared DC motor with shaft", translation((0, 0, -motor_len / 2)), world=motor,
                   density=None, mass=0.25),
-        make_part("plate", "motor mounting plate", translation(0, 0, plate_t / 2), world=plate, density=ALUMINIUM),
-        make_part("bolts", "two M3 bolts", translation(0, 0, plate_t), world=bolts, density=STEEL),
+        make_part("plate", "motor mounting plate", translation((0, 0, plate_t / 2)), world=plate, density=ALUMINIUM),
+        make_part("bolts", "two M3 bolts", translation((0, 0, plate_t)), world=bolts, density=STEEL),
     ]
     truth = {
         "insertions": [("motor", "plate"), ("bolts", "plate"), ("bolts", "motor")],
@@ -222,10 +161,10 @@ def case_study_1(plate_t: float = 5.0, block_h: float = 30.0, bolt_r: float = 4.
     pin = cyl(pin_r, -pin_len / 2, pin_len / 2, "z", (0.0, cross_y))
     parts = [
         make_part("p1", "bolt with a cross hole", frame((0, ytop, 0), "+y"), world=bolt, density=STEEL),
-        make_part("p2", "upper plate", translation(0, (y2 + ytop) / 2, 0), world=p2),
-        make_part("p3", "lower plate", translation(0, (y3 + y2) / 2, 0), world=p3),
+        make_part("p2", "upper plate", translation((0, (y2 + ytop) / 2, 0)), world=p2),
+        make_part("p3", "lower plate", translation((0, (y3 + y2) / 2, 0)), world=p3),
         make_part("p4", "cross pin", frame((0, cross_y, 0), "+z"), world=pin, density=STEEL),
-        make_part("p5", "block with two holes", translation(0, block_h / 2, 0), world=p5),
+        make_part("p5", "block with two holes", translation((0, block_h / 2, 0)), world=p5),
     ]
     truth = {
         "insertions": [("p1", "p2"), ("p1", "p3"), ("p1", "p5"), ("p4", "p1"), ("p4", "p5")],

@@ -30,6 +30,7 @@ import trimesh
 import yaml
 
 from arcell.products.model import DEFORMABLE_KINDS, Part, Product
+from arcell.products.registry import builtin_product, list_products
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +40,14 @@ SCENE_SUFFIXES = (".glb", ".gltf", ".obj", ".step", ".stp", ".ply", ".stl", ".of
 
 
 class ProductError(ValueError):
-    """A product that cannot be used, with the part and the problem named in the message."""
+    """A product that cannot be used, with the part and the problem named in the message.
+
+    ``part`` names the culprit when one part is (None for a product-wide problem).
+    """
+
+    def __init__(self, message: str, part: str | None = None):
+        super().__init__(message)
+        self.part = part
 
 
 # ---------------------------------------------------------------------------------------------
@@ -402,8 +410,6 @@ def load_product(name_or_path: str | Path, units: str | None = None) -> Product:
 
     units : only for scene files (default 'm').
     """
-    from arcell.products.builtin import builtin_product, list_products
-
     s = str(name_or_path)
     if not isinstance(name_or_path, Path) and s in list_products():
         return builtin_product(s)

@@ -6,6 +6,8 @@ local frame; ``pose`` places it in the product frame at its assembled position.
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -70,3 +72,39 @@ class Product:
             if p.id == part_id:
                 return p
         raise KeyError(f"product {self.name!r} has no part {part_id!r}")
+
+
+@dataclass(frozen=True)
+class BuiltinSpec:
+    """A built-in product: its name, a one-line description and a zero-argument generator."""
+
+    name: str
+    description: str
+    make: Callable[[], Product]
+
+
+class Catalogue(dict):
+    """name -> :class:`BuiltinSpec` of one generator module, in registration order.
+
+    Generator modules fill their own catalogue; ``arcell.products.registry`` imports them and
+    merges the catalogues, so no generator module needs the registry (no import cycle).
+    """
+
+    def register(self, name: str, description: str):
+        """Decorator adding a zero-argument generator under ``name``."""
+        def deco(fn: Callable[[], Product]) -> Callable[[], Product]:
+            if name in self:
+                raise ValueError(f"built-in product {name!r} registered twice")
+            self[name] = BuiltinSpec(name, description, fn)
+            return fn
+        return deco
+
+
+def copy_product(p: Product) -> Product:
+    """A deep copy of a product (meshes, poses and truth), safe to change."""
+    parts = [
+        Part(id=q.id, name=q.name, mesh=q.mesh.copy(), pose=q.pose.copy(), deformable=q.deformable,
+             density=q.density, mass=q.mass, mesh_file=q.mesh_file)
+        for q in p.parts
+    ]
+    return Product(name=p.name, parts=parts, truth=copy.deepcopy(p.truth), source=p.source)

@@ -9,6 +9,12 @@ import trimesh
 from arcell.cell import assembly as asm
 from arcell.products.model import Part, Product
 
+# Pose errors come from a few (4, 4) products and an atan2 of the relative rotation's quaternion
+# (arcell.frames.rotation_angle): each product adds at most a few ulp per entry and the angle inherits
+# that error linearly, so 64 eps (1.4e-14 rad) bounds it on any IEEE-754 machine, whatever its SIMD path.
+# (arccos of a cosine near 1 would be off by up to sqrt(2 eps) = 2.1e-8 rad = 1.2e-6 deg.)
+ANGLE_TOL_DEG = float(np.degrees(64 * np.finfo(float).eps))
+
 
 def _product() -> Product:
     plate = trimesh.creation.box((0.10, 0.06, 0.01))
@@ -65,9 +71,9 @@ def test_hand_target_and_errors():
     T_ee = asm.hand_target(T_part, T_ee_part)
     assert np.allclose(T_ee @ T_ee_part, T_part)
     pe, ae = asm.pose_error(T_part @ asm.translation([0.001, 0, 0]), T_part)
-    assert pe == pytest.approx(1.0) and ae == pytest.approx(0.0, abs=1e-6)
+    assert pe == pytest.approx(1.0) and ae == pytest.approx(0.0, abs=ANGLE_TOL_DEG)
     pe, ae = asm.pose_error(T_part @ asm.rot_z(np.radians(1.5)), T_part)
-    assert ae == pytest.approx(1.5, abs=1e-6)
+    assert ae == pytest.approx(1.5, abs=ANGLE_TOL_DEG)
 
 
 def test_relative_error_uses_the_base_part_frame():
@@ -76,7 +82,7 @@ def test_relative_error_uses_the_base_part_frame():
     base = T_wp @ prod.part("plate").pose
     pin = T_wp @ prod.part("pin").pose @ asm.translation([0, 0, 0.0015])
     pe, ae = asm.relative_error(prod, "pin", pin, "plate", base)
-    assert pe == pytest.approx(1.5) and ae == pytest.approx(0.0, abs=1e-6)
+    assert pe == pytest.approx(1.5) and ae == pytest.approx(0.0, abs=ANGLE_TOL_DEG)
     with pytest.raises(ValueError):
         asm.direction_vector("up")
 

@@ -8,7 +8,8 @@ import pytest
 from arcell.cell.executor import DirectPort, Executor
 from arcell.cell.scenario import _execution_plan, _export
 from arcell.cell.sequence import executable_order
-from arcell.planning.relations import DIRECTIONS, extract_relations
+from arcell.frames import DIRECTIONS
+from arcell.planning.relations import extract_relations
 from arcell.products import load_product
 
 

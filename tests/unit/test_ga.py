@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from arcell.frames import DIRECTIONS
 from arcell.planning.ga import (
     SequenceProblem,
     break_and_join,
@@ -18,7 +19,6 @@ from arcell.planning.ga import (
     vary,
 )
 from arcell.planning.nsga import GAParams, crowding_distance, optimise
-from arcell.planning.relations import DIRECTIONS
 
 D = {d: k for k, d in enumerate(DIRECTIONS)}
 

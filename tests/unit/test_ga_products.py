@@ -8,11 +8,12 @@ import json
 import numpy as np
 import pytest
 
+from arcell.frames import DIRECTIONS
 from arcell.planning.ga import SequenceProblem, evaluate
 from arcell.planning.nsga import GAParams, optimise
 from arcell.planning.planner import plan_product, plan_to_dict
 from arcell.planning.recheck import SweepChecker, recheck_sequence
-from arcell.planning.relations import DIRECTIONS, RelationCache
+from arcell.planning.relations import RelationCache
 from arcell.products import list_products, load_product
 from tests.unit.test_relations_products import relations
 

@@ -10,7 +10,7 @@ import pytest
 
 from arcell.learning import tray
 from arcell.learning.checkpoint import CheckpointError
-from arcell.products.builtin import builtin_product, copy_product
+from arcell.products.registry import builtin_product, copy_product
 
 TINY = dict(budget_s=8.0, render_share=0.5, max_frames=6, min_frames=2, min_steps=2, input_size=96, width=4, batch=2)
 

@@ -8,13 +8,14 @@ import numpy as np
 import pytest
 from std_msgs.msg import String
 
+from arcell import frames
 from arcell_msgs_py import diagnostics, geometry, images, joints, names, schemas, stamps
 
 
 def _random_pose(rng) -> np.ndarray:
     q = rng.normal(size=4)
     T = np.eye(4)
-    T[:3, :3] = geometry.matrix_from_quat(q)
+    T[:3, :3] = frames.matrix_from_quat(q)
     T[:3, 3] = rng.normal(size=3)
     return T
 

@@ -7,14 +7,13 @@ import numpy as np
 import pytest
 import trimesh
 
+from arcell.frames import DIRECTIONS, opposite
 from arcell.planning.relations import (
-    DIRECTIONS,
     ProductError,
     RelationCache,
     Tolerances,
     constraint_free,
     extract_relations,
-    opposite,
 )
 from arcell.products.model import Part, Product
 

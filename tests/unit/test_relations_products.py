@@ -7,7 +7,8 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from arcell.planning.relations import DIRECTIONS, Relations, extract_relations
+from arcell.frames import DIRECTIONS
+from arcell.planning.relations import Relations, extract_relations
 from arcell.products import list_products, load_product
 
 
