@@ -29,16 +29,13 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
+from arcell.cell.graph import LinkError
 from arcell_msgs_py import names, schemas
 from arcell_msgs_py.fixing import FIXING_PLAN
 from arcell_msgs_py.images import image_from_msg
 from arcell_msgs_py.joints import Trajectory, trajectory_to_msg
 from arcell_msgs_py.plan import plan_from_msg
 from arcell_msgs_py.stamps import header
-
-
-class LinkError(RuntimeError):
-    """A node did not answer, or answered success=False (the message says which and why)."""
 
 
 def _param(name: str, value) -> Parameter:
@@ -54,6 +51,8 @@ def _param(name: str, value) -> Parameter:
 
 
 class CellLink:
+    """arcell.cell.graph.GraphLink over ROS: one rclpy node of its own (see module doc)."""
+
     def __init__(self, node_name: str = "cell_scenario", service_timeout_s: float = 30.0):
         self.timeout = service_timeout_s
         self.context = rclpy.Context()

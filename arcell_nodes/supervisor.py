@@ -1,11 +1,11 @@
 """The supervisor's ROS side: readiness from the ROS graph, seen by a small rclpy node in the supervisor process.
 
-``python -m arcell_nodes.supervisor [ARGS]`` is ``arcell up [ARGS]``.
+The supervisor script is ``arcell up`` (arcell.cli.up), which builds :class:`CellSupervisor` from here;
+this module does not import the CLI (layers import downward).
 """
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -173,16 +173,3 @@ class CellSupervisor(Supervisor):
             if self._own_probe and self.probe is not None:
                 self.probe.close()
                 self._own_probe = False
-
-
-def main(argv: list[str] | None = None) -> int:
-    from arcell.cli.main import main as cli_main
-
-    args = sys.argv[1:] if argv is None else argv
-    if "--ros-args" in args:  # started like a node: ROS args are not ours
-        args = args[:args.index("--ros-args")]
-    return cli_main(["up", *args])
-
-
-if __name__ == "__main__":
-    sys.exit(main())

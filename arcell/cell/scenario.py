@@ -12,7 +12,7 @@ product (built-in name or folder; then without a surprise part). Phases, each ti
 4. perception: the tray detector for the product (trained from simulator frames, cached per
    product in ``cache/``); it runs here, on the overhead frames the cell publishes;
 5. execute: every part is presented in the kitting tray, located by the detector, picked and
-   assembled by the arms through the cell_sim node (``arcell_nodes.cell_link.RosPort``);
+   assembled by the arms through the cell port the caller gave (``arcell up``: the cell_sim node);
 6. surprise: after ``swap_after`` of the steps one not-yet-placed part is swapped for its
    variant: the planner's ``product`` parameter is set (SetParameters), it replans, the jig
    planner follows, and the remaining steps continue with the new plan (placed parts stay);
@@ -21,7 +21,8 @@ product (built-in name or folder; then without a surprise part). Phases, each ti
 With ``--chaos`` the detector and the sequence planner are SIGKILLed once each during execution;
 the supervisor restarts them and the report lists the faults and recovery times.
 
-This module is ROS-free except for what it imports lazily from ``arcell_nodes.cell_link``.
+This module is ROS-free: its caller hands it the graph and the cell port (arcell.cell.graph;
+``arcell up`` builds them over ROS with ``arcell_nodes.cell_link``).
 """
 
 from __future__ import annotations
@@ -37,9 +38,11 @@ from pathlib import Path
 import numpy as np
 
 from arcell.cell import report as rpt
-from arcell.cell.executor import ExecParams, Executor
+from arcell.cell.executor import CellPort, ExecParams, Executor
+from arcell.cell.graph import GraphLink, LinkError
 from arcell.cell.sequence import executable_order
 from arcell.params import PARAMS_DIR, doc, load
+from arcell.supervision.spec import default_run_dir
 
 log = logging.getLogger(__name__)
 
@@ -105,8 +108,6 @@ def prepare(name: str, specs, args):
     """Node settings for the scenario: the planner's product, the recorder's bag, the cell's pace."""
     spec, P = spec_for(name), load_params(args)
     if getattr(args, "run_dir", None) is None:
-        from arcell.cli.up import default_run_dir
-
         args.run_dir = default_run_dir()
     run_dir = Path(args.run_dir).resolve()
     args.run_dir = run_dir
@@ -179,20 +180,25 @@ def _execution_plan(product, plan: dict, placed: list[str]) -> tuple[list[str], 
     return order, directions, info, jp.plan_request(req).to_dict()
 
 
-def run(name: str, supervisor, args) -> int:
-    from arcell_nodes.cell_link import CellLink, LinkError, RosPort
+def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
+    """Run scenario ``name`` on a cell that is up; the exit code (EXIT_OK, EXIT_STEPS_FAILED, EXIT_ABORTED).
 
+    link : the graph (plans, services, parameters, cell commands); closed here when the run ends.
+    port : the executor's cell port over the same cell (``arcell up``: RosPort over ``link``).
+    """
     spec, P = spec_for(name), load_params(args)
     run_dir = Path(args.run_dir)
     report = rpt.RunReport(product=spec.product, started=datetime.now(timezone.utc).isoformat(timespec="seconds"))
     phase = _Phases(report)
-    link = CellLink()
     chaos = None
     rc = EXIT_ABORTED
     t_run = time.monotonic()
     try:
         with phase("record"):
-            ok, msg = link.trigger("/recorder/start")
+            try:
+                ok, msg = link.trigger("/recorder/start")
+            except LinkError as exc:  # no recorder: the run goes on, unrecorded, and the report says so
+                ok, msg = False, str(exc)
             report.bag = str(run_dir / "bag") if ok else None
             if not ok:
                 report.notes.append(f"recorder did not start: {msg}")
@@ -214,7 +220,6 @@ def run(name: str, supervisor, args) -> int:
             report.fixing_plans["initial"] = fixing
         with phase("perception"):
             ckpt = _setup_detector(product, report, P) if P.use_detector else None
-        port = RosPort(link)
         frames = _FrameGrabber(link, run_dir)
         ex_ref: list = []
         ex = Executor(port, product, meshes, ExecParams(), locate=_Locator(link, report, ckpt, ex_ref), frame=frames.grab)

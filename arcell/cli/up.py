@@ -4,7 +4,8 @@ Run folder (``--run-dir``, default ``runs/<UTC timestamp>``): ``logs/<node>.log`
 ``events.jsonl`` (spawn / ready / fault / crash / restart / recovered / stop events), ``summary.json``.
 
 Scenario hook: ``--scenario NAME`` imports ``arcell.cell.scenario`` and calls its
-``run(name, supervisor, args) -> int`` once every node is ready (optionally ``prepare(name, specs,
+``run(name, supervisor, args, link, port) -> int`` once every node is ready, with the graph link and
+the cell port built here over ROS (``arcell_nodes.cell_link``) (optionally ``prepare(name, specs,
 args) -> specs`` first, to change nodes or params). ``args.chaos`` and ``args.duration`` are the
 scenario's to honour. Without a scenario, ``--chaos`` SIGKILLs the config's ``chaos_targets`` once each.
 """
@@ -17,7 +18,6 @@ import logging
 import signal
 import sys
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 HELP = "bring the whole cell up headless through the supervisor"
@@ -39,10 +39,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
-def default_run_dir() -> Path:
-    return Path("runs") / datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
-
-
 def _setup_logging(run_dir: Path, verbose: bool) -> None:
     run_dir.mkdir(parents=True, exist_ok=True)
     fmt = logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -62,7 +58,14 @@ def _err(msg: str) -> None:
 
 
 def run(args) -> int:
-    from arcell.supervision import Chaos, StartError, load_config, missing_modules, specs_from_config
+    from arcell.supervision import (
+        Chaos,
+        StartError,
+        default_run_dir,
+        load_config,
+        missing_modules,
+        specs_from_config,
+    )
 
     if args.duration is not None and args.duration < 0:
         _err("--duration must be >= 0")
@@ -128,7 +131,10 @@ def run(args) -> int:
         print(f"arcell up: {len(specs)} node(s) ready in {time.monotonic() - t0:.1f} s: "
               f"{', '.join(sup.nodes)}; run folder {run_dir}", flush=True)
         if scenario is not None:
-            rc = int(scenario.run(args.scenario, sup, args) or 0)
+            from arcell_nodes.cell_link import CellLink, RosPort
+
+            link = CellLink()  # the scenario closes it
+            rc = int(scenario.run(args.scenario, sup, args, link=link, port=RosPort(link)) or 0)
         else:
             if args.chaos:
                 targets = [t for t in cfg.chaos_targets if t in sup.nodes]

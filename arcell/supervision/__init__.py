@@ -7,6 +7,7 @@ from arcell.supervision.spec import (
     Readiness,
     RestartPolicy,
     SupervisorParams,
+    default_run_dir,
     load_config,
     missing_modules,
     node_spec,
@@ -16,6 +17,6 @@ from arcell.supervision.supervisor import GraphProbe, StartError, Supervisor, te
 
 __all__ = [
     "Chaos", "Event", "EventLog", "GraphProbe", "NodeSpec", "Readiness", "RestartPolicy", "StartError",
-    "Supervisor", "SupervisorParams", "load_config", "missing_modules", "node_spec", "specs_from_config",
+    "Supervisor", "SupervisorParams", "default_run_dir", "load_config", "missing_modules", "node_spec", "specs_from_config",
     "terminate",
 ]

@@ -13,10 +13,16 @@ import importlib.util
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 
 from arcell.params import PARAMS_DIR, coerce, doc
 from arcell.params import load as load_params
+
+
+def default_run_dir() -> Path:
+    """``runs/<UTC timestamp>``: where ``arcell up`` and the scenario write a run when told nowhere."""
+    return Path("runs") / datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
 
 REPO = PARAMS_DIR.parent
 DEFAULT_CONFIG = PARAMS_DIR / "supervisor.yaml"

@@ -3,6 +3,7 @@ run on a small generated COCO fixture, evaluation and the train/eval CLI."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -314,3 +315,27 @@ def test_detector_params_and_payload():
     d0, d1 = data["detections"]
     assert d0["bbox"]["center"]["position"] == {"x": 20.0, "y": 40.0} and d0["table_position_mm"] == [12.0, -4.0]
     assert d1["results"][0]["hypothesis"]["score"] == 1.0 and d1["azimuth_bin"] is None
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_both_precision_paths_train(fixture_set, tmp_path, precision):
+    """The fp32 path runs everywhere; bf16 autocast is native on AMX / AVX512-BF16 and emulated elsewhere
+    (slower, same numbers). Both must train and give a checkpoint that loads, whatever CPU runs the test."""
+    from arcell.learning.infer import autocast, native_bf16
+
+    out = tmp_path / f"{precision}.pt"
+    cfg = TrainConfig(minutes=0, max_steps=2, batch=2, width=4, orientation_width=4, orientation_batch=4,
+                      device="cpu", threads=1, seed=5, precision=precision)
+    summary = train(fixture_set, out, cfg)
+    assert summary["bf16"] is (precision == "bf16")
+    hist = load_checkpoint(out)["history"]
+    assert len(hist) == 2 and all(np.isfinite(r["loss"]) for r in hist)
+    Detector.load(out).detect(np.zeros((120, 160, 3), np.uint8), score_threshold=0.0)
+    ref = tmp_path / "ref.pt"
+    train(fixture_set, ref, dataclasses.replace(cfg, precision="fp32"))
+    # The first step's loss is taken before any update, on the same batch: bf16 rounds every conv input
+    # to 8 significant bits (unit roundoff 2^-9), accumulating in fp32, so through the nets' ~10 layers the
+    # loss moves by at most ~10 x 2 x 2^-9 ~ 4 %; 10 % leaves room for the loss's own conditioning.
+    assert hist[0]["loss"] == pytest.approx(load_checkpoint(ref)["history"][0]["loss"], rel=0.10)
+    _, used = autocast(torch.device("cpu"), "auto")
+    assert used is native_bf16(torch.device("cpu"))  # auto takes bf16 only where it is native

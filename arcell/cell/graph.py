@@ -1,0 +1,47 @@
+"""What the whole-cell scenario needs of the running node graph, as a ROS-free protocol.
+
+:func:`arcell.cell.scenario.run` takes a :class:`GraphLink` and an executor
+:class:`~arcell.cell.executor.CellPort` from its caller: ``arcell up`` builds them over ROS
+(``arcell_nodes.cell_link.CellLink`` and ``RosPort``); a test can build them in-process over a
+``sim.Cell`` (``arcell.cell.executor.DirectPort``). The core never imports the ROS layer.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+
+class LinkError(RuntimeError):
+    """A node did not answer, or answered success=False (the message says which and why)."""
+
+
+class GraphLink(Protocol):
+    """The graph as the scenario sees it: latched plans, services, parameters, the cell's commands.
+
+    assembly_plans / fixing_plans : every arcell.assembly_plan/1 / arcell.fixing_plan/1 payload
+        received so far, oldest first (appended to while the scenario runs).
+    """
+
+    assembly_plans: list[dict]
+    fixing_plans: list[dict]
+
+    def trigger(self, service: str, timeout: float | None = None) -> tuple[bool, str]:
+        """Call a std_srvs/Trigger service: (success, message). LinkError when nobody answers."""
+
+    def set_params(self, node: str, timeout: float | None = None, **values) -> list[str]:
+        """Set parameters of ``node``; the reasons of the ones it rejected (empty: all set)."""
+
+    def cmd(self, op: str, **kw) -> dict:
+        """One ``arcell.cell_command/1`` request to the cell (sim.commands); LinkError with its reason."""
+
+    def watch_image(self, camera: str) -> None:
+        """Start keeping the latest frame of ``camera``."""
+
+    def image_after(self, camera: str, t_sim: float, timeout: float = 30.0):
+        """The first frame of a watched camera stamped at or after sim time ``t_sim`` ((h, w, 3) uint8)."""
+
+    def sim_time(self, timeout: float = 30.0) -> float:
+        """The cell's current simulation time, s."""
+
+    def close(self) -> None:
+        """Release the link (the scenario calls it once, at the end of its run)."""

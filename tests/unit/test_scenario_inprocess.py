@@ -1,0 +1,104 @@
+"""The whole-cell scenario core (arcell.cell.scenario.run) on an in-process cell, without ROS.
+
+``arcell up`` hands ``run`` a graph link and a RosPort over the nodes; here the test builds both
+in-process: the planners' ROS-free cores answer for the nodes, and ``DirectPort`` drives a
+``sim.Cell``. Nothing of the scenario's own logic is replaced: plan wait, Algorithm 1, execution,
+the surprise part's replan through the planner's parameter and ~/replan, verify and the report.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+
+import yaml
+
+from arcell.cell import scenario
+from arcell.cell.executor import DirectPort
+from arcell.cell.graph import LinkError
+from arcell.fixing.service import JigPlanner, request_from_assembly_plan
+from arcell.params import PARAMS_DIR
+from arcell.planning.planner import SequencePlanner, SequencePlannerParams
+
+
+class InProcessGraph:
+    """arcell.cell.graph.GraphLink over the planners' cores and an in-process cell (no recorder, no cameras)."""
+
+    def __init__(self, product: str, cell):
+        self.cell = cell
+        self.port = DirectPort(cell)
+        self.assembly_plans: list[dict] = []
+        self.fixing_plans: list[dict] = []
+        self.calls: list[str] = []
+        self.planner = SequencePlanner(SequencePlannerParams(product=product))
+        self.jig = JigPlanner()
+        ok, msg = self._plan(warm_start=False)
+        assert ok, msg
+
+    def _plan(self, warm_start: bool) -> tuple[bool, str]:
+        ok, msg = self.planner.plan(warm_start=warm_start)
+        if ok:  # what the sequence planner node publishes, and the jig planner node's answer to it
+            self.assembly_plans.append(json.loads(json.dumps(self.planner.data)))
+            fix = self.jig.plan_request(request_from_assembly_plan(self.planner.data))
+            self.fixing_plans.append(fix.to_dict())
+        return ok, msg
+
+    def trigger(self, service, timeout=None):
+        self.calls.append(service)
+        if service == "/sequence_planner/replan":
+            return self._plan(warm_start=True)
+        raise LinkError(f"service {service} is not available (in-process graph)")
+
+    def set_params(self, node, timeout=None, **values):
+        self.calls.append(f"set {node} {values}")
+        assert node == "sequence_planner" and set(values) == {"product"}
+        self.planner.set_params(dataclasses.replace(self.planner.params, **values))
+        return []
+
+    def cmd(self, op, **kw):
+        return self.port.server.handle({"op": op, **kw})
+
+    def watch_image(self, camera):
+        pass
+
+    def image_after(self, camera, t_sim, timeout=30.0):
+        raise LinkError("no camera frames in the in-process graph")
+
+    def sim_time(self, timeout=30.0):
+        return float(self.cmd("sim_time")["t"])
+
+    def close(self):
+        self.calls.append("close")
+
+
+def test_case_study_1_with_a_surprise_part_in_process(tmp_path):
+    from sim.cell import Cell
+
+    params = tmp_path / "params"
+    params.mkdir()
+    sc = yaml.safe_load((PARAMS_DIR / "scenario.yaml").read_text())
+    sc["scenario"]["ros__parameters"].update(collect=False, use_detector=False)
+    (params / "scenario.yaml").write_text(yaml.safe_dump(sc))
+    args = types.SimpleNamespace(run_dir=tmp_path / "run", params_dir=params, chaos=False)
+    sup = types.SimpleNamespace(nodes={}, failure=None, events=types.SimpleNamespace(faults=list))
+    cell = Cell()
+    try:
+        graph = InProcessGraph("case_study_1", cell)
+        rc = scenario.run("case_study_1", sup, args, link=graph, port=graph.port)
+    finally:
+        cell.close()
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    steps = report["steps"]
+    assert rc == scenario.EXIT_OK, (report["notes"], [(s["part"], s["note"]) for s in steps if not s["success"]])
+    assert sorted(s["part"] for s in steps) == ["p1", "p2", "p3", "p4", "p5"]
+    assert all(s["success"] and s["position_error_mm"] <= 2.0 and s["angle_error_deg"] <= 2.0 for s in steps), steps
+    # the surprise part: the planner's product parameter, then its ~/replan, and a plan for the variant
+    sp = report["surprise"]
+    assert sp["variant"] == "case_study_1_long_pin" and sp["swapped_parts"] == ["p4"], sp
+    assert "set sequence_planner {'product': 'case_study_1_long_pin'}" in graph.calls
+    assert "/sequence_planner/replan" in graph.calls and graph.calls[-1] == "close"
+    assert report["plans"]["after_surprise"]["product"] == "case_study_1_long_pin"
+    assert [s["plan"] for s in steps if s["index"] >= sp["after_step"]] == \
+        ["after_surprise"] * (len(steps) - sp["after_step"])
+    assert any("recorder did not start" in n for n in report["notes"])  # no recorder here: said, not hidden
