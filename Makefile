@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: venv demo test test-fast lint bench clean
+.PHONY: venv demo test test-fast test-avx2 lint bench clean
 
 venv: $(STAMP)
 
@@ -24,6 +24,13 @@ test: venv
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest $(PYTEST_ARGS); rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo "pytest collected no tests (exit 5)"; exit 1; fi; exit $$rc
+
+# The suite as an AVX2-only CPU (no AVX-512, no AMX, so fp32) runs it, on any newer x86 CPU:
+# numpy's AVX-512 kernels off, torch's ATen kernels at AVX2, oneDNN capped at AVX2 (then
+# arcell.learning.infer.native_bf16 is False and training takes the fp32 path).
+AVX2_ENV := NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL AVX512_SPR" ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2
+test-avx2: venv
+	$(AVX2_ENV) $(MAKE) test
 
 test-fast: venv
 	$(BIN)/python -m pytest -m "not slow and not ros" $(PYTEST_ARGS)

@@ -40,6 +40,11 @@ def native_bf16(device: torch.device) -> bool:
     """Whether bf16 matmuls / convolutions run natively (faster than fp32) on ``device``."""
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
+    try:  # the kernels torch dispatches to: ATEN_CPU_CAPABILITY=avx2 makes an AMX machine run as an AVX2 one
+        if torch.backends.cpu.get_cpu_capability() in ("DEFAULT", "NO AVX", "AVX2", "ZVECTOR", "VSX"):
+            return False
+    except (AttributeError, RuntimeError):
+        pass
     cpu = getattr(torch, "cpu", None)
     for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
         fn = getattr(cpu, probe, None)
