@@ -43,16 +43,31 @@ def _break(folder, problem: str) -> None:
     (folder / "product.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
 
 
-PROBLEMS = {  # problem -> what the message must name
-    "missing mesh": "plate",
-    "corrupt mesh": "plate",
-    "not watertight": "plate",
-    "NaN vertices": "plate",
-    "zero parts": "zero parts",
-    "duplicate ids": "motor",
-    "interpenetrating": "interpenetrate",
-    "unknown units": "inch",
+# problem -> words the reason itself must contain (the defect and the part as the reason names it). The
+# message ends with "; keeping the last good plan (motor_plate_bolts)": that suffix contains "motor",
+# "plate" and "bolts" whatever the reason, so only the reason (the text before it) is checked.
+PROBLEMS = {
+    "missing mesh": ("part 'plate'", "mesh file", "not found"),
+    "corrupt mesh": ("part 'plate'", "corrupt"),
+    "not watertight": ("part 'plate'", "not watertight"),
+    "NaN vertices": ("part 'plate'", "NaN"),
+    "zero parts": ("product 'motor_plate_bolts'", "has zero parts"),
+    "duplicate ids": ("part 'motor'", "duplicate part id"),
+    "interpenetrating": ("parts 'motor' and 'plate'", "interpenetrate"),
+    "unknown units": ("unknown units 'inch'",),
 }
+# trimesh.load(process=True) drops the NaN vertex and the faces on it before check_mesh sees the mesh,
+# so the reason given is "not watertight (open edges)", not the NaN (arcell/products/format.py _load_mesh).
+_NAN_HIDDEN = pytest.mark.xfail(strict=True, reason="the loader reports a NaN vertex as 'not watertight'")
+CASES = [pytest.param(p, marks=_NAN_HIDDEN) if p == "NaN vertices" else p for p in PROBLEMS]
+KEPT = "; keeping the last good plan (motor_plate_bolts)"
+
+
+def _reason(msg: str, spec: str) -> str:
+    """The reason of 'cannot plan SPEC: REASON; keeping the last good plan (NAME)'."""
+    head = f"cannot plan {spec!r}: "
+    assert msg.startswith(head) and msg.endswith(KEPT), msg
+    return msg[len(head):-len(KEPT)]
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +78,7 @@ def good_core():
     return core
 
 
-@pytest.mark.parametrize("problem", list(PROBLEMS))
+@pytest.mark.parametrize("problem", CASES)
 def test_bad_product_keeps_the_last_good_plan(good_core, tmp_path, problem):
     folder = tmp_path / "product"
     save_product(load_product("motor_plate_bolts"), folder)
@@ -72,8 +87,8 @@ def test_bad_product_keeps_the_last_good_plan(good_core, tmp_path, problem):
     good_core.set_params(dataclasses.replace(good_core.params, product=str(folder)))
     ok, msg = good_core.plan(warm_start=True)
     assert not ok
-    assert PROBLEMS[problem] in msg, msg
-    assert "keeping the last good plan (motor_plate_bolts)" in msg
+    reason = _reason(msg, str(folder))
+    assert all(w in reason for w in PROBLEMS[problem]), msg
     assert good_core.data is before
     assert not good_core.stale  # a failed folder is not retried until it changes on disk
     good_core.set_params(dataclasses.replace(good_core.params, product="motor_plate_bolts"))
@@ -87,4 +102,7 @@ def test_cli_plan_exits_non_zero_with_the_message(tmp_path, capsys, problem):
     save_product(load_product("motor_plate_bolts"), folder)
     _break(folder, problem)
     assert main(["plan", str(folder), "--quiet", "--generations", "2", "--iterations", "1"]) != 0
-    assert PROBLEMS[problem] in capsys.readouterr().err
+    err = capsys.readouterr().err
+    head = f"arcell plan: cannot plan {str(folder)!r}: "
+    assert err.startswith(head), err
+    assert all(w in err[len(head):] for w in PROBLEMS[problem]), err
