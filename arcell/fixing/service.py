@@ -87,15 +87,16 @@ def _direction_entry(M_raw, d: str):
 
 
 def extract_relations(product) -> RelationArrays:
-    """C and M of a product from the sequence planner's extraction (falls back to the product's truth)."""
+    """C and M of a product from the sequence planner's extraction; FixingError if it cannot be imported.
+
+    There is no fallback: a product's stored ground-truth relations (``relations_from_truth``) are for
+    tests to compare against, never a silent substitute for the extraction.
+    """
     try:
         from arcell.planning.relations import extract_relations as _extract  # heavy; only when needed
-    except ImportError:
-        if product.truth.get("interference_free") is not None and product.truth.get("contacts") is not None:
-            log.warning("arcell.planning.extract_relations not available: using %s's ground-truth relations",
-                        product.name)
-            return relations_from_truth(product)
-        raise FixingError("relation extraction (arcell.planning.extract_relations) is not available") from None
+    except ImportError as exc:
+        raise FixingError(f"relation extraction (arcell.planning.relations.extract_relations) cannot be "
+                          f"imported: {type(exc).__name__}: {exc}") from exc
     return relation_arrays(_extract(product))
 
 

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import numpy as np
 import pytest
 
 from arcell.fixing import planner as fx
 from arcell.fixing import service
-from arcell.products import list_products, load_product
+from arcell.planning import relations
+from arcell.products import load_product
 
 IDS = ["motor", "plate", "bolts"]
 C_FIG = np.array([[0, 1, 0], [0, 0, 0], [1, 1, 0]])  # Fig 4.3 (b)
@@ -31,7 +33,6 @@ def _reorder(ids, A, order):
 
 
 def test_fig_4_3_matrices_from_relation_extraction():
-    relations = pytest.importorskip("arcell.planning.relations")
     rel = service.relation_arrays(relations.extract_relations(load_product("motor_plate_bolts")))
     assert sorted(rel.ids) == sorted(IDS)
     # Fig 4.3 (b) lists each touching pair once; the extraction's contact is symmetric. Eq 4.1 only
@@ -45,6 +46,16 @@ def test_fig_4_3_matrices_from_relation_extraction():
         diffs += [f"M[{d}][{IDS[i]},{IDS[k]}] = {M[i, k]}, Fig 4.3 (c): {M_FIG[d][i, k]}"
                   for i in range(3) for k in range(3) if M[i, k] != M_FIG[d][i, k]]
     assert not diffs, "\n".join(diffs)
+
+
+def test_extract_relations_fails_loudly_without_the_extractor(monkeypatch):
+    # no fallback to the product's stored ground-truth relations: the import error is the answer
+    monkeypatch.setitem(sys.modules, "arcell.planning.relations", None)  # importing it now raises ModuleNotFoundError
+    with pytest.raises(fx.FixingError, match=r"cannot be imported: ModuleNotFoundError: import of arcell\.planning\.relations halted"):
+        service.extract_relations(load_product("motor_plate_bolts"))
+    # the jig planner's default relations are that function: it refuses too, and says why
+    with pytest.raises(fx.FixingError, match="cannot be imported"):
+        service.JigPlanner().plan("motor_plate_bolts", ["motor", "plate", "bolts"])
 
 
 def test_truth_relations_are_fig_4_3():
@@ -141,7 +152,6 @@ def test_cli_fix_writes_json(tmp_path, capsys):
     assert "unknown" in capsys.readouterr().err
 
 
-@pytest.mark.skipif("belt_drive" not in list_products(), reason="belt_drive product not there yet")
 def test_belt_drive_every_step_planned_and_reachable(planner):
     from arcell.planning.nsga import GAParams
 
