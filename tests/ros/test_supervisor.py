@@ -1,13 +1,11 @@
 """The supervisor with real nodes over Fast DDS: readiness from the graph, SIGKILL recovery, `arcell up` exits.
 
-The cell tests bring the simulator up through the supervisor (skipped until arcell_nodes.cell_sim
-exists); the tiny-node tests check the same machinery in a second.
+The cell tests bring the simulator up through the supervisor; the tiny-node tests check the same machinery in a second.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import math
 import os
@@ -28,8 +26,6 @@ from tests.ros.graph import REPO, call, wait_for
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(240)]
 
 TINY = "tests.ros.tiny_node"
-HAVE_CELL_SIM = importlib.util.find_spec("arcell_nodes.cell_sim") is not None
-needs_cell_sim = pytest.mark.skipif(not HAVE_CELL_SIM, reason="arcell_nodes.cell_sim not written yet")
 FAST = RestartPolicy(max_restarts=3, backoff_initial_s=0.2, backoff_max_s=1.0)
 
 
@@ -225,7 +221,6 @@ def cell(tmp_path_factory):
         sup.stop()
 
 
-@needs_cell_sim
 class TestCellThroughTheSupervisor:
     """One cell (cell_sim + annotator) brought up by the supervisor for these tests (stopped before the CLI
     tests start theirs)."""
@@ -319,7 +314,6 @@ class TestCellThroughTheSupervisor:
         print(f"cell_sim recovered {fault['recovery_s']:.2f} s after SIGKILL")
 
 
-@needs_cell_sim
 def test_arcell_up_with_cell_sim_for_a_duration_and_with_a_wrong_param_type(tmp_path):
     run = tmp_path / "run"
     r = arcell_up("--nodes", "cell_sim", "--duration", "2", "--run-dir", str(run))

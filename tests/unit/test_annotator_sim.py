@@ -54,12 +54,11 @@ def test_annotates_a_pedestal_spawned_in_the_cell(tmp_path):
 
     from arcell.perception.annotator import Annotator
     from arcell.perception.objects import load_db
-
-    cell_mod = pytest.importorskip("sim.cell")
+    from sim.cell import Cell
     from sim.pedestal import remove_from_cell, spawn_in_cell, table_pose
 
     db = load_db()
-    cell = cell_mod.Cell()
+    cell = Cell()
     try:
         obj = db.get("PB-B")
         T_wo = table_pose(0.45, 0.2, 100.0, obj.pedestal.thickness)
