@@ -74,8 +74,10 @@ def test_jig_planner_node(ros_node, tmp_path):
                                      names.QOS_LATCHED)
         assert wait_for(lambda: late, 10.0, ros_node)
         assert late[-1].sequence == ("motor", "plate", "bolts")
+        # a clean shutdown is part of the test: SIGINT, exit code 0 (run_node returns 0 after Ctrl-C)
+        assert stop(proc) == 0, (tmp_path / "jig_planner.log").read_text()
     finally:
-        assert stop(proc) == 0 or proc.returncode in (0, -2)
+        stop(proc)  # after a failure above: only stop it, so the failure is what the test reports
 
 
 def test_jig_planner_rejects_bad_params(tmp_path):

@@ -96,6 +96,7 @@ def test_plan_swap_replan_and_bad_product(ros_node, tmp_path):
         assert out.returncode == 0, out.stderr
         assert out.stdout.startswith("belt_drive_long_shaft: 33 parts, feasible") and "output_shaft" in out.stdout
         assert wait_for(lambda: plans[-1]["product"] == "belt_drive_long_shaft", 20.0, node)
+        # a clean shutdown is part of the test: SIGINT, exit code 0 (run_node returns 0 after Ctrl-C)
+        assert stop(proc) == 0, (tmp_path / "sequence_planner.log").read_text()
     finally:
-        rc = stop(proc)
-    assert rc in (0, -2), (tmp_path / "sequence_planner.log").read_text()
+        stop(proc)  # after a failure above: only stop it, so the failure is what the test reports
