@@ -110,13 +110,44 @@ def test_tiny_training_locate_and_cache(product, tiny, monkeypatch):
     near = tray.nearest(dets, dets[0]["xy_world"])
     assert near is dets[0]
     assert tray.nearest(dets, [5.0, 5.0]) is None
-    # the executor's Locate callback: nearest detection to the presented part, back to the part frame's xy
-    loc = tray.executor_locate(path, lambda: (rgb, K, T), z, product, score_threshold=0.0, max_dist=1.0)
+    # the executor's Locate callback: the detection nearest the presented part's footprint centre c, turned back
+    # into the part frame's xy. This tiny model is untrained: its detections are noise over the tray's ROI, so
+    # what is checked is the geometry, exactly. pose_at_located moves the part by (detection - c), so the
+    # returned xy is off the slot by exactly the distance of the nearest detection to c (computed here from
+    # locate() here, independently): 1e-9 m is floating-point round-off, not a tolerance on the detector.
+    # a part whose frame origin is off its footprint centre (20, -10 mm), so the xy returned (the part frame's)
+    # differs from the detection's (the footprint centre's)
+    from types import SimpleNamespace
+
+    part = SimpleNamespace(id="off_centre", mesh=SimpleNamespace(vertices=product.parts[0].mesh.vertices + [0.02, -0.01, 0]))
+    off_product = SimpleNamespace(part=lambda _pid: part)
     T_tray = np.eye(4)
     T_tray[:3, 3] = cell_slot = [0.4, 0.4, 0.05]
-    xy, info = loc(product.parts[0].id, 1, T_tray)
+    c3 = tray.centre_of(part.mesh.vertices, T_tray)
+    assert math.dist(c3[:2], cell_slot[:2]) == pytest.approx(math.hypot(0.02, 0.01))
+    c = c3[:2]
+    # the callback projects onto the plane of the part's centre height, so the same here
+    at_c = tray.locate(path, rgb, K, T, z, score_threshold=0.0, centre_z=float(c3[2]))
+    dists = [math.dist(d["xy_world"], c) for d in at_c if d["xy_world"] is not None]
+    nearest_m = min(dists)
+    loc = tray.executor_locate(path, lambda: (rgb, K, T), z, off_product, score_threshold=0.0, max_dist=1.0)
+    xy, info = loc(part.id, 1, T_tray)  # 1 m: larger than the ROI (about 0.4 m), so some detection is taken
     assert info["slot"] == 1 and info["detections"] == len(dets)
-    assert xy is not None and len(xy) == 2 and abs(xy[0] - cell_slot[0]) < 1.0
+    assert xy is not None and len(xy) == 2
+    assert math.dist(info["centre_xy"], c) == pytest.approx(nearest_m, abs=1e-9)  # the nearest one was taken
+    assert np.allclose(np.asarray(xy) - cell_slot[:2], np.asarray(info["centre_xy"]) - c, rtol=0, atol=1e-9)
+    assert math.dist(xy, cell_slot[:2]) == pytest.approx(nearest_m, abs=1e-9)
+    # with the cell's max_dist (the default: half the 0.09 m slot pitch, beyond which a detection is nearer a
+    # neighbouring slot than this one) a detection is taken only within it, else None (the nominal slot is used)
+    from sim.params import CellParams
+
+    half_pitch = CellParams().tray_pitch / 2
+    xy_cell, _ = tray.executor_locate(path, lambda: (rgb, K, T), z, off_product, score_threshold=0.0)(part.id, 1,
+                                                                                                   T_tray)
+    if nearest_m <= half_pitch:
+        assert xy_cell is not None and math.dist(xy_cell, cell_slot[:2]) <= half_pitch + 1e-9
+    else:
+        assert xy_cell is None
     with pytest.raises(ValueError, match="uint8"):
         tray.locate(path, rgb.astype(np.float32), K, T, z)
     with pytest.raises(ValueError, match="uint8"):
