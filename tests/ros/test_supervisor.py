@@ -16,6 +16,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -203,6 +204,64 @@ def _rate(stamps: list[float]) -> float:
     return (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 else 0.0
 
 
+WINDOW_S = 4.0  # wall seconds of streaming the rates are measured over
+
+
+def _stamp_s(msg) -> float:
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
+def _rate_counters(msg) -> dict[str, int] | None:
+    """cell_sim's '<camera>_frames' (published) and '<camera>_dropped' counters of one /diagnostics message."""
+    for st in msg.status:
+        if st.name == "cell_sim: rate":
+            return {kv.key: int(kv.value) for kv in st.values if kv.key.endswith(("_frames", "_dropped"))}
+    return None
+
+
+def _check_camera_rate(p: dict, images: dict, joints, diags, t1: float) -> None:
+    """The cameras' rate, as far as the node's timing makes it exact.
+
+    cell_sim renders a camera frame every round(physics_hz / camera_rate_hz) physics steps (24 at 240 Hz:
+    0.1 s of sim time) and stamps it with that tick's sim time, so:
+    1. in sim time the period is exact: every gap between two received frames is a whole number of camera
+       periods (1 us: stamps are rounded to ns), one period unless ticks were dropped (real_time: that
+       camera's render worker still busy; the node counts those in /diagnostics);
+    2. every tick is accounted for: between two /diagnostics messages (stamped with sim time), published +
+       dropped frames = the camera ticks in that sim interval, +-2 (a tick at either end; one frame in flight
+       in the worker);
+    3. on the wall clock frames arrive at (the received rate in sim time) x RTF; the RTF depends on the load
+       (README: 0.5-0.8), so it is measured from the joint states' stamps over the same window (the same sim
+       clock); tolerance: the first and the last frame's arrival each late by up to one render + one spin
+       (README, egl workers under load: 158 ms/frame; the test spins every 50 ms), over the window.
+    """
+    physics_hz = float(p.get("physics_hz", 240))
+    period = max(1, round(physics_hz / float(p.get("camera_rate_hz", 10.0)))) / physics_hz
+    js = [(t, _stamp_s(m)) for t, m in joints.msgs if t >= t1]
+    rtf = (js[-1][1] - js[0][1]) / (js[-1][0] - js[0][0])
+    d = [(_stamp_s(m), c) for t, m in diags.msgs if t >= t1 and (c := _rate_counters(m)) is not None]
+    assert len(d) >= 2, "fewer than two cell_sim rate diagnostics in the window"
+    (sa, ca), (sb, cb) = d[0], d[-1]
+    late_s = 0.158 + 0.05
+    for cam, counter in images.items():
+        got = [(t, _stamp_s(m)) for t, m in counter.msgs if t >= t1]
+        assert len(got) >= 3, (cam, len(got))
+        gaps = np.diff([s for _, s in got]) / period
+        assert np.all(np.abs(gaps - np.round(gaps)) < 1e-6 / period) and np.all(np.round(gaps) >= 1), (cam, gaps)
+        ticks = (sb - sa) / period
+        counted = (cb[f"{cam}_frames"] - ca[f"{cam}_frames"]) + (cb[f"{cam}_dropped"] - ca[f"{cam}_dropped"])
+        assert abs(counted - ticks) <= 2, (cam, counted, ticks)
+        received = sum(1 for _, m in counter.msgs if sa < _stamp_s(m) <= sb)
+        assert abs(received - (cb[f"{cam}_frames"] - ca[f"{cam}_frames"])) <= 2, (cam, received)
+        wall_span, sim_span = got[-1][0] - got[0][0], got[-1][1] - got[0][1]
+        r_wall, r_expected = (len(got) - 1) / wall_span, (len(got) - 1) / sim_span * rtf
+        tol = 2 * late_s / wall_span
+        print(f"{cam}: {len(got)} frames, gaps {sorted({int(k) for k in np.round(gaps)})} periods; ticks {ticks:.1f}, "
+              f"published + dropped {counted}, received {received}; {r_wall:.2f} Hz wall, expected {r_expected:.2f} "
+              f"(RTF {rtf:.2f}) +-{100 * tol:.0f} %")
+        assert abs(r_wall - r_expected) <= tol * r_expected, (cam, r_wall, r_expected, rtf, tol)
+
+
 CELL_NODES = ["cell_sim", "annotator"]  # the simulator and a node that consumes its images
 
 
@@ -226,6 +285,7 @@ class TestCellThroughTheSupervisor:
     tests start theirs)."""
 
     def test_cell_streams_at_the_configured_rates_and_obeys_commands(self, cell, ros_node):
+        from diagnostic_msgs.msg import DiagnosticArray
         from sensor_msgs.msg import Image, JointState
         from std_msgs.msg import Float64, String
         from std_srvs.srv import SetBool
@@ -235,26 +295,25 @@ class TestCellThroughTheSupervisor:
         from arcell_msgs_py.joints import joint_state_from_msg
 
         p = _sim_params()
-        joints, images, annotations = Counter(), {c: Counter() for c in names.CAMERAS}, Counter()
+        joints, images, annotations, diags = Counter(), {c: Counter() for c in names.CAMERAS}, Counter(), Counter()
         ros_node.create_subscription(JointState, names.JOINT_STATES, joints, names.QOS_SENSOR)
         ros_node.create_subscription(String, names.ANNOTATIONS, annotations, names.QOS_SENSOR)
+        ros_node.create_subscription(DiagnosticArray, names.SIM_DIAGNOSTICS, diags, 10)
         for cam in names.CAMERAS:
             ros_node.create_subscription(Image, names.image_topic(cam), images[cam], names.QOS_SENSOR)
         t0 = time.monotonic()
         assert wait_for(lambda: len(joints.since(t0)) > 0 and all(len(c.since(t0)) > 0 for c in images.values()),
                         60, ros_node)
         t1 = time.monotonic()
-        wait_for(lambda: False, 4.0, ros_node)
+        wait_for(lambda: False, WINDOW_S, ros_node)
         js_rate = _rate([t for t, _ in joints.msgs if t >= t1])
         cam_rates = {c: _rate([t for t, _ in images[c].msgs if t >= t1]) for c in names.CAMERAS}
         print(f"joint_states {js_rate:.1f} Hz, cameras {cam_rates}")
-        # arrival rates on a loaded 2-core machine (rendering is what suffers): within a factor of the
-        # configured ones; the figures on an idle machine are arcell bench sim's
+        # joint states on a loaded 2-core machine: within a factor of the configured rate; the figures on an
+        # idle machine are arcell bench sim's
         js_cfg = float(p.get("joint_state_rate_hz", 50.0))
-        cam_cfg = float(p.get("camera_rate_hz", 10.0))
         assert 0.3 * js_cfg <= js_rate <= 1.5 * js_cfg
-        for cam, r in cam_rates.items():
-            assert 0.1 * cam_cfg <= r <= 1.5 * cam_cfg, cam
+        _check_camera_rate(p, images, joints, diags, t1)
         img = images["overhead"].last()
         assert img.width > 0 and img.height > 0 and len(img.data) == img.step * img.height
         # the annotator (the second node) turns the overhead stream into annotations
