@@ -41,10 +41,20 @@ def run(tmp_path_factory):
     return proc, run_dir, report
 
 
+def _why(report) -> str:
+    """The report's failed steps and notes, for an assertion message."""
+    if not report:
+        return "no report\n"
+    bad = [{k: s.get(k) for k in ("index", "part", "success", "position_error_mm", "angle_error_deg", "note")}
+           for s in report["steps"] if not s["success"]]
+    return f"failed steps: {bad}\nnotes: {report['notes']}\nsurprise: {report['surprise']}\n"
+
+
 def test_run_completes_with_a_report(run):
     proc, run_dir, report = run
     assert report is not None, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert proc.returncode in (0, 3), proc.stdout[-3000:] + proc.stderr[-3000:]  # 3: some step out of tolerance
+    # 0 only: 3 (EXIT_STEPS_FAILED) is a step out of tolerance, 4 an aborted run
+    assert proc.returncode == 0, _why(report) + proc.stdout[-3000:] + proc.stderr[-3000:]
     assert (run_dir / "report.html").stat().st_size > 1000
     assert not any(n.startswith("run aborted") for n in report["notes"]), report["notes"]
     assert {"record", "collect", "plan", "perception", "execute", "surprise_replan", "verify", "total"} \
@@ -62,28 +72,51 @@ def test_collection_phase_covers_the_distinct_parts(run):
     assert "Collection coverage" in (run_dir / "report.html").read_text()
 
 
-def test_every_part_is_assembled_and_measured(run):
+def test_every_part_is_assembled_within_the_cell_tolerance(run):
+    # README, results of the whole cell: the cell's bar is 2 mm / 2 deg per part at the end of the run (the
+    # executor's tolerance, ExecParams; case_study_1 measured 5/5 within 0.11 mm / 0.12 deg)
+    from arcell.cell.executor import ExecParams
+
+    tol_mm, tol_deg = ExecParams().tolerance_mm, ExecParams().tolerance_deg
+    assert (tol_mm, tol_deg) == (2.0, 2.0)
     _, run_dir, report = run
     steps = report["steps"]
     assert sorted(s["part"] for s in steps) == ["p1", "p2", "p3", "p4", "p5"]
+    assert [s["index"] for s in steps] == list(range(5))
     for s in steps:
-        assert s["position_error_mm"] is not None and s["angle_error_deg"] is not None
-        within = s["position_error_mm"] <= 2.0 and s["angle_error_deg"] <= 2.0
-        assert s["success"] <= within, s  # out of tolerance is reported as failed
-        assert s["position_error_mm"] < 10.0, s  # nothing fell apart
+        assert s["success"], _why(report)
+        # position/angle_error: where the part is at the end of the run; step_*: right after its own step
+        for key, tol in (("position_error_mm", tol_mm), ("angle_error_deg", tol_deg),
+                         ("step_position_error_mm", tol_mm), ("step_angle_error_deg", tol_deg)):
+            assert s[key] is not None and 0 <= s[key] <= tol, (key, s)
         assert s["frame"] and (run_dir / s["frame"]).is_file()
-    assert report["success"] == all(s["success"] for s in steps)
+    final = report["detection"]["final_errors"]
+    assert sorted(final) == sorted(s["part"] for s in steps)
+    assert all(e <= tol_mm and a <= tol_deg for e, a in final.values()), final
+    assert report["success"] is True
+    assert report["summary"]["steps"] == report["summary"]["succeeded"] == 5 and report["summary"]["failed"] == 0
+    assert report["summary"]["max_position_error_mm"] <= tol_mm and report["summary"]["max_angle_error_deg"] <= tol_deg
 
 
 def test_surprise_part_replans_the_rest(run):
     _, _, report = run
     sp = report["surprise"]
-    assert sp["variant"] == "case_study_1_long_pin" and sp["swapped_parts"] == ["p4"]
+    assert "error" not in sp and "skipped" not in sp, sp
+    variant = "case_study_1_long_pin"
+    assert sp["variant"] == variant and sp["swapped_parts"] == ["p4"]
     assert sp["replan_s"] > 0
-    assert isinstance(sp["replan_service"], str) and sp["replan_service"]  # ~/replan's answer (or why none)
-    assert report["plans"]["after_surprise"]["product"] == "case_study_1_long_pin"
-    after = [s for s in report["steps"] if s["plan"] == "after_surprise"]
-    assert after and all(s["index"] >= sp["after_step"] for s in after)
+    # ~/replan answered success with the new plan's summary (arcell.planning.planner.summarise), i.e. the planner
+    # planned the variant and published it; not "not answered (the parameter's watch replanned)"
+    assert sp["replan_service"].startswith(f"{variant}: 5 parts, feasible"), sp["replan_service"]
+    before, after = report["plans"]["initial"], report["plans"]["after_surprise"]
+    assert before["product"] == "case_study_1" and after["product"] == variant and after["feasible"]
+    assert after["timing_s"] and sp["planner_timing_s"] == after["timing_s"]  # the replan's own timing
+    assert sorted(after["order"]) == ["p1", "p2", "p3", "p4", "p5"]
+    # the steps before the surprise ran on the initial plan, every one after it on the new plan
+    k = sp["after_step"]
+    assert 1 <= k < 5 and sp["placed_kept"] == [s["part"] for s in report["steps"][:k]]
+    assert [s["plan"] for s in report["steps"]] == ["initial"] * k + ["after_surprise"] * (5 - k)
+    assert report["plans"]["executed_after_surprise"]["executed"][:k] == sp["placed_kept"]
     assert report["fixing_plans"]["after_surprise"]["steps"]
 
 
