@@ -164,11 +164,19 @@ def _load_mesh(path: Path, scale: float, where: str) -> trimesh.Trimesh:
     if not path.is_file():
         raise ProductError(f"{where}: mesh file {str(path)!r} not found")
     try:
-        mesh = trimesh.load(str(path), force="mesh", process=True)
+        mesh = trimesh.load(str(path), force="mesh", process=False)
     except Exception as e:  # trimesh raises many types on corrupt files
         raise ProductError(f"{where}: mesh file {str(path)!r} is corrupt or unreadable ({type(e).__name__}: {e})") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ProductError(f"{where}: mesh file {str(path)!r} is corrupt or empty (no triangles)")
+    # processing (merging vertices) drops non-finite vertices and their faces: check before it, so
+    # the reason is the NaN, not the hole it would leave
+    bad = ~np.all(np.isfinite(mesh.vertices), axis=1)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise ProductError(f"{where}: mesh has NaN or infinite vertices ({int(bad.sum())} of {len(bad)}, "
+                           f"first at index {k} in {str(path)!r})")
+    mesh.process(validate=False)
     if scale != 1.0:
         mesh.apply_scale(scale)
     return check_mesh(mesh, where)

@@ -56,10 +56,7 @@ PROBLEMS = {
     "interpenetrating": ("parts 'motor' and 'plate'", "interpenetrate"),
     "unknown units": ("unknown units 'inch'",),
 }
-# trimesh.load(process=True) drops the NaN vertex and the faces on it before check_mesh sees the mesh,
-# so the reason given is "not watertight (open edges)", not the NaN (arcell/products/format.py _load_mesh).
-_NAN_HIDDEN = pytest.mark.xfail(strict=True, reason="the loader reports a NaN vertex as 'not watertight'")
-CASES = [pytest.param(p, marks=_NAN_HIDDEN) if p == "NaN vertices" else p for p in PROBLEMS]
+CASES = list(PROBLEMS)
 KEPT = "; keeping the last good plan (motor_plate_bolts)"
 
 
