@@ -289,5 +289,11 @@ class RosPort:
     def wait(self, seconds):
         self.link.wait_sim(max(seconds, 1.0 / self.hz))
 
+    def watch_contacts(self, part_id):
+        self.link.cmd("watch_contacts", part=part_id)
+
+    def peak_contact(self, part_id):
+        return float(self.link.cmd("peak_contact", part=part_id)["force_n"])
+
     def home(self, arm):
         return self.move(arm, np.asarray(self.link.cmd("home_pose", arm=arm)["pose"], dtype=float))

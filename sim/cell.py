@@ -143,6 +143,7 @@ class Cell:
         self._steps = 0
         self._parts: dict[str, _Part] = {}
         self._holds: dict[str, _Hold] = {}
+        self._watch: dict[str, float] = {}  # part id -> peak contact force (N) since watch_contacts
         self._pushes: list[_Push] = []
         self._vacuum = False
         self._dislodged: dict[str, str] = {}
@@ -270,10 +271,38 @@ class Cell:
             self._steps += 1
             if self._holds:
                 self._check_holds()
+            if self._watch:
+                self._sample_contacts()
             if self._steps % _GRASP_CHECK_EVERY == 0:
                 for arm in ARMS:
                     if self._gripper_closed[arm] and self._grasped[arm] is None:
                         self._try_grasp(arm)
+
+    # ------------------------------------------------------------------ contact forces
+    def watch_contacts(self, part_id: str) -> None:
+        """Start (or restart) recording the peak contact force on ``part_id``: the largest sum, over one
+        physics step, of the normal forces of its contacts with other bodies (parts, jig, tray; not the arms)."""
+        self._get(part_id)
+        self._watch[part_id] = 0.0
+
+    def peak_contact_force(self, part_id: str, stop: bool = False) -> float:
+        """Peak contact force in N on a watched part since :meth:`watch_contacts` (ValueError if not watched)."""
+        if part_id not in self._watch:
+            raise ValueError(f"contact forces of part {part_id!r} are not watched (call watch_contacts first)")
+        return float(self._watch.pop(part_id) if stop else self._watch[part_id])
+
+    def _sample_contacts(self) -> None:
+        c = self.client
+        arms = {a.body for a in self.arms.values()}
+        for pid in list(self._watch):
+            part = self._parts.get(pid)
+            if part is None:  # removed meanwhile
+                self._watch.pop(pid, None)
+                continue
+            # contacts with parts, the jig, the tray and the table: the fingers' squeeze is not a contact force
+            f = sum(cp[9] for cp in c.getContactPoints(bodyA=part.body) if cp[2] not in arms)
+            if f > self._watch[pid]:
+                self._watch[pid] = f
 
     # ------------------------------------------------------------------ joints
     def joint_state(self) -> JointStateSample:

@@ -21,7 +21,7 @@ from sim.cell import Cell
 from sim.names import CAMERAS
 
 OPS_QUERY = ("part_pose", "part_poses", "ee_pose", "home_pose", "in_hand", "jig_top", "tray_slot", "tray_slots", "grasped", "held_parts", "part_ids",
-             "plan_move", "arm_status", "camera", "sim_time", "snapshot")
+             "plan_move", "arm_status", "camera", "sim_time", "snapshot", "watch_contacts", "peak_contact")
 OPS_PRIMITIVE = ("hold_in_tray", "release_from_tray", "set_base", "join", "fasten", "unfasten", "forget",
                  "set_arm_contact", "settle_grip", "unsettle_grip", "place", "place_all", "rebase", "spawn", "reset_assembly")
 OPS = OPS_QUERY + OPS_PRIMITIVE
@@ -144,6 +144,11 @@ class CommandServer:
             return {"ids": list(c.part_ids())}
         if op == "sim_time":
             return {"t": float(c.time_s)}
+        if op == "watch_contacts":  # start recording a part's peak contact force (a wrist F/T stand-in)
+            c.watch_contacts(self._part(req))
+            return {"watching": req["part"]}
+        if op == "peak_contact":
+            return {"force_n": c.peak_contact_force(self._part(req), stop=bool(req.get("stop", False)))}
         if op == "camera":
             cam = req.get("camera")
             if cam not in CAMERAS:

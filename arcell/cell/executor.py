@@ -57,6 +57,23 @@ class CellPort(Protocol):
     def tray_slots(self) -> int: ...
     def wait(self, seconds: float) -> None: ...
     def home(self, arm: str) -> bool: ...
+    def watch_contacts(self, part_id: str) -> None: ...
+    def peak_contact(self, part_id: str) -> float: ...
+
+
+# What the simulator does in place of the robot, by kind. A step that used any of them is recorded as
+# method='scripted' with the kinds it used (StepRecord.shortcuts), whatever its pose error.
+SHORTCUTS: dict[str, str] = {
+    "placed": "the simulator placed the part at its target (spawned there)",
+    "grasp_constraint": "the grasp was a fixed hand-part constraint, not a friction grasp",
+    "in_hand_truth": "the in-hand pose was read from the simulator, not measured",
+    "pose_truth": "the assembly's pose was read from the simulator, not measured",
+    "join": "collisions between the part and the assembly were off for the last part of the insertion",
+    "fasten": "the part was locked to the assembly by a fixed constraint (not physically seated first)",
+    "refix": "the sub-assembly was turned to its new posture by a teleport, not by the arms",
+    "arm_hold": "a fixed constraint stood in for the second arm holding the assembly",
+    "rebase": "the sub-assembly was put onto the new base by a teleport",
+}
 
 
 @dataclass(frozen=True)
@@ -126,6 +143,15 @@ class Executor:
         return asm.relative_error(self.product, part_id, self.port.part_pose(part_id), base,
                                   self.port.part_pose(base))
 
+    @staticmethod
+    def _shortcut(rec: StepRecord, *kinds: str) -> None:
+        """Label the step: it used these simulator shortcuts (SHORTCUTS), so it is not arm-built."""
+        for kind in kinds:
+            text = f"{kind}: {SHORTCUTS[kind]}"
+            if text not in rec.shortcuts:
+                rec.shortcuts.append(text)
+        rec.method = "scripted"
+
     def _graspable(self, part_id: str, R_world: np.ndarray) -> asm.Grasp:
         v = self.product.part(part_id).mesh.vertices @ R_world.T
         return asm.top_grasp(v, depth=self.p.grasp_depth)
@@ -147,6 +173,7 @@ class Executor:
         if not placed_by_arm:
             self.port.spawn(base_id, self.mesh_files[base_id], asm.translation([0, 0, 0.003]) @ target)
             rec.note = (rec.note + "; " if rec.note else "") + "scripted base loading (not graspable)"
+            self._shortcut(rec, "placed")
             self.port.wait(1.0)
         self.port.wait(0.5)
         held = self.port.vacuum(True)
@@ -154,6 +181,7 @@ class Executor:
         self.state = ExecState(members=[base_id], rotation=R, fixed=fixed, slot=self.state.slot)
         self.port.primitive("set_base", part=base_id)
         self._refresh_product_frame()
+        self._shortcut(rec, "pose_truth")
         rec.success = base_id in held
         if not rec.success:
             rec.note += "; the jig did not take the base part"
@@ -172,6 +200,7 @@ class Executor:
         T = asm.tray_presentation(self.product, part_id, R_world, self.port.tray_slot(slot), lift=self.p.lift,
                                   yaw=yaw, offset_xy=off)
         self.port.spawn(part_id, self.mesh_files[part_id], T, hold=True)
+        self.port.watch_contacts(part_id)
         return slot, T
 
     def _pick_and_place(self, part_id: str, target: np.ndarray, rec: StepRecord, join: bool = True) -> bool:
@@ -196,6 +225,7 @@ class Executor:
                 self._scripted_place(part_id, target, rec, "after failed grasps", success=False)
             else:
                 self.port.spawn(part_id, self.mesh_files[part_id], asm.translation([0, 0, 0.003]) @ target)
+                self._shortcut(rec, "placed")
             rec.success = False
             return True
         if self._insert(part_id, target, rec, join) != "jig_let_go":
@@ -236,6 +266,8 @@ class Executor:
             self.port.move(arm, pre, linear=False, speed=self.p.free_speed)
             self.port.move(arm, g.T_world_ee, linear=True, speed=self.p.free_speed / 4)
         grasped = self.port.gripper(arm, True)
+        if grasped == part_id:
+            self._shortcut(rec, "grasp_constraint")
         if grasped != part_id:
             self.port.gripper(arm, False)
             self.port.move(arm, pre, linear=True, speed=self.p.free_speed)
@@ -256,6 +288,7 @@ class Executor:
         self.port.move(arm, pre, linear=True, speed=self.p.free_speed / 2)
         # in-hand pose -> hand pose above the target, then measure again there (the part may have settled)
         T_ee_part = self.port.in_hand(arm, part_id)
+        self._shortcut(rec, "in_hand_truth")
         above = asm.translation([0, 0, self.p.approach])
         self.port.move(arm, above @ asm.hand_target(target, T_ee_part), linear=False, speed=self.p.free_speed)
         T_ee_part = self.port.in_hand(arm, part_id)
@@ -264,6 +297,7 @@ class Executor:
         if join:
             self.port.primitive("join", part=part_id)
             self.port.primitive("set_arm_contact", arm=arm, enabled=False)
+            self._shortcut(rec, "join")
         ok &= self.port.move(arm, Th, linear=True, speed=self.p.insert_speed)
         self.port.wait(self.p.settle_s)
         # in-hand pose measured once more at the seat: one corrective move if the part slipped in the grasp
@@ -292,6 +326,7 @@ class Executor:
             rec.note = (rec.note + "; " if rec.note else "") + f"corrected {e_mm:.1f} mm / {e_deg:.1f} deg at the seat"
         if join:
             self.port.primitive("fasten", part=part_id)
+            self._shortcut(rec, "fasten")
         self.port.gripper(arm, False)
         self.port.move(arm, above @ Th, linear=True, speed=self.p.free_speed / 2)
         self.port.primitive("unsettle_grip", arm=arm, part=part_id)  # fingers clear: they collide again
@@ -304,6 +339,7 @@ class Executor:
                         success: bool = True) -> None:
         self.port.spawn(part_id, self.mesh_files[part_id], target, join=True)  # joined + fastened at once
         rec.note = (rec.note + "; " if rec.note else "") + f"scripted placement ({why})"
+        self._shortcut(rec, "placed")
         rec.success = success
 
     def _refix(self, fixing_step: dict, rec: StepRecord) -> None:
@@ -323,6 +359,7 @@ class Executor:
         self.state.fixed = tuple(fixing_step["fixed_parts"])
         self._refresh_product_frame()
         rec.note = (rec.note + "; " if rec.note else "") + f"scripted re-fix to posture up={fixing_step.get('up')}"
+        self._shortcut(rec, "refix")
 
     def _secure(self, rec: StepRecord, gripped: bool = False) -> None:
         """Evacuate the jig under the assembly just placed on it; if the jig cannot hold it in this
@@ -358,6 +395,7 @@ class Executor:
         self.state.arm_hold = True
         self.state.arm_hold_part = grip
         rec.arm_hold = True
+        self._shortcut(rec, "arm_hold")
         rec.note = (rec.note + "; " if rec.note else "") + (
             f"{why}: the {self.p.camera_arm} arm holds the assembly {lift * 1000:.0f} mm above the jig (scripted)")
 
@@ -412,6 +450,7 @@ class Executor:
         if not self._pick_and_place(part_id, target, rec, join=False):
             self.port.spawn(part_id, self.mesh_files[part_id], asm.translation([0, 0, 0.003]) @ target)
             rec.note = (rec.note + "; " if rec.note else "") + "scripted base loading (not graspable)"
+            self._shortcut(rec, "placed")
         self.port.wait(0.5)
         self.port.vacuum(True)
         self.port.wait(self.p.settle_s)
@@ -433,6 +472,7 @@ class Executor:
         self.state.fixed = tuple(fixing_step["fixed_parts"])
         self._refresh_product_frame()
         rec.note = (rec.note + "; " if rec.note else "") + "sub-assembly lowered onto the new base by a scripted primitive"
+        self._shortcut(rec, "rebase", "pose_truth")
 
     def step(self, index: int, part_id: str, direction: str, fixing_step: dict | None, plan: str = "initial"
              ) -> StepRecord:
@@ -453,6 +493,7 @@ class Executor:
                     self._refix(fixing_step, rec)
         if not placed:
             self._refresh_product_frame()
+            self._shortcut(rec, "pose_truth")  # the target comes from the base's simulated pose
             target = asm.part_target(self.product, part_id, self.state.T_world_product)
             d_world = self.state.T_world_product[:3, :3] @ asm.direction_vector(direction)
             if part.deformable == "ring":
@@ -477,6 +518,7 @@ class Executor:
             rec.jig_lost = True
             self._refix({"rotation": self.state.rotation.tolist(), "fixed_parts": list(self.state.fixed),
                          "up": "same"}, rec)
+        rec.peak_contact_force_n = self._peak_contact(part_id)
         if part_id in self._known_parts():
             # the arm goes home first: hovering over a tall assembly its wrist links can lean on it
             self.port.home(self.p.assembly_arm)
@@ -488,6 +530,13 @@ class Executor:
         if self.frame:
             rec.frame = self.frame(f"step_{index:02d}_{part_id}")
         return rec
+
+    def _peak_contact(self, part_id: str) -> float | None:
+        """The step's peak contact force on the part (watched since it was presented), or None."""
+        try:
+            return round(float(self.port.peak_contact(part_id)), 2)
+        except Exception:  # noqa: BLE001 - not watched (a scripted placement) or a port without force sensing
+            return None
 
     def _error_at_rest(self, part_id: str) -> tuple[float, float]:
         """The step's pose error once the assembly has stopped rocking on the soft bed after the
@@ -584,3 +633,9 @@ class DirectPort:
 
     def home(self, arm):
         return self.cell.move_arm_to(arm, self.cell.fk(arm, self.cell.params.arm_home))
+
+    def watch_contacts(self, part_id):
+        self._cmd("watch_contacts", part=part_id)
+
+    def peak_contact(self, part_id):
+        return float(self._cmd("peak_contact", part=part_id)["force_n"])

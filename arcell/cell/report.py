@@ -38,6 +38,9 @@ class StepRecord:
     note: str = ""
     duration_s: float = 0.0
     frame: str | None = None  # PNG file name inside the run folder
+    method: str = "arm"  # 'arm': every motion of the step by the arms under physics; 'scripted': see shortcuts
+    shortcuts: list[str] = field(default_factory=list)  # what the simulator did instead of the robot in this step
+    peak_contact_force_n: float | None = None  # largest contact force on the part from parts / jig (not the fingers)
 
 
 @dataclass
@@ -71,12 +74,20 @@ class RunReport:
 
     def summary(self) -> dict[str, Any]:
         ok = [s for s in self.steps if s.success]
+        kinds: dict[str, int] = {}
+        for s in self.steps:
+            for k in s.shortcuts:
+                kinds[k.split(":", 1)[0]] = kinds.get(k.split(":", 1)[0], 0) + 1
         errs = [s.position_error_mm for s in self.steps if s.position_error_mm is not None]
         angs = [s.angle_error_deg for s in self.steps if s.angle_error_deg is not None]
         return {
             "steps": len(self.steps),
             "succeeded": len(ok),
             "failed": len(self.steps) - len(ok),
+            # honest counts: a step that used a simulator shortcut is 'scripted', whatever its pose error
+            "arm_built": sum(1 for s in ok if s.method == "arm"),
+            "scripted": sum(1 for s in self.steps if s.method != "arm"),
+            "shortcuts": dict(sorted(kinds.items())),
             "max_position_error_mm": max(errs) if errs else None,
             "max_angle_error_deg": max(angs) if angs else None,
             "total_s": round(self.phases.get("total", sum(self.phases.values())), 2),  # "total": the whole run
@@ -148,10 +159,13 @@ def write(report: RunReport, run_dir: str | Path) -> tuple[Path, Path]:
     s = report.summary()
     step_rows = "".join(
         "<tr class='{cls}'><td>{i}</td><td>{part}</td><td>{dir}</td><td>{arm}</td><td>{fixed}</td>"
-        "<td>{ok}</td><td>{pe}</td><td>{ae}</td><td>{plan}</td><td>{note}</td><td>{img}</td></tr>".format(
+        "<td>{ok}</td><td>{method}</td><td>{pe}</td><td>{ae}</td><td>{force}</td><td>{plan}</td><td>{note}</td>"
+        "<td>{img}</td></tr>".format(
             cls="ok" if st.success else "bad", i=st.index + 1, part=html.escape(st.part),
             dir=html.escape(st.direction), arm=st.arm, fixed=html.escape(f"{st.fixed_part} / {st.posture}"),
             ok="yes" if st.success else "FAILED",
+            method=html.escape(st.method) + "".join(f"<br><small>{html.escape(k)}</small>" for k in st.shortcuts),
+            force="" if st.peak_contact_force_n is None else f"{st.peak_contact_force_n:.1f}",
             pe="" if st.position_error_mm is None else f"{st.position_error_mm:.2f}",
             ae="" if st.angle_error_deg is None else f"{st.angle_error_deg:.2f}",
             plan=st.plan, note=html.escape(st.note), img=_img_tag(run_dir, st.frame, 200))
@@ -170,11 +184,13 @@ def write(report: RunReport, run_dir: str | Path) -> tuple[Path, Path]:
 td,th{{border:1px solid #ccc;padding:3px 6px;font-size:13px}} tr.bad{{background:#fdd}} tr.ok{{background:#efe}}
 figure{{display:inline-block;margin:0.5em}}</style></head><body>
 <h1>arcell run report: {html.escape(report.product)}</h1>
-<p>started {html.escape(report.started)}; {s['succeeded']}/{s['steps']} steps succeeded;
+<p>started {html.escape(report.started)}; {s['succeeded']}/{s['steps']} steps reached their pose;
+<b>{s['arm_built']} built by the arms under physics, {s['scripted']} used simulator shortcuts (listed per step)</b>;
 max position error {s['max_position_error_mm']} mm, max angle error {s['max_angle_error_deg']} deg;
 total {s['total_s']} s; overall {'SUCCESS' if report.success else 'FAILED'}; bag {html.escape(str(report.bag))}</p>
 <h2>Steps</h2><table><tr><th>#</th><th>part</th><th>direction</th><th>arm</th><th>fixed / posture</th>
-<th>success</th><th>pos err mm</th><th>ang err deg</th><th>plan</th><th>note</th><th>frame</th></tr>{step_rows}</table>
+<th>at pose</th><th>method / shortcuts</th><th>pos err mm</th><th>ang err deg</th><th>peak contact N</th><th>plan</th>
+<th>note</th><th>frame</th></tr>{step_rows}</table>
 <h2>Surprise part</h2><pre>{html.escape(json.dumps(report.surprise, indent=2, default=str))}</pre>
 <h2>Plan before the surprise part</h2>{_plan_table(report.plans.get('initial'))}
 <h2>Plan after the surprise part</h2>{_plan_table(report.plans.get('after_surprise'))}

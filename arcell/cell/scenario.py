@@ -250,7 +250,7 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
                 fstep = fix_steps[k - 1] if k - 1 < len(fix_steps) else None
                 rec = ex.step(k, part, d, fstep, plan=label)
                 report.steps.append(rec)
-                print(f"arcell up: step {k + 1}/{len(steps)} {part} {d}: {'ok' if rec.success else 'FAILED'} "
+                print(f"arcell up: step {k + 1}/{len(steps)} {part} {d}: {'ok' if rec.success else 'FAILED'} [{rec.method}] "
                       f"({rec.position_error_mm or 0:.2f} mm, {rec.angle_error_deg or 0:.2f} deg) {rec.note}", flush=True)
                 k += 1
         with phase("verify"):
@@ -285,7 +285,8 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
         _plots(report, run_dir)
         j, h = rpt.write(report, run_dir)
         s = report.summary()
-        print(f"arcell up: {s['succeeded']}/{s['steps']} steps ok, max error {s['max_position_error_mm']} mm / "
+        print(f"arcell up: {s['succeeded']}/{s['steps']} steps at their pose ({s['arm_built']} built by the arms, "
+              f"{s['scripted']} with simulator shortcuts: {s['shortcuts']}), max error {s['max_position_error_mm']} mm / "
               f"{s['max_angle_error_deg']} deg; report {h}", flush=True)
     return rc
 

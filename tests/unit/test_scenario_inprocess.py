@@ -102,3 +102,16 @@ def test_case_study_1_with_a_surprise_part_in_process(tmp_path):
     assert [s["plan"] for s in steps if s["index"] >= sp["after_step"]] == \
         ["after_surprise"] * (len(steps) - sp["after_step"])
     assert any("recorder did not start" in n for n in report["notes"])  # no recorder here: said, not hidden
+    # honest records: every shortcut the simulator took is named, and such a step is not arm-built
+    summary = report["summary"]
+    for s in steps:
+        kinds = {k.split(":")[0] for k in s["shortcuts"]}
+        assert (s["method"] == "arm") == (not kinds), s
+        assert ("scripted placement" in s["note"]) <= ("placed" in kinds), s
+        assert ("scripted primitive" in s["note"]) <= bool(kinds & {"rebase", "placed"}), s
+    assert summary["arm_built"] == sum(s["success"] and s["method"] == "arm" for s in steps)
+    assert summary["scripted"] == sum(s["method"] == "scripted" for s in steps)
+    assert summary["shortcuts"].get("pose_truth") == len(steps)  # every target came from the simulated base pose
+    inserted = [s for s in steps if s["index"] > 0 and "rebase" not in " ".join(s["shortcuts"])]
+    assert inserted and all(any(k.startswith("join:") for k in s["shortcuts"]) for s in inserted)
+    assert all(s["peak_contact_force_n"] is None or s["peak_contact_force_n"] >= 0 for s in steps)

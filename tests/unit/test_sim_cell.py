@@ -271,3 +271,24 @@ def test_fig_4_9_a_gripper_push_moves_a_sliding_jig_only_when_the_part_holds(ext
             assert cell.dislodged_parts() == {"p": "tip"} and jig_moved < 0.063
     finally:
         cell.close()
+
+
+def test_peak_contact_force_of_a_part_at_rest_is_its_weight_and_an_impact_is_more(cell):
+    """The watched force sums the normal forces on the part from other bodies: at rest on the stage it
+    carries exactly its weight (the solver's residual is a small fraction of it), and a drop adds impact."""
+    m = 0.2
+    T = _up(cell.stage_top_pose(), 0.0005)
+    cell.spawn_part("box", _bar([0.04, 0.04, 0.02]), T, mass=m)
+    cell.step(240)  # settled
+    cell.watch_contacts("box")
+    cell.step(120)
+    w = m * 9.81
+    # at rest the contact impulses cancel gravity every step; what is left is the solver's position
+    # correction of the contact slop (a few 1e-3 of the weight), far below 5 %
+    assert cell.peak_contact_force("box") == pytest.approx(w, rel=0.05)
+    cell.set_part_pose("box", _up(T, 0.03))  # let it fall 3 cm
+    cell.watch_contacts("box")
+    cell.step(240)
+    assert cell.peak_contact_force("box", stop=True) > 1.5 * w
+    with pytest.raises(ValueError, match="not watched"):
+        cell.peak_contact_force("box")
