@@ -12,8 +12,13 @@ product.yaml::
         # pose: {xyz: [0, 0, -25], rpy: [0, 0, 0]}         # rpy radians, R = Rz(yaw) Ry(pitch) Rx(roll)
         deformable: rigid          # rigid (default) | ring | string
         mass: 0.25                 # kg; or density: 2700 (kg/m^3, default 2700)
+    fits:                          # optional: overlaps in the assembled pose that are meant
+      - {parts: [bolt, plate], kind: thread}   # press | thread | snap; axis: x|y|z (else measured)
     truth:                         # optional ground truth (built-ins write it)
       insertions: [[bolts, plate], ...]
+
+Meshes are repaired on load (:mod:`arcell.products.repair`: duplicate vertices, T-junctions,
+small holes, winding); ``Product.repairs`` says per part what changed.
 
 Mass is always kg and density kg/m^3 whatever ``units`` says. Bad input raises
 :class:`ProductError` naming the part and the problem.
@@ -29,7 +34,7 @@ import numpy as np
 import trimesh
 import yaml
 
-from arcell.products.model import DEFORMABLE_KINDS, Part, Product
+from arcell.products.model import DEFORMABLE_KINDS, FIT_KINDS, Part, Product
 from arcell.products.registry import builtin_product, list_products
 
 log = logging.getLogger(__name__)
@@ -124,7 +129,8 @@ def check_mesh(mesh: trimesh.Trimesh, where: str) -> trimesh.Trimesh:
     if not np.all(np.isfinite(mesh.vertices)):
         raise ProductError(f"{where}: mesh has NaN or infinite vertices")
     if not mesh.is_watertight:
-        raise ProductError(f"{where}: mesh is not watertight (open edges); close it before use")
+        raise ProductError(f"{where}: mesh is not watertight (open edges); fix: close it in the CAD or mesh tool, "
+                           f"or load it through a product folder / `arcell products import` (which repairs)")
     if mesh.volume < 0:
         mesh.invert()
         log.warning("%s: mesh normals pointed inwards; inverted", where)
@@ -160,7 +166,17 @@ def validate(product: Product) -> Product:
 # folders
 
 
-def _load_mesh(path: Path, scale: float, where: str) -> trimesh.Trimesh:
+def _repair(mesh: trimesh.Trimesh, where: str, repair, reports: dict | None, pid: str) -> trimesh.Trimesh:
+    from arcell.products.repair import repair_mesh  # repair imports ProductError from here
+
+    mesh, rep = repair_mesh(mesh, where, repair)
+    if reports is not None:
+        reports[pid] = rep
+    return mesh
+
+
+def _load_mesh(path: Path, scale: float, where: str, repair=None, reports: dict | None = None,
+               pid: str = "") -> trimesh.Trimesh:
     if not path.is_file():
         raise ProductError(f"{where}: mesh file {str(path)!r} not found")
     try:
@@ -171,11 +187,15 @@ def _load_mesh(path: Path, scale: float, where: str) -> trimesh.Trimesh:
         raise ProductError(f"{where}: mesh file {str(path)!r} is corrupt or empty (no triangles)")
     if scale != 1.0:
         mesh.apply_scale(scale)
+    mesh = _repair(mesh, where, repair, reports, pid)
     return check_mesh(mesh, where)
 
 
-def load_folder(folder: str | Path) -> Product:
-    """Load a product folder (or its product.yaml) into a Product in metres."""
+def load_folder(folder: str | Path, repair=None) -> Product:
+    """Load a product folder (or its product.yaml) into a Product in metres.
+
+    repair : arcell.products.repair.RepairParams for the meshes (default tolerances when None).
+    """
     folder = Path(folder)
     yml = folder if folder.is_file() else folder / PRODUCT_FILE
     folder = yml.parent
@@ -197,6 +217,7 @@ def load_folder(folder: str | Path) -> Product:
         raise ProductError(f"product {name!r} has zero parts")
     parts: list[Part] = []
     seen: set[str] = set()
+    reports: dict = {}
     for k, rp in enumerate(raw_parts):
         if not isinstance(rp, dict) or "id" not in rp:
             raise ProductError(f"product {name!r}: parts[{k}] needs at least id and mesh")
@@ -211,7 +232,7 @@ def load_folder(folder: str | Path) -> Product:
         if "mesh" not in rp:
             raise ProductError(f"{where}: no mesh given")
         mesh_file = str(rp["mesh"])
-        mesh = _load_mesh(folder / mesh_file, scale, where)
+        mesh = _load_mesh(folder / mesh_file, scale, where, repair, reports, pid)
         pose = parse_pose(rp.get("pose"), scale, where)
         mass = rp.get("mass")
         density = rp.get("density", None if mass is not None else 2700.0)
@@ -223,10 +244,41 @@ def load_folder(folder: str | Path) -> Product:
         parts.append(Part(id=pid, name=str(rp.get("name", pid)), mesh=mesh, pose=pose, deformable=kind,
                           density=density, mass=mass, mesh_file=mesh_file))
     truth = _parse_truth(doc.get("truth") or {})
-    product = Product(name=name, parts=parts, truth=truth, source=folder)
+    fits = parse_fits(doc.get("fits"), seen)
+    product = Product(name=name, parts=parts, truth=truth, source=folder, fits=fits, repairs=reports)
     validate(product)
     _check_truth_ids(product)
     return product
+
+
+def parse_fits(raw, ids) -> list[dict]:
+    """product.yaml's ``fits`` list as [{"parts": (a, b), "kind": ..., "axis": 'x'|'y'|'z'|None}]."""
+    if raw is None:
+        return []
+    if not isinstance(raw, list):
+        raise ProductError("fits: expected a list of {parts: [a, b], kind: press|thread|snap}")
+    out = []
+    for k, f in enumerate(raw):
+        if not isinstance(f, dict) or not isinstance(f.get("parts"), (list, tuple)) or len(f["parts"]) != 2:
+            raise ProductError(f"fits[{k}]: expected {{parts: [a, b], kind: press|thread|snap}}, got {f!r}")
+        a, b = (str(x) for x in f["parts"])
+        for pid in (a, b):
+            if pid not in ids:
+                raise ProductError(f"fits[{k}]: unknown part {pid!r}", part=pid)
+        if a == b:
+            raise ProductError(f"fits[{k}]: a part cannot fit itself ({a!r})", part=a)
+        kind = f.get("kind", "press")
+        if kind not in FIT_KINDS:
+            raise ProductError(f"fits[{k}] ({a!r}, {b!r}): unknown kind {kind!r} (use {', '.join(FIT_KINDS)})",
+                               part=a)
+        axis = f.get("axis")
+        if axis is not None and str(axis).lstrip("+-") not in ("x", "y", "z"):
+            raise ProductError(f"fits[{k}] ({a!r}, {b!r}): axis must be x, y or z, got {axis!r}", part=a)
+        unknown = set(f) - {"parts", "kind", "axis"}
+        if unknown:
+            raise ProductError(f"fits[{k}]: unknown keys {sorted(unknown)} (use parts, kind, axis)")
+        out.append({"parts": (a, b), "kind": kind, "axis": None if axis is None else str(axis).lstrip("+-")})
+    return out
 
 
 def _parse_truth(raw: dict) -> dict:
@@ -305,6 +357,9 @@ def save_product(product: Product, folder: str | Path, units: str = "mm", pose_f
             entry["density"] = float(p.density)
         parts.append(entry)
     doc = {"name": product.name, "units": units, "parts": parts}
+    if product.fits:
+        doc["fits"] = [{"parts": list(f["parts"]), "kind": f["kind"], **({"axis": f["axis"]} if f.get("axis") else {})}
+                       for f in product.fits]
     if product.truth:
         doc["truth"] = _plain(product.truth)
     yml = folder / PRODUCT_FILE
@@ -325,7 +380,7 @@ def _kind_from_name(name: str) -> str:
     return "rigid"
 
 
-def load_scene(path: str | Path, units: str = "m", name: str | None = None) -> Product:
+def load_scene(path: str | Path, units: str = "m", name: str | None = None, repair=None) -> Product:
     """Import one assembled scene file (GLB/GLTF/OBJ/..., STEP via cascadio) with one body per part.
 
     GLB nodes keep their transforms as part poses. Files without node transforms (OBJ) get
@@ -351,6 +406,7 @@ def load_scene(path: str | Path, units: str = "m", name: str | None = None) -> P
     scale = UNITS[units]
     parts: list[Part] = []
     used: set[str] = set()
+    reports: dict = {}
     has_transforms = path.suffix.lower() in (".glb", ".gltf", ".dae", ".3mf", ".step", ".stp")
     # keep the file's body order (graph node order is not stable across formats)
     order = {g: k for k, g in enumerate(scene.geometry)}
@@ -363,7 +419,6 @@ def load_scene(path: str | Path, units: str = "m", name: str | None = None) -> P
         pid = _unique(str(node), used)
         where = f"part {pid!r}"
         mesh = geom.copy()
-        mesh.merge_vertices()
         T = np.asarray(T, dtype=np.float64).copy()
         if not has_transforms or np.allclose(T, np.eye(4)):
             # geometry is already in the product frame: local frame at its bounding-box centre
@@ -373,9 +428,10 @@ def load_scene(path: str | Path, units: str = "m", name: str | None = None) -> P
             mesh.apply_translation(-T[:3, 3])
         mesh.apply_scale(scale)
         T[:3, 3] *= scale
+        mesh = _repair(mesh, where, repair, reports, pid)
         check_mesh(mesh, where)
         parts.append(Part(id=pid, name=pid, mesh=mesh, pose=T, deformable=_kind_from_name(pid)))
-    product = Product(name=name or path.stem, parts=parts, source=path)
+    product = Product(name=name or path.stem, parts=parts, source=path, repairs=reports)
     if not parts:
         raise ProductError(f"scene file {str(path)!r} has zero parts (no triangle bodies)")
     return validate(product)
@@ -405,21 +461,26 @@ def save_scene(product: Product, path: str | Path) -> Path:
 # one entry point
 
 
-def load_product(name_or_path: str | Path, units: str | None = None) -> Product:
+def load_product(name_or_path: str | Path, units: str | None = None, repair=None) -> Product:
     """A Product from a built-in name, a product folder, a product.yaml, or an assembled scene file.
 
-    units : only for scene files (default 'm').
+    units : only for scene files (default 'm'; STEP files carry their own).
+    repair : arcell.products.repair.RepairParams for the meshes of folders and scene files.
     """
     s = str(name_or_path)
     if not isinstance(name_or_path, Path) and s in list_products():
         return builtin_product(s)
     path = Path(name_or_path)
     if path.is_dir() or path.name == PRODUCT_FILE:
-        return load_folder(path)
+        return load_folder(path, repair=repair)
     if path.is_file() and path.suffix.lower() in (".yaml", ".yml"):
-        return load_folder(path)
+        return load_folder(path, repair=repair)
+    if path.is_file() and path.suffix.lower() in (".step", ".stp"):
+        from arcell.products.cad import import_step
+
+        return import_step(path, repair=repair)
     if path.is_file() and path.suffix.lower() in SCENE_SUFFIXES:
-        return load_scene(path, units=units or "m")
+        return load_scene(path, units=units or "m", repair=repair)
     if not path.exists():
         raise ProductError(f"{s!r} is neither a built-in product ({', '.join(list_products())}) nor an existing path")
     raise ProductError(f"{s!r}: not a product folder, product.yaml or scene file ({', '.join(SCENE_SUFFIXES)})")

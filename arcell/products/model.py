@@ -15,6 +15,8 @@ import numpy as np
 import trimesh
 
 DEFORMABLE_KINDS = ("rigid", "ring", "string")
+FIT_KINDS = ("press", "thread", "snap")
+"""Interference fits (an overlap in the assembled pose that is meant): a thin shell around a common axis."""
 
 
 @dataclass
@@ -56,12 +58,16 @@ class Product:
     """A product: parts in their assembled poses, plus the generator's ground truth when known.
 
     truth['insertions'] : list of (male_id, female_id) pairs for built-in products.
+    fits : declared interference fits, [{"parts": (a, b), "kind": one of FIT_KINDS, "axis": 'x'|'y'|'z'|None}]
+    repairs : part id -> what repair on load changed (arcell.products.repair.RepairReport)
     """
 
     name: str
     parts: list[Part]
     truth: dict = field(default_factory=dict)
     source: Path | None = None
+    fits: list[dict] = field(default_factory=list)
+    repairs: dict = field(default_factory=dict)
 
     @property
     def ids(self) -> list[str]:
@@ -107,4 +113,5 @@ def copy_product(p: Product) -> Product:
              density=q.density, mass=q.mass, mesh_file=q.mesh_file)
         for q in p.parts
     ]
-    return Product(name=p.name, parts=parts, truth=copy.deepcopy(p.truth), source=p.source)
+    return Product(name=p.name, parts=parts, truth=copy.deepcopy(p.truth), source=p.source,
+                   fits=copy.deepcopy(p.fits), repairs=dict(p.repairs))

@@ -22,9 +22,9 @@ def _break(folder, problem: str) -> None:
         mesh.unlink()
     elif problem == "corrupt mesh":
         mesh.write_bytes(b"solid garbage\n not a mesh \x00\x01")
-    elif problem == "not watertight":
+    elif problem == "not watertight":  # a hole too large to close without guessing the shape
         m = trimesh.load(str(mesh))
-        trimesh.Trimesh(m.vertices, m.faces[:-3], process=False).export(str(mesh))
+        trimesh.Trimesh(m.vertices, m.faces[: len(m.faces) // 2], process=False).export(str(mesh))
     elif problem == "NaN vertices":
         m = trimesh.load(str(mesh))
         v = np.asarray(m.vertices).copy()
@@ -88,3 +88,16 @@ def test_cli_plan_exits_non_zero_with_the_message(tmp_path, capsys, problem):
     _break(folder, problem)
     assert main(["plan", str(folder), "--quiet", "--generations", "2", "--iterations", "1"]) != 0
     assert PROBLEMS[problem] in capsys.readouterr().err
+
+
+def test_a_small_hole_is_repaired_and_planned(tmp_path):
+    """Three missing triangles (a vendor STL's typical defect) are closed on load; the product plans."""
+    folder = tmp_path / "product"
+    save_product(load_product("motor_plate_bolts"), folder)
+    mesh = folder / "meshes" / "plate.stl"
+    m = trimesh.load(str(mesh))
+    trimesh.Trimesh(m.vertices, m.faces[:-3], process=False).export(str(mesh))
+    core = SequencePlanner(SequencePlannerParams(product=str(folder), generations=5, iterations=1))
+    ok, msg = core.plan()
+    assert ok, msg
+    assert core.product.repairs["plate"].holes_closed >= 1
