@@ -10,5 +10,8 @@ sequence_planner:
     engine: fast
     replan_generations: 20
     replan_iterations: 3
+    max_overlap_frac: 0.05
+    max_fit_overlap_frac: 0.35
+    max_repair_volume_pct: 1.0
     plan_on_start: true
     watch_period_s: 2.0

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from arcell.params import doc
+from arcell.planning.explain import explain_infeasible
 from arcell.planning.ga import SequenceProblem
 from arcell.planning.nsga import GAParams, PlanResult, Solution, optimise
 from arcell.planning.relations import RelationCache, Relations, Tolerances, extract_relations
@@ -23,6 +24,7 @@ class Plan:
     relations: Relations
     result: PlanResult
     timing_s: dict
+    infeasibility: dict | None = None  # explain_infeasible's answer when the best sequence is infeasible
 
     @property
     def best(self) -> Solution:
@@ -50,7 +52,12 @@ def plan_product(product: Product, params: GAParams | None = None, tol: Toleranc
     t2 = time.perf_counter()
     timing = {"relations": t1 - t0, "optimise": t2 - t1, "total": t2 - t0,
               "pairs_computed": R.stats["pairs_computed"], "pairs": R.stats["pairs"]}
-    return Plan(product=product.name, relations=R, result=result, timing_s=timing)
+    why = None
+    if not result.best.feasible:
+        why = explain_infeasible(R) or {
+            "stuck": [], "text": "a feasible sequence exists (every part can be taken away in turn) but the optimiser "
+                                 "did not find one: raise generations or iterations"}
+    return Plan(product=product.name, relations=R, result=result, timing_s=timing, infeasibility=why)
 
 
 def _solution_dict(s: Solution) -> dict:
@@ -74,11 +81,29 @@ def plan_to_dict(plan: Plan, history: bool = False) -> dict:
         "pareto": [_solution_dict(s) for s in plan.result.pareto],
         "timing_s": {k: float(v) for k, v in plan.timing_s.items() if k in ("relations", "optimise", "total")},
         "relations": {"pairs": int(plan.timing_s["pairs"]), "pairs_computed": int(plan.timing_s["pairs_computed"]),
-                      "ring_scale": dict(plan.relations.ring_scale)},
+                      "ring_scale": dict(plan.relations.ring_scale),
+                      "overlaps": [_plain_overlap(o) for o in plan.relations.overlaps]},
         "params": dict(plan.result.params),
     }
+    if plan.infeasibility is not None:
+        out["infeasibility"] = plan.infeasibility
     if history:
         out["history"] = dict(plan.result.history)
+    return out
+
+
+def _plain_overlap(o: dict) -> dict:
+    return {k: (float(v) if isinstance(v, (np.floating, float)) else v) for k, v in o.items()}
+
+
+def overlap_lines(overlaps: list[dict]) -> list[str]:
+    """One line per assembled-pose overlap: the pair, how much, and how it was treated."""
+    out = []
+    for o in overlaps:
+        a, b = o["parts"]
+        note = f"; {o['note']}" if o.get("note") else ""
+        out.append(f"{a} / {b}: {o.get('volume_mm3', 0.0):.3g} mm^3 ({100 * o.get('frac', 0.0):.2g} % of the smaller "
+                   f"part) -> {o['treatment']}: {o['reason']}{note}")
     return out
 
 
@@ -111,6 +136,12 @@ class SequencePlannerParams:
                                   default=20)
     replan_iterations: int = doc("independent runs of a warm-started replan (each starts from the previous Pareto set)",
                                  default=3)
+    max_overlap_frac: float = doc("an assembled-pose overlap that is not a fit is refused beyond this share of the "
+                                  "smaller part (below: CAD noise, forgiven)", default=0.05)
+    max_fit_overlap_frac: float = doc("an interference fit (press/thread/snap: a thin shell round an axis) is "
+                                      "accepted up to this share of the smaller part", default=0.35)
+    max_repair_volume_pct: float = doc("mesh repair on load is refused when closing holes would change a part's "
+                                       "volume by more than this (%)", default=1.0)
     plan_on_start: bool = doc("plan the product once at start-up", default=True)
     watch_period_s: float = doc("how often a product folder is checked for changes on disk (0 = never)",
                                 default=2.0)
@@ -122,7 +153,23 @@ class SequencePlannerParams:
             raise ValueError("watch_period_s must be >= 0")
         if self.replan_generations < 1 or self.replan_iterations < 1:
             raise ValueError("replan_generations and replan_iterations must be >= 1")
+        for name in ("max_overlap_frac", "max_fit_overlap_frac"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if not self.max_repair_volume_pct >= 0:
+            raise ValueError("max_repair_volume_pct must be >= 0")
         self.ga()  # validates the GA fields
+
+    def tolerances(self, base: Tolerances | None = None) -> Tolerances:
+        """Relation tolerances with this node's overlap limits."""
+        return dataclasses.replace(base or Tolerances(), max_overlap_frac=self.max_overlap_frac,
+                                   max_fit_overlap_frac=self.max_fit_overlap_frac)
+
+    def repair(self):
+        """Mesh repair tolerances with this node's volume limit."""
+        from arcell.products.repair import RepairParams
+
+        return RepairParams(max_volume_change_pct=self.max_repair_volume_pct)
 
     def ga(self) -> GAParams:
         return GAParams(generations=self.generations, iterations=self.iterations, pop_size=self.pop_size,
@@ -182,7 +229,7 @@ class SequencePlanner:
         spec = self.params.product
         try:
             stamp = folder_stamp(spec)
-            product = load_product(spec)
+            product = load_product(spec, repair=self.params.repair())
             warm = None
             ga = self.params.ga()
             prev = set(self.data["order"]) if self.data else set()
@@ -191,11 +238,13 @@ class SequencePlanner:
                 warm = solutions_from_dict(self.data)
                 ga = dataclasses.replace(ga, generations=self.params.replan_generations,
                                          iterations=self.params.replan_iterations)
-            p = plan_product(product, ga, tol=self.tol, cache=self.cache, warm_start=warm,
-                             progress=progress)
+            p = plan_product(product, ga, tol=self.params.tolerances(self.tol), cache=self.cache,
+                             warm_start=warm, progress=progress)
             data = plan_to_dict(p)
             data["product"] = spec
             data["product_name"] = product.name
+            if p.infeasibility is not None:
+                raise ValueError(f"INFEASIBLE: {p.infeasibility['text']}")
         except Exception as exc:  # bad input of any kind: report it, keep the last good plan
             self._failed = (spec, folder_stamp(spec))
             kept = f"; keeping the last good plan ({self.data['product']})" if self.data else ""

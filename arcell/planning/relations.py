@@ -17,6 +17,15 @@ a ray with the part's surface (depth and outward normal), sorted per ray. From t
 * I: i is inserted in j iff a cross-section of i (perpendicular to some axis, at one of
   j's section levels) fills at least ``tol.insert_fill`` of a hole of j's cross-section.
 
+Overlaps in the assembled pose (real CAD is modelled at nominal size) are measured with a
+boolean intersection and classified (:func:`classify_overlap`): a thin shell around an x, y or
+z axis is an interference fit (press, thread or snap, or as declared in product.yaml's
+``fits``); anything else is a modelling error. A fit up to ``tol.max_fit_overlap_frac`` of the
+smaller part is accepted: the pair is in contact, constrained along the axis, and the
+overlap's own rays do not block either part along that axis; a snap fit's smaller part
+deforms over its partner like a ``ring``. Other overlaps up to ``tol.max_overlap_frac`` are
+forgiven as CAD noise (the sweep's baseline); larger ones are refused, every one named.
+
 Deformable parts (§3.4.4): a ``ring`` part's rows of M use its shape stretched radially (in
 its plane, about its centroid) by the first of ``tol.ring_scales`` that frees a direction
 (Fig 3.9); its insertion row and column are zero. A ``string`` part takes part in every
@@ -56,7 +65,12 @@ class Tolerances:
     level_step: float = 1.5e-3  # spacing of a female part's section levels
     max_levels: int = 24
     ring_scales: tuple[float, ...] = (1.02, 1.05, 1.1, 1.15, 1.2, 1.3, 1.5, 1.75, 2.0)
-    max_overlap_frac: float = 0.05  # assembled-pose overlap volume / smaller part volume beyond which input is bad
+    max_overlap_frac: float = 0.05  # a non-fit overlap (volume / smaller part's) beyond this is a modelling error
+    max_fit_overlap_frac: float = 0.35  # an interference fit's overlap (volume / smaller part's) accepted up to this
+    fit_max_thickness_frac: float = 0.25  # a fit's overlap is a shell at most this thick (radially, / its radius)
+    fit_min_coverage: float = 0.6  # ... going this share of the way round its axis (36 sectors)
+    snap_max_length_frac: float = 0.3  # a fit this short along its axis (/ radius) is a snap (ring in a groove)
+    thread_min_depth_frac: float = 0.05  # a fit this deep (radial thickness / radius) is a thread, else a press fit
 
     def key(self) -> str:
         return repr(tuple(getattr(self, f.name) for f in fields(self)))
@@ -84,6 +98,7 @@ class Relations:
     contact: np.ndarray
     ring_scale: dict[str, float] = field(default_factory=dict)
     stats: dict = field(default_factory=dict)
+    overlaps: list[dict] = field(default_factory=list)  # every assembled-pose overlap and how it was treated
 
     def index(self, part_id: str) -> int:
         try:
@@ -122,6 +137,7 @@ class Relations:
             "I": self.I.astype(int).tolist(),
             "C": self.C.astype(int).tolist(),
             "ring_scale": dict(self.ring_scale),
+            "overlaps": [dict(o) for o in self.overlaps],
         }
 
 
@@ -297,21 +313,25 @@ def _window(ra: _Rays, rb: _Rays):
     return sa, sb, (lu, lv)
 
 
-def _sweep(ri: _Rays, rj: _Rays, tol: Tolerances, baseline: bool = True) -> tuple[bool, bool]:
+def _sweep(ri: _Rays, rj: _Rays, tol: Tolerances, baseline: bool = True,
+           exclude: _Rays | None = None) -> tuple[bool, bool]:
     """(blocked moving along +a, blocked moving along -a) for part i with part j in place.
 
     ``baseline``: forgive the overlap the two have in the assembled pose (CAD interpenetration)
     and side contact (eroded footprints); a stretched ring gets no such allowance: it must
-    clear everything it passes.
+    clear everything it passes. ``exclude``: the rays of an interference fit's overlap along
+    this axis (dilated), which block neither part.
     """
     w = _window(ri, rj)
     if w is None:
         return False, False
-    sa, sb, _ = w
+    sa, sb, (lu, lv) = w
     if baseline:
         shared = ri.eroded[sa] & rj.eroded[sb]
     else:
         shared = (ri.count[sa] > 0) & (rj.count[sb] > 0)
+    if exclude is not None:
+        shared = shared & ~_footprint(exclude, lu, lv, shared.shape, tol.lateral_cells + 1)
     if not shared.any():
         return False, False
     ai, bi = ri.zmin[sa][shared], ri.zmax[sa][shared]
@@ -322,13 +342,27 @@ def _sweep(ri: _Rays, rj: _Rays, tol: Tolerances, baseline: bool = True) -> tupl
     return plus, minus
 
 
-def _overlap_depth(ri: _Rays, rj: _Rays) -> float:
+def _footprint(r: _Rays, lu: int, lv: int, shape: tuple[int, int], dilate: int) -> np.ndarray:
+    """(shape) bool: cells of the window starting at (lu, lv) that r's rays cross, dilated by ``dilate`` cells."""
+    m = r.count > 0
+    if dilate > 0:
+        m = ndimage.binary_dilation(m, structure=np.ones((3, 3), bool), iterations=dilate)
+    out = np.zeros(shape, bool)
+    u0, v0 = r.iu0 - lu, r.iv0 - lv
+    su = slice(max(u0, 0), min(u0 + m.shape[0], shape[0]))
+    sv = slice(max(v0, 0), min(v0 + m.shape[1], shape[1]))
+    if su.start < su.stop and sv.start < sv.stop:
+        out[su, sv] = m[su.start - u0:su.stop - u0, sv.start - v0:sv.stop - v0]
+    return out
+
+
+def _overlap_depth(ri: _Rays, rj: _Rays, eroded: bool = True) -> float:
     """Largest per-ray overlap of the two parts' extents along this axis (a cheap overlap screen)."""
     w = _window(ri, rj)
     if w is None:
         return 0.0
     sa, sb, _ = w
-    shared = ri.eroded[sa] & rj.eroded[sb]
+    shared = ri.eroded[sa] & rj.eroded[sb] if eroded else (ri.count[sa] > 0) & (rj.count[sb] > 0)
     if not shared.any():
         return 0.0
     ai, bi = ri.zmin[sa][shared], ri.zmax[sa][shared]
@@ -405,16 +439,23 @@ def constraint_free(points: np.ndarray, normals: np.ndarray, weights: np.ndarray
     return F
 
 
-def _degree_of_constraint(gi: _Geom, gj: _Geom, tol: Tolerances) -> tuple[int, float]:
+def _degree_of_constraint(gi: _Geom, gj: _Geom, tol: Tolerances, fit: trimesh.Trimesh | None = None,
+                          fit_axis: int | None = None) -> tuple[int, float]:
+    """C of Eq 3.1 and the contact area; an interference fit adds its overlap's surface to the contact
+    surface and is constrained along its axis."""
     parts = [_contact_points(gi.rays[a], gj.rays[a], tol) for a in range(3)]
+    if fit is not None and len(fit.faces):
+        parts.append((np.asarray(fit.triangles_center), np.asarray(fit.face_normals), np.asarray(fit.area_faces)))
     P = np.concatenate([p[0] for p in parts])
     N = np.concatenate([p[1] for p in parts])
     W = np.concatenate([p[2] for p in parts])
     area = float(W.sum())
-    if area < tol.min_contact_area:
+    if area < tol.min_contact_area and fit is None:
         return 0, area
     F = constraint_free(P, N, W, tol)
-    return int(12 - F.sum()), area
+    if fit_axis is not None:
+        F[2 * fit_axis] = F[2 * fit_axis + 1] = 0
+    return int(12 - F.sum()), max(area, tol.min_contact_area)
 
 
 def _holes(r: _Rays, level: float):
@@ -465,17 +506,87 @@ def _aabb_overlap(bi: np.ndarray, bj: np.ndarray, pad: float) -> bool:
     return bool(np.all(bi[0] - pad <= bj[1]) and np.all(bj[0] - pad <= bi[1]))
 
 
-def _overlap_volume(mi: trimesh.Trimesh, mj: trimesh.Trimesh) -> float:
+def _intersection(mi: trimesh.Trimesh, mj: trimesh.Trimesh) -> trimesh.Trimesh | None:
+    """The two meshes' common volume as a mesh (None when empty or when manifold cannot take a mesh)."""
     import manifold3d as mf
 
     def man(m):
-        return mf.Manifold(mf.Mesh(vert_properties=np.asarray(m.vertices, np.float32),
+        return mf.Manifold(mf.Mesh(vert_properties=np.asarray(m.vertices, np.float64),
                                    tri_verts=np.asarray(m.faces, np.uint32)))
 
     try:
-        return float((man(mi) ^ man(mj)).volume())
+        out = (man(mi) ^ man(mj)).to_mesh()
     except Exception:  # a mesh manifold cannot take: do not call it interpenetration
-        return 0.0
+        return None
+    V = np.asarray(out.vert_properties, dtype=np.float64)[:, :3]
+    F = np.asarray(out.tri_verts, dtype=np.int64)
+    if len(F) == 0:
+        return None
+    return trimesh.Trimesh(V, F, process=False)
+
+
+def _overlap_volume(mi: trimesh.Trimesh, mj: trimesh.Trimesh) -> float:
+    X = _intersection(mi, mj)
+    return 0.0 if X is None else abs(float(X.volume))
+
+
+def classify_overlap(X: trimesh.Trimesh, tol: Tolerances, axis: int | None = None) -> dict:
+    """Is the overlap X a thin shell around an x, y or z axis (an interference fit)?
+
+    Returns {"axis": 0|1|2 or None, "radius", "thickness", "length" (m), "coverage" (share of 36
+    sectors round the axis), "kind": 'snap'|'thread'|'press' or None when not a shell}. The
+    axis is the one (of x, y, z, or ``axis`` alone when given) whose circle fits the overlap's
+    surface best; thickness is the 5-95 % spread of the surface's distance to it.
+    """
+    C = np.asarray(X.triangles_center)
+    area = np.asarray(X.area_faces)
+    N = np.asarray(X.face_normals)
+    Vf = np.asarray(X.vertices)[np.asarray(X.faces)]
+    best = {"axis": None, "radius": 0.0, "thickness": 0.0, "length": 0.0, "coverage": 0.0, "kind": None}
+    if len(C) < 3 or area.sum() <= 0:
+        return best
+    score = np.inf
+    for a in ([axis] if axis is not None else range(3)):
+        # the shell's side walls face away from (or towards) the axis: weight faces by the in-plane part
+        # of their normal, so end rings and zero-thickness slivers of coplanar contact do not count
+        w = area * (1.0 - N[:, a] ** 2)
+        if w.sum() <= 1e-12 * area.sum():
+            continue
+        w = w / w.sum()
+        u, v = C[:, (a + 1) % 3], C[:, (a + 2) % 3]
+        A = np.column_stack([2 * u, 2 * v, np.ones_like(u)]) * np.sqrt(w)[:, None]
+        b = (u * u + v * v) * np.sqrt(w)
+        sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+        cu, cv, c0 = sol
+        R2 = c0 + cu * cu + cv * cv
+        if not R2 > 0:
+            continue
+        R = float(np.sqrt(R2))
+        r = np.hypot(u - cu, v - cv)
+        order = np.argsort(r)
+        cw = np.cumsum(w[order])
+        lo, hi = r[order][np.searchsorted(cw, 0.05)], r[order][min(np.searchsorted(cw, 0.95), len(r) - 1)]
+        thick = float(hi - lo)
+        ang = np.arctan2(v - cv, u - cu)
+        sectors = np.bincount(((ang + np.pi) / (2 * np.pi) * 36).astype(int) % 36, weights=w, minlength=36)
+        coverage = float(np.mean(sectors > 0.1 / 36))
+        rel = thick / R
+        if rel < score:
+            score = rel
+            side = w > 1e-3 / len(w)
+            length = float(np.ptp(Vf[side][:, :, a])) if side.any() else 0.0
+            best = {"axis": a, "radius": R, "thickness": thick, "length": length, "coverage": coverage, "kind": None}
+    if best["axis"] is None:
+        return best
+    R, t = best["radius"], best["thickness"]
+    if t <= tol.fit_max_thickness_frac * R and best["coverage"] >= tol.fit_min_coverage:
+        if best["length"] <= tol.snap_max_length_frac * R:
+            best["kind"] = "snap"
+        elif t >= tol.thread_min_depth_frac * R:
+            best["kind"] = "thread"
+        else:
+            best["kind"] = "press"
+    return best
 
 
 # ---------------------------------------------------------------------------------------------
@@ -492,6 +603,7 @@ class _Pair:
     ins_ji: bool
     C: int
     area: float
+    overlap: dict | None = None  # the assembled-pose overlap and its treatment (ids as computed)
 
 
 class RelationCache:
@@ -564,6 +676,7 @@ def extract_relations(product: Product, tol: Tolerances | None = None, cache: Re
     cache = cache if cache is not None else RelationCache()
     t0 = time.perf_counter()
     validate_product(product)
+    declared = _declared_fits(product)
     parts = product.parts
     n = len(parts)
     ids = [p.id for p in parts]
@@ -591,15 +704,26 @@ def extract_relations(product: Product, tol: Tolerances | None = None, cache: Re
     pad = tol.contact + tol.grid
     total = n * (n - 1) // 2
     done = 0
+    overlaps: list[dict] = []
+    snap_rings: set[int] = set()
     for i in range(n):
         for j in range(i + 1, n):
             gi, gj = geoms[i], geoms[j]
-            pk = (gi.key, gj.key)
+            fit = declared.get(frozenset((ids[i], ids[j])))
+            pk = (gi.key, gj.key, None if fit is None else (fit["kind"], fit.get("axis")))
             rec = cache.pairs.get(pk)
             if rec is None:
-                rec = _compute_pair(ids[i], ids[j], gi, gj, tol, pad)
+                rec = _compute_pair(ids[i], ids[j], gi, gj, tol, pad, fit)
                 cache.pairs[pk] = rec
                 computed += 1
+            if rec.overlap is not None:
+                ov = dict(rec.overlap, parts=[ids[i], ids[j]])
+                overlaps.append(ov)
+                if ov["treatment"] == "fit" and ov["kind"] == "snap":
+                    k = i if abs(gi.mesh.volume) <= abs(gj.mesh.volume) else j
+                    if parts[k].deformable == "rigid":
+                        snap_rings.add(k)
+                        ov["note"] = f"{ids[k]!r} deforms over {ids[j if k == i else i]!r} (ring)"
             for d in DIRECTIONS:
                 M[d][i, j] = not rec.blocked_i[d]
                 M[d][j, i] = not rec.blocked_j[d]
@@ -610,9 +734,12 @@ def extract_relations(product: Product, tol: Tolerances | None = None, cache: Re
         if progress and total:
             progress("pairs", done / total)
 
+    refused = [o for o in overlaps if o["treatment"] == "refused"]
+    if refused:
+        raise ProductError("; ".join(o["reason"] for o in refused), part=refused[0]["parts"][0])
     ring_scale: dict[str, float] = {}
     for i, p in enumerate(parts):
-        if p.deformable == "ring":
+        if p.deformable == "ring" or i in snap_rings:
             I[i, :] = False
             I[:, i] = False
             ring_scale[p.id] = _ring_rows(i, parts, geoms, M, tol, cache)
@@ -622,30 +749,106 @@ def extract_relations(product: Product, tol: Tolerances | None = None, cache: Re
              "t_rays_s": t_rays - t0, "t_pairs_s": t_end - t_rays, "t_total_s": t_end - t0}
     log.info("relations of %s: %d parts, %d/%d pairs computed in %.2f s", product.name, n, computed,
              total, t_end - t0)
-    return Relations(ids=ids, M=M, I=I, C=C, contact=contact, ring_scale=ring_scale, stats=stats)
+    return Relations(ids=ids, M=M, I=I, C=C, contact=contact, ring_scale=ring_scale, stats=stats,
+                     overlaps=overlaps)
 
 
-def _compute_pair(id_i: str, id_j: str, gi: _Geom, gj: _Geom, tol: Tolerances, pad: float) -> _Pair:
+def _declared_fits(product: Product) -> dict[frozenset, dict]:
+    out = {}
+    ids = set(product.ids)
+    for f in getattr(product, "fits", None) or []:
+        a, b = f["parts"]
+        if a not in ids or b not in ids:
+            raise ProductError(f"fits: unknown part in {list(f['parts'])}", part=a if a not in ids else b)
+        out[frozenset((a, b))] = f
+    return out
+
+
+def _mm(p) -> str:
+    return "(" + ", ".join(f"{1e3 * float(v):.2f}" for v in p) + ") mm"
+
+
+def _judge_overlap(id_i: str, id_j: str, X: trimesh.Trimesh, vi: float, vj: float, tol: Tolerances,
+                   declared: dict | None) -> dict:
+    """The overlap record: measured, classified, and treated as a fit, forgiven, or refused (with the reason)."""
+    vol = abs(float(X.volume))
+    smaller = max(min(abs(vi), abs(vj)), 1e-30)
+    frac = vol / smaller
+    axis = None if declared is None or not declared.get("axis") else "xyz".index(declared["axis"])
+    cl = classify_overlap(X, tol, axis)
+    at = np.asarray(X.vertices).mean(axis=0) if cl["axis"] is None else X.center_mass
+    rec = {"volume_mm3": vol * 1e9, "frac": frac, "at_mm": [1e3 * float(v) for v in at],
+           "axis": None if cl["axis"] is None else "xyz"[cl["axis"]], "kind": cl["kind"],
+           "declared": declared is not None, "radius_mm": 1e3 * cl["radius"], "thickness_mm": 1e3 * cl["thickness"],
+           "length_mm": 1e3 * cl["length"], "coverage": cl["coverage"]}
+    head = (f"parts {id_i!r} and {id_j!r} interpenetrate in the assembled pose by {vol * 1e9:.3g} mm^3 "
+            f"({100 * frac:.3g} % of the smaller part) around {_mm(at)}")
+    decl = (f"declare it in product.yaml (fits: [{{parts: [{id_i}, {id_j}], kind: press|thread|snap, "
+            f"axis: x|y|z}}])")
+    if declared is not None:
+        rec["kind"] = declared["kind"]
+        if axis is None and cl["kind"] is None:
+            rec["axis"] = None
+            rec["treatment"] = "refused"
+            rec["reason"] = (f"{head}: declared a {declared['kind']} fit, but the overlap is not a thin shell around "
+                             f"an x, y or z axis; fix: give the fit's axis in product.yaml (axis: x|y|z)")
+            return rec
+        rec["axis"] = "xyz"[cl["axis"]]
+        rec["treatment"] = "fit"
+        rec["reason"] = f"declared {declared['kind']} fit along {rec['axis']}"
+        return rec
+    if cl["kind"] is not None and frac <= tol.max_fit_overlap_frac:
+        rec["treatment"] = "fit"
+        rec["reason"] = (f"{cl['kind']} fit along {rec['axis']} (a shell r {rec['radius_mm']:.2f} mm, "
+                         f"{rec['thickness_mm']:.3g} mm thick, {rec['length_mm']:.3g} mm long)")
+        return rec
+    if cl["kind"] is not None:
+        rec["treatment"] = "refused"
+        rec["reason"] = (f"{head}: shaped like a {cl['kind']} fit along {rec['axis']}, but beyond the fit limit "
+                         f"{100 * tol.max_fit_overlap_frac:g} % (max_fit_overlap_frac, --max-fit-overlap); fix: "
+                         f"check the two diameters in the model, raise the limit, or {decl}")
+        return rec
+    if frac <= tol.max_overlap_frac:
+        rec["treatment"] = "forgiven"
+        rec["reason"] = (f"not a fit; within {100 * tol.max_overlap_frac:g} % (max_overlap_frac): CAD noise, "
+                         f"forgiven as the sweep's baseline")
+        return rec
+    rec["treatment"] = "refused"
+    rec["reason"] = (f"{head}, beyond {100 * tol.max_overlap_frac:g} % (max_overlap_frac) and not a fit (the overlap "
+                     f"is not a thin shell around an x, y or z axis); fix: correct the model's poses or sizes, or "
+                     f"{decl}")
+    return rec
+
+
+def _compute_pair(id_i: str, id_j: str, gi: _Geom, gj: _Geom, tol: Tolerances, pad: float,
+                  declared: dict | None = None) -> _Pair:
     blocked_i = dict.fromkeys(DIRECTIONS, False)
     blocked_j = dict.fromkeys(DIRECTIONS, False)
     near = _aabb_overlap(gi.bounds, gj.bounds, pad)
+    ov, X = None, None
+    if near:
+        depth = min(_overlap_depth(gi.rays[a], gj.rays[a], eroded=False) for a in range(3))
+        if depth > tol.contact or declared is not None:
+            X = _intersection(gi.mesh, gj.mesh)
+            if X is not None and abs(float(X.volume)) > 0:
+                ov = _judge_overlap(id_i, id_j, X, gi.mesh.volume, gj.mesh.volume, tol, declared)
+            elif declared is not None:
+                ov = {"volume_mm3": 0.0, "frac": 0.0, "kind": declared["kind"], "axis": declared.get("axis"),
+                      "declared": True, "treatment": "contact",
+                      "reason": "declared fit, but the parts do not overlap: plain contact"}
+    fit_axis = "xyz".index(ov["axis"]) if ov is not None and ov["treatment"] == "fit" else None
+    excl = _make_rays(X, fit_axis, tol) if fit_axis is not None else None
     for a, ax in enumerate("xyz"):
-        plus, minus = _sweep(gi.rays[a], gj.rays[a], tol)
+        plus, minus = _sweep(gi.rays[a], gj.rays[a], tol, exclude=excl if a == fit_axis else None)
         blocked_i["+" + ax], blocked_i["-" + ax] = plus, minus
         blocked_j["-" + ax], blocked_j["+" + ax] = plus, minus  # transposition symmetry
     if not near:
         return _Pair(blocked_i, blocked_j, False, False, 0, 0.0)
-    depth = min(_overlap_depth(gi.rays[a], gj.rays[a]) for a in range(3))
-    if depth > tol.contact:
-        vol = _overlap_volume(gi.mesh, gj.mesh)
-        smaller = min(abs(gi.mesh.volume), abs(gj.mesh.volume))
-        if vol > tol.max_overlap_frac * smaller:
-            raise ProductError(
-                f"parts {id_i!r} and {id_j!r} interpenetrate in the assembled pose by "
-                f"{vol * 1e9:.1f} mm^3 ({100 * vol / smaller:.0f} % of the smaller part), far beyond "
-                f"contact tolerance", part=id_i)
-    c, area = _degree_of_constraint(gi, gj, tol)
-    return _Pair(blocked_i, blocked_j, _inserted(gi, gj, tol), _inserted(gj, gi, tol), c, area)
+    if fit_axis is not None:
+        c, area = _degree_of_constraint(gi, gj, tol, X, fit_axis)
+    else:
+        c, area = _degree_of_constraint(gi, gj, tol)
+    return _Pair(blocked_i, blocked_j, _inserted(gi, gj, tol), _inserted(gj, gi, tol), c, area, ov)
 
 
 def _ring_rows(i: int, parts, geoms: list[_Geom], M: dict, tol: Tolerances, cache: RelationCache) -> float:
