@@ -14,7 +14,7 @@ import sys
 # command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("arcell.cli.up", "bring the whole cell up headless through the supervisor"),
-    "products": ("arcell.cli.products", "list built-in products; `products export NAME DIR` writes one"),
+    "products": ("arcell.cli.products", "list, show, export built-in products; `products import FILE|DIR -o DIR` reads CAD"),
     "plan": ("arcell.cli.plan", "plan an assembly sequence from CAD (no ROS needed)"),
     "replan": ("arcell.cli.replan", "call the running sequence planner's ~/replan service"),
     "fix": ("arcell.cli.fix", "plan which part the soft jig fixes, in which posture (no ROS needed)"),

@@ -19,6 +19,13 @@ def add_arguments(p) -> None:
     p.add_argument("--iterations", type=int, help="independent runs pooled (default: the params file's, 10)")
     p.add_argument("--objective", choices=("nsga2", "A", "B", "C"), help="NSGA-II over (A, C) or one fitness")
     p.add_argument("--params", type=Path, help="sequence_planner params file (default params/sequence_planner.yaml)")
+    p.add_argument("--max-fit-overlap", type=float, metavar="FRAC",
+                   help="accept interference fits (press/thread/snap) up to this share of the smaller part "
+                        "(default: the params file's max_fit_overlap_frac, 0.35)")
+    p.add_argument("--max-overlap", type=float, metavar="FRAC",
+                   help="forgive other assembled-pose overlaps up to this share (default max_overlap_frac, 0.05)")
+    p.add_argument("--max-repair-volume", type=float, metavar="PCT",
+                   help="refuse a mesh repair that changes a part's volume by more than PCT %% (default 1)")
     p.add_argument("--recheck", action="store_true", help="re-check the sequence with an independent fcl sweep")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
@@ -44,21 +51,26 @@ def run(args) -> int:
     import dataclasses
 
     from arcell import params as params_mod
-    from arcell.planning.planner import SequencePlannerParams, plan_product, plan_to_dict
+    from arcell.planning.planner import SequencePlannerParams, overlap_lines, plan_product, plan_to_dict
     from arcell.products import load_product
 
     try:
         p = params_mod.load(SequencePlannerParams, "sequence_planner", args.params)
         over = {k: v for k, v in (("seed", args.seed), ("generations", args.generations),
-                                  ("iterations", args.iterations), ("objective", args.objective)) if v is not None}
+                                  ("iterations", args.iterations), ("objective", args.objective),
+                                  ("max_fit_overlap_frac", args.max_fit_overlap), ("max_overlap_frac", args.max_overlap),
+                                  ("max_repair_volume_pct", args.max_repair_volume)) if v is not None}
         p = dataclasses.replace(p, product=args.product, **over)
     except (OSError, ValueError) as exc:
         print(f"arcell plan: bad parameters: {exc}", file=sys.stderr)
         return 2
     progress = _Progress(args.quiet)
     try:
-        product = load_product(args.product)
-        plan = plan_product(product, p.ga(), progress=progress)
+        product = load_product(args.product, repair=p.repair())
+        for pid, rep in product.repairs.items():
+            if rep.changed and not args.quiet:
+                print(f"  repaired {pid}: {rep.summary()}", file=sys.stderr)
+        plan = plan_product(product, p.ga(), tol=p.tolerances(), progress=progress)
     except Exception as exc:  # bad product: name the part and the problem, exit non-zero
         print(f"arcell plan: cannot plan {args.product!r}: {exc}", file=sys.stderr)
         return 1
@@ -75,6 +87,19 @@ def run(args) -> int:
     t = plan.timing_s
     print(f"time: relations {t['relations']:.2f} s ({t['pairs_computed']} pairs), optimisation {t['optimise']:.2f} s, "
           f"total {t['total']:.2f} s")
+    ovs = plan.relations.overlaps
+    print(f"overlaps in the assembled pose: {len(ovs)}" + ("" if ovs else " (none)"))
+    for line in overlap_lines(ovs):
+        print(f"  {line}")
+    if plan.infeasibility is not None:
+        print("why infeasible:")
+        for r in plan.infeasibility["stuck"]:
+            print(f"  {r['part']} cannot leave in any of the 6 directions; minimal blocking set "
+                  f"{{{', '.join(r['blockers'])}}} (removing it frees {r['part']} along {r['direction']})")
+            for q, c in r["causes"].items():
+                print(f"    {q}: {c}")
+        if not plan.infeasibility["stuck"]:
+            print(f"  {plan.infeasibility['text']}")
     rc = 0 if b.feasible else 1
     if args.recheck:
         from arcell.planning.recheck import recheck_sequence
