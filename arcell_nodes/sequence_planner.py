@@ -7,7 +7,10 @@ names.ASSEMBLY_PLAN (schema arcell.assembly_plan/1) with markers on names.PLAN_M
 A surprise part (``product`` set through SetParameters, or its folder changed on disk)
 triggers a replan: only relations touching changed parts are recomputed and the GA is
 warm-started from the last Pareto set. Bad input: success=False naming the part and the
-problem; the node keeps serving its last good plan.
+problem; the node keeps serving its last good plan. A product with no feasible sequence is
+answered the same way, the message naming the parts that cannot leave, a minimal blocking
+set for each and the likely cause (arcell.planning.explain). Overlap limits and the mesh
+repair limit are parameters (max_fit_overlap_frac, max_overlap_frac, max_repair_volume_pct).
 """
 
 from __future__ import annotations

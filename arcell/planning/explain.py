@@ -36,11 +36,12 @@ def _cause(R: Relations, a: str, b: str, both_ways: bool) -> str:
             return (f"they overlap in the assembled pose ({o['volume_mm3']:.3g} mm^3, {o['treatment']}: "
                     f"{o['reason']})")
     i, j = R.index(a), R.index(b)
+    if both_ways:
+        return ("it is enclosed by it: it blocks all 6 directions on its own (a closed cavity with no opening, a "
+                "part modelled inside another, or a ring / snap part not marked deformable)")
     if R.contact[i, j]:
-        if both_ways:
-            return "no clearance: it is enclosed by it (a part modelled inside another, or a ring/snap not marked)"
-        return "no clearance: they touch and it blocks the only free side"
-    return "it lies in the way in every direction (a missing clearance or opening)"
+        return "no clearance: they touch and it blocks the directions the others leave free"
+    return "it lies in the way of the directions the others leave free (a missing clearance or opening)"
 
 
 def explain_infeasible(R: Relations) -> dict | None:

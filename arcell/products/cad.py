@@ -46,7 +46,7 @@ _OCP_NAMES = {
     "BRep": ["BRep_Tool"], "BRepMesh": ["BRepMesh_IncrementalMesh"], "collections": ["Sequence_TDF_Label"],
     "IFSelect": ["IFSelect_RetDone"], "STEPCAFControl": ["STEPCAFControl_Reader"],
     "TCollection": ["TCollection_AsciiString", "TCollection_ExtendedString"], "TDataStd": ["TDataStd_Name"],
-    "TDF": ["TDF_Label"], "TDocStd": ["TDocStd_Document"], "TopAbs": ["TopAbs_FACE", "TopAbs_REVERSED", "TopAbs_SOLID"],
+    "TDF": ["TDF_Label", "TDF_Tool"], "TDocStd": ["TDocStd_Document"], "TopAbs": ["TopAbs_FACE", "TopAbs_REVERSED", "TopAbs_SOLID"],
     "TopExp": ["TopExp_Explorer"], "TopLoc": ["TopLoc_Location"], "TopoDS": ["TopoDS"],
     "XCAFDoc": ["XCAFDoc_DocumentTool"],
 }
@@ -162,12 +162,13 @@ def read_step(path: str | Path, tolerance_mm: float = 0.02, angular_rad: float =
         while ex.More():
             found.append(ex.Current())
             ex.Next()
-        for k, s in enumerate(found):
-            solids.append((nm if len(found) == 1 else f"{nm}_{k + 1}", s, loc))
+        entry = oc["TCollection_AsciiString"]()
+        oc["TDF_Tool"].Entry_s(label, entry)
+        for k, s in enumerate(found):  # instances of one product share its label: tessellate it once
+            solids.append((nm if len(found) == 1 else f"{nm}_{k + 1}", (entry.ToCString(), k), s, loc))
     cache: dict = {}
     out = []
-    for k, (nm, solid, loc) in enumerate(solids):
-        key = (hash(solid.TShape()), _matrix(solid.Location().Transformation()).round(12).tobytes())
+    for k, (nm, key, solid, loc) in enumerate(solids):
         mesh = cache.get(key)
         if mesh is None:
             mesh = _tessellate(oc, solid, tolerance_mm, angular_rad)
