@@ -22,7 +22,13 @@ from rclpy.qos import DurabilityPolicy, QoSProfile
 from std_srvs.srv import Trigger
 
 from arcell.recording.bag import BagWriter, known_type
-from arcell.recording.recorder import RecorderParams, default_output
+from arcell.recording.recorder import (
+    RecorderParams,
+    bag_compression,
+    default_output,
+    resume_target,
+    write_state,
+)
 from arcell_msgs_py import names
 from arcell_msgs_py.diagnostics import WARN, Status, diagnostics_to_msg
 from arcell_msgs_py.params import ParamBinding
@@ -62,29 +68,45 @@ class RecorderNode(Node):
         self.create_timer(min(p.flush_period_s, 0.5), self._flush)
         self.create_timer(p.diagnostics_period_s, self._publish_diagnostics)
         self._discover()
-        if p.autostart:
+        resume = resume_target(p)
+        if resume is not None:  # this recorder restarts after a kill: carry on with its session
+            ok, why = self.start(str(resume), resume=True)
+            if not ok:
+                raise RuntimeError(why)
+        elif p.autostart:
             ok, why = self.start()
             if not ok:
                 raise RuntimeError(why)
 
     # --- recording ---
-    def start(self, output: str | None = None) -> tuple[bool, str]:
+    def start(self, output: str | None = None, resume: bool = False) -> tuple[bool, str]:
         if self._bag is not None:
             return False, f"already recording to {self._bag.path}"
         p = self.binding.params
         path = Path(output or p.output) if (output or p.output) else default_output()
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            bag = BagWriter(path, p.storage, p.flush_period_s).open()
-        except Exception as exc:  # exists already, unwritable, ...
+            bag = BagWriter(path, p.storage, p.flush_period_s, bag_compression(p), resume=resume)
+            bag.open(now_ns=self.get_clock().now().nanoseconds)
+            for topic, (_, msgtype) in self._subs.items():
+                bag.add_topic(topic, msgtype)
+        except Exception as exc:  # exists already, unwritable, a damaged bag to resume, ...
             return False, f"cannot record to {path}: {exc}"
-        for topic, (_, msgtype) in self._subs.items():
-            bag.add_topic(topic, msgtype)
         self.received.clear()
         self.lost.clear()
         self.failed.clear()
         self._bag = bag
-        self.get_logger().info(f"recording {len(p.topics)} topic(s) to {path} ({p.storage})")
+        try:
+            write_state(p.state_file, path)
+        except OSError as exc:  # recording works; only a restart would not find this bag
+            self.get_logger().error(f"cannot write state_file {p.state_file}: {exc}")
+        if resume:
+            gap = bag.gaps[-1]["gap_s"] if bag.gaps else 0.0
+            self.get_logger().warning(f"resumed recording to {path} (split {bag.splits - 1}) after a gap of "
+                                      f"{gap:.2f} s")
+        else:
+            self.get_logger().info(f"recording {len(p.topics)} topic(s) to {path} ({p.storage}, "
+                                   f"compression {bag.compression})")
         return True, str(path)
 
     def stop(self) -> tuple[bool, str]:
@@ -95,8 +117,13 @@ class RecorderNode(Node):
             bag.close()
         except Exception as exc:
             return False, f"closing {bag.path} failed: {exc}"
-        counts = ", ".join(f"{t}: {n}" for t, n in sorted(bag.counts.items()))
-        text = f"recorded {bag.message_count} message(s) to {bag.path} ({counts})"
+        write_state(self.binding.params.state_file, None)
+        total = bag.total_counts
+        counts = ", ".join(f"{t}: {n}" for t, n in sorted(total.items()))
+        text = f"recorded {sum(total.values())} message(s) to {bag.path} ({counts})"
+        if bag.gaps:
+            text += (f"; {len(bag.gaps)} gap(s) from recorder restarts: "
+                     + ", ".join(f"{g['gap_s']:.2f} s" for g in bag.gaps))
         self.get_logger().info(text)
         return True, text
 

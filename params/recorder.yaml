@@ -16,6 +16,9 @@ recorder:
       - /recording/progress
     output: ""
     storage: mcap
+    compression: zstd
+    resume: true
+    state_file: ""
     flush_period_s: 1.0
     autostart: false
     discovery_period_s: 0.5

@@ -1,4 +1,5 @@
-"""The recorder node in its own process: services, SIGINT/SIGTERM close the bag, SIGKILL loses ≤ ~1 s."""
+"""The recorder node in its own process: services, SIGINT/SIGTERM close the bag, SIGKILL loses ≤ ~1 s
+and leaves a readable bag that a restarted recorder resumes."""
 
 from __future__ import annotations
 
@@ -160,16 +161,17 @@ def test_services_and_sqlite3(ros_node, tmp_path):
     _assert_closed_bag(bag, sent)
 
 
-def test_sigkill_loses_at_most_the_last_second(ros_node, tmp_path):
+def test_sigkill_leaves_a_readable_bag_and_a_restart_resumes_it(ros_node, tmp_path):
     import rclpy
     from rclpy.serialization import deserialize_message
+    from rosbags.rosbag2 import Reader
     from std_msgs.msg import String
 
-    from arcell.recording.bag import ReadReport, bag_is_closed, read_bag, repair_bag
+    from arcell.recording.bag import bag_info, bag_is_closed
 
     bag = tmp_path / "bag_killed"
-    proc = start_node("recorder", tmp_path / "logs", "params/recorder.yaml",
-                      _params(tmp_path, output=str(bag), autostart="true", flush_period_s=0.5))
+    params = _params(tmp_path, output=str(bag), autostart="true", flush_period_s=0.5)
+    proc = start_node("recorder", tmp_path / "logs", "params/recorder.yaml", params)
     try:
         pubs = _publishers(ros_node)
         _wait_matched(ros_node, pubs)
@@ -189,14 +191,45 @@ def test_sigkill_loses_at_most_the_last_second(ros_node, tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert not bag_is_closed(bag)
-    report = ReadReport()
-    got = {deserialize_message(m.data, String).data for m in read_bag(bag, report) if m.topic == TOPICS[0]}
-    assert report.truncated and not report.closed
+    # Readable as it is, by rosbags and the mcap reader: no repair needed.
+    assert bag_is_closed(bag)
+    with Reader(bag) as reader:
+        got = {deserialize_message(bytes(d), String).data for c, _t, d in reader.messages() if c.topic == TOPICS[0]}
     must_have = [text for t, text in sent_at if t < killed_at - 1.5]  # flush period + delivery margin
     assert len(must_have) > 30
     assert all(text in got for text in must_have), (len(got), len(must_have))
-    # Repaired in place: rosbags opens it, the damaged original is kept beside it.
-    repaired = repair_bag(bag)
-    assert bag_is_closed(bag) and (tmp_path / "bag_killed.damaged").exists()
-    assert repaired.counts[TOPICS[0]] == len(got)
+    assert bag_info(bag).state == "recording"
+    # The same recorder started again (as the supervisor restarts it) resumes into a new split.
+    proc = start_node("recorder", tmp_path / "logs2", "params/recorder.yaml", params)
+    new: set[str] = set()
+
+    def split_has(n):
+        from arcell.recording.bag import read_metadata
+
+        files = (read_metadata(bag) or {}).get("files", [])
+        return len(files) == 2 and files[1]["message_count"] >= n
+
+    try:
+        # Publish until the new split holds messages: the killed instance's subscription may stay
+        # matched until its DDS lease ends, so when the new one matches is not known here.
+        deadline = time.monotonic() + 30
+        j = 0
+        while time.monotonic() < deadline and not (j % 15 == 0 and split_has(20)):
+            msg = String(data=f"n{j}")
+            pubs[0].publish(msg)
+            pubs[1].publish(_image(j))
+            new.add(msg.data)
+            j += 1
+            rclpy.spin_once(ros_node, timeout_sec=1 / 30)
+        assert split_has(20), "the restarted recorder recorded nothing"
+        assert _stop_with(proc, signal.SIGINT) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    info = bag_info(bag)
+    assert info.readable and info.state == "closed" and info.files == ["bag_killed.mcap", "bag_killed_1.mcap"]
+    assert len(info.gaps) == 1 and info.gaps[0]["gap_s"] > 0
+    with Reader(bag) as reader:
+        texts = [deserialize_message(bytes(d), String).data for c, _t, d in reader.messages() if c.topic == TOPICS[0]]
+    assert got <= set(texts) and set(texts) <= got | new, (set(texts) - got - new, got - set(texts))
+    assert len(texts) == len(set(texts)) == info.counts[TOPICS[0]]

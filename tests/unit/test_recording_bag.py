@@ -17,6 +17,7 @@ from arcell.recording.bag import (
     BagMessage,
     BagWriter,
     ReadReport,
+    bag_info,
     bag_is_closed,
     read_bag,
     repair_bag,
@@ -89,9 +90,10 @@ def test_truncated_mcap_keeps_complete_chunks(tmp_path):
         assert len(got) % 10 == 0  # whole chunks only
 
 
-def test_corrupt_chunk_skipped_and_counted(tmp_path):
+@pytest.mark.parametrize("compression", ["none", "zstd"])
+def test_corrupt_chunk_skipped_and_counted(tmp_path, compression):
     path = tmp_path / "b"
-    with BagWriter(path, flush_period_s=100.0) as w:
+    with BagWriter(path, flush_period_s=100.0, compression=compression) as w:
         for i, m in enumerate(_messages(30)):
             w.write(m.topic, m.msgtype, m.t_ns, m.data)
             if i % 20 == 19:
@@ -102,8 +104,10 @@ def test_corrupt_chunk_skipped_and_counted(tmp_path):
         chunks = sorted(c.chunk_start_offset for c in make_reader(f).get_summary().chunk_indexes)
     assert len(chunks) == 3
     raw = bytearray((path / "b.mcap").read_bytes())
-    # Overwrite the first inner record header of the 2nd chunk (records start 49 bytes in).
-    raw[chunks[1] + 49: chunks[1] + 49 + 9] = b"\xff" * 9
+    # Overwrite the start of the 2nd chunk's records: the first inner record header when
+    # uncompressed (records start 49 bytes in), the zstd frame header when compressed (53 + 8 bytes in).
+    at = chunks[1] + (49 if compression == "none" else 61)
+    raw[at: at + 9] = b"\xff" * 9
     (path / "b.mcap").write_bytes(bytes(raw))
     report = ReadReport()
     got = list(read_bag(path, report))  # never raises
@@ -143,19 +147,18 @@ while True:
 """
 
 
-@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
-def test_sigkill_loses_only_unflushed_tail_then_repair(tmp_path, storage):
-    path = tmp_path / "k"
+def _run_and_kill(path, storage, run_s=1.5):
+    """Start the writer script, SIGKILL it after ``run_s`` of writing; {index: time_ns} it wrote."""
     proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(path), storage],
                             stdout=subprocess.PIPE, text=True)
-    # kill once it has been writing for 1.5 s (its start-up time varies with the machine's load)
+    # kill once it has been writing for run_s (its start-up time varies with the machine's load)
     written: dict[int, int] = {}
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         parts = proc.stdout.readline().split()
         if len(parts) == 2:
             written[int(parts[0])] = int(parts[1])
-            if max(written.values()) - min(written.values()) > 1_500_000_000:
+            if max(written.values()) - min(written.values()) > run_s * 1e9:
                 break
     proc.kill()
     proc.wait()
@@ -163,16 +166,99 @@ def test_sigkill_loses_only_unflushed_tail_then_repair(tmp_path, storage):
         parts = line.split()
         if len(parts) == 2 and len(parts[1]) == 19:  # a whole time_ns, not a line cut short
             written[int(parts[0])] = int(parts[1])
+    return written
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_sigkill_leaves_a_readable_bag_losing_only_the_unflushed_tail(tmp_path, storage):
+    from mcap.reader import make_reader
+    from rosbags.rosbag2 import Reader
+
+    path = tmp_path / "k"
+    written = _run_and_kill(path, storage)
     last_ns = max(written.values())
-    report = ReadReport()
-    got = {int(deserialize_message(m.data, String).data) for m in read_bag(path, report)}
-    assert not report.closed
+    # rosbags opens it as it is: metadata.yaml was written at start and at every flush, and the
+    # MCAP file got its summary and footer at every flush.
+    assert bag_is_closed(path)
+    with Reader(path) as reader:
+        got = {int(deserialize_message(bytes(d), String).data) for _c, _t, d in reader.messages()}
     older = [i for i, t in written.items() if t < last_ns - 600_000_000]  # 2 x flush period
     assert older and set(older) <= got
+    if storage == "mcap":
+        with open(path / "k.mcap", "rb") as f:
+            assert sum(1 for _ in make_reader(f).iter_messages()) == len(got)
+    info = bag_info(path)
+    assert info.readable and info.state == "recording" and info.counts["/t"] == len(got)
+    rep = repair_bag(path)  # readable: only marked closed
+    assert rep.messages == 0 and bag_info(path).state == "closed"
+
+
+def test_repair_rebuilds_a_cut_short_bag(tmp_path):
+    path = tmp_path / "k"
+    with BagWriter(path, flush_period_s=100.0) as w:
+        for i, m in enumerate(_messages(30)):
+            w.write(m.topic, m.msgtype, m.t_ns, m.data)
+            if i % 10 == 9:
+                w.flush()
+    data = (path / "k.mcap").read_bytes()
+    (path / "k.mcap").write_bytes(data[: len(data) - 50])  # no footer
+    (path / "metadata.yaml").unlink()
+    assert not bag_is_closed(path) and not bag_info(path).readable
     rep = repair_bag(path)
-    assert bag_is_closed(path) and rep.counts["/t"] == len(got)
-    assert (tmp_path / "k.damaged").exists()
+    assert bag_is_closed(path) and rep.messages == 60 and (tmp_path / "k.damaged").exists()
+    assert list(read_bag(path)) == _messages(30)
     assert repair_bag(path).messages == 0  # closed: left alone
+
+
+def test_resume_appends_a_split_and_records_the_gap(tmp_path):
+    from mcap.reader import make_reader
+    from rosbags.rosbag2 import Reader
+
+    path = tmp_path / "k"
+    written = _run_and_kill(path, "mcap", run_s=0.8)
+    before = bag_info(path).counts["/t"]
+    assert before >= 1
+    # A killed writer's last chunk may be cut short too: the resume rewrites it first.
+    raw = (path / "k.mcap").read_bytes()
+    (path / "k.mcap").write_bytes(raw[:-10])
+    resumed_ns = max(written.values()) + 2_000_000_000
+    with BagWriter(path, resume=True).open(now_ns=resumed_ns) as w:
+        for i in range(5):
+            w.write("/t", "std_msgs/msg/String", resumed_ns + i, serialize_message(String(data=str(10_000 + i))))
+    info = bag_info(path)
+    assert info.files == ["k.mcap", "k_1.mcap"] and info.state == "closed" and info.readable
+    assert len(info.gaps) == 1 and info.gaps[0]["split"] == 1 and info.gaps[0]["resumed_ns"] == resumed_ns
+    assert info.gaps[0]["gap_s"] >= 2.0
+    with Reader(path) as reader:
+        got = [int(deserialize_message(bytes(d), String).data) for _c, _t, d in reader.messages()]
+    assert got[-5:] == list(range(10_000, 10_005)) and len(got) == info.counts["/t"]
+    assert len(got) >= before - 1 + 5  # at most the cut-short chunk is gone
+    with open(path / "k_1.mcap", "rb") as f:
+        assert sum(1 for _ in make_reader(f).iter_messages()) == 5
+    with pytest.raises(FileExistsError):
+        BagWriter(path).open()  # without resume an existing bag is never touched
+
+
+def test_images_are_compressed(tmp_path):
+    rng = np.random.default_rng(0)
+    scene = np.zeros((120, 160, 3), np.uint8)
+    scene[40:80, 50:110] = (200, 30, 30)  # flat regions, like a rendered scene
+    msgs = []
+    for i in range(20):
+        img = scene.copy()
+        img[rng.integers(0, 120), :] = i
+        msgs.append(BagMessage("/img", "sensor_msgs/msg/Image", i, serialize_message(
+            image_to_msg(img, "rgb8", header("cam", i)))))
+    sizes = {}
+    for comp in ("none", "zstd"):
+        with BagWriter(tmp_path / comp, compression=comp) as w:
+            for m in msgs:
+                w.write(m.topic, m.msgtype, m.t_ns, m.data)
+        sizes[comp] = (tmp_path / comp / f"{comp}.mcap").stat().st_size
+        assert list(read_bag(tmp_path / comp)) == msgs  # lossless
+    assert sizes["zstd"] < sizes["none"] / 10
+    with pytest.raises(ValueError, match="sqlite3"):
+        BagWriter(tmp_path / "s", storage="sqlite3", compression="zstd")
 
 
 def test_recorder_params_defaults_match_names():
@@ -183,6 +269,6 @@ def test_recorder_params_defaults_match_names():
                 names.ANNOTATIONS, names.MASKED_IMAGE, names.GT_PART_POSES, names.PART_POSES, names.PART_IDS,
                 names.CLOCK, names.SIM_DIAGNOSTICS, names.COLLECTION_PROGRESS}
     assert set(DEFAULT_TOPICS) == expected
-    for bad in ({"storage": "bag1"}, {"flush_period_s": 0.0}, {"topics": ("relative",)}, {"topics": ("/a", "/a")}):
+    for bad in ({"storage": "bag1"}, {"compression": "lz5"}, {"flush_period_s": 0.0}, {"topics": ("relative",)}, {"topics": ("/a", "/a")}):
         with pytest.raises(ValueError):
             RecorderParams(**bad)
