@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replan": ("arcell.cli.replan", "call the running sequence planner's ~/replan service"),
     "fix": ("arcell.cli.fix", "plan which part the soft jig fixes, in which posture (no ROS needed)"),
     "record": ("arcell.cli.record", "record a collection session headless as a rosbag2 folder"),
+    "bag": ("arcell.cli.bag", "inspect a bag (`bag info BAG`) or rebuild a truncated one (`bag repair BAG`)"),
     "dataset": ("arcell.cli.dataset", "replay a bag through the annotator into a COCO dataset"),
     "collect": ("arcell.cli.collect", "automatic multi-view collection on the rotating stage"),
     "adapt": ("arcell.cli.adapt", "domain-adapt a COCO dataset to a work scene"),

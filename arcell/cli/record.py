@@ -169,15 +169,25 @@ def run(args) -> int:
     else:
         print(f"note: the {args.camera} camera moves; annotations carry no table positions", file=sys.stderr)
 
+    import signal
+
     import rclpy
     from rclpy.executors import ExternalShutdownException
+    from rclpy.signals import SignalHandlerOptions
 
     from arcell.cli._collection import CollectionSession
     from arcell_msgs_py import names
 
     nodes = _Nodes(run_dir, ros_args)
     coverage = Coverage(list(labels), grid=grid)
-    rclpy.init()
+    # Ctrl-C / SIGTERM raise KeyboardInterrupt here instead of shutting rclpy down under us: the
+    # context stays valid, so the recorder can still be told to stop and the bag be read back.
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+
+    def on_term(signum, _frame):
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous_term = signal.signal(signal.SIGTERM, on_term)
     session = None
     rc = 1
     try:
@@ -211,14 +221,22 @@ def run(args) -> int:
         if session is not None:
             session.recorder("stop")
     except (KeyboardInterrupt, ExternalShutdownException):
-        # rclpy turns SIGINT/SIGTERM into a shutdown: the recorder closes its bag when the nodes stop.
-        print("\narcell record: interrupted; closing the bag", file=sys.stderr)
+        print("\narcell record: interrupted; closing the bag", file=sys.stderr, flush=True)
         rc = 130
-    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the close short
         if session is not None:
-            session.destroy()
-        nodes.stop()
-        rclpy.try_shutdown()
+            session.recorder("stop")
+    finally:
+        signal.signal(signal.SIGTERM, previous_term)
+        try:
+            if session is not None:
+                session.destroy()
+        finally:
+            nodes.stop()  # SIGINT to the nodes: a recorder not stopped yet closes its bag on the way out
+            rclpy.try_shutdown()
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+    if out.exists():
+        print(bag_report(out, len(plan), session.counts if session is not None else None))
     if session is not None:
         summary = {"bag": str(out), "scenes": len(plan), "objects": labels, **session.counts,
                    "coverage": coverage.to_dict()}
@@ -226,7 +244,47 @@ def run(args) -> int:
         if coverage.kept:
             coverage.radar_png(out.with_name(out.name + ".coverage.png"))
         c = session.counts
-        print(f"scenes {c['scenes']} of {len(plan)}, annotated frames {c['annotated_frames']}, kept {c['kept_frames']}, "
+        print(f"session: scenes {c['scenes']} of {len(plan)}, annotated frames {c['annotated_frames']}, kept {c['kept_frames']}, "
               f"missed {c['missed_scenes']}, objects annotated {c['objects_annotated']} of "
               f"{c['objects_placed']} placed; coverage {100 * coverage.progress():.1f} %")
     return rc
+
+
+def bag_report(out: Path, planned: int, counts=None) -> str:
+    """What reached the bag, read back from it: messages per topic, recorder-restart gaps, and the
+    scenes whose progress message is in it (the session's own counts can be higher)."""
+    from rclpy.serialization import deserialize_message
+
+    from arcell.recording.bag import bag_info, read_bag
+    from arcell_msgs_py import names
+
+    try:
+        info = bag_info(out)
+    except (OSError, ValueError) as exc:
+        return f"bag {out}: cannot be read ({exc})"
+    last: dict[str, str] = {}
+    if info.readable:
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        for m in read_bag(out, topics=[names.COLLECTION_PROGRESS]):
+            try:
+                msg = deserialize_message(m.data, DiagnosticArray)
+            except Exception:  # a damaged message: the others still count
+                continue
+            for st in msg.status:
+                if st.name == "collection":
+                    values = {kv.key: kv.value for kv in st.values}
+                    if int(values.get("scene", 0)) >= int(last.get("scene", 0)):
+                        last = values
+    lines = ["in the bag: " + info.describe()]
+    if last:
+        lines.append(f"in the bag: scenes up to {last['scene']} of {planned}, kept frames {last['kept_frames']}, "
+                     f"annotated frames {last['annotated_frames']}")
+    elif info.readable:
+        lines.append(f"in the bag: no progress message (no scene of {planned} reached it)")
+    else:
+        lines.append(f"the bag is not readable as it is: run `arcell bag repair {out}`")
+    if counts is not None and last and int(last["scene"]) < counts["scenes"]:
+        lines.append(f"warning: {counts['scenes'] - int(last['scene'])} scene(s) captured after the last one "
+                     f"that reached the bag")
+    return "\n".join(lines)

@@ -65,6 +65,7 @@ def run(args) -> int:
         load_config,
         missing_modules,
         specs_from_config,
+        with_recorder_state,
     )
 
     if args.duration is not None and args.duration < 0:
@@ -103,6 +104,7 @@ def run(args) -> int:
 
     run_dir = (args.run_dir or default_run_dir()).resolve()
     _setup_logging(run_dir, args.verbose)
+    specs = with_recorder_state(specs, run_dir)
     from arcell_nodes.supervisor import CellSupervisor
 
     try:

@@ -12,11 +12,12 @@ from arcell.supervision.spec import (
     missing_modules,
     node_spec,
     specs_from_config,
+    with_recorder_state,
 )
 from arcell.supervision.supervisor import GraphProbe, StartError, Supervisor, terminate
 
 __all__ = [
     "Chaos", "Event", "EventLog", "GraphProbe", "NodeSpec", "Readiness", "RestartPolicy", "StartError",
     "Supervisor", "SupervisorParams", "default_run_dir", "load_config", "missing_modules", "node_spec", "specs_from_config",
-    "terminate",
+    "terminate", "with_recorder_state",
 ]

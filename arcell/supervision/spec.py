@@ -263,3 +263,10 @@ def missing_modules(specs: Sequence[NodeSpec], cwd: str | Path = REPO) -> list[s
 def replace(spec: NodeSpec, **changes) -> NodeSpec:
     """A copy of ``spec`` with fields changed (e.g. another params_file for a swapped product)."""
     return dataclasses.replace(spec, **changes)
+
+
+def with_recorder_state(specs: Sequence[NodeSpec], run_dir: str | Path) -> list[NodeSpec]:
+    """Give the recorder a ``state_file`` in ``run_dir``, so that after a restart it finds and resumes
+    the bag its killed predecessor was recording (one started through ~/start with no ``output``)."""
+    arg = ("-p", f"state_file:={Path(run_dir) / 'recorder.state'}")
+    return [replace(s, ros_args=tuple(s.ros_args) + arg) if s.name == "recorder" else s for s in specs]
