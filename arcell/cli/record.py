@@ -263,6 +263,7 @@ def bag_report(out: Path, planned: int, counts=None) -> str:
     except (OSError, ValueError) as exc:
         return f"bag {out}: cannot be read ({exc})"
     last: dict[str, str] = {}
+    scenes: set[str] = set()
     if info.readable:
         from diagnostic_msgs.msg import DiagnosticArray
 
@@ -274,12 +275,13 @@ def bag_report(out: Path, planned: int, counts=None) -> str:
             for st in msg.status:
                 if st.name == "collection":
                     values = {kv.key: kv.value for kv in st.values}
+                    scenes.add(values.get("scene", ""))
                     if int(values.get("scene", 0)) >= int(last.get("scene", 0)):
                         last = values
     lines = ["in the bag: " + info.describe()]
     if last:
-        lines.append(f"in the bag: scenes up to {last['scene']} of {planned}, kept frames {last['kept_frames']}, "
-                     f"annotated frames {last['annotated_frames']}")
+        lines.append(f"in the bag: progress of {len(scenes)} scene(s), up to scene {last['scene']} of {planned}; "
+                     f"kept frames {last['kept_frames']}, annotated frames {last['annotated_frames']} by then")
     elif info.readable:
         lines.append(f"in the bag: no progress message (no scene of {planned} reached it)")
     else:
