@@ -10,12 +10,14 @@ from rclpy.executors import ExternalShutdownException
 
 
 def run_node(factory: Callable[[], object], name: str, args=None,
-             start_errors: tuple[type[BaseException], ...] = (ValueError,), exit_code: int = 1) -> int:
+             start_errors: tuple[type[BaseException], ...] = (ValueError,), exit_code: int = 1,
+             executor: Callable[[], object] | None = None) -> int:
     """Run one node; returns the process exit code.
 
     An error of ``start_errors`` while the node is built (invalid parameters, an unreadable file)
     prints ``name: reason`` and returns ``exit_code``. After SIGINT/SIGTERM a callback may still fail
-    against the closing context: that is no error.
+    against the closing context: that is no error. ``executor`` builds the executor to spin
+    (default: rclpy.spin's single-threaded one).
     """
     rclpy.init(args=args)
     node = None
@@ -25,7 +27,7 @@ def run_node(factory: Callable[[], object], name: str, args=None,
         except start_errors as exc:
             print(f"{name}: {exc}", file=sys.stderr)
             return exit_code
-        rclpy.spin(node)
+        rclpy.spin(node, executor() if executor is not None else None)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:

@@ -12,3 +12,4 @@ sequence_planner:
     replan_iterations: 3
     plan_on_start: true
     watch_period_s: 2.0
+    plan_cache_dir: runs/plan_cache

@@ -279,14 +279,17 @@ def _first_unique(X: np.ndarray) -> np.ndarray:
     return np.asarray(keep, dtype=np.int64)
 
 
-def _run_fast(sp, params: GAParams, pop: int, seeds, rng: np.random.Generator):
+def _run_fast(sp, params: GAParams, pop: int, seeds, rng: np.random.Generator,
+              on_generation: Callable[[int], None] | None = None):
     n = sp.n
     X = encode(*initial_population(sp, pop, rng, params.init, seeds))
     X = X[_first_unique(X)]
     F, ev = _objectives(sp, X, params.objective)
     rank, crowd = rank_and_crowding(F)
     rows = []
-    for _ in range(params.generations):
+    for g in range(params.generations):
+        if on_generation is not None:
+            on_generation(g)  # progress, and the point where a cancelled plan stops
         # binary tournament: lower rank, then larger crowding distance
         cand = rng.integers(0, len(X), size=(2 * ((pop + 1) // 2), 2))
         a, b = cand[:, 0], cand[:, 1]
@@ -311,8 +314,12 @@ def _run_fast(sp, params: GAParams, pop: int, seeds, rng: np.random.Generator):
 
 
 def optimise(sp: SequenceProblem, params: GAParams | None = None, warm_start: list[Solution] | None = None,
-             progress: Callable[[int, int], None] | None = None) -> PlanResult:
-    """Run ``params.iterations`` GA / NSGA-II runs and pool them (see module docstring)."""
+             progress: Callable[[float, int], None] | None = None) -> PlanResult:
+    """Run ``params.iterations`` GA / NSGA-II runs and pool them (see module docstring).
+
+    ``progress(done, total)`` gets the runs done (fractional within a run, per generation with the
+    fast engine); an exception it raises stops the optimisation (how a plan is cancelled).
+    """
     params = params or GAParams()
     t0 = time.perf_counter()
     n = sp.n
@@ -327,7 +334,11 @@ def optimise(sp: SequenceProblem, params: GAParams | None = None, warm_start: li
     for it, child in enumerate(children):
         rng_seed = int(child.generate_state(1)[0])
         if params.engine == "fast":
-            X, rows = _run_fast(sp, params, pop, seeds, np.random.default_rng(rng_seed))
+            def on_generation(g, it=it):
+                if progress:
+                    progress(it + g / params.generations, params.iterations)
+
+            X, rows = _run_fast(sp, params, pop, seeds, np.random.default_rng(rng_seed), on_generation)
         else:
             X, rows = _run_pymoo(sp, params, pop, seeds, problem, rng_seed)
         finals.append(X)

@@ -114,6 +114,8 @@ class SequencePlannerParams:
     plan_on_start: bool = doc("plan the product once at start-up", default=True)
     watch_period_s: float = doc("how often a product folder is checked for changes on disk (0 = never)",
                                 default=2.0)
+    plan_cache_dir: str = doc("folder of the last good plan per product: a restarted node serves it at once "
+                              "(empty: no cache)", default="runs/plan_cache")
 
     def __post_init__(self):
         if not self.product.strip():
@@ -203,6 +205,11 @@ class SequencePlanner:
         self.data, self.product = data, product
         self._planned_spec, self._stamp, self._failed = spec, stamp, None
         return True, summarise(data)
+
+    def adopt(self, data: dict, product: Product | None = None) -> None:
+        """Serve ``data`` (a cached plan of ``params.product``) as the last good plan until the next plan."""
+        self.data, self.product = data, product
+        self._planned_spec, self._stamp = data.get("product"), None
 
     def positions(self) -> dict[str, np.ndarray]:
         """Assembled positions (part-frame origins in the product frame) of the planned product's parts."""

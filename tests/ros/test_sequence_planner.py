@@ -100,3 +100,73 @@ def test_plan_swap_replan_and_bad_product(ros_node, tmp_path):
         assert stop(proc) == 0, (tmp_path / "sequence_planner.log").read_text()
     finally:
         stop(proc)  # after a failure above: only stop it, so the failure is what the test reports
+
+
+def _set(node, **values):
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    def value(v):
+        if isinstance(v, str):
+            return ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=v)
+        return ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=int(v))
+
+    client = node.create_client(SetParameters, "/sequence_planner/set_parameters")
+    req = SetParameters.Request(parameters=[Parameter(name=k, value=value(v)) for k, v in values.items()])
+    return [r.successful for r in call(node, client, req, timeout=30.0).results]
+
+
+def test_answers_while_planning_cancels_on_new_product_and_serves_its_cache_after_restart(ros_node, tmp_path):
+    from rcl_interfaces.srv import GetParameters
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+
+    from arcell_msgs_py import names
+    from arcell_msgs_py.plan import plan_from_msg
+
+    long_plan = {"product": "belt_drive", "iterations": 10, "generations": 5000, "plan_on_start": True,
+                 "replan_generations": 5000, "replan_iterations": 10,
+                 "watch_period_s": 0.0, "plan_cache_dir": str(tmp_path / "cache")}
+    node = ros_node
+    status = node.create_client(Trigger, "/sequence_planner/status")
+    replan = node.create_client(Trigger, "/sequence_planner/replan")
+    get = node.create_client(GetParameters, "/sequence_planner/get_parameters")
+    plans = []
+    node.create_subscription(String, names.ASSEMBLY_PLAN, lambda m: plans.append(plan_from_msg(m)),
+                             names.QOS_LATCHED)
+
+    def planning():
+        return call(node, status, Trigger.Request(), timeout=20.0).message.startswith("planning")
+
+    proc = start_node("sequence_planner", tmp_path, REPO / "params" / "sequence_planner.yaml", long_plan)
+    try:
+        assert wait_for(planning, 60.0, node), "the start-up plan never ran"
+        # the executor is free while the worker plans
+        assert call(node, get, GetParameters.Request(names=["product"]), timeout=20.0).values[0].string_value \
+            == "belt_drive"
+        busy = call(node, replan, Trigger.Request(), timeout=20.0)
+        assert not busy.success and "% done" in busy.message and "belt_drive" in busy.message
+        # a new product cancels the running plan and is planned instead
+        assert all(_set(node, generations=5, iterations=1, product="motor_plate_bolts"))
+        assert wait_for(lambda: plans and plans[-1]["product"] == "motor_plate_bolts", 120.0, node)
+        assert not any(p["product"] == "belt_drive" for p in plans)
+        # a long plan again, then SIGINT: the node stops (cancelling it) with exit code 0
+        assert all(_set(node, generations=5000, iterations=10))
+        replan.call_async(Trigger.Request())  # starts it; the answer comes when it is done
+        assert wait_for(planning, 30.0, node)
+    finally:
+        rc = stop(proc, timeout=10.0)
+    assert rc == 0, (tmp_path / "sequence_planner.log").read_text()[-3000:]
+
+    # Restarted: the cached plan of its product is published at once, a replan runs behind it.
+    plans.clear()
+    proc = start_node("sequence_planner", tmp_path / "again", REPO / "params" / "sequence_planner.yaml",
+                      {**long_plan, "product": "motor_plate_bolts"})
+    try:
+        assert wait_for(lambda: plans, 60.0, node)
+        assert plans[0]["product"] == "motor_plate_bolts"
+        assert wait_for(planning, 30.0, node)
+        msg = call(node, status, Trigger.Request(), timeout=20.0).message
+        assert "serving motor_plate_bolts" in msg, msg
+    finally:
+        assert stop(proc, timeout=10.0) == 0
