@@ -16,7 +16,9 @@ supervisor:
     stable_after_s: 30.0
     start_retries: 0
     ping: true
-    liveness_timeout_s: 0.0  # > 0: kill + restart a ready node that answers no ping this long (hung)
+    # kill + restart a ready node that answers no ping (~/list_parameters, once a second) this long: hung.
+    # Per node below: cell_sim, detector and jig_planner run long callbacks on one executor thread.
+    liveness_timeout_s: 15.0
     poll_period_s: 0.05
     chaos_targets: [detector, sequence_planner]
     chaos_first_after_s: 5.0
@@ -24,6 +26,7 @@ supervisor:
     node:
       cell_sim:
         ready_timeout_s: 120.0
+        liveness_timeout_s: 60.0
         topics:
           - /cell/joint_states
           - /cell/hand_eye/image_raw
@@ -34,6 +37,11 @@ supervisor:
           - /cell/right_gripper/close
       recorder:
         services: [/recorder/start, /recorder/stop]
+      detector:
+        liveness_timeout_s: 30.0
+      sequence_planner:
+        liveness_timeout_s: 10.0  # plans in a worker thread: its executor always answers
       jig_planner:
+        liveness_timeout_s: 60.0
         topics: [/planning/fixing_plan]
         services: [/jig_planner/plan]

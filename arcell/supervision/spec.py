@@ -92,8 +92,9 @@ class NodeSpec:
     """One supervised OS process.
 
     ``liveness_timeout_s`` > 0: a ready node that answers no heartbeat (the graph probe's ping) for
-    that long counts as hung and is killed and restarted. Off by default: a node busy in a long
-    callback on a single-threaded executor does not answer either.
+    that long counts as hung and is killed and restarted. 0 (off) for a bare spec; params/supervisor.yaml
+    turns it on for every node, with a longer timeout for nodes that run long callbacks on a
+    single-threaded executor (they do not answer while in one).
 
     With an empty ``cmd`` the command is
     ``python -m <module> --ros-args --params-file <params_file> -r __node:=<name> <ros_args...>``.

@@ -269,6 +269,10 @@ def test_config_file_loads_and_builds_specs():
     assert cmd[1:4] == ["-m", "arcell_nodes.cell_sim", "--ros-args"]
     assert cmd[cmd.index("--params-file") + 1].endswith("params/cell_sim.yaml")
     assert cmd[-2:] == ["-r", "__node:=cell_sim"]
+    # liveness is on for every node, with a per-node timeout
+    live = {s.name: s.liveness_timeout_s for s in specs}
+    assert all(t > 0 for t in live.values()), live
+    assert live["sequence_planner"] < live["cell_sim"]
 
 
 @pytest.mark.parametrize("bad", [
