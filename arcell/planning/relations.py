@@ -517,6 +517,10 @@ def validate_product(product: Product) -> None:
     """Raise ProductError naming the part and the problem for input relations cannot use."""
     if not product.parts:
         raise ProductError(f"product {product.name!r} has zero parts")
+    if len(product.parts) == 1:  # the GA's crossover needs two cut points: say so before it fails
+        only = product.parts[0].id
+        raise ProductError(f"product {product.name!r} has one part ({only!r}): there is nothing to sequence; "
+                           f"an assembly needs at least 2 parts", part=str(only))
     seen: set[str] = set()
     for p in product.parts:
         if not isinstance(p.id, str) or not p.id:

@@ -34,6 +34,14 @@ def _break(folder, problem: str) -> None:
         spec["parts"][1]["mesh"] = "meshes/plate.obj"
     elif problem == "zero parts":
         spec["parts"] = []
+    elif problem == "one part":
+        spec["parts"] = spec["parts"][1:2]
+        spec.pop("truth", None)
+    elif problem == "binary STL with a Latin-1 header":
+        m = trimesh.load(str(mesh))
+        raw = trimesh.exchange.stl.export_stl(m)
+        head = b"solid caf\xe9 \xff"  # over the 80-byte header: needs charset_normalizer in trimesh
+        mesh.write_bytes(head + raw[len(head):])
     elif problem == "duplicate ids":
         spec["parts"][1]["id"] = "motor"
     elif problem == "interpenetrating":
@@ -52,6 +60,7 @@ PROBLEMS = {
     "not watertight": ("part 'plate'", "not watertight"),
     "NaN vertices": ("part 'plate'", "NaN"),
     "zero parts": ("product 'motor_plate_bolts'", "has zero parts"),
+    "one part": ("product 'motor_plate_bolts'", "one part ('plate')", "at least 2 parts"),
     "duplicate ids": ("part 'motor'", "duplicate part id"),
     "interpenetrating": ("parts 'motor' and 'plate'", "interpenetrate"),
     "unknown units": ("unknown units 'inch'",),
@@ -103,3 +112,13 @@ def test_cli_plan_exits_non_zero_with_the_message(tmp_path, capsys, problem):
     head = f"arcell plan: cannot plan {str(folder)!r}: "
     assert err.startswith(head), err
     assert all(w in err[len(head):] for w in PROBLEMS[problem]), err
+
+
+def test_binary_stl_with_a_latin1_header_plans(tmp_path):
+    """trimesh sniffs STL headers with charset_normalizer: without it such a file says 'No module named ...'."""
+    folder = tmp_path / "product"
+    save_product(load_product("motor_plate_bolts"), folder)
+    _break(folder, "binary STL with a Latin-1 header")
+    core = SequencePlanner(SequencePlannerParams(product=str(folder), generations=3, iterations=1))
+    ok, msg = core.plan()
+    assert ok, msg
