@@ -92,8 +92,9 @@ class NodeSpec:
     """One supervised OS process.
 
     ``liveness_timeout_s`` > 0: a ready node that answers no heartbeat (the graph probe's ping) for
-    that long counts as hung and is killed and restarted. Off by default: a node busy in a long
-    callback on a single-threaded executor does not answer either.
+    that long counts as hung and is killed and restarted. 0 (off) for a bare spec; params/supervisor.yaml
+    turns it on for every node, with a longer timeout for nodes that run long callbacks on a
+    single-threaded executor (they do not answer while in one).
 
     With an empty ``cmd`` the command is
     ``python -m <module> --ros-args --params-file <params_file> -r __node:=<name> <ros_args...>``.
@@ -263,3 +264,10 @@ def missing_modules(specs: Sequence[NodeSpec], cwd: str | Path = REPO) -> list[s
 def replace(spec: NodeSpec, **changes) -> NodeSpec:
     """A copy of ``spec`` with fields changed (e.g. another params_file for a swapped product)."""
     return dataclasses.replace(spec, **changes)
+
+
+def with_recorder_state(specs: Sequence[NodeSpec], run_dir: str | Path) -> list[NodeSpec]:
+    """Give the recorder a ``state_file`` in ``run_dir``, so that after a restart it finds and resumes
+    the bag its killed predecessor was recording (one started through ~/start with no ``output``)."""
+    arg = ("-p", f"state_file:={Path(run_dir) / 'recorder.state'}")
+    return [replace(s, ros_args=tuple(s.ros_args) + arg) if s.name == "recorder" else s for s in specs]
