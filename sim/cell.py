@@ -665,7 +665,8 @@ class Cell:
                    rgba=None, texture: str | None = None, scale: float = 1.0) -> int:
         """Add a part (mesh in its local frame, metres) at pose (4, 4); returns its body id.
 
-        Dynamic parts collide with their convex hull; fixed parts with the exact triangle mesh.
+        Dynamic parts collide with their convex hull, or with convex pieces that keep holes open when
+        ``params.part_collision`` is 'pieces' (sim.collision); fixed parts with the exact triangle mesh.
         mass=None: part_density x volume. ValueError (with the reason) on a bad id, mesh, pose or texture.
         """
         if not isinstance(part_id, str) or not part_id:
@@ -707,6 +708,14 @@ class Cell:
             if spec["fixed"]:
                 col = c.createCollisionShape(p.GEOM_MESH, vertices=verts.tolist(), indices=faces.ravel().tolist(),
                                              flags=p.GEOM_FORCE_CONCAVE_TRIMESH)
+            elif self.params.part_collision == "pieces":
+                from sim.collision import DEFAULT_CACHE, DecompositionParams, decompose, pieces_obj
+
+                cache = self.params.collision_cache or DEFAULT_CACHE
+                dec = decompose(trimesh.Trimesh(verts, faces, process=False),
+                                DecompositionParams(tol=self.params.part_collision_tol), cache_dir=cache)
+                spec["collision"] = dec.fidelity.to_dict()
+                col = c.createCollisionShape(p.GEOM_MESH, fileName=pieces_obj(dec, cache))
             else:
                 hull = trimesh.Trimesh(verts, faces).convex_hull
                 col = c.createCollisionShape(p.GEOM_MESH, vertices=np.asarray(hull.vertices).tolist())
@@ -730,6 +739,8 @@ class Cell:
         if collide:
             c.changeDynamics(body, -1, lateralFriction=self.params.part_friction, spinningFriction=0.001,
                              rollingFriction=0.0001, linearDamping=0.04, angularDamping=0.04)
+            if "collision" in spec:
+                c.changeDynamics(body, -1, collisionMargin=self.params.part_collision_margin)
         # pybullet's base frame is the inertial frame: put the link frame where the caller asked
         self._reset_com(body, T_com)
         return body
@@ -777,6 +788,10 @@ class Cell:
 
     def part_mesh(self, part_id: str) -> trimesh.Trimesh:
         return self._get(part_id).mesh
+
+    def part_collision(self, part_id: str):
+        """How the part collides: sim.collision.Fidelity as a dict ('pieces'), or None (hull, or a fixed mesh)."""
+        return self._get(part_id).spec.get("collision")
 
     def part_mass(self, part_id: str) -> float:
         return self._get(part_id).mass

@@ -80,6 +80,14 @@ class CellParams:
     tray_pitch: float = doc("tray slot spacing", default=0.09)
     part_density: float = doc("density used when a part has no mass kg/m^3", default=1200.0)
     part_friction: float = doc("part lateral friction", default=0.8)
+    part_collision: str = doc("dynamic parts collide through 'hull' (one convex hull: fills every bore) or "
+                              "'pieces' (convex prisms that keep holes open, sim.collision; computed once per "
+                              "mesh and cached)", default="hull")
+    part_collision_tol: float = doc("'pieces': how far a piece may reach outside its part, m (0.05 mm keeps a "
+                                    "0.1 mm clearance open)", default=5e-5)
+    part_collision_margin: float = doc("'pieces': Bullet's collision margin of a part, m (its default 1 mm "
+                                       "would close every clearance below it)", default=0.0)
+    collision_cache: str = doc("folder of cached collision pieces ('' : ~/.cache/arcell/collision)", default="")
     seed: int = doc("random seed", default=0)
 
     def __post_init__(self) -> None:
@@ -120,6 +128,10 @@ class CellParams:
             raise ValueError("jig_vacuum_pressure and jig_conform_depth must be >= 0")
         if not (self.jig_mass > 0.5 and self.jig_height > 0.025):
             raise ValueError("jig_mass must be > 0.5 kg (beads 0.45 kg) and jig_height > 25 mm")
+        if self.part_collision not in ("hull", "pieces"):
+            raise ValueError(f"part_collision must be 'hull' or 'pieces', got {self.part_collision!r}")
+        if not (self.part_collision_tol > 0 and self.part_collision_margin >= 0):
+            raise ValueError("part_collision_tol must be > 0 and part_collision_margin >= 0")
         if self.gt_mask_every < 0:
             raise ValueError(f"gt_mask_every must be >= 0, got {self.gt_mask_every}")
         if self.jig_filter_steps < 1 or self.tray_rows < 1 or self.tray_cols < 1:
