@@ -51,11 +51,11 @@ STAGE_JOINT = "stage_yaw"
 # --- cell simulator topics ---
 CLOCK = "/clock"
 JOINT_STATES = "/cell/joint_states"
-PART_POSES = "/cell/part_poses"  # geometry_msgs/PoseArray, order given by PART_IDS
 PART_IDS = "/cell/part_ids"  # std_msgs/String, schema arcell.part_ids/1, latched
 STAGE_COMMAND = "/cell/stage/command"  # std_msgs/Float64, yaw in rad
 JIG_STATE = "/cell/jig/state"  # diagnostic_msgs/DiagnosticArray
-GT_PART_POSES = "/cell/ground_truth/part_poses"  # geometry_msgs/PoseArray
+GT_PART_POSES = "/cell/ground_truth/part_poses"  # geometry_msgs/PoseArray, order given by PART_IDS; scoring only
+# (there is no /cell/part_poses: part poses a controller may use come from perception)
 SIM_DIAGNOSTICS = "/diagnostics"
 
 

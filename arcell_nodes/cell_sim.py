@@ -2,7 +2,7 @@
 
 Publishes /clock, joint states (both arms + stage), per camera rgb8 Image + CameraInfo and a 32SC1
 ground-truth body-id mask, part poses (PoseArray, order in the latched arcell.part_ids/1 String) on
-names.PART_POSES and names.GT_PART_POSES, the jig state and sim diagnostics. Takes JointTrajectory
+names.GT_PART_POSES (ground truth, for scoring only: no perception-free pose topic), the jig state and sim diagnostics. Takes JointTrajectory
 per arm, a Float64 stage yaw, SetBool grippers and jig vacuum, spawn/remove part (AddDiagnostics with
 arcell.spawn_part/1 / arcell.remove_part/1 JSON) and a Trigger reset.
 
@@ -82,7 +82,6 @@ class CellSimNode(Node):
 
         self.pub_clock = self.create_publisher(Clock, names.CLOCK, 10)
         self.pub_joints = self.create_publisher(JointState, names.JOINT_STATES, names.QOS_SENSOR)
-        self.pub_poses = self.create_publisher(PoseArray, names.PART_POSES, names.QOS_SENSOR)
         self.pub_gt_poses = self.create_publisher(PoseArray, names.GT_PART_POSES, names.QOS_SENSOR)
         self.pub_ids = self.create_publisher(String, names.PART_IDS, names.QOS_LATCHED)
         self.pub_jig = self.create_publisher(DiagnosticArray, names.JIG_STATE, names.QOS_SENSOR)
@@ -236,7 +235,6 @@ class CellSimNode(Node):
     def _publish_poses(self) -> None:
         h = header(names.FRAME_WORLD, self._stamp_ns())
         msg = PoseArray(header=h, poses=[pose_to_msg(self.cell.part_pose(pid)) for pid in self.cell.part_ids()])
-        self.pub_poses.publish(msg)
         self.pub_gt_poses.publish(msg)
         cell = self.cell
         st = diagnostics.Status(

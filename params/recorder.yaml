@@ -9,7 +9,6 @@ recorder:
       - /perception/annotations
       - /perception/masked_image
       - /cell/ground_truth/part_poses
-      - /cell/part_poses
       - /cell/part_ids
       - /clock
       - /diagnostics

@@ -17,7 +17,6 @@ scenario:
     record_topics:
       - /clock
       - /cell/joint_states
-      - /cell/part_poses
       - /cell/part_ids
       - /cell/ground_truth/part_poses
       - /cell/overhead/image_raw

@@ -78,7 +78,7 @@ class ScenarioParams:
     detector_cache: str = doc("folder of cached tray detectors (keyed by product content)", default="cache/detectors")
     use_detector: bool = doc("locate tray parts with the detector (false: nominal slot poses)", default=True)
     record_topics: list[str] = doc("topics the run's bag records", default_factory=lambda: [
-        "/clock", "/cell/joint_states", "/cell/part_poses", "/cell/part_ids", "/cell/ground_truth/part_poses",
+        "/clock", "/cell/joint_states", "/cell/part_ids", "/cell/ground_truth/part_poses",
         "/cell/overhead/image_raw", "/cell/overhead/camera_info", "/planning/assembly_plan",
         "/planning/fixing_plan", "/perception/detections", "/diagnostics"])
     chaos_first_after_s: float = doc("--chaos: first kill this long after execution starts", default=3.0)

@@ -20,7 +20,6 @@ DEFAULT_TOPICS: tuple[str, ...] = (
     "/perception/annotations",
     "/perception/masked_image",
     "/cell/ground_truth/part_poses",
-    "/cell/part_poses",
     "/cell/part_ids",
     "/clock",
     "/diagnostics",

@@ -47,7 +47,7 @@ def test_cell_sim_streams_obeys_commands_and_survives_bad_input(ros_node, tmp_pa
         subs = {k: Last() for k in ("joints", "clock", "poses", "ids", "jig", "diag")}
         node.create_subscription(JointState, names.JOINT_STATES, subs["joints"], names.QOS_SENSOR)
         node.create_subscription(Clock, names.CLOCK, subs["clock"], 10)
-        node.create_subscription(PoseArray, names.PART_POSES, subs["poses"], names.QOS_SENSOR)
+        node.create_subscription(PoseArray, names.GT_PART_POSES, subs["poses"], names.QOS_SENSOR)
         node.create_subscription(String, names.PART_IDS, subs["ids"], names.QOS_LATCHED)
         node.create_subscription(DiagnosticArray, names.JIG_STATE, subs["jig"], names.QOS_SENSOR)
         node.create_subscription(DiagnosticArray, names.SIM_DIAGNOSTICS, subs["diag"], 10)

@@ -266,7 +266,7 @@ def test_recorder_params_defaults_match_names():
 
     expected = {names.image_topic("overhead"), names.camera_info_topic("overhead"),
                 names.image_topic("hand_eye"), names.camera_info_topic("hand_eye"), names.JOINT_STATES,
-                names.ANNOTATIONS, names.MASKED_IMAGE, names.GT_PART_POSES, names.PART_POSES, names.PART_IDS,
+                names.ANNOTATIONS, names.MASKED_IMAGE, names.GT_PART_POSES, names.PART_IDS,
                 names.CLOCK, names.SIM_DIAGNOSTICS, names.COLLECTION_PROGRESS}
     assert set(DEFAULT_TOPICS) == expected
     for bad in ({"storage": "bag1"}, {"compression": "lz5"}, {"flush_period_s": 0.0}, {"topics": ("relative",)}, {"topics": ("/a", "/a")}):
