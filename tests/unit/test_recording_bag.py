@@ -71,13 +71,18 @@ def test_topics_filter_and_unknown_type(tmp_path):
         BagWriter(tmp_path / "d", storage="rosbag1")
 
 
-def test_truncated_mcap_keeps_complete_chunks(tmp_path):
-    path = tmp_path / "b"
+def _write_chunked(path, n: int = 30) -> None:
+    """n messages, a chunk flushed every 10."""
     with BagWriter(path, flush_period_s=100.0) as w:
-        for i, m in enumerate(_messages(30)):
+        for i, m in enumerate(_messages(n)):
             w.write(m.topic, m.msgtype, m.t_ns, m.data)
             if i % 10 == 9:
-                w.flush()  # a chunk every 10 messages
+                w.flush()
+
+
+def test_truncated_mcap_keeps_complete_chunks(tmp_path):
+    path = tmp_path / "b"
+    _write_chunked(path)
     data = (path / "b.mcap").read_bytes()
     (path / "metadata.yaml").unlink()
     # Cut inside the summary and then inside the 4th chunk: what was flushed before survives.
@@ -195,11 +200,7 @@ def test_sigkill_leaves_a_readable_bag_losing_only_the_unflushed_tail(tmp_path, 
 
 def test_repair_rebuilds_a_cut_short_bag(tmp_path):
     path = tmp_path / "k"
-    with BagWriter(path, flush_period_s=100.0) as w:
-        for i, m in enumerate(_messages(30)):
-            w.write(m.topic, m.msgtype, m.t_ns, m.data)
-            if i % 10 == 9:
-                w.flush()
+    _write_chunked(path)
     data = (path / "k.mcap").read_bytes()
     (path / "k.mcap").write_bytes(data[: len(data) - 50])  # no footer
     (path / "metadata.yaml").unlink()
