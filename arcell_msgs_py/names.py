@@ -16,7 +16,8 @@ RECORDER = "recorder"
 DETECTOR = "detector"
 SEQUENCE_PLANNER = "sequence_planner"
 JIG_PLANNER = "jig_planner"
-NODES = (CELL_SIM, ANNOTATOR, RECORDER, DETECTOR, SEQUENCE_PLANNER, JIG_PLANNER)
+DASHBOARD = "dashboard"
+NODES = (CELL_SIM, ANNOTATOR, RECORDER, DETECTOR, SEQUENCE_PLANNER, JIG_PLANNER, DASHBOARD)
 
 # --- frames ---
 FRAME_WORLD = "world"
@@ -56,6 +57,7 @@ PART_IDS = "/cell/part_ids"  # std_msgs/String, schema arcell.part_ids/1, latche
 STAGE_COMMAND = "/cell/stage/command"  # std_msgs/Float64, yaw in rad
 JIG_STATE = "/cell/jig/state"  # diagnostic_msgs/DiagnosticArray
 GT_PART_POSES = "/cell/ground_truth/part_poses"  # geometry_msgs/PoseArray
+CELL_STEPS = "/cell/steps"  # std_msgs/String, schema arcell.cell_steps/1, latched: the running scenario's steps
 SIM_DIAGNOSTICS = "/diagnostics"
 
 

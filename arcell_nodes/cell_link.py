@@ -9,7 +9,8 @@ interfaces:
   ``std_srvs/SetBool``, spawn/remove as ``AddDiagnostics``, waits in sim time from ``/clock``;
 - the latched assembly and fixing plans, the planner's ``~/replan`` (Trigger) and its product
   parameter (SetParameters), any node's parameters, the latest overhead frame, the recorder's
-  start/stop.
+  start/stop;
+- the run's step states, published latched on /cell/steps (arcell.cell_steps/1) for live views.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from arcell_msgs_py.images import image_from_msg
 from arcell_msgs_py.joints import Trajectory, trajectory_to_msg
 from arcell_msgs_py.plan import plan_from_msg
 from arcell_msgs_py.stamps import header
+from arcell_msgs_py.steps import steps_to_msg
 
 
 def _param(name: str, value) -> Parameter:
@@ -76,6 +78,7 @@ class CellLink:
         self.gripper_clients = {a: n.create_client(SetBool, names.gripper_service(a)) for a in names.ARMS}
         self.traj_pubs = {a: n.create_publisher(JointTrajectory, names.arm_trajectory_topic(a), names.QOS_COMMAND)
                           for a in names.ARMS}
+        self.steps_pub = n.create_publisher(String, names.CELL_STEPS, names.QOS_LATCHED)
         self._clients: dict[tuple[str, str], object] = {}
         # every callback here only stores a message: one thread answers service responses fastest
         # (a multi-threaded executor doubled the round trip of a /cell/command call under /clock traffic)
@@ -128,6 +131,10 @@ class CellLink:
         req = SetParameters.Request(parameters=[_param(k, v) for k, v in values.items()])
         res = self.call(self.client(SetParameters, names.private_service(node, "set_parameters")), req, timeout)
         return [f"{k}: {r.reason}" for k, r in zip(values, res.results) if not r.successful]
+
+    def publish_steps(self, payload: dict) -> None:
+        """The run's step states on /cell/steps (latched); schemas.SchemaError on a bad payload."""
+        self.steps_pub.publish(steps_to_msg(payload))
 
     # ------------------------------------------------------------------ subscriptions
     def _on_clock(self, msg: Clock) -> None:

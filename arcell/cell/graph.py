@@ -43,5 +43,8 @@ class GraphLink(Protocol):
     def sim_time(self, timeout: float = 30.0) -> float:
         """The cell's current simulation time, s."""
 
+    def publish_steps(self, payload: dict) -> None:
+        """Publish the run's step states (arcell.cell.progress.steps_payload), latched, for live views."""
+
     def close(self) -> None:
         """Release the link (the scenario calls it once, at the end of its run)."""

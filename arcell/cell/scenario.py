@@ -40,6 +40,7 @@ import numpy as np
 from arcell.cell import report as rpt
 from arcell.cell.executor import CellPort, ExecParams, Executor
 from arcell.cell.graph import GraphLink, LinkError
+from arcell.cell.progress import steps_payload
 from arcell.cell.sequence import executable_order
 from arcell.params import PARAMS_DIR, doc, load
 from arcell.supervision.spec import default_run_dir
@@ -193,6 +194,7 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
     chaos = None
     rc = EXIT_ABORTED
     t_run = time.monotonic()
+    steps, shown, label = None, spec.product, "initial"  # what /cell/steps shows
     try:
         with phase("record"):
             try:
@@ -233,9 +235,11 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
         with phase("execute"):
             steps = list(zip(order, dirs))
             fix_steps = fixing["steps"]
+            _show_steps(link, shown, steps, report.steps, running=0)
             report.steps.append(ex.start(order[0], fix_steps[0]))
             swap_at = _swap_step(spec, [p for p, _ in steps])
             k, label = 1, "initial"
+            _show_steps(link, shown, steps, report.steps, running=1)
             while k < len(steps):
                 if _stopping(supervisor):
                     raise _Interrupted(f"interrupted (SIGINT/SIGTERM) before step {k + 1}")
@@ -245,7 +249,9 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
                     if new is not None:
                         product, steps, fix_steps = new
                         label = "after_surprise"
+                        shown = getattr(product, "name", shown)
                     swap_at = None
+                    _show_steps(link, shown, steps, report.steps, running=k, plan=label)
                 part, d = steps[k]
                 fstep = fix_steps[k - 1] if k - 1 < len(fix_steps) else None
                 rec = ex.step(k, part, d, fstep, plan=label)
@@ -253,6 +259,7 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
                 print(f"arcell up: step {k + 1}/{len(steps)} {part} {d}: {'ok' if rec.success else 'FAILED'} [{rec.method}] "
                       f"({rec.position_error_mm or 0:.2f} mm, {rec.angle_error_deg or 0:.2f} deg) {rec.note}", flush=True)
                 k += 1
+                _show_steps(link, shown, steps, report.steps, running=k if k < len(steps) else None, plan=label)
         with phase("verify"):
             final = ex.final_errors()
             report.detection["final_errors"] = {p: [round(e, 3), round(a, 3)] for p, (e, a) in final.items()}
@@ -267,9 +274,12 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
             report.images["the assembly at the end of the run"] = frames.grab("final") or ""
         report.success = all(s.success for s in report.steps) and len(report.steps) == len(product.ids)
         rc = EXIT_OK if report.success else EXIT_STEPS_FAILED
+        _show_steps(link, shown, steps, report.steps, phase="done", plan=label)
     except (LinkError, ValueError, KeyError, _Interrupted) as exc:
         report.notes.append(f"run aborted: {type(exc).__name__}: {exc}")
         print(f"arcell up: run aborted: {exc}", flush=True)
+        if steps is not None:
+            _show_steps(link, shown, steps, report.steps, phase="aborted", plan=label)
     finally:
         if chaos is not None:
             chaos.done.wait(timeout=60.0)
@@ -293,6 +303,16 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
 
 class _Interrupted(Exception):
     pass
+
+
+def _show_steps(link, product: str, steps, records, running: int | None = None, phase: str = "execute",
+                plan: str = "initial") -> None:
+    """Publish the step states through the link (the dashboard shows them); never stops the run."""
+    try:
+        link.publish_steps(steps_payload(product, list(steps), list(records), running=running, phase=phase,
+                                         plan=plan))
+    except Exception as exc:  # noqa: BLE001 - a display must not stop the cell
+        log.warning("publishing the step states failed: %s", exc)
 
 
 def _stopping(supervisor) -> bool:

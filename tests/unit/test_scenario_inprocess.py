@@ -12,6 +12,7 @@ import dataclasses
 import json
 import types
 
+import pytest
 import yaml
 
 from arcell.cell import scenario
@@ -31,6 +32,7 @@ class InProcessGraph:
         self.assembly_plans: list[dict] = []
         self.fixing_plans: list[dict] = []
         self.calls: list[str] = []
+        self.steps: list[dict] = []  # what publish_steps was given, validated as the ROS link would
         self.planner = SequencePlanner(SequencePlannerParams(product=product))
         self.jig = JigPlanner()
         ok, msg = self._plan(warm_start=False)
@@ -67,6 +69,12 @@ class InProcessGraph:
 
     def sim_time(self, timeout=30.0):
         return float(self.cmd("sim_time")["t"])
+
+    def publish_steps(self, payload):
+        from arcell_msgs_py import schemas
+        from arcell_msgs_py.steps import CELL_STEPS
+
+        self.steps.append(schemas.validate(CELL_STEPS, json.loads(json.dumps(payload))))
 
     def close(self):
         self.calls.append("close")
@@ -115,3 +123,17 @@ def test_case_study_1_with_a_surprise_part_in_process(tmp_path):
     inserted = [s for s in steps if s["index"] > 0 and "rebase" not in " ".join(s["shortcuts"])]
     assert inserted and all(any(k.startswith("join:") for k in s["shortcuts"]) for s in inserted)
     assert all(s["peak_contact_force_n"] is None or s["peak_contact_force_n"] >= 0 for s in steps)
+    # the step states published as the run went (what /cell/steps carries for the dashboard)
+    shown = graph.steps
+    assert shown[0]["phase"] == "execute" and shown[0]["steps"][0]["state"] == "running"
+    assert all(s["state"] == "pending" for s in shown[0]["steps"][1:])
+    last = shown[-1]
+    assert last["phase"] == "done" and len(last["steps"]) == len(steps)
+    for s, r in zip(last["steps"], steps):
+        assert s["part"] == r["part"] and s["state"] == ("ok" if r["success"] else "failed")
+        assert s["method"] == r["method"] and s["shortcuts"] == r["shortcuts"]
+        assert s["position_error_mm"] == pytest.approx(r["position_error_mm"], abs=1e-3)
+    assert any(p["product"] == "case_study_1_long_pin" and p["plan"] == "after_surprise" for p in shown)
+    running = [next(s["index"] for s in p["steps"] if s["state"] == "running") for p in shown
+               if any(s["state"] == "running" for s in p["steps"])]
+    assert running == sorted(running) and running[-1] == len(steps) - 1
