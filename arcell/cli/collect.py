@@ -141,6 +141,14 @@ class _Publisher:
         self.progress.publish(diagnostics_to_msg([st], header("", self.node.get_clock().now().nanoseconds)))
         self.rclpy.spin_once(self.node, timeout_sec=0)
 
+    def publish_live(self, values: dict[str, str], message: str) -> None:
+        """The live coverage of the object being collected (arcell.perception.progress keys)."""
+        from arcell_msgs_py.diagnostics import OK, Status, diagnostics_to_msg
+        from arcell_msgs_py.stamps import header
+
+        st = Status("collection", OK, message, hardware_id="arcell collect", values=values)
+        self.progress.publish(diagnostics_to_msg([st], header("", self.node.get_clock().now().nanoseconds)))
+
     def destroy(self) -> None:
         self.node.destroy_node()
 
@@ -212,6 +220,28 @@ def run(args) -> int:
         with Collector(db, params, cell_params=cell_params, hidden_markers=tuple(args.hide_markers)) as col:
             chart = col.chart_colours() if writer is not None else None
             t0 = time.perf_counter()  # throughput: the collection loop itself
+            live = {"label": None, "hist": None, "frames": 0, "annotated": 0, "kept": 0, "sent": 0.0}
+
+            def show_live(f):
+                """The current object's coverage bins on /recording/progress, a few times a second."""
+                from arcell.perception.progress import live_values
+
+                if live["label"] != f.label:
+                    live.update(label=f.label, hist=np.zeros((len(params.elevations_deg), params.azimuth_bins), int),
+                                frames=0, annotated=0, kept=0)
+                live["frames"] += 1
+                live["annotated"] += f.bin is not None
+                if f.kept and f.bin is not None:
+                    live["hist"][f.bin] += 1
+                    live["kept"] += 1
+                now = time.perf_counter()
+                if now - live["sent"] >= 0.25:
+                    live["sent"] = now
+                    v = live_values(f.label, live["hist"], params.per_bin, params.elevations_deg, live["frames"],
+                                    live["annotated"], live["kept"], frames[0] / max(now - t0, 1e-6),
+                                    len(reports), len(labels))
+                    pub.publish_live(v, f"{f.label}: {live['kept']} kept of {live['frames']} frames, "
+                                        f"coverage {100 * float(v['coverage']):.0f} %")
 
             def on_frame(f):
                 frames[0] += 1
@@ -219,6 +249,7 @@ def run(args) -> int:
                     writer.add(f)
                 if pub is not None:
                     pub.frame(f)
+                    show_live(f)
                 if frames[0] % 10 == 0:
                     el = time.perf_counter() - t0
                     print(f"\r{f.label}: {frames[0]} frames  {frames[0] / el:.1f} images/s", end="", flush=True)
