@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: venv demo test test-fast test-avx2 lint bench clean
+.PHONY: venv browser demo test test-fast test-avx2 lint bench clean
 
 venv: $(STAMP)
 
@@ -15,12 +15,23 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
+# Debian's chromium for the dashboard's browser test (Playwright drives it through executable_path;
+# never `playwright install`). Idempotent; without root or apt it says so and the test skips, except
+# under ARCELL_REQUIRE_BROWSER=1 (.ci/run), where a missing browser fails the test.
+CHROMIUM ?= chromium
+browser:
+	@command -v $(CHROMIUM) >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    (apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium) \
+	      || echo "make browser: apt-get could not install chromium: the browser test will skip"; \
+	  else echo "make browser: no chromium, and not root with apt-get: the browser test will skip"; fi; }
+
 demo: venv
 	$(BIN)/arcell up --scenario belt_drive
 
 # pytest exit code 5 means "no tests collected": treat it as a failure to
 # run anything, but do not hide real failures (exit 1).
-test: venv
+test: venv browser
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest $(PYTEST_ARGS); rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo "pytest collected no tests (exit 5)"; exit 1; fi; exit $$rc

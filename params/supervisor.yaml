@@ -6,7 +6,7 @@
 # node and (ping) the node answers its ~/list_parameters service. Shutdown runs in reverse order.
 supervisor:
   ros__parameters:
-    nodes: [cell_sim, annotator, recorder, detector, sequence_planner, jig_planner]
+    nodes: [cell_sim, annotator, recorder, detector, sequence_planner, jig_planner, dashboard]
     ready_timeout_s: 60.0
     grace_s: 5.0
     max_restarts: 3
@@ -37,3 +37,5 @@ supervisor:
       jig_planner:
         topics: [/planning/fixing_plan]
         services: [/jig_planner/plan]
+      dashboard:
+        topics: [/cell/steps, /planning/assembly_plan]

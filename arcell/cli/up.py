@@ -57,6 +57,18 @@ def _err(msg: str) -> None:
     print(f"arcell up: {msg}", file=sys.stderr, flush=True)
 
 
+def _print_dashboard_url(specs) -> None:
+    spec = next((s for s in specs if s.name == "dashboard"), None)
+    if spec is None:
+        return
+    from arcell.dashboard.params import served_url
+
+    try:
+        print(f"arcell up: dashboard at {served_url(spec.params_file, spec.ros_args)}", flush=True)
+    except (OSError, ValueError) as exc:
+        _err(f"dashboard params: {exc}")
+
+
 def run(args) -> int:
     from arcell.supervision import (
         Chaos,
@@ -130,6 +142,7 @@ def run(args) -> int:
             return EXIT_INTERRUPTED
         print(f"arcell up: {len(specs)} node(s) ready in {time.monotonic() - t0:.1f} s: "
               f"{', '.join(sup.nodes)}; run folder {run_dir}", flush=True)
+        _print_dashboard_url(specs)
         if scenario is not None:
             from arcell_nodes.cell_link import CellLink, RosPort
 

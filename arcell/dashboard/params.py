@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import ipaddress
 from dataclasses import dataclass
 
@@ -65,3 +66,20 @@ class DashboardParams:
     def url(self) -> str:
         host = f"[{self.host}]" if ":" in self.host else self.host
         return f"http://{host}:{self.port}/" + (f"?token={self.token}" if self.token else "")
+
+
+def served_url(params_file: str, ros_args=()) -> str:
+    """The page's URL as a node started with ``params_file`` and ``-p key:=value`` ros_args will serve it."""
+    from arcell.params import load
+
+    p = load(DashboardParams, "dashboard", params_file) if params_file else DashboardParams()
+    over = {}
+    args = list(ros_args)
+    for flag, kv in zip(args, args[1:]):
+        if flag == "-p" and ":=" in kv:
+            k, v = kv.split(":=", 1)
+            if k in ("host", "token"):
+                over[k] = v.strip("'\"")
+            elif k == "port" and v.isdigit():
+                over[k] = int(v)
+    return dataclasses.replace(p, **over).url() if over else p.url()

@@ -110,7 +110,11 @@ function showPlan() {
   body.replaceChildren();
   const seq = (s && s.steps.length) ? s.steps.map((st) => ({ part: st.part, direction: st.direction, cstd: null }))
     : (p ? p.steps : []);
-  if (p && s && p.product === s.product) p.steps.forEach((ps, i) => { if (seq[i] && seq[i].part === ps.part) seq[i].cstd = ps.cstd; });
+  if (p && s && p.product === s.product) {
+    const cstd = {};
+    for (const ps of p.steps) cstd[ps.part] = ps.cstd;
+    for (const q of seq) if (q.cstd === null) q.cstd = cstd[q.part] ?? null;
+  }
   seq.forEach((ps, i) => {
     const st = byPart[ps.part];
     const how = st && st.method ? st.method + (st.shortcuts && st.shortcuts.length ? ` (${st.shortcuts.join(", ")})` : "") : "";
