@@ -24,6 +24,7 @@ from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -46,6 +47,8 @@ from arcell_nodes._main import run_node
 PARAMS_CLASS = DashboardParams
 # only the newest frame matters to a view
 _QOS_VIEW = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
+# camera frames: reliable (best effort lost about half the 1 MB frames' fragments here: 2 Hz instead of 4)
+_QOS_FRAMES = _QOS_VIEW
 
 
 def _products(p: DashboardParams) -> list[str]:
@@ -68,7 +71,7 @@ class DashboardNode(Node):
         self._controls: queue.Queue = queue.Queue()
         self._pending: list[tuple[float, concurrent.futures.Future]] = []
         self._plans = 0
-        self._latest: dict[str, Image] = {}
+        self._latest: dict[str, bytes] = {}  # camera -> newest frame, still serialized
         self._encoded_seq: dict[str, int] = {}
         self._seq: Counter[str] = Counter()
         self._rates: dict[str, deque] = {}
@@ -87,7 +90,7 @@ class DashboardNode(Node):
         self._diag_pub = self.create_publisher(DiagnosticArray, names.SIM_DIAGNOSTICS, 10)
         self.server = self._start_server(p)
         self._image_timer = self.create_timer(1.0 / p.image_rate_hz, self._on_image_timer)
-        self.create_timer(0.05, self._drain_controls)
+        self.create_timer(0.1, self._drain_controls)
         self.create_timer(1.0, self._on_health)
         self._on_health()
 
@@ -178,35 +181,40 @@ class DashboardNode(Node):
             self._bad("detections", exc)
 
     def _watch_cameras(self, on: bool) -> None:
-        """Subscribe the cameras only while a page is open: no viewer, no cost to the cell."""
+        """Subscribe the cameras only while a page is open: no viewer, no cost to the cell.
+
+        Raw (serialized) subscriptions: only the frames that are shown are deserialized, not every
+        frame the camera streams.
+        """
         if on and not self._image_subs:
             for cam in self.binding.params.cameras:
                 self._image_subs[cam] = self.create_subscription(
-                    Image, names.image_topic(cam), lambda m, c=cam: self._on_image(c, m), _QOS_VIEW)
+                    Image, names.image_topic(cam), lambda m, c=cam: self._on_image(c, m), _QOS_FRAMES, raw=True)
         elif not on and self._image_subs:
             for sub in self._image_subs.values():
                 self.destroy_subscription(sub)
             self._image_subs.clear()
 
-    def _on_image(self, cam: str, msg: Image) -> None:
-        self._latest[cam] = msg
+    def _on_image(self, cam: str, raw: bytes) -> None:
+        self._latest[cam] = raw
         self._seq[cam] += 1
 
     def _on_image_timer(self) -> None:
         self._watch_cameras(self.server.clients > 0)
         p = self.binding.params
-        for cam, msg in list(self._latest.items()):
+        for cam, raw in list(self._latest.items()):
             seq = self._seq[cam]
             if self._encoded_seq.get(cam) == seq:
                 continue
             self._encoded_seq[cam] = seq
             try:
+                msg = deserialize_message(raw, Image)
                 stamp = time_from_msg(msg.header.stamp) * 1e-9
                 dets = self._dets.get(msg.header.frame_id)
                 if dets is not None and abs(_seconds(dets) - stamp) > p.detection_max_age_s:
                     dets = None
                 jpeg, w, h = views.frame_jpeg(rgb_from_msg(msg), p.image_width, p.jpeg_quality, dets)
-            except (ValueError, KeyError, TypeError) as exc:
+            except (ValueError, KeyError, TypeError, RuntimeError) as exc:  # RuntimeError: undecodable bytes
                 self._bad("image", exc)
                 continue
             now = time.monotonic()
