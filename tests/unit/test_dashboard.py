@@ -293,3 +293,15 @@ def test_a_taken_port_is_reported_not_fatal():
 
 def test_static_files_exist():
     assert {p.name for p in Path(STATIC).iterdir()} >= {"index.html", "app.js", "app.css"}
+
+
+def test_served_url_follows_params_file_and_overrides(tmp_path):
+    from arcell.dashboard.params import served_url
+    from arcell.params import PARAMS_DIR
+
+    assert served_url(str(PARAMS_DIR / "dashboard.yaml")) == "http://127.0.0.1:8765/"
+    assert served_url(str(PARAMS_DIR / "dashboard.yaml"), ["-p", "port:=9001", "-r", "__node:=x"]) == \
+        "http://127.0.0.1:9001/"
+    f = tmp_path / "dashboard.yaml"
+    f.write_text("dashboard:\n  ros__parameters:\n    host: 0.0.0.0\n    token: abc\n")
+    assert served_url(str(f)) == "http://0.0.0.0:8765/?token=abc"
