@@ -198,6 +198,13 @@ def test_dashboard_in_a_real_browser(cell, ros_node, tmp_path):
             assert page.text_content("#plan-count").startswith("(#2")
             assert page.locator("#plan-steps tbody tr").count() == 5
             assert page.evaluate("document.getElementById('pareto').getContext('2d') !== null")
+            # a surprise part from the page: the planner's product parameter, then its replan
+            page.select_option("#product", "case_study_1_long_pin")
+            page.click("#swap")
+            page.wait_for_function("document.getElementById('plan-product').textContent === 'case_study_1_long_pin'",
+                                   timeout=120_000)
+            page.wait_for_function("document.getElementById('control-msg').textContent.startsWith("
+                                   "'product case_study_1_long_pin: ')", timeout=30_000)
             shot = tmp_path / "dashboard.png"
             page.screenshot(path=str(shot), full_page=True)
             assert shot.stat().st_size > 20_000
