@@ -16,7 +16,8 @@ RECORDER = "recorder"
 DETECTOR = "detector"
 SEQUENCE_PLANNER = "sequence_planner"
 JIG_PLANNER = "jig_planner"
-NODES = (CELL_SIM, ANNOTATOR, RECORDER, DETECTOR, SEQUENCE_PLANNER, JIG_PLANNER)
+DASHBOARD = "dashboard"
+NODES = (CELL_SIM, ANNOTATOR, RECORDER, DETECTOR, SEQUENCE_PLANNER, JIG_PLANNER, DASHBOARD)
 
 # --- frames ---
 FRAME_WORLD = "world"
@@ -56,6 +57,7 @@ STAGE_COMMAND = "/cell/stage/command"  # std_msgs/Float64, yaw in rad
 JIG_STATE = "/cell/jig/state"  # diagnostic_msgs/DiagnosticArray
 GT_PART_POSES = "/cell/ground_truth/part_poses"  # geometry_msgs/PoseArray, order given by PART_IDS; scoring only
 # (there is no /cell/part_poses: part poses a controller may use come from perception)
+CELL_STEPS = "/cell/steps"  # std_msgs/String, schema arcell.cell_steps/1, latched: the running scenario's steps
 SIM_DIAGNOSTICS = "/diagnostics"
 
 
