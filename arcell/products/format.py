@@ -229,7 +229,11 @@ def load_folder(folder: str | Path, repair=None) -> Product:
     for k, rp in enumerate(raw_parts):
         if not isinstance(rp, dict) or "id" not in rp:
             raise ProductError(f"product {name!r}: parts[{k}] needs at least id and mesh")
-        pid = str(rp["id"])
+        pid = rp["id"]
+        if not isinstance(pid, str) or not pid.strip():  # YAML reads `id: 7` as an int, `id: yes` as a bool
+            what = {bool: "a boolean", int: "an integer", float: "a number", str: "empty"}.get(type(pid), "not text")
+            raise ProductError(f"product {name!r}: parts[{k}] id {pid!r} is {what}: a part id must be a non-empty "
+                               f"string; quote it in {PRODUCT_FILE} (id: '{pid}')", part=str(pid))
         where = f"part {pid!r}"
         if pid in seen:
             raise ProductError(f"{where}: duplicate part id")

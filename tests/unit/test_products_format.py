@@ -100,6 +100,9 @@ def test_minimal_folder_defaults(tmp_path):
     ([{"id": "c"}], "mm", "part 'c': no mesh"),
     ([{**GOOD, "mass": -1}], "mm", "part 'a': mass"),
     ([{**GOOD, "pose": [[1, 2], [3, 4]]}], "mm", "part 'a': pose"),
+    ([{**GOOD, "id": 7}], "mm", r"parts\[0\] id 7 is an integer: a part id must be a non-empty string; quote it"),
+    ([{**GOOD, "id": True}], "mm", r"parts\[0\] id True is a boolean"),
+    ([{**GOOD, "id": ""}], "mm", r"parts\[0\] id '' is empty"),
 ])
 def test_bad_folders(tmp_path, parts, units, match):
     with pytest.raises(ProductError, match=match):
