@@ -229,6 +229,7 @@ class SequencePlanner:
         from arcell.products import load_product
 
         spec = self.params.product
+        mark = self.cache.mark()
         try:
             stamp = folder_stamp(spec)
             product = load_product(spec, repair=self.params.repair())
@@ -249,6 +250,7 @@ class SequencePlanner:
                 raise ValueError(f"INFEASIBLE: {p.infeasibility['text']}")
         except Exception as exc:  # bad input of any kind: report it, keep the last good plan
             self._failed = (spec, folder_stamp(spec))
+            self.cache.rollback(mark)  # a failed product's ray layers are not kept (memory returns to its start)
             kept = f"; keeping the last good plan ({self.data['product']})" if self.data else ""
             return False, f"cannot plan {spec!r}: {exc}{kept}"
         self.data, self.product = data, product

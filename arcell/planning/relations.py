@@ -35,8 +35,10 @@ elongated one, the wire).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
@@ -71,6 +73,9 @@ class Tolerances:
     fit_min_coverage: float = 0.6  # ... going this share of the way round its axis (36 sectors)
     snap_max_length_frac: float = 0.3  # a fit this short along its axis (/ radius) is a snap (ring in a groove)
     thread_min_depth_frac: float = 0.05  # a fit this deep (radial thickness / radius) is a thread, else a press fit
+    max_part_size: float = 2.0  # a part larger than this (m, across its box) is refused with a units hint
+    max_ray_mb: float = 2048.0  # memory cap of all parts' ray layers: the grid is coarsened to fit it ...
+    max_grid: float = 2e-3  # ... up to this spacing; a product that needs a coarser grid is refused
 
     def key(self) -> str:
         return repr(tuple(getattr(self, f.name) for f in fields(self)))
@@ -470,7 +475,7 @@ def _holes(r: _Rays, level: float):
         remap = np.zeros(n + 1, dtype=np.int64)
         hole_ids = np.setdiff1d(np.arange(1, n + 1), border)
         remap[hole_ids] = np.arange(1, hole_ids.size + 1)
-        labels = remap[lab]
+        labels = remap[lab].astype(np.uint8 if hole_ids.size < 255 else np.int32)  # kept per level: keep it small
         areas = np.bincount(labels.ravel(), minlength=hole_ids.size + 1)
         got = (labels, areas)
         r.sections[level] = got
@@ -624,6 +629,19 @@ class RelationCache:
         self.pairs.clear()
         self.rings.clear()
 
+    def mark(self) -> tuple[set, set, set]:
+        """What the cache holds now (for :meth:`rollback`)."""
+        return set(self.geoms), set(self.pairs), set(self.rings)
+
+    def rollback(self, mark: tuple[set, set, set]) -> int:
+        """Drop what was added since ``mark`` (a failed plan's parts: their ray layers can be GBs); how many."""
+        n = 0
+        for store, keep in zip((self.geoms, self.pairs, self.rings), mark):
+            for k in [k for k in store if k not in keep]:
+                del store[k]
+                n += 1
+        return n
+
 
 def validate_product(product: Product) -> None:
     """Raise ProductError naming the part and the problem for input relations cannot use."""
@@ -658,6 +676,66 @@ def validate_product(product: Product) -> None:
             raise ProductError(f"part {p.id!r}: mesh encloses no volume", part=p.id)
 
 
+_BYTES_PER_CELL = 4 * (8 + 24) + 3 * 8 + 1  # 4 crossings (depth + normal) per ray, count, zmin, zmax, eroded:
+# what belt_drive, case_study_1 and motor_plate_bolts hold (1.4-1.7x the two crossings of a convex part)
+
+
+def _part_boxes(product: Product) -> np.ndarray:
+    """(n, 3) extents of each part's bounding box in the product frame (its mesh box's corners posed)."""
+    out = []
+    for p in product.parts:
+        lo, hi = np.asarray(p.mesh.bounds, dtype=np.float64)
+        corners = np.array([[x, y, z, 1.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        c = corners @ np.asarray(p.pose, dtype=np.float64).T
+        out.append(np.ptp(c[:, :3], axis=0))
+    return np.asarray(out)
+
+
+def _length(x: float) -> str:
+    return f"{x:.3g} m" if x >= 1.0 else f"{x * 1e3:.3g} mm"
+
+
+def ray_bytes(boxes: np.ndarray, h: float, tol: Tolerances) -> float:
+    """About the bytes the ray layers of parts with these box extents take at grid spacing h (their boxes
+    full of rays with 4 crossings each)."""
+    pad = 2 * (tol.lateral_cells + 1) + 1
+    with np.errstate(over="ignore", invalid="ignore"):
+        n = np.ceil(boxes / h) + pad  # cells along x, y, z
+        cells = n[:, 1] * n[:, 2] + n[:, 2] * n[:, 0] + n[:, 0] * n[:, 1]  # rays along x, y and z
+    return float(np.sum(cells)) * _BYTES_PER_CELL
+
+
+def pick_grid(product: Product, tol: Tolerances) -> float:
+    """The ray spacing for ``product``: ``tol.grid``, coarsened so the ray layers fit ``tol.max_ray_mb``.
+
+    Raises ProductError before anything is allocated when a part is larger than ``tol.max_part_size``
+    or the cap would need a grid coarser than ``tol.max_grid``: both are what a units mistake (mm
+    meshes read as metres) looks like, and the message says so.
+    """
+    boxes = _part_boxes(product)
+    size = boxes.max(axis=1)
+    big = int(np.argmax(size))
+    pid = product.parts[big].id
+    hint = ("is `units` right? (product.yaml `units: mm` for meshes in millimetres; a CAD scene: "
+            "`--units mm`)")
+    if size[big] > tol.max_part_size:
+        raise ProductError(f"parts are {_length(size[big])} across (part {pid!r}; the cell takes parts up to "
+                           f"{_length(tol.max_part_size)}): {hint}", part=pid)
+    cap = tol.max_ray_mb * 1e6
+    h = tol.grid
+    for _ in range(40):
+        need = ray_bytes(boxes, h, tol)
+        if need <= cap:
+            break
+        h *= 1.02 * math.sqrt(need / cap)
+    if h > tol.max_grid * (1 + 1e-9) or ray_bytes(boxes, h, tol) > cap:
+        raise ProductError(f"relation extraction would need {ray_bytes(boxes, tol.grid, tol) / 1e9:.3g} GB of ray "
+                           f"layers at a {_length(tol.grid)} grid, and a {_length(h)} grid to fit its "
+                           f"{tol.max_ray_mb:g} MB cap (coarsest {_length(tol.max_grid)}): parts are "
+                           f"{_length(size[big])} across, {len(size)} parts (largest {pid!r}): {hint}", part=pid)
+    return h
+
+
 def _relation_mesh(p) -> trimesh.Trimesh:
     m = p.mesh_in_product()
     if p.deformable == "string":
@@ -680,6 +758,11 @@ def extract_relations(product: Product, tol: Tolerances | None = None, cache: Re
     cache = cache if cache is not None else RelationCache()
     t0 = time.perf_counter()
     validate_product(product)
+    grid = pick_grid(product, tol)  # refuses absurd sizes before any ray is cast
+    if grid != tol.grid:
+        log.warning("relations of %s: ray grid coarsened from %s to %s to stay within %g MB", product.name,
+                    _length(tol.grid), _length(grid), tol.max_ray_mb)
+        tol = dataclasses.replace(tol, grid=grid)
     declared = _declared_fits(product)
     parts = product.parts
     n = len(parts)
@@ -749,7 +832,7 @@ def extract_relations(product: Product, tol: Tolerances | None = None, cache: Re
             ring_scale[p.id] = _ring_rows(i, parts, geoms, M, tol, cache)
 
     t_end = time.perf_counter()
-    stats = {"parts": n, "pairs": total, "pairs_computed": computed, "parts_rasterised": new_geoms,
+    stats = {"grid_m": tol.grid, "parts": n, "pairs": total, "pairs_computed": computed, "parts_rasterised": new_geoms,
              "t_rays_s": t_rays - t0, "t_pairs_s": t_end - t_rays, "t_total_s": t_end - t0}
     log.info("relations of %s: %d parts, %d/%d pairs computed in %.2f s", product.name, n, computed,
              total, t_end - t0)

@@ -12,8 +12,10 @@ from arcell.planning.relations import (
     ProductError,
     RelationCache,
     Tolerances,
+    _part_boxes,
     constraint_free,
     extract_relations,
+    ray_bytes,
 )
 from arcell.products.model import Part, Product
 
@@ -146,3 +148,35 @@ def test_bad_input_names_part_and_problem(problem, match):
         b.mesh = _mesh(_box(2, 8, 2, 8, 2, 8))  # fully inside a: BVH collision would not see it
     with pytest.raises(ProductError, match=match):
         extract_relations(Product("bad", parts))
+
+
+def test_a_units_mistake_is_refused_before_rays_are_cast():
+    """Meshes in mm read as metres (x 1000): the 10 mm blocks become 10 m ones. The ray layers at the 0.25 mm
+    grid would take (10 m / 0.25 mm)^2 cells per axis and part (about 1.5 TB): refused with the hint first."""
+    a = _part("a", _box(0, 10, 0, 10, 0, 10))
+    b = _part("b", _box(10, 20, 0, 10, 0, 10))
+    for p in (a, b):
+        p.mesh.apply_scale(1000.0)
+    product = Product("units", [a, b])
+    assert ray_bytes(_part_boxes(product), Tolerances().grid, Tolerances()) > 1e12
+    with pytest.raises(ProductError, match=r"parts are 10 m across \(part 'a'.*is `units` right\?"):
+        extract_relations(product)
+
+
+def test_the_ray_grid_is_coarsened_to_fit_the_memory_cap():
+    """Two blocks side by side: at a coarser grid (the cap is small) the relations are the same (box faces
+    lie on the grid lines or between them: exact at either spacing); a cap no grid up to max_grid fits is
+    refused, naming the sizes."""
+    product = Product("pair", [_part("a", _box(0, 10, 0, 10, 0, 10)), _part("b", _box(10, 20, 0, 10, 0, 10))])
+    fine = extract_relations(product)
+    need = ray_bytes(_part_boxes(product), Tolerances().grid, Tolerances())
+    tol = Tolerances(max_ray_mb=need / 3 / 1e6)
+    coarse = extract_relations(product, tol=tol)
+    h = coarse.stats["grid_m"]
+    assert h > Tolerances().grid and fine.stats["grid_m"] == Tolerances().grid
+    assert ray_bytes(_part_boxes(product), h, tol) <= tol.max_ray_mb * 1e6
+    for d in DIRECTIONS:
+        assert (coarse.M[d] == fine.M[d]).all(), d
+    assert (coarse.C == fine.C).all()
+    with pytest.raises(ProductError, match=r"a .* grid to fit its .* MB cap \(coarsest 2 mm\).*is `units` right"):
+        extract_relations(product, tol=Tolerances(max_ray_mb=need / 1000 / 1e6))
