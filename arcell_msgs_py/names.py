@@ -144,3 +144,13 @@ QOS_RECORD = QoSProfile(
     durability=DurabilityPolicy.VOLATILE,
 )
 """What the recorder subscribes with: a deep queue so bursts are not dropped."""
+
+QOS_SERVICE = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+"""Services and their clients: requests (and replies) queue 1000 deep, so a burst of a few hundred async
+calls is answered in full (rclpy's default keeps 10 and drops the rest unanswered). A client that bursts
+must create its client with this profile too: its reply queue is as deep as it says."""

@@ -92,17 +92,19 @@ class CellSimNode(Node):
                          for c in names.CAMERAS}
         self.pub_mask = {c: self.create_publisher(Image, names.gt_mask_topic(c), names.QOS_SENSOR) for c in names.CAMERAS}
 
+        Q = names.QOS_SERVICE  # a burst of calls is queued and answered, not dropped
         for arm in names.ARMS:
             self.create_subscription(JointTrajectory, names.arm_trajectory_topic(arm),
                                      lambda msg, arm=arm: self._on_trajectory(arm, msg), names.QOS_COMMAND)
             self.create_service(SetBool, names.gripper_service(arm),
-                                lambda req, res, arm=arm: self._on_gripper(arm, req, res))
+                                lambda req, res, arm=arm: self._on_gripper(arm, req, res), qos_profile=Q)
         self.create_subscription(Float64, names.STAGE_COMMAND, self._on_stage, names.QOS_COMMAND)
-        self.create_service(SetBool, names.JIG_VACUUM, self._on_vacuum)
-        self.create_service(AddDiagnostics, names.SPAWN_PART, self._on_spawn)
-        self.create_service(AddDiagnostics, names.REMOVE_PART, self._on_remove)
-        self.create_service(Trigger, names.RESET_CELL, self._on_reset)
-        self.create_service(AddDiagnostics, names.CELL_COMMAND, self._on_command)
+        self.create_service(SetBool, names.JIG_VACUUM, self._on_vacuum, qos_profile=Q)
+        self.create_service(AddDiagnostics, names.SPAWN_PART, self._on_spawn, qos_profile=Q)
+        self.create_service(AddDiagnostics, names.REMOVE_PART, self._on_remove, qos_profile=Q)
+        self.create_service(Trigger, names.RESET_CELL, self._on_reset, qos_profile=Q)
+        self.create_service(AddDiagnostics, names.CELL_COMMAND, self._on_command, qos_profile=Q)
+        self.rejected = 0  # topic commands dropped for a bad value (services answer success=False instead)
 
         self._publish_part_ids()
         self._wall0 = time.monotonic()
@@ -265,14 +267,23 @@ class CellSimNode(Node):
         try:
             traj = trajectory_from_msg(msg, expected_names=a.joint_names + a.finger_names)
             self.cell.follow_trajectory(arm, traj.names, traj.positions, traj.times)
-        except ValueError as exc:
-            self.get_logger().warning(f"ignoring {arm} arm trajectory: {exc}")
+        except Exception as exc:  # noqa: BLE001 - bad input never ends the node
+            self._reject(f"{arm} arm trajectory", exc)
 
     def _on_stage(self, msg: Float64) -> None:
         try:
             self.cell.set_stage_angle(msg.data)
-        except ValueError as exc:
-            self.get_logger().warning(f"ignoring stage command: {exc}")
+        except Exception as exc:  # noqa: BLE001
+            self._reject("stage command", exc)
+
+    def _reject(self, what: str, exc: Exception) -> None:
+        """A topic command with a bad value: dropped, with a warning and a diagnostic (topics have no reply)."""
+        self.rejected += 1
+        reason = f"ignoring {what}: {exc}"
+        self.get_logger().warning(reason)
+        st = diagnostics.Status("cell_sim: rejected command", diagnostics.WARN, reason, "cell_sim",
+                                {"command": what, "rejected_total": str(self.rejected)})
+        self.pub_diag.publish(diagnostics.diagnostics_to_msg([st], header("", self._stamp_ns())))
 
     def _on_gripper(self, arm: str, req, res):
         self.cell.set_gripper(arm, req.data)
@@ -292,7 +303,7 @@ class CellSimNode(Node):
             mesh = Path(d["mesh"]).expanduser()
             self.cell.spawn_part(d["id"], str(mesh), d.get("pose", np.eye(4).tolist()), mass=d.get("mass"),
                                  fixed=d.get("fixed", False), rgba=d.get("rgba"), scale=d.get("scale", 1.0))
-        except ValueError as exc:  # SchemaError is a ValueError
+        except Exception as exc:  # noqa: BLE001 - SchemaError is a ValueError; anything else must not end the node
             res.success, res.message = False, f"cannot spawn part: {exc}"
             self.get_logger().warning(res.message)
             return res

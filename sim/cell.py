@@ -37,6 +37,11 @@ _BED_JAMMED_STIFFNESS = 2.0e5
 _BED_JAMMED_DAMPING = 2.0e3
 _JIG_BASE_THICKNESS = 0.015
 _JIG_BEADS_MASS = 0.45  # dissertation 4.4: 450 g of glass beads
+STAGE_TURNS = 16  # the turntable has no end stop: commands are taken within this many turns each way
+STAGE_LIMIT_RAD = 2 * math.pi * STAGE_TURNS
+MAX_PART_SIZE = 2.0  # m across its bounding box (fixed scenery such as a backdrop wall is ~1 m): more is a units mistake
+MIN_PART_VOLUME = 1e-9  # m^3 (1 mm^3) of its convex hull: less is a flat or empty mesh
+JOINT_LIMIT_SLACK = 1e-6  # rad (m for fingers) beyond a URDF limit still taken (rounding of clipped IK)
 
 
 @dataclass(frozen=True)
@@ -353,6 +358,7 @@ class Cell:
         q = np.asarray(q, dtype=np.float64)
         if q.shape != (7,) or not np.all(np.isfinite(q)):
             raise ValueError(f"arm positions must be 7 finite numbers, got shape {q.shape}")
+        check_joint_limits(a, a.joint_names, q[None, :])
         for j, v in zip(a.joints, q):
             self.client.resetJointState(a.body, j, float(v), 0.0)
         self._traj[arm] = None
@@ -391,6 +397,7 @@ class Cell:
             raise ValueError("trajectory has NaN or inf")
         if np.any(t < 0) or np.any(np.diff(t) < 0):
             raise ValueError("trajectory times must be >= 0 and non-decreasing")
+        check_joint_limits(a, names, q)
         idx = np.array([allowed.index(n) for n in names])
         now = self.time_s
         current = self._current9(arm)[idx]
@@ -626,6 +633,9 @@ class Cell:
         rad = float(rad)
         if not math.isfinite(rad):
             raise ValueError(f"stage angle must be finite, got {rad}")
+        if abs(rad) > STAGE_LIMIT_RAD:
+            raise ValueError(f"stage angle {rad:.4g} rad is beyond the turntable's range "
+                             f"[-{STAGE_LIMIT_RAD:.4g}, {STAGE_LIMIT_RAD:.4g}] rad ({STAGE_TURNS} turns each way)")
         self._stage_target = rad
         if not self.render_only:
             self.client.setJointMotorControl2(self.stage, 0, p.POSITION_CONTROL, targetPosition=rad,
@@ -674,6 +684,7 @@ class Cell:
             raise ValueError(f"part {part_id!r} exists already")
         T = as_pose(pose, "part pose")
         m = load_mesh(mesh, scale)
+        check_part_size(part_id, m, dynamic=not fixed)
         rgba = [0.8, 0.5, 0.2, 1.0] if rgba is None else [float(v) for v in rgba]
         if len(rgba) != 4 or not all(0 <= v <= 1 for v in rgba):
             raise ValueError(f"rgba must be 4 numbers in [0, 1], got {rgba}")
@@ -1036,3 +1047,37 @@ def _obj_cache(mesh: trimesh.Trimesh) -> str:
         tmp.write_text(trimesh.exchange.obj.export_obj(mesh, include_texture=False, include_color=False))
         tmp.replace(path)
     return str(path)
+
+
+# ---------------------------------------------------------------------- limits at the entry points
+def check_joint_limits(arm: Arm, names, q: np.ndarray) -> None:
+    """ValueError naming the first joint of ``names`` whose target in q (k, len(names)) is outside its URDF limits."""
+    lower = dict(zip(arm.joint_names, arm.lower)) | {n: 0.0 for n in arm.finger_names}
+    upper = dict(zip(arm.joint_names, arm.upper)) | {n: FINGER_OPEN for n in arm.finger_names}
+    q = np.asarray(q, dtype=np.float64).reshape(-1, len(names))
+    for col, name in enumerate(names):
+        lo, hi = lower[name] - JOINT_LIMIT_SLACK, upper[name] + JOINT_LIMIT_SLACK
+        bad = np.flatnonzero((q[:, col] < lo) | (q[:, col] > hi))
+        if bad.size:
+            v = float(q[bad[0], col])
+            unit = "m" if name in arm.finger_names else "rad"
+            raise ValueError(f"joint {name!r} target {v:.4g} {unit} (waypoint {int(bad[0])}) is outside its URDF limits "
+                             f"[{lower[name]:.4f}, {upper[name]:.4f}] {unit}")
+
+
+def check_part_size(part_id: str, m: trimesh.Trimesh, dynamic: bool = True) -> None:
+    """ValueError for a part too large for the cell (a units mistake) or, if dynamic, with no volume (fixed
+    parts may be flat: marker sheets, chart tiles)."""
+    ext = np.ptp(np.asarray(m.vertices), axis=0)
+    if ext.max() > MAX_PART_SIZE:
+        raise ValueError(f"part {part_id!r} is {ext.max():.3g} m across, more than the cell takes ({MAX_PART_SIZE:g} m): "
+                         f"is the mesh in mm? (scale: 0.001)")
+    if not dynamic:
+        return
+    try:
+        vol = abs(float(m.volume)) if m.is_watertight else abs(float(m.convex_hull.volume))
+    except Exception:  # noqa: BLE001 - qhull fails on a flat point set: that is no volume
+        vol = 0.0
+    if not vol >= MIN_PART_VOLUME:
+        raise ValueError(f"part {part_id!r} has zero volume ({vol:.3g} m^3; extents {np.round(ext * 1e3, 3).tolist()} mm): "
+                         f"a moving part needs a volume for its mass and inertia (a flat sheet can be spawned fixed)")

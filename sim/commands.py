@@ -25,6 +25,8 @@ OPS_QUERY = ("part_pose", "part_poses", "ee_pose", "home_pose", "in_hand", "jig_
 OPS_PRIMITIVE = ("hold_in_tray", "release_from_tray", "set_base", "join", "fasten", "unfasten", "forget",
                  "set_arm_contact", "settle_grip", "unsettle_grip", "place", "place_all", "rebase", "spawn", "reset_assembly")
 OPS = OPS_QUERY + OPS_PRIMITIVE
+REACH_BOUND_M = 1.5  # no point farther than this from an arm's base is in its reach (checked before IK)
+REACH_TOL_M = 0.01  # a plan_move whose IK ends farther than this from the target is refused
 
 
 def plan_move(cell: Cell, arm: str, T_world_ee, linear: bool = False, speed: float = 0.1,
@@ -36,7 +38,17 @@ def plan_move(cell: Cell, arm: str, T_world_ee, linear: bool = False, speed: flo
         raise ValueError("speed must be a finite number > 0")
     if arm not in cell.arms:
         raise ValueError(f"unknown arm {arm!r} (have {sorted(cell.arms)})")
+    base = np.asarray(cell.client.getBasePositionAndOrientation(cell.arms[arm].body)[0])
+    far = float(np.linalg.norm(T[:3, 3] - base))
+    if far > REACH_BOUND_M:  # no IK for a point the arm cannot possibly reach
+        raise ValueError(f"plan_move target is {far:.3g} m from the {arm} arm's base, beyond its reach "
+                         f"(Panda: 0.855 m from the shoulder, {REACH_BOUND_M:g} m bound): unreachable")
     q, times = cell.plan_path(arm, T, linear=linear, speed=speed, step_m=step_m)
+    end = cell.fk(arm, q[-1])
+    miss = float(np.linalg.norm(end[:3, 3] - T[:3, 3]))
+    if miss > REACH_TOL_M:
+        raise ValueError(f"plan_move target is unreachable for the {arm} arm: the best joint solution ends "
+                         f"{miss * 1e3:.0f} mm from it (tolerance {REACH_TOL_M * 1e3:g} mm)")
     return list(cell.arms[arm].joint_names), q, times
 
 

@@ -292,3 +292,46 @@ def test_peak_contact_force_of_a_part_at_rest_is_its_weight_and_an_impact_is_mor
     assert cell.peak_contact_force("box", stop=True) > 1.5 * w
     with pytest.raises(ValueError, match="not watched"):
         cell.peak_contact_force("box")
+
+
+def test_limits_are_enforced_at_the_entry_points(cell):
+    """Joint targets outside the URDF limits, a stage command beyond its range, a 46 m or a flat part, and a
+    plan_move 10 m away are refused with the reason; nothing is commanded."""
+    from sim.cell import STAGE_LIMIT_RAD
+    from sim.commands import CommandServer
+
+    arm = cell.arms["left"]
+    names = arm.joint_names
+    q_before = cell.arm_positions("left")
+    for bad in (100.0, 1e30, float(arm.upper[5]) + 0.07):  # 0.07 rad past joint6's 3.7525 (the issue's 3.82)
+        with pytest.raises(ValueError, match=r"joint 'left_panda_joint6' target .* outside its URDF limits"):
+            cell.follow_trajectory("left", [names[5]], [[bad]], [1.0])
+    with pytest.raises(ValueError, match=r"left_panda_joint1.*outside its URDF limits"):
+        cell.set_arm_positions("left", [-100.0] + list(q_before[1:]))
+    with pytest.raises(ValueError, match="finger_joint1' target 0.5 m"):
+        cell.follow_trajectory("left", arm.finger_names[:1], [[0.5]], [1.0])
+    assert not cell.trajectory_active("left")
+    np.testing.assert_allclose(cell.arm_positions("left"), q_before, atol=1e-9)
+    cell.follow_trajectory("left", [names[5]], [[float(arm.upper[5])]], [0.5])  # at the limit: taken
+    for bad in (1e308, -1e308, STAGE_LIMIT_RAD + 0.1):
+        with pytest.raises(ValueError, match="beyond the turntable's range"):
+            cell.set_stage_angle(bad)
+    assert cell.stage_target == 0.0
+    with pytest.raises(ValueError, match=r"part 'huge' is 46 m across.*is the mesh in mm"):
+        cell.spawn_part("huge", _bar([46.0, 1.0, 1.0]), np.eye(4))
+    flat = trimesh.Trimesh([[0, 0, 0], [0.02, 0, 0], [0, 0.02, 0], [0.02, 0.02, 0]], [[0, 1, 2], [1, 3, 2]],
+                           process=False)
+    with pytest.raises(ValueError, match="part 'flat' has zero volume"):
+        cell.spawn_part("flat", flat, np.eye(4))
+    assert cell.part_ids() == []
+    server = CommandServer(cell)
+    T = cell.ee_pose("left")
+    T[:3, 3] = [10.0, 0.0, 0.5]
+    with pytest.raises(ValueError, match=r"10 m from the left arm's base, beyond its reach.*unreachable"):
+        server.handle({"op": "plan_move", "arm": "left", "pose": T.tolist()})
+    T[:3, 3] = [0.0, 0.0, 1.4]  # inside the crude bound, out of the arm's reach: the IK's miss says so
+    with pytest.raises(ValueError, match=r"unreachable for the left arm: the best joint solution ends \d+ mm"):
+        server.handle({"op": "plan_move", "arm": "left", "pose": T.tolist()})
+    T[:3, 3] = [0.45, 0.25, 0.25]
+    out = server.handle({"op": "plan_move", "arm": "left", "pose": T.tolist()})
+    assert len(out["positions"]) == 1
