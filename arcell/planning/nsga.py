@@ -328,23 +328,29 @@ def optimise(sp: SequenceProblem, params: GAParams | None = None, warm_start: li
     pop = params.pop_size or n
     pop = max(pop, 4)
     seeds = seeds_from(warm_start or [], sp)
-    children = np.random.SeedSequence(params.seed).spawn(params.iterations)
+    # a warm start cannot do worse: its runs are pooled with one cold run of the same length and with the
+    # seeds themselves, so the result's front weakly dominates each of them (and the previous plan)
+    runs = params.iterations + (1 if seeds else 0)
+    children = np.random.SeedSequence(params.seed).spawn(runs)
     finals, histories = [], []
     problem = SequencePymooProblem(sp, params.objective)
     for it, child in enumerate(children):
         rng_seed = int(child.generate_state(1)[0])
+        run_seeds = seeds if it < params.iterations else None  # the last run of a warm start is cold
         if params.engine == "fast":
             def on_generation(g, it=it):
                 if progress:
-                    progress(it + g / params.generations, params.iterations)
+                    progress(it + g / params.generations, runs)
 
-            X, rows = _run_fast(sp, params, pop, seeds, np.random.default_rng(rng_seed), on_generation)
+            X, rows = _run_fast(sp, params, pop, run_seeds, np.random.default_rng(rng_seed), on_generation)
         else:
-            X, rows = _run_pymoo(sp, params, pop, seeds, problem, rng_seed)
+            X, rows = _run_pymoo(sp, params, pop, run_seeds, problem, rng_seed)
         finals.append(X)
         histories.append(rows)
         if progress:
-            progress(it + 1, params.iterations)
+            progress(it + 1, runs)
+    if seeds:
+        finals.append(encode(np.asarray([o for o, _ in seeds]), np.asarray([d for _, d in seeds])))
     t_opt = time.perf_counter()
 
     X, ev = _solutions(sp, np.concatenate(finals))

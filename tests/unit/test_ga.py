@@ -175,3 +175,21 @@ def test_params_validation():
         GAParams(objective="D")
     with pytest.raises(ValueError):
         GAParams(mutation_rate=-1.0)
+
+
+@pytest.mark.parametrize("engine", ["fast", "pymoo"])
+def test_a_warm_start_cannot_do_worse_than_its_seeds_or_a_cold_run(engine):
+    """A short warm-started replan of belt_drive (its seeds: a short cold plan's Pareto set) pools its runs with
+    one cold run and the seeds themselves, so every earlier Pareto point is weakly dominated by a new one, and
+    the best A + C is at least the earlier best's. Exact: the same product evaluates the same sequences alike."""
+    from arcell.planning.relations import extract_relations
+    from arcell.products import load_product
+
+    sp = SequenceProblem.from_relations(extract_relations(load_product("belt_drive")))
+    cold = optimise(sp, GAParams(generations=40, iterations=2, seed=1, engine=engine))
+    warm = optimise(sp, GAParams(generations=2, iterations=1, seed=5, engine=engine), warm_start=cold.pareto)
+    pts = [(s.A, s.C) for s in warm.pareto]
+    for s in cold.pareto:
+        assert any(a >= s.A and c >= s.C for a, c in pts), (s.A, s.C, pts)
+    assert warm.best.A + warm.best.C >= cold.best.A + cold.best.C
+    assert warm.best.feasible or not cold.best.feasible
