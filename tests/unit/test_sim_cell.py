@@ -303,7 +303,7 @@ def test_limits_are_enforced_at_the_entry_points(cell):
     arm = cell.arms["left"]
     names = arm.joint_names
     q_before = cell.arm_positions("left")
-    for bad in (100.0, 1e30, float(arm.upper[5]) + 0.07):  # 0.07 rad past joint6's 3.7525 (the issue's 3.82)
+    for bad in (100.0, 1e30, float(arm.upper[5]) + 0.07):  # 0.07 rad past joint6's URDF limit (3.8223)
         with pytest.raises(ValueError, match=r"joint 'left_panda_joint6' target .* outside its URDF limits"):
             cell.follow_trajectory("left", [names[5]], [[bad]], [1.0])
     with pytest.raises(ValueError, match=r"left_panda_joint1.*outside its URDF limits"):
