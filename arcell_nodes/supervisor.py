@@ -19,7 +19,9 @@ from arcell.supervision import NodeSpec, Supervisor, SupervisorParams
 
 PARAMS_CLASS = SupervisorParams
 PING_RESEND_S = 1.0  # a request sent before the new server matched is lost: ask again
-DISCOVERY_SETTLE_S = 1.0  # a fresh participant has seen the live graph after about this long
+DISCOVERY_SETTLE_S = 1.0  # a fresh participant has seen the live graph after about this long on a quiet machine
+DISCOVERY_STABLE_S = 0.5  # ... and the node names it sees must then stay the same this long
+DISCOVERY_MAX_S = 4.0  # on a loaded machine (load 15 on 2 cores) discovery took over 1 s: wait up to this
 
 
 class GraphProbe:
@@ -104,10 +106,7 @@ class GraphProbe:
         Readiness goes by node name, so a second live instance would make the new one look ready.
         Stale entries of a killed instance do not count: only a node that answers is live.
         """
-        settle = DISCOVERY_SETTLE_S - (time.monotonic() - self._created)
-        if settle > 0:
-            time.sleep(settle)
-        if spec.name not in {n for n, ns in self.node.get_node_names_and_namespaces() if ns == "/"}:
+        if spec.name not in self._settled_names():
             return None
         with self._lock:
             client = self._clients.get(spec.name)
@@ -124,6 +123,26 @@ class GraphProbe:
                     f"{self._context.get_domain_id()} (another cell or a left-over process?)")
         fut.cancel()
         return None
+
+    def _settled_names(self) -> set[str]:
+        """Node names in the graph once discovery has settled: at least DISCOVERY_SETTLE_S after this probe
+        joined, then unchanged for DISCOVERY_STABLE_S; an empty graph is waited on up to DISCOVERY_MAX_S
+        (a loaded machine may not have announced the live nodes yet)."""
+        def names() -> set[str]:
+            return {n for n, ns in self.node.get_node_names_and_namespaces() if ns == "/" and n != self.node.get_name()}
+
+        settle = DISCOVERY_SETTLE_S - (time.monotonic() - self._created)
+        if settle > 0:
+            time.sleep(settle)
+        seen, since = names(), time.monotonic()
+        while time.monotonic() - self._created < DISCOVERY_MAX_S:
+            if seen and time.monotonic() - since >= DISCOVERY_STABLE_S:
+                break
+            time.sleep(0.1)
+            now = names()
+            if now != seen:
+                seen, since = now, time.monotonic()
+        return seen
 
     def heartbeat(self, spec: NodeSpec) -> float | None:
         """Monotonic time ``spec``'s node last answered ``~/list_parameters``; pings about once a second."""
