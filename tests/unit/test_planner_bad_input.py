@@ -5,49 +5,26 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
 import pytest
 import trimesh
 import yaml
 
 from arcell.planning.planner import SequencePlanner, SequencePlannerParams
 from arcell.products import load_product, save_product
+from tests.unit.test_fuzz import _edit
 
 
 def _break(folder, problem: str) -> None:
-    """Damage a saved motor_plate_bolts folder in one way."""
+    """Damage a saved motor_plate_bolts folder in one way (the fuzz test's damage, plus a Latin-1 STL)."""
     spec = yaml.safe_load((folder / "product.yaml").read_text())
     mesh = folder / "meshes" / "plate.stl"
-    if problem == "missing mesh":
-        mesh.unlink()
-    elif problem == "corrupt mesh":
-        mesh.write_bytes(b"solid garbage\n not a mesh \x00\x01")
-    elif problem == "not watertight":  # a hole too large to close without guessing the shape
-        m = trimesh.load(str(mesh))
-        trimesh.Trimesh(m.vertices, m.faces[: len(m.faces) // 2], process=False).export(str(mesh))
-    elif problem == "NaN vertices":
-        m = trimesh.load(str(mesh))
-        v = np.asarray(m.vertices).copy()
-        v[0, 0] = np.nan
-        (folder / "meshes" / "plate.obj").write_text(
-            "".join(f"v {a} {b} {c}\n" for a, b, c in v) + "".join(f"f {i + 1} {j + 1} {k + 1}\n" for i, j, k in m.faces))
-        spec["parts"][1]["mesh"] = "meshes/plate.obj"
-    elif problem == "zero parts":
-        spec["parts"] = []
-    elif problem == "one part":
-        spec["parts"] = spec["parts"][1:2]
-        spec.pop("truth", None)
-    elif problem == "binary STL with a Latin-1 header":
+    if problem == "binary STL with a Latin-1 header":
         m = trimesh.load(str(mesh))
         raw = trimesh.exchange.stl.export_stl(m)
         head = b"solid caf\xe9 \xff"  # over the 80-byte header: needs charset_normalizer in trimesh
         mesh.write_bytes(head + raw[len(head):])
-    elif problem == "duplicate ids":
-        spec["parts"][1]["id"] = "motor"
-    elif problem == "interpenetrating":
-        spec["parts"][1]["pose"][2][3] = -20.0  # the plate sunk deep into the motor
-    elif problem == "unknown units":
-        spec["units"] = "inch"
+    else:
+        spec = _edit(spec, folder, problem)
     (folder / "product.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
 
 
