@@ -15,7 +15,7 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 
 def test_collect_records_a_bag_and_reports_bad_objects(tmp_path):
-    from arcell.recording.bag import ReadReport, read_bag
+    from arcell.recording.bag import ReadReport, read_bag, typestore
 
     bag = tmp_path / "collect"
     r = subprocess.run([sys.executable, "-m", "arcell.cli.main", "collect", "--objects", "C-B,P-A",
@@ -31,12 +31,22 @@ def test_collect_records_a_bag_and_reports_bad_objects(tmp_path):
     assert summary["counts"]["objects_without_annotations"] == 1
     report = ReadReport()
     counts: dict[str, int] = {}
+    finals, live = [], 0  # per object one final progress status (its 'stopped' reason), live ones meanwhile
+    ts = typestore()
     for m in read_bag(bag, report):
         counts[m.topic] = counts.get(m.topic, 0) + 1
+        if m.topic == "/recording/progress":
+            for st in ts.deserialize_cdr(m.data, m.msgtype).status:
+                stopped = {kv.key: kv.value for kv in st.values}.get("stopped", "")
+                if stopped:
+                    finals.append(stopped)
+                else:
+                    live += 1
     assert report.closed and report.skipped == 0
     assert counts["/cell/hand_eye/image_raw"] == summary["frames"] == summary["published"]
     for t in ("/cell/hand_eye/camera_info", "/perception/annotations", "/cell/joint_states"):
         assert counts[t] == summary["frames"], t
-    assert counts["/recording/progress"] == 2
+    assert finals == [cb["stopped"], pa["stopped"]]  # one final status per object, in order
+    assert live >= 1 and counts["/recording/progress"] == 2 + live  # the live coverage the dashboard shows
     assert summary["dataset_counts"]["images"] == cb["kept"] == cb["frames"] == 8  # 2 viewpoints x 4 sectors
     assert 4 <= pa["frames"] <= 6  # given up after 4 misses; up to one frame per render worker in flight
