@@ -680,8 +680,7 @@ class Cell:
             raise ValueError(f"rgba must be 4 numbers in [0, 1], got {rgba}")
         if texture is not None and not Path(texture).is_file():
             raise ValueError(f"texture file not found: {texture}")
-        volume = abs(m.volume) if m.is_watertight else abs(m.convex_hull.volume)
-        com = np.asarray(m.center_mass if (m.is_watertight and abs(m.volume) > 1e-12) else m.convex_hull.centroid)
+        volume, com = _volume_and_com(m)
         if mass is None:
             mass = max(1e-3, volume * self.params.part_density)
         if not (math.isfinite(float(mass)) and mass > 0):
@@ -1039,6 +1038,23 @@ class Cell:
             self.client.disconnect()
         except Exception:  # already gone
             pass
+
+
+def _volume_and_com(m: trimesh.Trimesh) -> tuple[float, np.ndarray]:
+    """(volume m^3, centre of mass (3,)) of a part mesh: its own if watertight, else its convex hull's.
+
+    A flat mesh (a marker's printed cells, a sheet) encloses nothing: volume 0 at its centroid. Its
+    convex hull is flat too, and trimesh would divide by that zero volume (a RuntimeWarning).
+    """
+    v = np.asarray(m.vertices, np.float64)
+    extent = float(np.ptp(v, axis=0).max()) if len(v) else 0.0
+    flat = len(v) < 4 or np.linalg.svd(v - v.mean(axis=0), compute_uv=False)[-1] <= 1e-9 * max(extent, 1e-12) * len(v) ** 0.5
+    if flat:
+        return 0.0, np.asarray(m.centroid if len(m.faces) else v.mean(axis=0), np.float64)
+    if m.is_watertight and abs(m.volume) > 1e-12:
+        return abs(float(m.volume)), np.asarray(m.center_mass, np.float64)
+    hull = m.convex_hull
+    return abs(float(hull.volume)), np.asarray(hull.centroid, np.float64)
 
 
 def _obj_cache(mesh: trimesh.Trimesh) -> str:

@@ -149,6 +149,18 @@ def test_spawn_rejects_bad_meshes_ids_and_poses(cell, tmp_path):
         cell.remove_part("a")
 
 
+def test_a_flat_fixed_mesh_spawns_without_a_numpy_warning(cell):
+    """A marker's printed cells are a flat sheet: no volume, so no division by it (was a RuntimeWarning)."""
+    import warnings
+
+    sheet = trimesh.Trimesh([[0, 0, 0], [0.02, 0, 0], [0.02, 0.02, 0], [0, 0.02, 0]], [[0, 1, 2], [0, 2, 3]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cell.spawn_part("sheet", sheet, _up(np.eye(4), 0.1), fixed=True)
+        cell.spawn_part("cube", _bar([0.02] * 3), _up(np.eye(4), 0.3))
+    assert cell.part_ids() == ["sheet", "cube"]
+
+
 def test_ik_reaches_a_pose_and_the_arm_moves_there(cell):
     T = cell.ee_pose("right")
     T[:3, 3] = [0.45, -0.25, 0.25]
