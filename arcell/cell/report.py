@@ -13,6 +13,17 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 REPORT_VERSION = 1
+# The precision the cell measures: 0.01 mm, 0.01 deg, 0.1 s. report.json, report.html and the console
+# give no more digits than that (the raw figures stay in the records while the run goes on).
+MM_DIGITS, DEG_DIGITS, S_DIGITS = 2, 2, 1
+_STEP_DIGITS = {"position_error_mm": MM_DIGITS, "angle_error_deg": DEG_DIGITS, "step_position_error_mm": MM_DIGITS,
+                "step_angle_error_deg": DEG_DIGITS, "detection_error_mm": MM_DIGITS, "duration_s": S_DIGITS,
+                "peak_contact_force_n": 2}
+
+
+def rnd(v, digits: int):
+    """``v`` rounded to ``digits`` (None stays None)."""
+    return None if v is None else round(float(v), digits)
 
 
 @dataclass
@@ -88,16 +99,26 @@ class RunReport:
             "arm_built": sum(1 for s in ok if s.method == "arm"),
             "scripted": sum(1 for s in self.steps if s.method != "arm"),
             "shortcuts": dict(sorted(kinds.items())),
-            "max_position_error_mm": max(errs) if errs else None,
-            "max_angle_error_deg": max(angs) if angs else None,
-            "total_s": round(self.phases.get("total", sum(self.phases.values())), 2),  # "total": the whole run
+            "max_position_error_mm": rnd(max(errs), MM_DIGITS) if errs else None,
+            "max_angle_error_deg": rnd(max(angs), DEG_DIGITS) if angs else None,
+            "total_s": rnd(self.phases.get("total", sum(self.phases.values())), S_DIGITS),  # "total": the whole run
         }
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
+        for st in d["steps"]:
+            for k, digits in _STEP_DIGITS.items():
+                st[k] = rnd(st[k], digits)
+        d["phases"] = {k: rnd(v, S_DIGITS) for k, v in d["phases"].items()}
+        for f in d["faults"]:
+            f["at_s"], f["recovery_s"] = rnd(f["at_s"], S_DIGITS), rnd(f["recovery_s"], 2)
         d["version"] = REPORT_VERSION
         d["summary"] = self.summary()
         return d
+
+
+def _fmt(v, digits: int) -> str:
+    return "?" if v is None else f"{v:.{digits}f}"
 
 
 def _img_tag(run_dir: Path, name: str | None, width: int = 320) -> str:
@@ -171,7 +192,7 @@ def write(report: RunReport, run_dir: str | Path) -> tuple[Path, Path]:
             plan=st.plan, note=html.escape(st.note), img=_img_tag(run_dir, st.frame, 200))
         for st in report.steps
     )
-    phase_rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{v:.2f}</td></tr>" for k, v in report.phases.items())
+    phase_rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{v:.1f}</td></tr>" for k, v in report.phases.items())
     fault_rows = "".join(
         f"<tr><td>{html.escape(f.node)}</td><td>{f.signal}</td><td>{f.at_s:.1f}</td><td>{f.recovered}</td>"
         f"<td>{'' if f.recovery_s is None else f'{f.recovery_s:.2f}'}</td></tr>" for f in report.faults
@@ -186,7 +207,8 @@ figure{{display:inline-block;margin:0.5em}}</style></head><body>
 <h1>arcell run report: {html.escape(report.product)}</h1>
 <p>started {html.escape(report.started)}; {s['succeeded']}/{s['steps']} steps reached their pose;
 <b>{s['arm_built']} built by the arms under physics, {s['scripted']} used simulator shortcuts (listed per step)</b>;
-max position error {s['max_position_error_mm']} mm, max angle error {s['max_angle_error_deg']} deg;
+max position error {_fmt(s['max_position_error_mm'], MM_DIGITS)} mm, max angle error
+{_fmt(s['max_angle_error_deg'], DEG_DIGITS)} deg;
 total {s['total_s']} s; overall {'SUCCESS' if report.success else 'FAILED'}; bag {html.escape(str(report.bag))}</p>
 <h2>Steps</h2><table><tr><th>#</th><th>part</th><th>direction</th><th>arm</th><th>fixed / posture</th>
 <th>at pose</th><th>method / shortcuts</th><th>pos err mm</th><th>ang err deg</th><th>peak contact N</th><th>plan</th>
