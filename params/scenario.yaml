@@ -6,14 +6,16 @@ scenario:
     clock_rate_hz: 25.0        # /clock per sim second (100 flat out floods every client)
     plan_timeout_s: 180.0
     detector_budget_s: 240.0   # tray detector training budget when none is cached for the product
-    detector_cache: cache/detectors
+    detector_cache: ~/.cache/arcell/detectors  # once per machine: shared by every checkout and run
+    detector_nice: 5           # the training process yields the CPU to collection and planning
     use_detector: true
     chaos_first_after_s: 3.0
     chaos_interval_s: 8.0
     collect: true              # short collection of the product's distinct parts on the rotating stage (radar charts)
     collect_max_parts: 40      # distinct parts collected (identical meshes once): all of belt_drive's 25
     collect_budget_s: 180.0    # no further part is started after this many seconds
-    collect_cache: cache/collections
+    collect_cache: ~/.cache/arcell/collections
+    idle_cell: true            # the cell at wall-clock pace, cameras off, while the scenario does not use it
     record_topics:
       - /clock
       - /cell/joint_states

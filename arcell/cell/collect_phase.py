@@ -103,7 +103,7 @@ def collect_product(product, cache_dir: str | Path, out_dir: str | Path | None =
     budget_s : wall seconds after which no further part is started (those are listed as skipped)
     out_dir : the charts are copied to ``out_dir/collection/``; the summary's ``charts`` are then
         relative to ``out_dir`` (else to the cache folder)
-    progress : called with each part's dict as it is done
+    progress : called with each part's dict as it is done, with ``k`` (parts done) and ``n`` (parts chosen)
     """
     t0 = time.monotonic()
     if isinstance(product, str):
@@ -116,7 +116,7 @@ def collect_product(product, cache_dir: str | Path, out_dir: str | Path | None =
     firsts, same = distinct_parts(product)
     chosen, over_cap = firsts[:max_parts], firsts[max_parts:]
     key = cache_key(product, chosen, params, max_frames, cell_params)
-    folder = Path(cache_dir) / f"{file_stem(product.name, keep='-_', limit=40)}_{key}"
+    folder = Path(cache_dir).expanduser() / f"{file_stem(product.name, keep='-_', limit=40)}_{key}"
     summary = _load_cached(folder)
     if summary is not None:
         summary["cached"] = True
@@ -196,7 +196,7 @@ def _collect_into(tmp: Path, product, chosen, over_cap, same, params, max_frames
                  "stopped": rep.stopped, "seconds": round(time.monotonic() - t1, 2), "histogram": rep.histogram}
             parts.append(d)
             if progress is not None:
-                progress(d)
+                progress({**d, "k": len(parts) + len(budget_cut), "n": len(chosen)})
         counts = dict(col.counts)
     wall = time.monotonic() - t0
     frames = sum(p["frames"] for p in parts)

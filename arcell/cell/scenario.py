@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -40,6 +41,7 @@ import numpy as np
 from arcell.cell import report as rpt
 from arcell.cell.executor import CellPort, ExecParams, Executor
 from arcell.cell.graph import GraphLink, LinkError
+from arcell.cell.progress import PROGRESS_FILE, Progress, eta, fmt_duration
 from arcell.cell.sequence import executable_order
 from arcell.params import PARAMS_DIR, doc, load
 from arcell.supervision.spec import default_run_dir
@@ -75,7 +77,10 @@ class ScenarioParams:
                                "messages per wall second that every client must take in", default=25.0)
     plan_timeout_s: float = doc("longest wait for the planners' latched plans", default=180.0)
     detector_budget_s: float = doc("training budget of the tray detector when none is cached", default=240.0)
-    detector_cache: str = doc("folder of cached tray detectors (keyed by product content)", default="cache/detectors")
+    detector_cache: str = doc("folder of cached tray detectors (keyed by product content; ~ is the home folder)",
+                              default="~/.cache/arcell/detectors")
+    detector_nice: int = doc("CPU niceness of the tray detector's training process (it trains while the run goes "
+                             "on: collection and planning come first)", default=5)
     use_detector: bool = doc("locate tray parts with the detector (false: nominal slot poses)", default=True)
     record_topics: list[str] = doc("topics the run's bag records", default_factory=lambda: [
         "/clock", "/cell/joint_states", "/cell/part_ids", "/cell/ground_truth/part_poses",
@@ -87,7 +92,11 @@ class ScenarioParams:
                         "(COCO set + coverage radar charts; cached per product)", default=True)
     collect_max_parts: int = doc("distinct parts (identical meshes count once) the collection covers", default=40)
     collect_budget_s: float = doc("wall seconds after which the collection starts no further part", default=180.0)
-    collect_cache: str = doc("folder of cached collections (keyed by product content)", default="cache/collections")
+    collect_cache: str = doc("folder of cached collections (keyed by product content; ~ is the home folder)",
+                             default="~/.cache/arcell/collections")
+    idle_cell: bool = doc("while the scenario does not use the cell (bring-up, collection, training, report) it "
+                          "runs at wall-clock pace with its cameras off: flat out it burns a core and fills the bag",
+                          default=True)
 
 
 def load_params(args) -> ScenarioParams:
@@ -114,26 +123,45 @@ def prepare(name: str, specs, args):
     extra = {
         "sequence_planner": ["-p", f"product:={spec.product}"],
         "recorder": ["-p", f"output:={run_dir / 'bag'}", "-p", f"topics:={_ros_list(P.record_topics)}"],
-        "cell_sim": ["-p", f"camera_rate_hz:={P.camera_rate_hz}", "-p", f"real_time:={str(P.real_time).lower()}",
+        "cell_sim": ["-p", f"camera_rate_hz:={0.0 if P.idle_cell else P.camera_rate_hz}",
+                     "-p", f"real_time:={str(P.idle_cell or P.real_time).lower()}",
                      "-p", f"clock_rate_hz:={P.clock_rate_hz}"],
     }
     return [dataclasses.replace(s, ros_args=(*s.ros_args, *extra.get(s.name, ()))) for s in specs]
 
 
 class _Phases:
-    def __init__(self, report: rpt.RunReport):
+    """Each phase: announced, timed into the report (0.1 s), with progress lines and a heartbeat meanwhile."""
+
+    def __init__(self, report: rpt.RunReport, progress: Progress):
         self.report = report
+        self.progress = progress
 
     @contextmanager
-    def __call__(self, name: str):
+    def __call__(self, name: str, what: str = ""):
         t0 = time.monotonic()
-        print(f"arcell up: [{name}] ...", flush=True)
         try:
-            yield
+            with self.progress.phase(name, what):
+                yield
         finally:
             dt = time.monotonic() - t0
-            self.report.phases[name] = round(self.report.phases.get(name, 0.0) + dt, 3)
-            print(f"arcell up: [{name}] {dt:.1f} s", flush=True)
+            self.report.phases[name] = round(self.report.phases.get(name, 0.0) + dt, 1)
+
+
+def _cell_pace(link, P, busy: bool, progress: Progress) -> None:
+    """Assembling: the scenario's pace and camera rate; otherwise (idle_cell) wall-clock pace, cameras off."""
+    if not P.idle_cell:
+        return
+    values = ({"real_time": P.real_time, "camera_rate_hz": P.camera_rate_hz} if busy
+              else {"real_time": True, "camera_rate_hz": 0.0})
+    try:
+        rejected = link.set_params("cell_sim", timeout=10.0, **values)
+    except Exception as exc:  # noqa: BLE001 - a cell at the wrong pace is slower, not wrong
+        rejected = [str(exc)]
+    if rejected:
+        log.warning("cell_sim pace %s not set: %s", values, rejected)
+    else:
+        progress.status(f"cell {'assembling' if busy else 'idle'}: {values}")
 
 
 def _export(product_name: str, folder: Path):
@@ -189,11 +217,20 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
     spec, P = spec_for(name), load_params(args)
     run_dir = Path(args.run_dir)
     report = rpt.RunReport(product=spec.product, started=datetime.now(timezone.utc).isoformat(timespec="seconds"))
-    phase = _Phases(report)
+    progress = getattr(args, "progress", None)
+    own_progress = progress is None
+    if own_progress:
+        progress = Progress(run_dir / PROGRESS_FILE).start()
+    phase = _Phases(report, progress)
     chaos = None
+    job = watch = None
     rc = EXIT_ABORTED
     t_run = time.monotonic()
     try:
+        _cell_pace(link, P, False, progress)
+        # the tray detector trains (first run only) in a child process while collection and planning go on
+        job = _start_detector(spec.product, report, run_dir, P, progress) if P.use_detector else None
+        watch = _DetectorWatch(job, progress).start()
         with phase("record"):
             try:
                 ok, msg = link.trigger("/recorder/start")
@@ -203,23 +240,25 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
             if not ok:
                 report.notes.append(f"recorder did not start: {msg}")
         if P.collect:
-            with phase("collect"):
-                _collect(spec.product, report, run_dir, P, supervisor)
-        with phase("plan"):
+            with phase("collect", "the product's distinct parts on the rotating stage"):
+                _collect(spec.product, report, run_dir, P, supervisor, progress)
+        with phase("plan", "waiting for the sequence planner's plan"):
             plan = _wait_for(lambda: next((p for p in reversed(link.assembly_plans) if p.get("product") == spec.product),
                                           None), P.plan_timeout_s)
             if plan is None:
                 raise LinkError(f"no assembly plan for {spec.product} within {P.plan_timeout_s:.0f} s")
             report.plans["initial"] = plan
+            progress.status("waiting for the jig planner's fixing plan")
             node_fix = _wait_for(lambda: next((f for f in reversed(link.fixing_plans)
                                                if f.get("sequence") == plan["order"]), None), 60.0)
             report.fixing_plans["jig_planner_node_initial"] = node_fix
             product, meshes = _export(spec.product, run_dir / "product")
+            progress.status("repairing the order for one jig and planning its fixing (Algorithm 1)")
             order, dirs, info, fixing = _execution_plan(product, plan, [])
             report.plans["executed_initial"] = {"order": order, "directions": dirs, **info}
             report.fixing_plans["initial"] = fixing
-        with phase("perception"):
-            ckpt = _setup_detector(product, report, P) if P.use_detector else None
+        with phase("perception", "the tray detector"):
+            ckpt = _setup_detector(job, report, progress, supervisor) if P.use_detector else None
         frames = _FrameGrabber(link, run_dir)
         ex_ref: list = []
         ex = Executor(port, product, meshes, ExecParams(), locate=_Locator(link, report, ckpt, ex_ref), frame=frames.grab)
@@ -230,10 +269,14 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
             targets = [t for t in ("detector", "sequence_planner") if t in supervisor.nodes]
             chaos = Chaos(supervisor, targets, first_after_s=P.chaos_first_after_s,
                           interval_s=P.chaos_interval_s).start()
-        with phase("execute"):
+        _cell_pace(link, P, True, progress)
+        with phase("execute", f"{len(order)} steps"):
             steps = list(zip(order, dirs))
             fix_steps = fixing["steps"]
+            t_exec = time.monotonic()
+            progress.status(f"step 1/{len(steps)} {order[0]}: the base part onto the jig")
             report.steps.append(ex.start(order[0], fix_steps[0]))
+            _say_step(progress, report.steps[-1], 1, len(steps), t_exec)
             swap_at = _swap_step(spec, [p for p, _ in steps])
             k, label = 1, "initial"
             while k < len(steps):
@@ -241,21 +284,23 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
                     raise _Interrupted(f"interrupted (SIGINT/SIGTERM) before step {k + 1}")
                 if swap_at is not None and k == swap_at:
                     with phase("surprise_replan"):
-                        new = _surprise(link, spec, ex, report, run_dir, [s[0] for s in steps[:k]], P)
+                        new = _surprise(link, spec, ex, report, run_dir, [s[0] for s in steps[:k]], P,
+                                        progress=progress)
                     if new is not None:
                         product, steps, fix_steps = new
                         label = "after_surprise"
                     swap_at = None
                 part, d = steps[k]
                 fstep = fix_steps[k - 1] if k - 1 < len(fix_steps) else None
+                progress.status(f"step {k + 1}/{len(steps)} {part} {d}: in progress")
                 rec = ex.step(k, part, d, fstep, plan=label)
                 report.steps.append(rec)
-                print(f"arcell up: step {k + 1}/{len(steps)} {part} {d}: {'ok' if rec.success else 'FAILED'} [{rec.method}] "
-                      f"({rec.position_error_mm or 0:.2f} mm, {rec.angle_error_deg or 0:.2f} deg) {rec.note}", flush=True)
+                _say_step(progress, rec, k + 1, len(steps), t_exec)
                 k += 1
-        with phase("verify"):
+        _cell_pace(link, P, False, progress)
+        with phase("verify", "every part's pose at the end"):
             final = ex.final_errors()
-            report.detection["final_errors"] = {p: [round(e, 3), round(a, 3)] for p, (e, a) in final.items()}
+            report.detection["final_errors"] = {p: [round(e, 2), round(a, 2)] for p, (e, a) in final.items()}
             bad = [p for p, (e, a) in final.items() if e > ex.p.tolerance_mm or a > ex.p.tolerance_deg]
             for st in report.steps:  # what counts is where the part is at the end
                 if st.part in final:
@@ -269,26 +314,51 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
         rc = EXIT_OK if report.success else EXIT_STEPS_FAILED
     except (LinkError, ValueError, KeyError, _Interrupted) as exc:
         report.notes.append(f"run aborted: {type(exc).__name__}: {exc}")
-        print(f"arcell up: run aborted: {exc}", flush=True)
+        progress.note(f"run aborted: {exc}")
     finally:
-        if chaos is not None:
-            chaos.done.wait(timeout=60.0)
-            chaos.cancel()
-        try:
-            link.trigger("/recorder/stop", timeout=30.0)
-        except Exception as exc:  # noqa: BLE001 - the report must still be written
-            report.notes.append(f"recorder stop failed: {exc}")
-        link.close()
-        report.phases["total"] = round(time.monotonic() - t_run, 3)
-        _faults(supervisor, report)
-        _bag_check(report)
-        _plots(report, run_dir)
-        j, h = rpt.write(report, run_dir)
+        if watch is not None:
+            watch.stop()
+        if job is not None:
+            job.cancel()  # a run that ended early: no half-trained detector goes on in the background
+        with phase("report", "stopping the recorder, reading the bag back, writing the report"):
+            if chaos is not None:
+                progress.status("waiting for the chaos kills to recover")
+                chaos.done.wait(timeout=60.0)
+                chaos.cancel()
+            progress.status("stopping the recorder")
+            try:
+                link.trigger("/recorder/stop", timeout=30.0)
+            except Exception as exc:  # noqa: BLE001 - the report must still be written
+                report.notes.append(f"recorder stop failed: {exc}")
+            link.close()
+            _faults(supervisor, report)
+            progress.status("reading the bag back")
+            _bag_check(report)
+            progress.status("writing the report")
+            _plots(report, run_dir)
+            report.phases["total"] = round(time.monotonic() - t_run, 1)
+            j, h = rpt.write(report, run_dir)
         s = report.summary()
-        print(f"arcell up: {s['succeeded']}/{s['steps']} steps at their pose ({s['arm_built']} built by the arms, "
-              f"{s['scripted']} with simulator shortcuts: {s['shortcuts']}), max error {s['max_position_error_mm']} mm / "
-              f"{s['max_angle_error_deg']} deg; report {h}", flush=True)
+        progress.note(f"{s['succeeded']}/{s['steps']} steps at their pose ({s['arm_built']} built by the arms, "
+                      f"{s['scripted']} with simulator shortcuts: {s['shortcuts']}), max error "
+                      f"{_num(s['max_position_error_mm'])} mm / {_num(s['max_angle_error_deg'])} deg; "
+                      f"{s['total_s']} s in all; report {h}", phase="report")
+        if own_progress:
+            progress.close()
     return rc
+
+
+def _num(v) -> str:
+    return "?" if v is None else f"{v:.2f}"
+
+
+def _say_step(progress: Progress, rec, k: int, n: int, t0: float) -> None:
+    """'step k/n part dir: ok [arm] (0.12 mm, 0.05 deg), 12.3 s; ETA m:ss' on the console and in progress.jsonl."""
+    left = eta(k, n, time.monotonic() - t0)
+    progress.update(f"step {k}/{n} {rec.part} {rec.direction}: {'ok' if rec.success else 'FAILED'} [{rec.method}] "
+                    f"({_num(rec.position_error_mm)} mm, {_num(rec.angle_error_deg)} deg) in {rec.duration_s:.1f} s"
+                    f"{'; ETA ' + fmt_duration(left) if k < n else ''}{'; ' + rec.note if rec.note else ''}",
+                    step=k, steps=n, part=rec.part, success=rec.success, eta_s=None if left is None else round(left, 1))
 
 
 class _Interrupted(Exception):
@@ -323,7 +393,8 @@ def _swap_step(spec: ScenarioSpec, order: list[str]) -> int | None:
     return max(1, min(int(round(spec.swap_after * len(order))), latest))
 
 
-def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run_dir: Path, placed: list[str], P):
+def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run_dir: Path, placed: list[str], P,
+              progress: Progress | None = None):
     """Swap a not-yet-placed part for its variant; replan through the nodes; the rest of the steps."""
 
     for variant in spec.swaps:
@@ -338,6 +409,8 @@ def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run
     plan, asked, rejected = None, False, []
     replan_called, replan_msg = False, None
     t_end = time.monotonic() + P.plan_timeout_s
+    if progress is not None:
+        progress.status(f"the surprise part {changed} of {variant}: waiting for the planner's new plan")
     # the planner may be down (restarting after a crash) and a restarted one starts with its old product:
     # set the parameter until a plan for the variant arrives
     while plan is None and time.monotonic() < t_end:
@@ -373,10 +446,11 @@ def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run
     report.fixing_plans["jig_planner_node_after_surprise"] = node_fix
     report.fixing_plans["after_surprise"] = fixing
     report.surprise = {"variant": variant, "swapped_parts": changed, "after_step": len(placed),
-                       "replan_s": round(t_plan, 3), "fixing_plan_s": round(t_fix, 3),
+                       "replan_s": round(t_plan, 2), "fixing_plan_s": round(t_fix, 2),
                        "planner_timing_s": plan.get("timing_s"), "placed_kept": placed,
                        "replan_service": replan_msg if replan_called else "not answered (the parameter's watch replanned)"}
-    print(f"arcell up: surprise part: {changed} of {variant}; replanned in {t_plan:.2f} s", flush=True)
+    if progress is not None:
+        progress.note(f"surprise part: {changed} of {variant}; replanned in {t_plan:.1f} s")
     return product, list(zip(order, dirs)), fixing["steps"]
 
 
@@ -443,24 +517,35 @@ class _Locator:
         else:
             self.errors.append(float(np.linalg.norm(np.asarray(xy) - T_tray[:2, 3]) * 1000))
         self.report.detection.update(located=len(self.errors), missed=self.misses,
-                                     mean_error_mm=round(float(np.mean(self.errors)), 3) if self.errors else None,
-                                     max_error_mm=round(float(np.max(self.errors)), 3) if self.errors else None)
+                                     mean_error_mm=round(float(np.mean(self.errors)), 2) if self.errors else None,
+                                     max_error_mm=round(float(np.max(self.errors)), 2) if self.errors else None)
         return xy, info
 
 
-def _collect(product: str, report: rpt.RunReport, run_dir: Path, P, supervisor) -> None:
+def _collect(product: str, report: rpt.RunReport, run_dir: Path, P, supervisor,
+             progress: Progress | None = None) -> None:
     """The collection phase (arcell.cell.collect_phase): a failure is a note, never the end of the run."""
     from arcell.cell.collect_phase import collect_product
 
-    def progress(d):
-        print(f"arcell up: collected {d['part']}: {d['kept']} kept of {d['frames']} frames, "
-              f"coverage {100 * d['coverage']:.0f} %", flush=True)
+    progress = progress or Progress(heartbeat_s=0)
+
+    t0 = time.monotonic()
+    progress.status("collecting the first part (or reading the cache)")
+
+    def on_part(d):
+        k, n = d.get("k", 0), d.get("n", 0)
+        left = eta(k, n, time.monotonic() - t0)
+        progress.update(f"part {k}/{n} {d['part']}: {d['kept']} kept of {d['frames']} frames, coverage "
+                        f"{100 * d['coverage']:.0f} %{'; ETA ' + fmt_duration(left) if k < n else ''}",
+                        part=d["part"], k=k, n=n, eta_s=None if left is None else round(left, 1))
+        progress.status(f"collecting part {k + 1}/{n}" if k < n else "writing the COCO set and the radar charts")
         if _stopping(supervisor):
             raise _Interrupted("interrupted (SIGINT/SIGTERM) during the collection")
 
     try:
-        report.coverage = collect_product(product, P.collect_cache, run_dir, max_parts=P.collect_max_parts,
-                                          budget_s=P.collect_budget_s, progress=progress)
+        report.coverage = collect_product(product, Path(P.collect_cache).expanduser(), run_dir,
+                                          max_parts=P.collect_max_parts, budget_s=P.collect_budget_s,
+                                          progress=on_part)
     except _Interrupted:
         raise
     except Exception as exc:  # noqa: BLE001 - the run goes on without a collection
@@ -468,23 +553,118 @@ def _collect(product: str, report: rpt.RunReport, run_dir: Path, P, supervisor) 
         report.notes.append(f"collection failed: {report.coverage['error']}")
         return
     c = report.coverage
-    print(f"arcell up: collection {'from the cache' if c['cached'] else 'done'}: {c['images']} images of "
-          f"{len(c['parts'])} parts, coverage {100 * c['coverage']:.0f} %, {c['dataset']}", flush=True)
+    progress.note(f"collection {'from the cache' if c['cached'] else 'done'}: {c['images']} images of "
+                  f"{len(c['parts'])} parts, coverage {100 * c['coverage']:.0f} %, {c['dataset']}")
 
 
-def _setup_detector(product, report: rpt.RunReport, P):
-    """The tray detector's checkpoint for ``product`` (trained on first use, then from cache/)."""
+class _CachedDetector:
+    """A TrainingJob stand-in for a detector that is in the cache already."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.last: dict = {}
+
+    def poll(self) -> list[dict]:
+        return []
+
+    def done(self) -> bool:
+        return True
+
+    def cancel(self) -> None:
+        pass
+
+
+def _start_detector(product_name: str, report: rpt.RunReport, run_dir: Path, P, progress: Progress):
+    """The tray detector: from the cache, or trained in a child process from now on (None: unavailable)."""
     try:
         from arcell.learning import tray
+        from arcell.products import load_product
 
-        t0 = time.monotonic()
-        ckpt = tray.ensure_tray_detector(product, Path(P.detector_cache), budget_s=P.detector_budget_s)
-        report.detection.update(active=True, checkpoint=str(ckpt), ready_s=round(time.monotonic() - t0, 2),
-                                classes="one generic 'part' class: the cell knows which part it presented")
-        return ckpt
+        product = load_product(product_name)
+        path = tray.cached(product, P.detector_cache, budget_s=P.detector_budget_s)
+        if path is not None:
+            progress.note(f"tray detector from the cache: {path}", phase="detector")
+            report.detection.update(cached=True)
+            return _CachedDetector(path)
+        progress.note(f"no cached tray detector for {product_name}: training one (about "
+                      f"{fmt_duration(P.detector_budget_s)}) while the run goes on; its log: logs/tray_detector.log",
+                      phase="detector")
+        report.detection.update(cached=False)
+        return tray.TrainingJob(product_name, P.detector_cache, budget_s=P.detector_budget_s,
+                                log_file=run_dir / "logs" / "tray_detector.log", nice=P.detector_nice)
     except Exception as exc:  # noqa: BLE001 - the run goes on with nominal tray poses
         report.detection.update(active=False, note=f"tray detector unavailable: {type(exc).__name__}: {exc}")
         report.notes.append(report.detection["note"])
+        return None
+
+
+class _DetectorWatch:
+    """Says the training's progress as '[detector]' lines (at most every ``every_s``) whatever phase runs."""
+
+    def __init__(self, job, progress: Progress, every_s: float = 5.0):
+        self.job, self.progress, self.every_s = job, progress, every_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="detector-watch", daemon=True)
+
+    def start(self) -> _DetectorWatch:
+        if self.job is not None and not isinstance(self.job, _CachedDetector):
+            self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+
+    def _run(self) -> None:
+        shown = 0.0
+        while not self._stop.wait(0.5):
+            done = self.job.done()
+            d = self.job.last
+            if d and (done or time.monotonic() - shown >= self.every_s):
+                shown = time.monotonic()
+                self.progress.update(_training_line(d, done), phase="detector",
+                                     **{k: d[k] for k in ("phase", "step", "frames", "loss") if k in d})
+            if done:
+                return
+
+
+def _training_line(d: dict, done: bool = False) -> str:
+    if d.get("phase") == "render":
+        return (f"rendering training frames: {int(d['frames'])} (at least {int(d['min_frames'])}), "
+                f"{fmt_duration(d['t'])} of {fmt_duration(d['budget_s'])}")
+    return (f"{'trained' if done else 'training'}: step {int(d['step'])} (at least {int(d['min_steps'])}), "
+            f"{fmt_duration(d['train_s'])} of {fmt_duration(d['budget_s'])}, loss {d['loss']:.3f}")
+
+
+def _setup_detector(job, report: rpt.RunReport, progress: Progress, supervisor):
+    """The tray detector's checkpoint (waits for the training when it is not done yet; None: unavailable)."""
+    if job is None:
+        return None
+    t0 = time.monotonic()
+    try:
+        if not job.done():
+            progress.status("waiting for the tray detector's training")
+        while not job.done():
+            if _stopping(supervisor):
+                raise _Interrupted("interrupted (SIGINT/SIGTERM) while the tray detector trained")
+            time.sleep(0.5)
+        if job.path is None:
+            raise RuntimeError(job.error or "no checkpoint")
+        ckpt = job.path
+        report.detection.update(active=True, checkpoint=str(ckpt), ready_s=round(time.monotonic() - t0, 1),
+                                classes="one generic 'part' class: the cell knows which part it presented")
+        if job.last:
+            report.detection.update(training={k: (round(v, 3) if isinstance(v, float) else v)
+                                              for k, v in job.last.items()})
+        progress.note(f"tray detector ready: {ckpt.name}", phase="detector")
+        return ckpt
+    except _Interrupted:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the run goes on with nominal tray poses
+        report.detection.update(active=False, note=f"tray detector unavailable: {type(exc).__name__}: {exc}")
+        report.notes.append(report.detection["note"])
+        progress.note(report.detection["note"], phase="detector")
         return None
 
 

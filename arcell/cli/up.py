@@ -1,7 +1,13 @@
 """`arcell up`: bring the cell's nodes up headless through the supervisor, serve, shut down cleanly.
 
 Run folder (``--run-dir``, default ``runs/<UTC timestamp>``): ``logs/<node>.log``, ``supervisor.log``,
-``events.jsonl`` (spawn / ready / fault / crash / restart / recovered / stop events), ``summary.json``.
+``events.jsonl`` (spawn / ready / fault / crash / restart / recovered / stop events), ``summary.json``,
+``progress.jsonl`` (every console line as an event: phase start / end, progress, heartbeat; see
+arcell.cell.progress) and ``logs/up.log`` (what this process's libraries print: pybullet's and the
+EGL plugin's banners from C, library warnings; the console gets none of it).
+
+Console: every line is ``HH:MM:SS [phase] message``; nothing is silent for 10 s (a heartbeat repeats
+what the run is doing); bring-up says each node as it gets ready.
 
 Scenario hook: ``--scenario NAME`` imports ``arcell.cell.scenario`` and calls its
 ``run(name, supervisor, args, link, port) -> int`` once every node is ready, with the graph link and
@@ -17,6 +23,7 @@ import importlib
 import logging
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -39,34 +46,51 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
-def _setup_logging(run_dir: Path, verbose: bool) -> None:
-    run_dir.mkdir(parents=True, exist_ok=True)
-    fmt = logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
-    root = logging.getLogger()
-    root.setLevel(logging.DEBUG if verbose else logging.INFO)
-    fh = logging.FileHandler(run_dir / "supervisor.log")
-    fh.setFormatter(fmt)
-    sh = logging.StreamHandler(sys.stderr)
-    sh.setFormatter(fmt)
-    sh.setLevel(logging.DEBUG if verbose else logging.WARNING)
-    root.addHandler(fh)
-    root.addHandler(sh)
-
-
 def _err(msg: str) -> None:
-    print(f"arcell up: {msg}", file=sys.stderr, flush=True)
+    from arcell.cli._console import stamp
+
+    print(stamp("up", msg), file=sys.stderr, flush=True)
+
+
+class _BringUp:
+    """Says each node's spawn / ready / crash during bring-up (sup.start() blocks meanwhile)."""
+
+    def __init__(self, sup, progress):
+        self.sup, self.progress = sup, progress
+        self.seen = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="bring-up", daemon=True)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self._drain()
+
+    def _watch(self):
+        while not self._stop.wait(0.2):
+            self._drain()
+
+    def _drain(self):
+        evs = self.sup.events.snapshot()
+        n = len(self.sup.nodes)
+        for e in evs[self.seen:]:
+            k = self.sup.nodes.index(e.node) + 1 if e.node in self.sup.nodes else 0
+            if e.kind == "spawn":
+                self.progress.status(f"starting {e.node} ({k}/{n})")
+            elif e.kind == "ready":
+                self.progress.update(f"{e.node} ready ({k}/{n}) after {e.detail.get('startup_s', 0):.1f} s",
+                                     node=e.node)
+            elif e.kind in ("crash", "start_failed", "gave_up"):
+                self.progress.note(f"{e.node}: {e.kind} {e.detail}", node=e.node)
+        self.seen = len(evs)
 
 
 def run(args) -> int:
-    from arcell.supervision import (
-        Chaos,
-        StartError,
-        default_run_dir,
-        load_config,
-        missing_modules,
-        specs_from_config,
-        with_recorder_state,
-    )
+    from arcell.supervision import default_run_dir, load_config, missing_modules, specs_from_config
 
     if args.duration is not None and args.duration < 0:
         _err("--duration must be >= 0")
@@ -103,7 +127,21 @@ def run(args) -> int:
         return EXIT_START_FAILED
 
     run_dir = (args.run_dir or default_run_dir()).resolve()
-    _setup_logging(run_dir, args.verbose)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    from arcell.cell.progress import PROGRESS_FILE, Progress
+    from arcell.cli._console import routed_output, setup_logging
+
+    with routed_output(run_dir / "logs" / "up.log") as console:
+        setup_logging(run_dir / "supervisor.log", console, args.verbose)
+        with Progress(run_dir / PROGRESS_FILE, phase="up") as progress:
+            args.progress = progress  # the scenario reports through the same progress
+            return _up(args, cfg, specs, scenario, run_dir, progress)
+
+
+def _up(args, cfg, specs, scenario, run_dir: Path, progress) -> int:
+    from arcell.supervision import Chaos, StartError, with_recorder_state
+
+    say = progress.note
     specs = with_recorder_state(specs, run_dir)
     from arcell_nodes.supervisor import CellSupervisor
 
@@ -121,17 +159,18 @@ def run(args) -> int:
     chaos = None
     rc = 0
     t0 = time.monotonic()
+    say(f"bringing up {len(specs)} node(s): {', '.join(s.name for s in specs)}; run folder {run_dir}")
     try:
         try:
-            up = sup.start()
+            with _BringUp(sup, progress):
+                up = sup.start()
         except StartError as exc:
             _err(str(exc))
             return EXIT_START_FAILED
         if not up:
             _err("interrupted during bring-up")
             return EXIT_INTERRUPTED
-        print(f"arcell up: {len(specs)} node(s) ready in {time.monotonic() - t0:.1f} s: "
-              f"{', '.join(sup.nodes)}; run folder {run_dir}", flush=True)
+        say(f"{len(specs)} node(s) ready in {time.monotonic() - t0:.1f} s: {', '.join(sup.nodes)}")
         if scenario is not None:
             from arcell_nodes.cell_link import CellLink, RosPort
 
@@ -144,17 +183,19 @@ def run(args) -> int:
                     _err(f"--chaos: none of the chaos_targets {cfg.chaos_targets} is running")
                 chaos = Chaos(sup, targets, cfg.chaos_first_after_s, cfg.chaos_interval_s).start()
             if args.duration is None:
-                print("arcell up: serving; Ctrl-C (SIGINT) or SIGTERM stops the cell", flush=True)
+                say("serving; Ctrl-C (SIGINT) or SIGTERM stops the cell")
+                progress.status("serving")
             sup.wait(timeout=args.duration)
     finally:
         if chaos is not None:
             chaos.cancel()
+        progress.status("stopping the nodes")
         sup.stop()
         for s, h in previous.items():
             signal.signal(s, h)
     for f in sup.events.faults():
         rec = "not recovered" if f["recovery_s"] is None else f"recovered in {f['recovery_s']:.2f} s"
-        print(f"arcell up: fault {f['node']} ({f['cause']}, {f['signal'] or f['returncode']}): {rec}", flush=True)
+        say(f"fault {f['node']} ({f['cause']}, {f['signal'] or f['returncode']}): {rec}")
     if sup.failure:
         _err(sup.failure)
         return EXIT_START_FAILED
@@ -163,5 +204,5 @@ def run(args) -> int:
     if rough:
         _err(f"stopped, but not cleanly: {', '.join(rough)}; logs in {run_dir / 'logs'}")
     else:
-        print(f"arcell up: stopped cleanly; logs in {run_dir / 'logs'}", flush=True)
+        say(f"stopped cleanly; logs in {run_dir / 'logs'}")
     return rc

@@ -25,6 +25,7 @@ import json
 import logging
 import math
 import os
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -368,8 +369,9 @@ def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfi
                 o["box"] = o["box"] - (ox, oy, ox, oy)
                 heights.setdefault(o["label"], []).append(float(o["centre"][2] - scene.region["z"]))
             frames.append(s)
-            if progress is not None and len(frames) % 25 == 0:
-                progress({"phase": "render", "frames": len(frames), "t": time.monotonic() - t0})
+            if progress is not None and len(frames) % 10 == 0:
+                progress({"phase": "render", "frames": len(frames), "min_frames": config.min_frames,
+                          "max_frames": config.max_frames, "budget_s": render_budget, "t": time.monotonic() - t0})
         region, K, T_cam = scene.region, scene.K, scene.T_cam
         cam_wh = (scene.cell.params.overhead_width, scene.cell.params.overhead_height)
     finally:
@@ -410,8 +412,9 @@ def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfi
         opt.step()
         step += 1
         ema = loss.item() if ema is None else 0.97 * ema + 0.03 * loss.item()
-        if progress is not None and step % 50 == 0:
-            progress({"phase": "train", "step": step, "loss": ema, "t": time.monotonic() - t0})
+        if progress is not None and step % 10 == 0:
+            progress({"phase": "train", "step": step, "min_steps": config.min_steps, "loss": ema,
+                      "train_s": time.monotonic() - t1, "budget_s": train_budget, "t": time.monotonic() - t0})
     wall = time.monotonic() - t0
     meta = {
         "format": TRAY_FORMAT, "product": product.name, "grouping": config.grouping, "part_class": part_class,
@@ -432,13 +435,34 @@ def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfi
             "classes": classes, "final_loss": ema}
 
 
+def cached_path(product, cache_dir: str | Path, *, budget_s: float = 240.0, config: TrayConfig | None = None,
+                cell_params=None) -> Path:
+    """Where the tray detector for ``product`` (with these settings) is cached, whether or not it is there."""
+    config = TrayConfig(**{**asdict(config or TrayConfig()), "budget_s": float(budget_s)})
+    key = product_hash(product, config, cell_params)
+    return Path(cache_dir).expanduser() / f"tray_{file_stem(product.name, keep='-_', limit=40)}_{key}.pt"
+
+
+def cached(product, cache_dir: str | Path, **kw) -> Path | None:
+    """The cached, loadable tray detector for ``product`` (see :func:`cached_path`), or None."""
+    path = cached_path(product, cache_dir, **kw)
+    if not path.is_file():
+        return None
+    try:
+        load_tray(path)
+        return path
+    except CheckpointError as exc:
+        log.warning("cached tray detector unusable (%s); it will be trained again", exc)
+        return None
+
+
 def ensure_tray_detector(product, cache_dir: str | Path, *, budget_s: float = 240.0, config: TrayConfig | None = None,
                          cell_params=None, progress: Callable[[dict], None] | None = None) -> Path:
     """Checkpoint path of a tray detector for ``product``: loaded from the cache when one with the same
     product content, settings and camera exists, else trained (about ``budget_s`` seconds on CPU)."""
     config = TrayConfig(**{**asdict(config or TrayConfig()), "budget_s": float(budget_s)})
-    key = product_hash(product, config, cell_params)
-    path = Path(cache_dir) / f"tray_{file_stem(product.name, keep='-_', limit=40)}_{key}.pt"
+    path = cached_path(product, cache_dir, budget_s=budget_s, config=config, cell_params=cell_params)
+    path.parent.mkdir(parents=True, exist_ok=True)
     if path.is_file():
         try:
             load_tray(path)
@@ -448,6 +472,118 @@ def ensure_tray_detector(product, cache_dir: str | Path, *, budget_s: float = 24
             log.warning("cached tray detector unusable (%s); training again", exc)
     train_tray_detector(product, path, config, cell_params, progress)
     return path
+
+
+class TrainingJob:
+    """:func:`ensure_tray_detector` in a child process, so the run goes on while it trains.
+
+    ``product`` is a built-in product name or folder (the child loads it: the same content hash as
+    the parent's ``load_product(product)``). The child's stdout/stderr (pybullet and EGL banners
+    included) and its log records go to ``log_file``; its progress dicts (``train_tray_detector``'s)
+    come back through :meth:`poll`. ``nice`` lowers the child's CPU priority, so work the run waits
+    for first (collection, planning, the cell) is not slowed by it on a small machine.
+    """
+
+    def __init__(self, product: str, cache_dir: str | Path, *, budget_s: float = 240.0,
+                 log_file: str | Path | None = None, nice: int = 0):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")  # no fork of a process with ROS / render threads
+        self._queue = ctx.Queue()
+        self.path: Path | None = None
+        self.error: str | None = None
+        self.last: dict = {}
+        self._lock = threading.Lock()
+        self._proc = ctx.Process(target=_training_child, name="tray-detector-training", daemon=True,
+                                 args=(product, str(cache_dir), float(budget_s),
+                                       None if log_file is None else str(log_file), int(nice), self._queue))
+        self._proc.start()
+
+    def poll(self) -> list[dict]:
+        """Progress dicts that arrived since the last poll (the result is taken in passing). Thread-safe."""
+        import queue as _q
+
+        out = []
+        with self._lock:
+            return self._drain(_q, out)
+
+    def _drain(self, _q, out: list) -> list[dict]:
+        while True:
+            try:
+                kind, payload = self._queue.get_nowait()
+            except _q.Empty:
+                break
+            if kind == "progress":
+                self.last = payload
+                out.append(payload)
+            elif kind == "done":
+                self.path = Path(payload)
+            elif kind == "error":
+                self.error = payload
+        return out
+
+    def done(self) -> bool:
+        self.poll()
+        if self.path is not None or self.error is not None:
+            return True
+        if not self._proc.is_alive():
+            self.poll()
+            if self.path is None and self.error is None:
+                self.error = f"the training process ended without a result (exit code {self._proc.exitcode})"
+            return True
+        return False
+
+    def result(self, timeout: float | None = None, on_progress: Callable[[dict], None] | None = None) -> Path:
+        """Wait for the checkpoint (``on_progress`` gets each progress dict meanwhile). RuntimeError: failed."""
+        t_end = None if timeout is None else time.monotonic() + timeout
+        while not self.done():
+            if t_end is not None and time.monotonic() > t_end:
+                raise TimeoutError("the tray detector is not trained yet")
+            for d in self.poll():
+                if on_progress is not None:
+                    on_progress(d)
+            time.sleep(0.2)
+        for d in self.poll():
+            if on_progress is not None:
+                on_progress(d)
+        self._proc.join(timeout=10.0)
+        if self.path is None:
+            raise RuntimeError(self.error or "no checkpoint")
+        return self.path
+
+    def cancel(self) -> None:
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(timeout=5.0)
+
+
+def _training_child(product: str, cache_dir: str, budget_s: float, log_file: str | None, nice: int, q) -> None:
+    if log_file is not None:
+        fd = os.open(log_file, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        os.close(fd)
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                            stream=open(1, "w", buffering=1, closefd=False))
+        logging.captureWarnings(True)
+    if nice:
+        try:
+            os.nice(nice)
+        except OSError:
+            pass
+    try:
+        from arcell.products import load_product
+
+        path = ensure_tray_detector(load_product(product), cache_dir, budget_s=budget_s,
+                                    progress=lambda d: q.put(("progress", _plain(d))))
+        q.put(("done", str(path)))
+    except BaseException as exc:  # noqa: BLE001 - the parent must hear why
+        log.exception("tray detector training failed")
+        q.put(("error", f"{type(exc).__name__}: {exc}"))
+
+
+def _plain(d: dict) -> dict:
+    return {k: (float(v) if isinstance(v, (np.floating, np.integer)) else v) for k, v in d.items()}
 
 
 # ----------------------------------------------------------------------------- inference

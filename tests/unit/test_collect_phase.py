@@ -33,6 +33,7 @@ def test_collects_two_parts_then_hits_the_cache(product, tmp_path):
     s = cp.collect_product(product, tmp_path / "cache", tmp_path / "run1", max_parts=2, max_frames=6,
                            params=_tiny(), progress=seen.append)
     assert not s["cached"] and [p["part"] for p in s["parts"]] == ["p1", "p2"] == [d["part"] for d in seen]
+    assert [(d["k"], d["n"]) for d in seen] == [(1, 2), (2, 2)]  # 'part k/n' progress
     assert s["skipped"] == {"budget": [], "over_cap": ["p4", "p5"]} and s["duplicates"] == {"p2": ["p3"]}
     for p in s["parts"]:
         assert p["frames"] <= 6 and p["kept"] == 4 and p["coverage"] == 1.0, p  # 1 viewpoint x 4 sectors

@@ -9,7 +9,10 @@ the surprise part's replan through the planner's parameter and ~/replan, verify 
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
+import logging
+import re
 import types
 
 import yaml
@@ -17,6 +20,7 @@ import yaml
 from arcell.cell import scenario
 from arcell.cell.executor import DirectPort
 from arcell.cell.graph import LinkError
+from arcell.cell.progress import Progress
 from arcell.fixing.service import JigPlanner, request_from_assembly_plan
 from arcell.params import PARAMS_DIR
 from arcell.planning.planner import SequencePlanner, SequencePlannerParams
@@ -52,6 +56,9 @@ class InProcessGraph:
 
     def set_params(self, node, timeout=None, **values):
         self.calls.append(f"set {node} {values}")
+        if node == "cell_sim":  # the scenario's pace (idle / assembling): the in-process cell has no pace
+            assert set(values) == {"real_time", "camera_rate_hz"}, values
+            return []
         assert node == "sequence_planner" and set(values) == {"product"}
         self.planner.set_params(dataclasses.replace(self.planner.params, **values))
         return []
@@ -72,6 +79,22 @@ class InProcessGraph:
         self.calls.append("close")
 
 
+STAMPED = re.compile(r"^\d\d:\d\d:\d\d (\[[a-z_]+\] |(WARNING|ERROR|CRITICAL) (arcell|sim)[\w.]*: )")
+
+
+def _console_logging(log_file, console):
+    """arcell up's console logging (arcell.cli._console.setup_logging) onto ``console``; the handlers it added."""
+    from arcell.cli._console import PROGRESS_LOGGER, setup_logging
+
+    root, prog = logging.getLogger(), logging.getLogger(PROGRESS_LOGGER)
+    before = set(root.handlers), set(prog.handlers)
+    level = root.level
+    setup_logging(log_file, console)
+    root.setLevel(level)
+    return [(root, h) for h in root.handlers if h not in before[0]] + [(prog, h) for h in prog.handlers
+                                                                       if h not in before[1]]
+
+
 def test_case_study_1_with_a_surprise_part_in_process(tmp_path):
     from sim.cell import Cell
 
@@ -83,12 +106,29 @@ def test_case_study_1_with_a_surprise_part_in_process(tmp_path):
     args = types.SimpleNamespace(run_dir=tmp_path / "run", params_dir=params, chaos=False)
     sup = types.SimpleNamespace(nodes={}, failure=None, events=types.SimpleNamespace(faults=list))
     cell = Cell()
+    console = io.StringIO()
+    handlers = _console_logging(tmp_path / "run.log", console)
+    args.progress = Progress(tmp_path / "run" / "progress.jsonl", heartbeat_s=0.5).start()
     try:
         graph = InProcessGraph("case_study_1", cell)
         rc = scenario.run("case_study_1", sup, args, link=graph, port=graph.port)
     finally:
+        args.progress.close()
+        for logger, h in handlers:
+            logger.removeHandler(h)
         cell.close()
     report = json.loads((tmp_path / "run" / "report.json").read_text())
+    # the console: every line 'HH:MM:SS [phase] ...' (or a timestamped warning of our own), step k/n with an ETA
+    (tmp_path / "console.txt").write_text(console.getvalue())  # for a failure's reader
+    lines = console.getvalue().splitlines()
+    assert lines and all(STAMPED.match(ln) for ln in lines), [ln for ln in lines if not STAMPED.match(ln)]
+    assert any(re.search(r"\[execute\] step 2/5 .*ETA", ln) for ln in lines), lines
+    assert any("[report]" in ln and "steps at their pose" in ln for ln in lines), lines
+    events = [json.loads(ln) for ln in (tmp_path / "run" / "progress.jsonl").read_text().splitlines()]
+    assert {"phase_start", "phase_end", "progress"} <= {e["kind"] for e in events}
+    assert [e["step"] for e in events if e["kind"] == "progress" and e["phase"] == "execute"] == [1, 2, 3, 4, 5]
+    assert "set cell_sim {'real_time': False, 'camera_rate_hz': 0.5}" in graph.calls  # assembling: flat out
+    assert graph.calls.count("set cell_sim {'real_time': True, 'camera_rate_hz': 0.0}") == 2  # idle before and after
     steps = report["steps"]
     assert rc == scenario.EXIT_OK, (report["notes"], [(s["part"], s["note"]) for s in steps if not s["success"]])
     assert sorted(s["part"] for s in steps) == ["p1", "p2", "p3", "p4", "p5"]
