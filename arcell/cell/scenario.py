@@ -120,6 +120,8 @@ def prepare(name: str, specs, args):
         args.run_dir = default_run_dir()
     run_dir = Path(args.run_dir).resolve()
     args.run_dir = run_dir
+    if P.use_detector:  # a first run trains the tray detector from now on, beside the nodes' bring-up
+        args.tray_job = _start_detector(spec.product, run_dir, P)
     extra = {
         "sequence_planner": ["-p", f"product:={spec.product}"],
         "recorder": ["-p", f"output:={run_dir / 'bag'}", "-p", f"topics:={_ros_list(P.record_topics)}"],
@@ -228,8 +230,17 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
     t_run = time.monotonic()
     try:
         _cell_pace(link, P, False, progress)
-        # the tray detector trains (first run only) in a child process while collection and planning go on
-        job = _start_detector(spec.product, report, run_dir, P, progress) if P.use_detector else None
+        # the tray detector trains (first run only) in a child process while bring-up, collection, planning
+        # and the first steps go on (prepare() started it; a caller without prepare() starts it here)
+        started = getattr(args, "tray_job", None) or (_start_detector(spec.product, run_dir, P) if P.use_detector
+                                                      else (None, ""))
+        job, why = started
+        report.detection.update(cached=isinstance(job, _CachedDetector) if job is not None else None)
+        if why:
+            progress.note(why, phase="detector")
+        if job is None and P.use_detector:
+            report.detection.update(active=False, note=why)
+            report.notes.append(why)
         watch = _DetectorWatch(job, progress).start()
         with phase("record"):
             try:
@@ -258,10 +269,16 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
             report.plans["executed_initial"] = {"order": order, "directions": dirs, **info}
             report.fixing_plans["initial"] = fixing
         with phase("perception", "the tray detector"):
-            ckpt = _setup_detector(job, report, progress, supervisor) if P.use_detector else None
+            detector = _Detector(job, report, progress, supervisor, phase, link, P)
+            if job is None or job.done():
+                detector.get()
+            else:
+                progress.note("the tray detector is still training: the steps go on, and the first pick that "
+                              "needs it waits for it")
         frames = _FrameGrabber(link, run_dir)
         ex_ref: list = []
-        ex = Executor(port, product, meshes, ExecParams(), locate=_Locator(link, report, ckpt, ex_ref), frame=frames.grab)
+        ex = Executor(port, product, meshes, ExecParams(), locate=_Locator(link, report, detector.get, ex_ref),
+                      frame=frames.grab)
         ex_ref.append(ex)
         if getattr(args, "chaos", False):
             from arcell.supervision import Chaos
@@ -318,8 +335,14 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
     finally:
         if watch is not None:
             watch.stop()
-        if job is not None:
-            job.cancel()  # a run that ended early: no half-trained detector goes on in the background
+        if job is not None and not job.done():
+            if rc == EXIT_ABORTED:
+                job.cancel()  # a run that ended early: no half-trained detector goes on in the background
+            else:  # trained to the end, so the next run finds it in the cache
+                try:
+                    _Detector(job, report, progress, supervisor, phase).get()
+                except _Interrupted:
+                    job.cancel()
         with phase("report", "stopping the recorder, reading the bag back, writing the report"):
             if chaos is not None:
                 progress.status("waiting for the chaos kills to recover")
@@ -485,10 +508,10 @@ class _Locator:
     nearest the slot gives the part's position (the pick uses it; None: the nominal slot is used).
     """
 
-    def __init__(self, link, report: rpt.RunReport, ckpt, executor_ref):
+    def __init__(self, link, report: rpt.RunReport, ckpt_fn, executor_ref):
         self.link = link
         self.report = report
-        self.ckpt = ckpt
+        self.ckpt_fn = ckpt_fn  # the checkpoint (None: no detector); waits for a training that is not done yet
         self.ex = executor_ref  # a one-item list: the executor (its product changes at the surprise)
         self.errors: list[float] = []
         self.misses = 0
@@ -496,7 +519,8 @@ class _Locator:
         link.watch_image("overhead")
 
     def __call__(self, part_id: str, slot: int, T_tray):
-        if self.ckpt is None or not self.ex:
+        ckpt = self.ckpt_fn()
+        if ckpt is None or not self.ex:
             return None, {}
         from arcell.learning import tray
 
@@ -510,7 +534,7 @@ class _Locator:
             return None, {"error": "no overhead frame"}
         K, T_cam = self.cam
         table_z = float(self.ex[0].port.tray_slot(slot)[2, 3])
-        fn = tray.executor_locate(self.ckpt, lambda: (img, K, T_cam), table_z, self.ex[0].product)
+        fn = tray.executor_locate(ckpt, lambda: (img, K, T_cam), table_z, self.ex[0].product)
         xy, info = fn(part_id, slot, T_tray)
         if xy is None:
             self.misses += 1
@@ -574,8 +598,9 @@ class _CachedDetector:
         pass
 
 
-def _start_detector(product_name: str, report: rpt.RunReport, run_dir: Path, P, progress: Progress):
-    """The tray detector: from the cache, or trained in a child process from now on (None: unavailable)."""
+def _start_detector(product_name: str, run_dir: Path, P) -> tuple:
+    """(the tray detector: cached, or a TrainingJob training it in a child process from now on, or None;
+    what to say about it)."""
     try:
         from arcell.learning import tray
         from arcell.products import load_product
@@ -583,19 +608,41 @@ def _start_detector(product_name: str, report: rpt.RunReport, run_dir: Path, P, 
         product = load_product(product_name)
         path = tray.cached(product, P.detector_cache, budget_s=P.detector_budget_s)
         if path is not None:
-            progress.note(f"tray detector from the cache: {path}", phase="detector")
-            report.detection.update(cached=True)
-            return _CachedDetector(path)
-        progress.note(f"no cached tray detector for {product_name}: training one (about "
-                      f"{fmt_duration(P.detector_budget_s)}) while the run goes on; its log: logs/tray_detector.log",
-                      phase="detector")
-        report.detection.update(cached=False)
-        return tray.TrainingJob(product_name, P.detector_cache, budget_s=P.detector_budget_s,
-                                log_file=run_dir / "logs" / "tray_detector.log", nice=P.detector_nice)
+            return _CachedDetector(path), f"tray detector from the cache: {path}"
+        (run_dir / "logs").mkdir(parents=True, exist_ok=True)
+        job = tray.TrainingJob(product_name, P.detector_cache, budget_s=P.detector_budget_s,
+                               log_file=run_dir / "logs" / "tray_detector.log", nice=P.detector_nice)
+        return job, (f"no cached tray detector for {product_name}: training one (about "
+                     f"{fmt_duration(P.detector_budget_s)}) while the run goes on; its log: logs/tray_detector.log")
     except Exception as exc:  # noqa: BLE001 - the run goes on with nominal tray poses
-        report.detection.update(active=False, note=f"tray detector unavailable: {type(exc).__name__}: {exc}")
-        report.notes.append(report.detection["note"])
-        return None
+        return None, f"tray detector unavailable: {type(exc).__name__}: {exc}"
+
+
+class _Detector:
+    """The tray detector's checkpoint, resolved once: at once when it is ready, else at the first pick
+    (the cell idles meanwhile: see ScenarioParams.idle_cell)."""
+
+    def __init__(self, job, report: rpt.RunReport, progress: Progress, supervisor, phase, link=None, P=None):
+        self.job, self.report, self.progress, self.supervisor, self.phase = job, report, progress, supervisor, phase
+        self.link, self.P = link, P
+        self.resolved = job is None
+        self.ckpt = None
+
+    def get(self):
+        if not self.resolved:
+            if self.job.done():
+                self.ckpt = _setup_detector(self.job, self.report, self.progress, self.supervisor)
+            else:
+                with self.phase("perception", "waiting for the tray detector's training"):
+                    if self.link is not None:
+                        _cell_pace(self.link, self.P, False, self.progress)
+                    try:
+                        self.ckpt = _setup_detector(self.job, self.report, self.progress, self.supervisor)
+                    finally:
+                        if self.link is not None:
+                            _cell_pace(self.link, self.P, True, self.progress)
+            self.resolved = True
+        return self.ckpt
 
 
 class _DetectorWatch:
