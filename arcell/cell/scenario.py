@@ -648,8 +648,8 @@ class _Detector:
 class _DetectorWatch:
     """Says the training's progress as '[detector]' lines (at most every ``every_s``) whatever phase runs."""
 
-    def __init__(self, job, progress: Progress, every_s: float = 5.0):
-        self.job, self.progress, self.every_s = job, progress, every_s
+    def __init__(self, job, progress: Progress, every_s: float = 5.0, period_s: float = 0.5):
+        self.job, self.progress, self.every_s, self.period_s = job, progress, every_s, period_s
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="detector-watch", daemon=True)
 
@@ -664,14 +664,20 @@ class _DetectorWatch:
             self._thread.join(timeout=2.0)
 
     def _run(self) -> None:
+        try:
+            self._watch()
+        except Exception as exc:  # noqa: BLE001 - progress lines must never end the run
+            log.warning("the tray detector's progress is not shown any more: %s", exc)
+
+    def _watch(self) -> None:
         shown = 0.0
-        while not self._stop.wait(0.5):
+        while not self._stop.wait(self.period_s):
             done = self.job.done()
             d = self.job.last
             if d and (done or time.monotonic() - shown >= self.every_s):
                 shown = time.monotonic()
-                self.progress.update(_training_line(d, done), phase="detector",
-                                     **{k: d[k] for k in ("phase", "step", "frames", "loss") if k in d})
+                self.progress.update(_training_line(d, done), phase="detector", stage=d.get("phase"),
+                                     **{k: d[k] for k in ("step", "frames", "loss") if k in d})
             if done:
                 return
 

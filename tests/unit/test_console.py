@@ -74,3 +74,36 @@ def test_eta_and_durations():
     assert eta(0, 10, 5.0) is None and eta(2, 10, 20.0) == 80.0 and eta(10, 10, 50.0) == 0.0
     assert fmt_duration(None) == "?" and fmt_duration(42.4) == "42 s" and fmt_duration(185) == "3:05"
     assert fmt_duration(3725) == "1:02:05"
+
+
+def test_the_detector_training_is_said_as_detector_lines(tmp_path):
+    import json
+    import time
+
+    from arcell.cell import scenario
+
+    class Job:  # a TrainingJob as the watcher sees it: latest progress dict, done()
+        def __init__(self):
+            self.last, self.finished = {}, False
+
+        def done(self):
+            return self.finished
+
+    job = Job()
+    p = Progress(tmp_path / "progress.jsonl", heartbeat_s=0)
+    w = scenario._DetectorWatch(job, p, every_s=0.0, period_s=0.01).start()
+    job.last = {"phase": "render", "frames": 40, "min_frames": 200, "max_frames": 600, "budget_s": 84.0, "t": 12.0}
+    path = tmp_path / "progress.jsonl"
+    t_end = time.monotonic() + 10.0
+    while "rendering" not in (path.read_text() if path.exists() else "") and time.monotonic() < t_end:
+        time.sleep(0.01)
+    job.last = {"phase": "train", "step": 350, "min_steps": 300, "loss": 0.8342, "train_s": 61.0, "budget_s": 156.0,
+                "t": 140.0}
+    job.finished = True
+    w._thread.join(timeout=5.0)
+    w.stop()
+    ev = [json.loads(ln) for ln in (tmp_path / "progress.jsonl").read_text().splitlines()]
+    msgs = [e["msg"] for e in ev]
+    assert "rendering training frames: 40 (at least 200), 12 s of 1:24" in msgs
+    assert msgs[-1] == "trained: step 350 (at least 300), 1:01 of 2:36, loss 0.834"
+    assert all(e["phase"] == "detector" for e in ev) and ev[-1]["stage"] == "train" and ev[-1]["step"] == 350
