@@ -5,7 +5,7 @@ ROS-free. :class:`Progress` is what the scenario (and ``arcell up`` around it) r
 - ``phase(name)``: a context manager that announces the phase, times it and says when it is done;
 - ``update(msg, **fields)``: one progress line ("part 3/25 ...", "step 5/33 ..., ETA 2:10");
 - ``status(msg)``: what the run is doing right now, without a line; the heartbeat repeats it;
-- a heartbeat thread: when nothing was said for ``heartbeat_s`` (8 s), it says the current status and
+- a heartbeat thread: when nothing was said for ``heartbeat_s`` (7 s), it says the current status and
   how long the phase has run, so the console is never silent for 10 s.
 
 Console lines go to the logger of this module at INFO with the phase in ``record.phase``
@@ -55,7 +55,7 @@ def eta(done: int, total: int, elapsed_s: float) -> float | None:
 class Progress:
     """Progress lines and events of one run (thread-safe). ``path`` None: console only."""
 
-    def __init__(self, path: str | Path | None = None, *, heartbeat_s: float = 8.0, phase: str = "up",
+    def __init__(self, path: str | Path | None = None, *, heartbeat_s: float = 7.0, phase: str = "up",
                  clock: Callable[[], float] = time.monotonic):
         self.path = Path(path) if path is not None else None
         if self.path is not None:
@@ -157,7 +157,7 @@ class Progress:
         self.event(HEARTBEAT, f"{status} ... ({fmt_duration(elapsed)} into {self._phase})", elapsed_s=round(elapsed, 1))
 
     def _beat(self) -> None:
-        period = min(1.0, self.heartbeat_s / 4)
+        period = min(0.5, self.heartbeat_s / 4)
         while not self._stop.wait(period):
             if self.beat_due():
                 try:

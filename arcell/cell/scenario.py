@@ -6,17 +6,26 @@ product (built-in name or folder; then without a surprise part). Phases, each ti
 
 1. record: the recorder writes the run as a bag (run folder ``bag/``, MCAP);
 2. collect: a short closed-loop collection of the product's distinct parts on the rotating stage
-   (COCO set + coverage radar charts, cached per product in ``cache/collections/``;
+   (COCO set + coverage radar charts, cached per product in ``~/.cache/arcell/collections/``;
    arcell.cell.collect_phase); the planners plan meanwhile; a failure is a note in the report;
 3. plan: the sequence planner's latched plan and the jig planner's fixing plan for it;
-4. perception: the tray detector for the product (trained from simulator frames, cached per
-   product in ``cache/``); it runs here, on the overhead frames the cell publishes;
+4. perception: the tray detector for the product (trained from simulator frames in a child
+   process that :func:`prepare` starts before bring-up, so it overlaps bring-up, collection,
+   planning and the first steps; cached per product in ``~/.cache/arcell/detectors/``); the first
+   pick that needs it waits for it; it runs here, on the overhead frames the cell publishes;
 5. execute: every part is presented in the kitting tray, located by the detector, picked and
    assembled by the arms through the cell port the caller gave (``arcell up``: the cell_sim node);
 6. surprise: after ``swap_after`` of the steps one not-yet-placed part is swapped for its
    variant: the planner's ``product`` parameter is set (SetParameters), it replans, the jig
    planner follows, and the remaining steps continue with the new plan (placed parts stay);
 7. report: report.json + report.html in the run folder (arcell.cell.report).
+
+Progress (arcell.cell.progress, through ``args.progress`` when ``arcell up`` gives one): every
+phase is announced and timed, collection says part k/n, execution step k/n with an ETA, the
+training its frames / step / loss as ``[detector]`` lines, and a heartbeat repeats the current
+status after 7 s of silence; every line is also an event in ``<run>/progress.jsonl``. While the
+scenario does not use the cell (``idle_cell``), the cell runs at wall-clock pace with its cameras
+off.
 
 With ``--chaos`` the detector and the sequence planner are SIGKILLed once each during execution;
 the supervisor restarts them and the report lists the faults and recovery times.
@@ -291,9 +300,10 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
             steps = list(zip(order, dirs))
             fix_steps = fixing["steps"]
             t_exec = time.monotonic()
+            waited0 = report.phases.get("perception", 0.0)  # the ETA leaves out waiting for the detector
             progress.status(f"step 1/{len(steps)} {order[0]}: the base part onto the jig")
             report.steps.append(ex.start(order[0], fix_steps[0]))
-            _say_step(progress, report.steps[-1], 1, len(steps), t_exec)
+            _say_step(progress, report.steps[-1], 1, len(steps), t_exec + report.phases.get("perception", 0) - waited0)
             swap_at = _swap_step(spec, [p for p, _ in steps])
             k, label = 1, "initial"
             while k < len(steps):
@@ -312,7 +322,7 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
                 progress.status(f"step {k + 1}/{len(steps)} {part} {d}: in progress")
                 rec = ex.step(k, part, d, fstep, plan=label)
                 report.steps.append(rec)
-                _say_step(progress, rec, k + 1, len(steps), t_exec)
+                _say_step(progress, rec, k + 1, len(steps), t_exec + report.phases.get("perception", 0) - waited0)
                 k += 1
         _cell_pace(link, P, False, progress)
         with phase("verify", "every part's pose at the end"):
