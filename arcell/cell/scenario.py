@@ -680,12 +680,12 @@ class _DetectorWatch:
             log.warning("the tray detector's progress is not shown any more: %s", exc)
 
     def _watch(self) -> None:
-        shown = 0.0
+        shown, shown_d = 0.0, None
         while not self._stop.wait(self.period_s):
             done = self.job.done()
             d = self.job.last
-            if d and (done or time.monotonic() - shown >= self.every_s):
-                shown = time.monotonic()
+            if d and d is not shown_d and (done or time.monotonic() - shown >= self.every_s):
+                shown, shown_d = time.monotonic(), d
                 self.progress.update(_training_line(d, done), phase="detector", stage=d.get("phase"),
                                      **{k: d[k] for k in ("step", "frames", "loss") if k in d})
             if done:
@@ -693,11 +693,14 @@ class _DetectorWatch:
 
 
 def _training_line(d: dict, done: bool = False) -> str:
+    def of(t, budget):  # past the budget: the minimum frames / steps are not done yet
+        return f"{fmt_duration(t)} of {fmt_duration(budget)}" if t <= budget + 0.5 else \
+            f"{fmt_duration(t)} (budget {fmt_duration(budget)}, going on to the minimum)"
+
     if d.get("phase") == "render":
-        return (f"rendering training frames: {int(d['frames'])} (at least {int(d['min_frames'])}), "
-                f"{fmt_duration(d['t'])} of {fmt_duration(d['budget_s'])}")
+        return f"rendering training frames: {int(d['frames'])} (at least {int(d['min_frames'])}), {of(d['t'], d['budget_s'])}"
     return (f"{'trained' if done else 'training'}: step {int(d['step'])} (at least {int(d['min_steps'])}), "
-            f"{fmt_duration(d['train_s'])} of {fmt_duration(d['budget_s'])}, loss {d['loss']:.3f}")
+            f"{of(d['train_s'], d['budget_s'])}, loss {d['loss']:.3f}")
 
 
 def _setup_detector(job, report: rpt.RunReport, progress: Progress, supervisor):
