@@ -184,7 +184,8 @@ def _up(args, cfg, specs, scenario, run_dir: Path, progress) -> int:
                 chaos = Chaos(sup, targets, cfg.chaos_first_after_s, cfg.chaos_interval_s).start()
             if args.duration is None:
                 say("serving; Ctrl-C (SIGINT) or SIGTERM stops the cell")
-                progress.status("serving")
+            progress.status("serving")
+            progress.heartbeat_s = 60.0  # a cell that only serves: a line a minute is enough
             sup.wait(timeout=args.duration)
     finally:
         if chaos is not None:
