@@ -1,6 +1,6 @@
 """The running scenario's step states on the wire: schema arcell.cell_steps/1 in std_msgs/String (latched).
 
-Payload ``data`` (arcell.cell.progress builds it from the scenario's StepRecords):
+Payload ``data`` (arcell.cell.steps builds it from the scenario's StepRecords):
 
     product, plan ('initial' / 'after_surprise'), phase ('plan', 'execute', 'verify', 'done', 'aborted'),
     updated (wall clock, s since the epoch), steps: one per part of the executed order, each with index,
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from std_msgs.msg import String
 
-from arcell.cell.progress import METHODS, PHASES, STATES
+from arcell.cell.steps import METHODS, PHASES, STATES
 from arcell_msgs_py import schemas
 
 _OPT_NUM = {"type": ["number", "null"]}

@@ -44,7 +44,7 @@ class GraphLink(Protocol):
         """The cell's current simulation time, s."""
 
     def publish_steps(self, payload: dict) -> None:
-        """Publish the run's step states (arcell.cell.progress.steps_payload), latched, for live views."""
+        """Publish the run's step states (arcell.cell.steps.steps_payload), latched, for live views."""
 
     def close(self) -> None:
         """Release the link (the scenario calls it once, at the end of its run)."""

@@ -6,17 +6,26 @@ product (built-in name or folder; then without a surprise part). Phases, each ti
 
 1. record: the recorder writes the run as a bag (run folder ``bag/``, MCAP);
 2. collect: a short closed-loop collection of the product's distinct parts on the rotating stage
-   (COCO set + coverage radar charts, cached per product in ``cache/collections/``;
+   (COCO set + coverage radar charts, cached per product in ``~/.cache/arcell/collections/``;
    arcell.cell.collect_phase); the planners plan meanwhile; a failure is a note in the report;
 3. plan: the sequence planner's latched plan and the jig planner's fixing plan for it;
-4. perception: the tray detector for the product (trained from simulator frames, cached per
-   product in ``cache/``); it runs here, on the overhead frames the cell publishes;
+4. perception: the tray detector for the product (trained from simulator frames in a child
+   process that :func:`prepare` starts before bring-up, so it overlaps bring-up, collection,
+   planning and the first steps; cached per product in ``~/.cache/arcell/detectors/``); the first
+   pick that needs it waits for it; it runs here, on the overhead frames the cell publishes;
 5. execute: every part is presented in the kitting tray, located by the detector, picked and
    assembled by the arms through the cell port the caller gave (``arcell up``: the cell_sim node);
 6. surprise: after ``swap_after`` of the steps one not-yet-placed part is swapped for its
    variant: the planner's ``product`` parameter is set (SetParameters), it replans, the jig
    planner follows, and the remaining steps continue with the new plan (placed parts stay);
 7. report: report.json + report.html in the run folder (arcell.cell.report).
+
+Progress (arcell.cell.progress, through ``args.progress`` when ``arcell up`` gives one): every
+phase is announced and timed, collection says part k/n, execution step k/n with an ETA, the
+training its frames / step / loss as ``[detector]`` lines, and a heartbeat repeats the current
+status after 7 s of silence; every line is also an event in ``<run>/progress.jsonl``. While the
+scenario does not use the cell (``idle_cell``), the cell runs at wall-clock pace with its cameras
+off.
 
 With ``--chaos`` the detector and the sequence planner are SIGKILLed once each during execution;
 the supervisor restarts them and the report lists the faults and recovery times.
@@ -29,6 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -40,8 +50,9 @@ import numpy as np
 from arcell.cell import report as rpt
 from arcell.cell.executor import CellPort, ExecParams, Executor
 from arcell.cell.graph import GraphLink, LinkError
-from arcell.cell.progress import steps_payload
+from arcell.cell.progress import PROGRESS_FILE, Progress, eta, fmt_duration
 from arcell.cell.sequence import executable_order
+from arcell.cell.steps import steps_payload
 from arcell.params import PARAMS_DIR, doc, load
 from arcell.supervision.spec import default_run_dir
 
@@ -76,7 +87,10 @@ class ScenarioParams:
                                "messages per wall second that every client must take in", default=25.0)
     plan_timeout_s: float = doc("longest wait for the planners' latched plans", default=180.0)
     detector_budget_s: float = doc("training budget of the tray detector when none is cached", default=240.0)
-    detector_cache: str = doc("folder of cached tray detectors (keyed by product content)", default="cache/detectors")
+    detector_cache: str = doc("folder of cached tray detectors (keyed by product content; ~ is the home folder)",
+                              default="~/.cache/arcell/detectors")
+    detector_nice: int = doc("CPU niceness of the tray detector's training process (it trains while the run goes "
+                             "on: collection and planning come first)", default=5)
     use_detector: bool = doc("locate tray parts with the detector (false: nominal slot poses)", default=True)
     record_topics: list[str] = doc("topics the run's bag records", default_factory=lambda: [
         "/clock", "/cell/joint_states", "/cell/part_ids", "/cell/ground_truth/part_poses",
@@ -88,7 +102,11 @@ class ScenarioParams:
                         "(COCO set + coverage radar charts; cached per product)", default=True)
     collect_max_parts: int = doc("distinct parts (identical meshes count once) the collection covers", default=40)
     collect_budget_s: float = doc("wall seconds after which the collection starts no further part", default=180.0)
-    collect_cache: str = doc("folder of cached collections (keyed by product content)", default="cache/collections")
+    collect_cache: str = doc("folder of cached collections (keyed by product content; ~ is the home folder)",
+                             default="~/.cache/arcell/collections")
+    idle_cell: bool = doc("while the scenario does not use the cell (bring-up, collection, training, report) it "
+                          "runs at wall-clock pace with its cameras off: flat out it burns a core and fills the bag",
+                          default=True)
 
 
 def load_params(args) -> ScenarioParams:
@@ -112,29 +130,50 @@ def prepare(name: str, specs, args):
         args.run_dir = default_run_dir()
     run_dir = Path(args.run_dir).resolve()
     args.run_dir = run_dir
+    if P.use_detector:  # a first run trains the tray detector from now on, beside the nodes' bring-up
+        args.tray_job = _start_detector(spec.product, run_dir, P)
     extra = {
         "sequence_planner": ["-p", f"product:={spec.product}"],
         "recorder": ["-p", f"output:={run_dir / 'bag'}", "-p", f"topics:={_ros_list(P.record_topics)}"],
-        "cell_sim": ["-p", f"camera_rate_hz:={P.camera_rate_hz}", "-p", f"real_time:={str(P.real_time).lower()}",
+        "cell_sim": ["-p", f"camera_rate_hz:={0.0 if P.idle_cell else P.camera_rate_hz}",
+                     "-p", f"real_time:={str(P.idle_cell or P.real_time).lower()}",
                      "-p", f"clock_rate_hz:={P.clock_rate_hz}"],
     }
     return [dataclasses.replace(s, ros_args=(*s.ros_args, *extra.get(s.name, ()))) for s in specs]
 
 
 class _Phases:
-    def __init__(self, report: rpt.RunReport):
+    """Each phase: announced, timed into the report (0.1 s), with progress lines and a heartbeat meanwhile."""
+
+    def __init__(self, report: rpt.RunReport, progress: Progress):
         self.report = report
+        self.progress = progress
 
     @contextmanager
-    def __call__(self, name: str):
+    def __call__(self, name: str, what: str = ""):
         t0 = time.monotonic()
-        print(f"arcell up: [{name}] ...", flush=True)
         try:
-            yield
+            with self.progress.phase(name, what):
+                yield
         finally:
             dt = time.monotonic() - t0
-            self.report.phases[name] = round(self.report.phases.get(name, 0.0) + dt, 3)
-            print(f"arcell up: [{name}] {dt:.1f} s", flush=True)
+            self.report.phases[name] = round(self.report.phases.get(name, 0.0) + dt, 1)
+
+
+def _cell_pace(link, P, busy: bool, progress: Progress) -> None:
+    """Assembling: the scenario's pace and camera rate; otherwise (idle_cell) wall-clock pace, cameras off."""
+    if not P.idle_cell:
+        return
+    values = ({"real_time": P.real_time, "camera_rate_hz": P.camera_rate_hz} if busy
+              else {"real_time": True, "camera_rate_hz": 0.0})
+    try:
+        rejected = link.set_params("cell_sim", timeout=10.0, **values)
+    except Exception as exc:  # noqa: BLE001 - a cell at the wrong pace is slower, not wrong
+        rejected = [str(exc)]
+    if rejected:
+        log.warning("cell_sim pace %s not set: %s", values, rejected)
+    else:
+        progress.status(f"cell {'assembling' if busy else 'idle'}: {values}")
 
 
 def _export(product_name: str, folder: Path):
@@ -190,12 +229,30 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
     spec, P = spec_for(name), load_params(args)
     run_dir = Path(args.run_dir)
     report = rpt.RunReport(product=spec.product, started=datetime.now(timezone.utc).isoformat(timespec="seconds"))
-    phase = _Phases(report)
+    progress = getattr(args, "progress", None)
+    own_progress = progress is None
+    if own_progress:
+        progress = Progress(run_dir / PROGRESS_FILE).start()
+    phase = _Phases(report, progress)
     chaos = None
+    job = watch = None
     rc = EXIT_ABORTED
     t_run = time.monotonic()
     steps, shown, label = None, spec.product, "initial"  # what /cell/steps shows
     try:
+        _cell_pace(link, P, False, progress)
+        # the tray detector trains (first run only) in a child process while bring-up, collection, planning
+        # and the first steps go on (prepare() started it; a caller without prepare() starts it here)
+        started = getattr(args, "tray_job", None) or (_start_detector(spec.product, run_dir, P) if P.use_detector
+                                                      else (None, ""))
+        job, why = started
+        report.detection.update(cached=isinstance(job, _CachedDetector) if job is not None else None)
+        if why:
+            progress.note(why, phase="detector")
+        if job is None and P.use_detector:
+            report.detection.update(active=False, note=why)
+            report.notes.append(why)
+        watch = _DetectorWatch(job, progress).start()
         with phase("record"):
             try:
                 ok, msg = link.trigger("/recorder/start")
@@ -205,26 +262,34 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
             if not ok:
                 report.notes.append(f"recorder did not start: {msg}")
         if P.collect:
-            with phase("collect"):
-                _collect(spec.product, report, run_dir, P, supervisor)
-        with phase("plan"):
+            with phase("collect", "the product's distinct parts on the rotating stage"):
+                _collect(spec.product, report, run_dir, P, supervisor, progress)
+        with phase("plan", "waiting for the sequence planner's plan"):
             plan = _wait_for(lambda: next((p for p in reversed(link.assembly_plans) if p.get("product") == spec.product),
                                           None), P.plan_timeout_s)
             if plan is None:
                 raise LinkError(f"no assembly plan for {spec.product} within {P.plan_timeout_s:.0f} s")
             report.plans["initial"] = plan
+            progress.status("waiting for the jig planner's fixing plan")
             node_fix = _wait_for(lambda: next((f for f in reversed(link.fixing_plans)
                                                if f.get("sequence") == plan["order"]), None), 60.0)
             report.fixing_plans["jig_planner_node_initial"] = node_fix
             product, meshes = _export(spec.product, run_dir / "product")
+            progress.status("repairing the order for one jig and planning its fixing (Algorithm 1)")
             order, dirs, info, fixing = _execution_plan(product, plan, [])
             report.plans["executed_initial"] = {"order": order, "directions": dirs, **info}
             report.fixing_plans["initial"] = fixing
-        with phase("perception"):
-            ckpt = _setup_detector(product, report, P) if P.use_detector else None
+        with phase("perception", "the tray detector"):
+            detector = _Detector(job, report, progress, supervisor, phase, link, P)
+            if job is None or job.done():
+                detector.get()
+            else:
+                progress.note("the tray detector is still training: the steps go on, and the first pick that "
+                              "needs it waits for it")
         frames = _FrameGrabber(link, run_dir)
         ex_ref: list = []
-        ex = Executor(port, product, meshes, ExecParams(), locate=_Locator(link, report, ckpt, ex_ref), frame=frames.grab)
+        ex = Executor(port, product, meshes, ExecParams(), locate=_Locator(link, report, detector.get, ex_ref),
+                      frame=frames.grab)
         ex_ref.append(ex)
         if getattr(args, "chaos", False):
             from arcell.supervision import Chaos
@@ -232,11 +297,16 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
             targets = [t for t in ("detector", "sequence_planner") if t in supervisor.nodes]
             chaos = Chaos(supervisor, targets, first_after_s=P.chaos_first_after_s,
                           interval_s=P.chaos_interval_s).start()
-        with phase("execute"):
+        _cell_pace(link, P, True, progress)
+        with phase("execute", f"{len(order)} steps"):
             steps = list(zip(order, dirs))
             fix_steps = fixing["steps"]
+            t_exec = time.monotonic()
+            waited0 = report.phases.get("perception", 0.0)  # the ETA leaves out waiting for the detector
+            progress.status(f"step 1/{len(steps)} {order[0]}: the base part onto the jig")
             _show_steps(link, shown, steps, report.steps, running=0)
             report.steps.append(ex.start(order[0], fix_steps[0]))
+            _say_step(progress, report.steps[-1], 1, len(steps), t_exec + report.phases.get("perception", 0) - waited0)
             swap_at = _swap_step(spec, [p for p, _ in steps])
             k, label = 1, "initial"
             _show_steps(link, shown, steps, report.steps, running=1)
@@ -245,7 +315,8 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
                     raise _Interrupted(f"interrupted (SIGINT/SIGTERM) before step {k + 1}")
                 if swap_at is not None and k == swap_at:
                     with phase("surprise_replan"):
-                        new = _surprise(link, spec, ex, report, run_dir, [s[0] for s in steps[:k]], P)
+                        new = _surprise(link, spec, ex, report, run_dir, [s[0] for s in steps[:k]], P,
+                                        progress=progress)
                     if new is not None:
                         product, steps, fix_steps = new
                         label = "after_surprise"
@@ -254,15 +325,16 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
                     _show_steps(link, shown, steps, report.steps, running=k, plan=label)
                 part, d = steps[k]
                 fstep = fix_steps[k - 1] if k - 1 < len(fix_steps) else None
+                progress.status(f"step {k + 1}/{len(steps)} {part} {d}: in progress")
                 rec = ex.step(k, part, d, fstep, plan=label)
                 report.steps.append(rec)
-                print(f"arcell up: step {k + 1}/{len(steps)} {part} {d}: {'ok' if rec.success else 'FAILED'} [{rec.method}] "
-                      f"({rec.position_error_mm or 0:.2f} mm, {rec.angle_error_deg or 0:.2f} deg) {rec.note}", flush=True)
+                _say_step(progress, rec, k + 1, len(steps), t_exec + report.phases.get("perception", 0) - waited0)
                 k += 1
                 _show_steps(link, shown, steps, report.steps, running=k if k < len(steps) else None, plan=label)
-        with phase("verify"):
+        _cell_pace(link, P, False, progress)
+        with phase("verify", "every part's pose at the end"):
             final = ex.final_errors()
-            report.detection["final_errors"] = {p: [round(e, 3), round(a, 3)] for p, (e, a) in final.items()}
+            report.detection["final_errors"] = {p: [round(e, 2), round(a, 2)] for p, (e, a) in final.items()}
             bad = [p for p, (e, a) in final.items() if e > ex.p.tolerance_mm or a > ex.p.tolerance_deg]
             for st in report.steps:  # what counts is where the part is at the end
                 if st.part in final:
@@ -277,28 +349,59 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
         _show_steps(link, shown, steps, report.steps, phase="done", plan=label)
     except (LinkError, ValueError, KeyError, _Interrupted) as exc:
         report.notes.append(f"run aborted: {type(exc).__name__}: {exc}")
-        print(f"arcell up: run aborted: {exc}", flush=True)
+        progress.note(f"run aborted: {exc}")
         if steps is not None:
             _show_steps(link, shown, steps, report.steps, phase="aborted", plan=label)
     finally:
-        if chaos is not None:
-            chaos.done.wait(timeout=60.0)
-            chaos.cancel()
-        try:
-            link.trigger("/recorder/stop", timeout=30.0)
-        except Exception as exc:  # noqa: BLE001 - the report must still be written
-            report.notes.append(f"recorder stop failed: {exc}")
-        link.close()
-        report.phases["total"] = round(time.monotonic() - t_run, 3)
-        _faults(supervisor, report)
-        _bag_check(report)
-        _plots(report, run_dir)
-        j, h = rpt.write(report, run_dir)
+        if watch is not None:
+            watch.stop()
+        if job is not None and not job.done():
+            if rc == EXIT_ABORTED:
+                job.cancel()  # a run that ended early: no half-trained detector goes on in the background
+            else:  # trained to the end, so the next run finds it in the cache
+                try:
+                    _Detector(job, report, progress, supervisor, phase).get()
+                except _Interrupted:
+                    job.cancel()
+        with phase("report", "stopping the recorder, reading the bag back, writing the report"):
+            if chaos is not None:
+                progress.status("waiting for the chaos kills to recover")
+                chaos.done.wait(timeout=60.0)
+                chaos.cancel()
+            progress.status("stopping the recorder")
+            try:
+                link.trigger("/recorder/stop", timeout=30.0)
+            except Exception as exc:  # noqa: BLE001 - the report must still be written
+                report.notes.append(f"recorder stop failed: {exc}")
+            link.close()
+            _faults(supervisor, report)
+            progress.status("reading the bag back")
+            _bag_check(report)
+            progress.status("writing the report")
+            _plots(report, run_dir)
+            report.phases["total"] = round(time.monotonic() - t_run, 1)
+            j, h = rpt.write(report, run_dir)
         s = report.summary()
-        print(f"arcell up: {s['succeeded']}/{s['steps']} steps at their pose ({s['arm_built']} built by the arms, "
-              f"{s['scripted']} with simulator shortcuts: {s['shortcuts']}), max error {s['max_position_error_mm']} mm / "
-              f"{s['max_angle_error_deg']} deg; report {h}", flush=True)
+        progress.note(f"{s['succeeded']}/{s['steps']} steps at their pose ({s['arm_built']} built by the arms, "
+                      f"{s['scripted']} with simulator shortcuts: {s['shortcuts']}), max error "
+                      f"{_num(s['max_position_error_mm'])} mm / {_num(s['max_angle_error_deg'])} deg; "
+                      f"{s['total_s']} s in all; report {h}", phase="report")
+        if own_progress:
+            progress.close()
     return rc
+
+
+def _num(v) -> str:
+    return "?" if v is None else f"{v:.2f}"
+
+
+def _say_step(progress: Progress, rec, k: int, n: int, t0: float) -> None:
+    """'step k/n part dir: ok [arm] (0.12 mm, 0.05 deg), 12.3 s; ETA m:ss' on the console and in progress.jsonl."""
+    left = eta(k, n, time.monotonic() - t0)
+    progress.update(f"step {k}/{n} {rec.part} {rec.direction}: {'ok' if rec.success else 'FAILED'} [{rec.method}] "
+                    f"({_num(rec.position_error_mm)} mm, {_num(rec.angle_error_deg)} deg) in {rec.duration_s:.1f} s"
+                    f"{'; ETA ' + fmt_duration(left) if k < n else ''}{'; ' + rec.note if rec.note else ''}",
+                    step=k, steps=n, part=rec.part, success=rec.success, eta_s=None if left is None else round(left, 1))
 
 
 class _Interrupted(Exception):
@@ -343,7 +446,8 @@ def _swap_step(spec: ScenarioSpec, order: list[str]) -> int | None:
     return max(1, min(int(round(spec.swap_after * len(order))), latest))
 
 
-def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run_dir: Path, placed: list[str], P):
+def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run_dir: Path, placed: list[str], P,
+              progress: Progress | None = None):
     """Swap a not-yet-placed part for its variant; replan through the nodes; the rest of the steps."""
 
     for variant in spec.swaps:
@@ -358,6 +462,8 @@ def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run
     plan, asked, rejected = None, False, []
     replan_called, replan_msg = False, None
     t_end = time.monotonic() + P.plan_timeout_s
+    if progress is not None:
+        progress.status(f"the surprise part {changed} of {variant}: waiting for the planner's new plan")
     # the planner may be down (restarting after a crash) and a restarted one starts with its old product:
     # set the parameter until a plan for the variant arrives
     while plan is None and time.monotonic() < t_end:
@@ -393,10 +499,11 @@ def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run
     report.fixing_plans["jig_planner_node_after_surprise"] = node_fix
     report.fixing_plans["after_surprise"] = fixing
     report.surprise = {"variant": variant, "swapped_parts": changed, "after_step": len(placed),
-                       "replan_s": round(t_plan, 3), "fixing_plan_s": round(t_fix, 3),
+                       "replan_s": round(t_plan, 2), "fixing_plan_s": round(t_fix, 2),
                        "planner_timing_s": plan.get("timing_s"), "placed_kept": placed,
                        "replan_service": replan_msg if replan_called else "not answered (the parameter's watch replanned)"}
-    print(f"arcell up: surprise part: {changed} of {variant}; replanned in {t_plan:.2f} s", flush=True)
+    if progress is not None:
+        progress.note(f"surprise part: {changed} of {variant}; replanned in {t_plan:.1f} s")
     return product, list(zip(order, dirs)), fixing["steps"]
 
 
@@ -431,10 +538,10 @@ class _Locator:
     nearest the slot gives the part's position (the pick uses it; None: the nominal slot is used).
     """
 
-    def __init__(self, link, report: rpt.RunReport, ckpt, executor_ref):
+    def __init__(self, link, report: rpt.RunReport, ckpt_fn, executor_ref):
         self.link = link
         self.report = report
-        self.ckpt = ckpt
+        self.ckpt_fn = ckpt_fn  # the checkpoint (None: no detector); waits for a training that is not done yet
         self.ex = executor_ref  # a one-item list: the executor (its product changes at the surprise)
         self.errors: list[float] = []
         self.misses = 0
@@ -442,7 +549,8 @@ class _Locator:
         link.watch_image("overhead")
 
     def __call__(self, part_id: str, slot: int, T_tray):
-        if self.ckpt is None or not self.ex:
+        ckpt = self.ckpt_fn()
+        if ckpt is None or not self.ex:
             return None, {}
         from arcell.learning import tray
 
@@ -456,31 +564,42 @@ class _Locator:
             return None, {"error": "no overhead frame"}
         K, T_cam = self.cam
         table_z = float(self.ex[0].port.tray_slot(slot)[2, 3])
-        fn = tray.executor_locate(self.ckpt, lambda: (img, K, T_cam), table_z, self.ex[0].product)
+        fn = tray.executor_locate(ckpt, lambda: (img, K, T_cam), table_z, self.ex[0].product)
         xy, info = fn(part_id, slot, T_tray)
         if xy is None:
             self.misses += 1
         else:
             self.errors.append(float(np.linalg.norm(np.asarray(xy) - T_tray[:2, 3]) * 1000))
         self.report.detection.update(located=len(self.errors), missed=self.misses,
-                                     mean_error_mm=round(float(np.mean(self.errors)), 3) if self.errors else None,
-                                     max_error_mm=round(float(np.max(self.errors)), 3) if self.errors else None)
+                                     mean_error_mm=round(float(np.mean(self.errors)), 2) if self.errors else None,
+                                     max_error_mm=round(float(np.max(self.errors)), 2) if self.errors else None)
         return xy, info
 
 
-def _collect(product: str, report: rpt.RunReport, run_dir: Path, P, supervisor) -> None:
+def _collect(product: str, report: rpt.RunReport, run_dir: Path, P, supervisor,
+             progress: Progress | None = None) -> None:
     """The collection phase (arcell.cell.collect_phase): a failure is a note, never the end of the run."""
     from arcell.cell.collect_phase import collect_product
 
-    def progress(d):
-        print(f"arcell up: collected {d['part']}: {d['kept']} kept of {d['frames']} frames, "
-              f"coverage {100 * d['coverage']:.0f} %", flush=True)
+    progress = progress or Progress(heartbeat_s=0)
+
+    t0 = time.monotonic()
+    progress.status("collecting the first part (or reading the cache)")
+
+    def on_part(d):
+        k, n = d.get("k", 0), d.get("n", 0)
+        left = eta(k, n, time.monotonic() - t0)
+        progress.update(f"part {k}/{n} {d['part']}: {d['kept']} kept of {d['frames']} frames, coverage "
+                        f"{100 * d['coverage']:.0f} %{'; ETA ' + fmt_duration(left) if k < n else ''}",
+                        part=d["part"], k=k, n=n, eta_s=None if left is None else round(left, 1))
+        progress.status(f"collecting part {k + 1}/{n}" if k < n else "writing the COCO set and the radar charts")
         if _stopping(supervisor):
             raise _Interrupted("interrupted (SIGINT/SIGTERM) during the collection")
 
     try:
-        report.coverage = collect_product(product, P.collect_cache, run_dir, max_parts=P.collect_max_parts,
-                                          budget_s=P.collect_budget_s, progress=progress)
+        report.coverage = collect_product(product, Path(P.collect_cache).expanduser(), run_dir,
+                                          max_parts=P.collect_max_parts, budget_s=P.collect_budget_s,
+                                          progress=on_part)
     except _Interrupted:
         raise
     except Exception as exc:  # noqa: BLE001 - the run goes on without a collection
@@ -488,23 +607,150 @@ def _collect(product: str, report: rpt.RunReport, run_dir: Path, P, supervisor) 
         report.notes.append(f"collection failed: {report.coverage['error']}")
         return
     c = report.coverage
-    print(f"arcell up: collection {'from the cache' if c['cached'] else 'done'}: {c['images']} images of "
-          f"{len(c['parts'])} parts, coverage {100 * c['coverage']:.0f} %, {c['dataset']}", flush=True)
+    progress.note(f"collection {'from the cache' if c['cached'] else 'done'}: {c['images']} images of "
+                  f"{len(c['parts'])} parts, coverage {100 * c['coverage']:.0f} %, {c['dataset']}")
 
 
-def _setup_detector(product, report: rpt.RunReport, P):
-    """The tray detector's checkpoint for ``product`` (trained on first use, then from cache/)."""
+class _CachedDetector:
+    """A TrainingJob stand-in for a detector that is in the cache already."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.last: dict = {}
+
+    def poll(self) -> list[dict]:
+        return []
+
+    def done(self) -> bool:
+        return True
+
+    def cancel(self) -> None:
+        pass
+
+
+def _start_detector(product_name: str, run_dir: Path, P) -> tuple:
+    """(the tray detector: cached, or a TrainingJob training it in a child process from now on, or None;
+    what to say about it)."""
     try:
         from arcell.learning import tray
+        from arcell.products import load_product
 
-        t0 = time.monotonic()
-        ckpt = tray.ensure_tray_detector(product, Path(P.detector_cache), budget_s=P.detector_budget_s)
-        report.detection.update(active=True, checkpoint=str(ckpt), ready_s=round(time.monotonic() - t0, 2),
+        product = load_product(product_name)
+        path = tray.cached(product, P.detector_cache, budget_s=P.detector_budget_s)
+        if path is not None:
+            return _CachedDetector(path), f"tray detector from the cache: {path}"
+        (run_dir / "logs").mkdir(parents=True, exist_ok=True)
+        job = tray.TrainingJob(product_name, P.detector_cache, budget_s=P.detector_budget_s,
+                               log_file=run_dir / "logs" / "tray_detector.log", nice=P.detector_nice)
+        return job, (f"no cached tray detector for {product_name}: training one (about "
+                     f"{fmt_duration(P.detector_budget_s)}) while the run goes on; its log: logs/tray_detector.log")
+    except Exception as exc:  # noqa: BLE001 - the run goes on with nominal tray poses
+        return None, f"tray detector unavailable: {type(exc).__name__}: {exc}"
+
+
+class _Detector:
+    """The tray detector's checkpoint, resolved once: at once when it is ready, else at the first pick
+    (the cell idles meanwhile: see ScenarioParams.idle_cell)."""
+
+    def __init__(self, job, report: rpt.RunReport, progress: Progress, supervisor, phase, link=None, P=None):
+        self.job, self.report, self.progress, self.supervisor, self.phase = job, report, progress, supervisor, phase
+        self.link, self.P = link, P
+        self.resolved = job is None
+        self.ckpt = None
+
+    def get(self):
+        if not self.resolved:
+            if self.job.done():
+                self.ckpt = _setup_detector(self.job, self.report, self.progress, self.supervisor)
+            else:
+                with self.phase("perception", "waiting for the tray detector's training"):
+                    if self.link is not None:
+                        _cell_pace(self.link, self.P, False, self.progress)
+                    try:
+                        self.ckpt = _setup_detector(self.job, self.report, self.progress, self.supervisor)
+                    finally:
+                        if self.link is not None:
+                            _cell_pace(self.link, self.P, True, self.progress)
+            self.resolved = True
+        return self.ckpt
+
+
+class _DetectorWatch:
+    """Says the training's progress as '[detector]' lines (at most every ``every_s``) whatever phase runs."""
+
+    def __init__(self, job, progress: Progress, every_s: float = 5.0, period_s: float = 0.5):
+        self.job, self.progress, self.every_s, self.period_s = job, progress, every_s, period_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="detector-watch", daemon=True)
+
+    def start(self) -> _DetectorWatch:
+        if self.job is not None and not isinstance(self.job, _CachedDetector):
+            self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+
+    def _run(self) -> None:
+        try:
+            self._watch()
+        except Exception as exc:  # noqa: BLE001 - progress lines must never end the run
+            log.warning("the tray detector's progress is not shown any more: %s", exc)
+
+    def _watch(self) -> None:
+        shown, shown_d = 0.0, None
+        while not self._stop.wait(self.period_s):
+            done = self.job.done()
+            d = self.job.last
+            if d and d is not shown_d and (done or time.monotonic() - shown >= self.every_s):
+                shown, shown_d = time.monotonic(), d
+                self.progress.update(_training_line(d, done), phase="detector", stage=d.get("phase"),
+                                     **{k: d[k] for k in ("step", "frames", "loss") if k in d})
+            if done:
+                return
+
+
+def _training_line(d: dict, done: bool = False) -> str:
+    def of(t, budget):  # past the budget: the minimum frames / steps are not done yet
+        return f"{fmt_duration(t)} of {fmt_duration(budget)}" if t <= budget + 0.5 else \
+            f"{fmt_duration(t)} (budget {fmt_duration(budget)}, going on to the minimum)"
+
+    if d.get("phase") == "render":
+        return f"rendering training frames: {int(d['frames'])} (at least {int(d['min_frames'])}), {of(d['t'], d['budget_s'])}"
+    return (f"{'trained' if done else 'training'}: step {int(d['step'])} (at least {int(d['min_steps'])}), "
+            f"{of(d['train_s'], d['budget_s'])}, loss {d['loss']:.3f}")
+
+
+def _setup_detector(job, report: rpt.RunReport, progress: Progress, supervisor):
+    """The tray detector's checkpoint (waits for the training when it is not done yet; None: unavailable)."""
+    if job is None:
+        return None
+    t0 = time.monotonic()
+    try:
+        if not job.done():
+            progress.status("waiting for the tray detector's training")
+        while not job.done():
+            if _stopping(supervisor):
+                raise _Interrupted("interrupted (SIGINT/SIGTERM) while the tray detector trained")
+            time.sleep(0.5)
+        if job.path is None:
+            raise RuntimeError(job.error or "no checkpoint")
+        ckpt = job.path
+        report.detection.update(active=True, checkpoint=str(ckpt), ready_s=round(time.monotonic() - t0, 1),
                                 classes="one generic 'part' class: the cell knows which part it presented")
+        if job.last:
+            report.detection.update(training={k: (round(v, 3) if isinstance(v, float) else v)
+                                              for k, v in job.last.items()})
+        progress.note(f"tray detector ready: {ckpt.name}", phase="detector")
         return ckpt
+    except _Interrupted:
+        raise
     except Exception as exc:  # noqa: BLE001 - the run goes on with nominal tray poses
         report.detection.update(active=False, note=f"tray detector unavailable: {type(exc).__name__}: {exc}")
         report.notes.append(report.detection["note"])
+        progress.note(report.detection["note"], phase="detector")
         return None
 
 

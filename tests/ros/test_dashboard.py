@@ -117,7 +117,7 @@ class _Feed:
         self.diag.publish(diagnostics_to_msg([hostile], header("", 0)))
 
     def run_steps(self, phase: str, done: int) -> None:
-        from arcell.cell.progress import steps_payload
+        from arcell.cell.steps import steps_payload
         from arcell_msgs_py.steps import steps_to_msg
 
         class Rec:

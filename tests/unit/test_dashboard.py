@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from arcell.cell.progress import steps_payload
+from arcell.cell.steps import steps_payload
 from arcell.dashboard import views
 from arcell.dashboard.controls import ControlDesk
 from arcell.dashboard.params import DashboardParams, is_loopback
