@@ -13,11 +13,12 @@ METHODS = ("arm", "scripted")
 PHASES = ("plan", "execute", "verify", "done", "aborted")
 
 
-def _num(v) -> float | None:
+def _num(v, digits: int = 2) -> float | None:
+    """At the precision the cell measures: 0.01 mm, 0.01 deg (digits=2), 0.1 s (digits=1), as the report."""
     if v is None:
         return None
     v = float(v)
-    return round(v, 4) if math.isfinite(v) else None
+    return round(v, digits) if math.isfinite(v) else None
 
 
 def step_entry(index: int, part: str, direction: str | None, record=None, running: bool = False) -> dict:
@@ -35,7 +36,7 @@ def step_entry(index: int, part: str, direction: str | None, record=None, runnin
         "position_error_mm": _num(record.position_error_mm), "angle_error_deg": _num(record.angle_error_deg),
         "arm": getattr(record, "arm", None), "fixed_part": getattr(record, "fixed_part", None),
         "posture": getattr(record, "posture", None), "note": str(getattr(record, "note", "") or ""),
-        "duration_s": _num(getattr(record, "duration_s", None)), "plan": str(getattr(record, "plan", "") or ""),
+        "duration_s": _num(getattr(record, "duration_s", None), 1), "plan": str(getattr(record, "plan", "") or ""),
     }
 
 

@@ -89,14 +89,14 @@ class _BringUp:
         self.seen = len(evs)
 
 
-def _print_dashboard_url(specs) -> None:
+def _print_dashboard_url(specs, say) -> None:
     spec = next((s for s in specs if s.name == "dashboard"), None)
     if spec is None:
         return
     from arcell.dashboard.params import served_url
 
     try:
-        print(f"arcell up: dashboard at {served_url(spec.params_file, spec.ros_args)}", flush=True)
+        say(f"dashboard at {served_url(spec.params_file, spec.ros_args)}")
     except (OSError, ValueError) as exc:
         _err(f"dashboard params: {exc}")
 
@@ -183,7 +183,7 @@ def _up(args, cfg, specs, scenario, run_dir: Path, progress) -> int:
             _err("interrupted during bring-up")
             return EXIT_INTERRUPTED
         say(f"{len(specs)} node(s) ready in {time.monotonic() - t0:.1f} s: {', '.join(sup.nodes)}")
-        _print_dashboard_url(specs)
+        _print_dashboard_url(specs, say)
         if scenario is not None:
             from arcell_nodes.cell_link import CellLink, RosPort
 
