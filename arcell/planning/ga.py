@@ -54,13 +54,6 @@ class SequenceProblem:
                 for d in range(len(DIRECTIONS))]
 
 
-    @cached_property
-    def blocks_whom(self) -> list[list[int]]:
-        """blocks_whom[j]: the parts that j blocks along some direction."""
-        anyb = self.blocked.any(axis=0)  # (n, n): [i, j] i is blocked by j along some direction
-        return [np.flatnonzero(anyb[:, j]).tolist() for j in range(self.n)]
-
-
 # ---------------------------------------------------------------------------------------------
 # fitness (vectorised over a population)
 
@@ -122,12 +115,7 @@ def rearrange(problem: SequenceProblem, order: np.ndarray, dirs: np.ndarray,
     A part blocked by an earlier one in its direction first tries another direction that is
     free with respect to everything placed (the previous step's direction preferred: fewer
     direction changes); failing that it moves to just before the first part that blocks it,
-    and the scan resumes there.
-
-    The moves can cycle (two parts that block each other in the scan's directions keep swapping):
-    on belt_drive a quarter of random chromosomes never settled and ran to the old n^2 bound, which
-    made the initialisation O(n^3) per chromosome (90 s for 200 parts). After ``2 n`` moves the
-    scan stops and the chromosome is repaired by disassembly instead (:func:`repair_by_disassembly`).
+    and the scan resumes there. Bounded by n^2 moves.
     """
     bits = problem.block_bits
     seq = [int(x) for x in order]
@@ -135,8 +123,7 @@ def rearrange(problem: SequenceProblem, order: np.ndarray, dirs: np.ndarray,
     n = len(seq)
     k, moves = 1, 0
     mask = 1 << seq[0] if n else 0
-    limit = 2 * n
-    while k < n and moves <= limit:
+    while k < n and moves <= n * n:
         p = seq[k]
         blockers = bits[ds[k]][p] & mask
         if not blockers:
@@ -157,50 +144,6 @@ def rearrange(problem: SequenceProblem, order: np.ndarray, dirs: np.ndarray,
         mask = 0
         for q in seq[:k]:
             mask |= 1 << q
-    if k < n:  # the moves cycled: repair the chromosome as it was given
-        return repair_by_disassembly(problem, order, dirs, rng)
-    return np.asarray(seq, dtype=np.int64), np.asarray(ds, dtype=np.int64)
-
-
-def repair_by_disassembly(problem: SequenceProblem, order: np.ndarray, dirs: np.ndarray,
-                          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """A feasible chromosome close to ``order``: take the assembly apart, each time removing, among the
-    parts that can leave the rest along some direction, the one latest in ``order``; the reversed
-    removals are the sequence. Taking a part away never blocks another, so this never dead-ends on a
-    product that has a feasible sequence (arcell.planning.explain); on one that has none, the parts
-    that cannot leave follow in their given order with their given directions. Each part keeps its
-    own direction where it is free, else a free one. O(n) big-int scans per part: O(n^2) per chromosome.
-    """
-    import heapq
-
-    bits = problem.block_bits
-    n = problem.n
-    order = [int(x) for x in order]
-    gene_dir = {p: int(d) for p, d in zip(order, dirs)}
-    rank = {p: k for k, p in enumerate(order)}
-    blocks_whom = problem.blocks_whom
-    remaining = (1 << n) - 1
-
-    def free(p: int) -> list[int]:
-        return _free_dirs(bits, p, remaining & ~(1 << p))
-
-    heap = [(-rank[p], p) for p in range(n) if free(p)]
-    heapq.heapify(heap)
-    queued = {p for _, p in heap}
-    removed: list[tuple[int, int]] = []
-    while heap:
-        _, p = heapq.heappop(heap)
-        ok = free(p)  # still free: removals only ever free parts
-        d = gene_dir[p] if gene_dir[p] in ok else ok[int(rng.integers(len(ok)))]
-        removed.append((p, d))
-        remaining &= ~(1 << p)
-        for q in blocks_whom[p]:
-            if q not in queued and (remaining >> q) & 1 and free(q):
-                heapq.heappush(heap, (-rank[q], q))
-                queued.add(q)
-    stuck = [p for p in order if (remaining >> p) & 1]
-    seq = stuck + [p for p, _ in reversed(removed)]
-    ds = [gene_dir[p] for p in stuck] + [d for _, d in reversed(removed)]
     return np.asarray(seq, dtype=np.int64), np.asarray(ds, dtype=np.int64)
 
 

@@ -15,7 +15,6 @@ from arcell.planning.ga import (
     cut_and_paste,
     evaluate,
     mutation,
-    random_chromosome,
     rearrange,
     vary,
 )
@@ -194,38 +193,3 @@ def test_a_warm_start_cannot_do_worse_than_its_seeds_or_a_cold_run(engine):
         assert any(a >= s.A and c >= s.C for a, c in pts), (s.A, s.C, pts)
     assert warm.best.A + warm.best.C >= cold.best.A + cold.best.C
     assert warm.best.feasible or not cold.best.feasible
-
-
-def test_rearrange_always_ends_feasible_on_a_feasible_product():
-    """Fig 3.10's moves can cycle (a quarter of belt_drive's random chromosomes never settled and ran to the
-    old n^2 bound, O(n^3) each); after 2n moves the chromosome is repaired by disassembly instead."""
-    from arcell.planning.ga import repair_by_disassembly
-    from arcell.planning.relations import extract_relations
-    from arcell.products import load_product
-    from arcell.products.builtin import replicate
-
-    sp = SequenceProblem.from_relations(extract_relations(replicate(load_product("case_study_1"), 4)))
-    rng = np.random.default_rng(0)
-    orders, dirs = [], []
-    for _ in range(60):
-        o, d = random_chromosome(sp.n, rng)
-        o2, d2 = rearrange(sp, o, d, rng)
-        assert sorted(o2.tolist()) == list(range(sp.n))
-        orders.append(o2)
-        dirs.append(d2)
-    assert evaluate(sp, np.stack(orders), np.stack(dirs))["feasible"].all()
-    # the repair keeps a feasible chromosome's order when nothing needs to move
-    o, d = rearrange(sp, *random_chromosome(sp.n, rng), rng)
-    r_o, r_d = repair_by_disassembly(sp, o, d, rng)
-    assert evaluate(sp, r_o[None], r_d[None])["feasible"][0]
-
-
-def test_repair_of_an_infeasible_product_puts_the_stuck_parts_first():
-    from arcell.planning.ga import repair_by_disassembly
-
-    n = 3  # parts 0 and 1 block each other in every direction; 2 is free
-    blocked = np.zeros((6, n, n), bool)
-    blocked[:, 0, 1] = blocked[:, 1, 0] = True
-    sp = SequenceProblem(("a", "b", "c"), blocked, np.zeros((n, n), bool), np.zeros((n, n), np.int64))
-    o, d = repair_by_disassembly(sp, np.array([2, 1, 0]), np.zeros(n, np.int64), np.random.default_rng(0))
-    assert o.tolist() == [1, 0, 2]  # the stuck pair in the given order, then what can be assembled
