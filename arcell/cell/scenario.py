@@ -488,6 +488,19 @@ def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run
         report.surprise = {"variant": variant, "error": "no plan for the variant"}
         return None
     t_plan = time.monotonic() - t0
+    if not replan_called:
+        # ~/replan answered 'busy' while the parameter's own replan ran (the planner plans in a worker and
+        # says so): ask once more now that it is done; it replans warm and answers with the new plan
+        def variant_plans():
+            return [p for p in link.assembly_plans[n_before:] if p.get("product") == variant]
+
+        seen = len(variant_plans())
+        try:
+            replan_called, replan_msg = link.trigger("/sequence_planner/replan", timeout=60.0)
+        except Exception as exc:  # noqa: BLE001 - the plan we have stands; the report says the service did not answer
+            log.warning("the planner's replan service failed (%s)", exc)
+        if replan_called and _wait_for(lambda: len(variant_plans()) > seen, 10.0):
+            plan = variant_plans()[-1]
     node_fix = _wait_for(lambda: next((f for f in reversed(link.fixing_plans) if f.get("sequence") == plan["order"]),
                                       None), 60.0)
     t_fix = time.monotonic() - t0
