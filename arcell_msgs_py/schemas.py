@@ -150,6 +150,7 @@ CELL_COMMAND = register(
             "hold": {"type": "boolean"},
             "grip": {"type": "string", "minLength": 1},
             "join": {"type": "boolean"},
+            "stop": {"type": "boolean"},  # peak_contact: end the watch as it is read
             "mesh": {"type": "string", "minLength": 1},
             "poses": {"type": "object", "additionalProperties": _MAT4},
             "eye": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},

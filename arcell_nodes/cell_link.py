@@ -299,8 +299,8 @@ class RosPort:
     def watch_contacts(self, part_id):
         self.link.cmd("watch_contacts", part=part_id)
 
-    def peak_contact(self, part_id):
-        return float(self.link.cmd("peak_contact", part=part_id)["force_n"])
+    def peak_contact(self, part_id, stop=False):
+        return float(self.link.cmd("peak_contact", part=part_id, stop=bool(stop))["force_n"])
 
     def home(self, arm):
         return self.move(arm, np.asarray(self.link.cmd("home_pose", arm=arm)["pose"], dtype=float))

@@ -58,7 +58,7 @@ class CellPort(Protocol):
     def wait(self, seconds: float) -> None: ...
     def home(self, arm: str) -> bool: ...
     def watch_contacts(self, part_id: str) -> None: ...
-    def peak_contact(self, part_id: str) -> float: ...
+    def peak_contact(self, part_id: str, stop: bool = False) -> float: ...
 
 
 # What the simulator does in place of the robot, by kind. A step that used any of them is recorded as
@@ -532,9 +532,10 @@ class Executor:
         return rec
 
     def _peak_contact(self, part_id: str) -> float | None:
-        """The step's peak contact force on the part (watched since it was presented), or None."""
+        """The step's peak contact force on the part (watched since it was presented), or None. The watch
+        ends here: the cell samples a watched part's contacts every physics step."""
         try:
-            return round(float(self.port.peak_contact(part_id)), 2)
+            return round(float(self.port.peak_contact(part_id, stop=True)), 2)
         except Exception:  # noqa: BLE001 - not watched (a scripted placement) or a port without force sensing
             return None
 
@@ -637,5 +638,5 @@ class DirectPort:
     def watch_contacts(self, part_id):
         self._cmd("watch_contacts", part=part_id)
 
-    def peak_contact(self, part_id):
-        return float(self._cmd("peak_contact", part=part_id)["force_n"])
+    def peak_contact(self, part_id, stop=False):
+        return float(self._cmd("peak_contact", part=part_id, stop=bool(stop))["force_n"])

@@ -347,3 +347,15 @@ def test_limits_are_enforced_at_the_entry_points(cell):
     T[:3, 3] = [0.45, 0.25, 0.25]
     out = server.handle({"op": "plan_move", "arm": "left", "pose": T.tolist()})
     assert len(out["positions"]) == 1
+
+
+def test_reading_a_peak_with_stop_ends_the_watch_through_the_command_server(cell):
+    from sim.commands import CommandServer
+
+    srv = CommandServer(cell)
+    cell.spawn_part("box", _bar([0.04, 0.04, 0.02]), _up(cell.stage_top_pose(), 0.0005), mass=0.1)
+    srv.handle({"op": "watch_contacts", "part": "box"})
+    cell.step(60)
+    assert srv.handle({"op": "peak_contact", "part": "box", "stop": True})["force_n"] > 0
+    with pytest.raises(ValueError, match="not watched"):
+        srv.handle({"op": "peak_contact", "part": "box"})
