@@ -23,7 +23,6 @@ import json
 import os
 import random
 import shutil
-import signal
 import socket
 import statistics
 import subprocess
@@ -35,6 +34,8 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
+
+from tests.ros.graph import stop
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -111,16 +112,6 @@ def _start(module: str, log: Path, ros_args: list[str]) -> subprocess.Popen:
     cmd = [sys.executable, "-m", module, "--ros-args", *ros_args]
     return subprocess.Popen(cmd, stdout=open(log, "w"), stderr=subprocess.STDOUT, env=os.environ.copy(), cwd=REPO,
                             start_new_session=True)
-
-
-def _stop(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGINT)
-        try:
-            p.wait(20)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
 
 
 _TCK = os.sysconf("SC_CLK_TCK")
@@ -273,7 +264,7 @@ def main(argv: list[str]) -> int:
                     if page is not None:
                         page.close()
                     if dash is not None:
-                        _stop(dash)
+                        stop(dash, 20.0)
                         dash = None
                     fig["windows"].append(w)
                     print(f"round {r} {mode:4s}: RTF {rtf:.3f}, CPU s/s {cpu}" + (f", page frames {hz}" if hz else ""),
@@ -281,9 +272,9 @@ def main(argv: list[str]) -> int:
             browser.close()
     finally:
         if dash is not None:
-            _stop(dash)
+            stop(dash, 20.0)
         probe.close()
-        _stop(sim)
+        stop(sim, 20.0)
     for mode in ("off", "node", "page"):
         ws = [w for w in fig["windows"] if w["mode"] == mode]
         fig[f"rtf_{mode}_mean"] = round(float(np.mean([w["rtf"] for w in ws])), 3)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -23,7 +22,7 @@ import numpy as np
 import pytest
 import yaml
 
-from tests.ros.graph import REPO
+from tests.ros.graph import REPO, stop
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(420)]
 
@@ -74,13 +73,7 @@ def cell(tmp_path_factory):
         assert url, "".join(lines)[-3000:]
         yield url, run_dir, lines
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(10)
+        stop(proc, 60.0)
 
 
 class _Feed:
