@@ -70,6 +70,12 @@ def image_topic(camera: str) -> str:
     return f"/cell/{camera}/image_raw"
 
 
+def view_topic(camera: str) -> str:
+    """The camera's viewer stream (sensor_msgs/CompressedImage, JPEG scaled down; cell_sim's
+    view_rate_hz keeps it at a wall-clock floor while watched): for dashboards, not for perception."""
+    return f"/cell/{camera}/view/compressed"
+
+
 def camera_info_topic(camera: str) -> str:
     return f"/cell/{camera}/camera_info"
 

@@ -1,7 +1,8 @@
 """Cell simulator node: steps the PyBullet cell (sim/) and serves it over standard ROS 2 interfaces.
 
-Publishes /clock, joint states (both arms + stage), per camera rgb8 Image + CameraInfo and a 32SC1
-ground-truth body-id mask, part poses (PoseArray, order in the latched arcell.part_ids/1 String) on
+Publishes /clock, joint states (both arms + stage), per camera rgb8 Image + CameraInfo, a 32SC1
+ground-truth body-id mask and a viewer stream (CompressedImage JPEG, scaled down, kept at view_rate_hz of
+wall-clock time while watched, for dashboards), part poses (PoseArray, order in the latched arcell.part_ids/1 String) on
 names.GT_PART_POSES (ground truth, for scoring only: no perception-free pose topic), the jig state and sim diagnostics. Takes JointTrajectory
 per arm, a Float64 stage yaw, SetBool grippers and jig vacuum, spawn/remove part (AddDiagnostics with
 arcell.spawn_part/1 / arcell.remove_part/1 JSON) and a Trigger reset.
@@ -26,7 +27,7 @@ from diagnostic_msgs.srv import AddDiagnostics
 from geometry_msgs.msg import PoseArray
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import CameraInfo, Image, JointState
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, JointState
 from std_msgs.msg import Float64, String
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
@@ -41,12 +42,14 @@ from arcell_nodes._main import run_node
 from sim.cell import Cell
 from sim.commands import CommandServer
 from sim.params import CellParams
-from sim.render_worker import Frame, RenderWorker, close_all
+from sim.render_worker import Frame, RenderWorker, View, close_all, render_frame
 
 PARAMS_CLASS = CellParams
 _MAX_CATCHUP_S = 0.1  # real-time mode: never run more than this much sim time in one tick
 _RESTART_FIELDS_NOTE = "takes effect when the node restarts"
-_LIVE_FIELDS = {"real_time", "camera_rate_hz", "gt_mask_every", "joint_state_rate_hz", "part_pose_rate_hz", "clock_rate_hz"}
+_LIVE_FIELDS = {"real_time", "camera_rate_hz", "gt_mask_every", "joint_state_rate_hz", "part_pose_rate_hz", "clock_rate_hz",
+                "view_rate_hz", "view_width", "view_jpeg_quality"}
+_JPEG_FORMAT = "rgb8; jpeg compressed bgr8"  # image_transport's compressed format string
 
 
 def _every(params: CellParams, rate: float) -> int:
@@ -78,6 +81,10 @@ class CellSimNode(Node):
         self._camera_ticks = 0
         self.dropped = {cam: 0 for cam in names.CAMERAS}
         self.published = {cam: 0 for cam in names.CAMERAS}
+        self.viewed = {cam: 0 for cam in names.CAMERAS}  # viewer-stream frames, view-only renders among them
+        self.view_only = {cam: 0 for cam in names.CAMERAS}
+        self._last_view = {cam: 0.0 for cam in names.CAMERAS}  # monotonic time of the last viewer frame
+        self._topup = {cam: False for cam in names.CAMERAS}  # the worker's job in flight is view-only
         self._intr = {cam: Intrinsics(*self.cell.intrinsics(cam)) for cam in names.CAMERAS}
 
         self.pub_clock = self.create_publisher(Clock, names.CLOCK, 10)
@@ -90,6 +97,8 @@ class CellSimNode(Node):
         self.pub_info = {c: self.create_publisher(CameraInfo, names.camera_info_topic(c), names.QOS_SENSOR)
                          for c in names.CAMERAS}
         self.pub_mask = {c: self.create_publisher(Image, names.gt_mask_topic(c), names.QOS_SENSOR) for c in names.CAMERAS}
+        self.pub_view = {c: self.create_publisher(CompressedImage, names.view_topic(c), names.QOS_SENSOR)
+                         for c in names.CAMERAS}
 
         Q = names.QOS_SERVICE  # a burst of calls is queued and answered, not dropped
         for arm in names.ARMS:
@@ -145,6 +154,7 @@ class CellSimNode(Node):
         for _ in range(max(0, n)):
             self._step_once()
         self._collect_frames(wait=False)
+        self._view_tick()
         now = time.monotonic()
         if now - self._diag_wall[0] >= 1.0:
             self._rtf = (cell.time_s - self._diag_wall[1]) / (now - self._diag_wall[0])
@@ -172,6 +182,38 @@ class CellSimNode(Node):
     def _stamp_ns(self, t_s: float | None = None) -> int:
         return int(round((self.cell.time_s if t_s is None else t_s) * 1e9))
 
+    def _view(self, cam: str, only: bool = False) -> View | None:
+        """The viewer stream's request for a frame of ``cam``: None while nobody subscribes it."""
+        if self.pub_view[cam].get_subscription_count() == 0:
+            return None
+        P = self.params
+        return View(P.view_width, P.view_jpeg_quality, only)
+
+    def _view_tick(self) -> None:
+        """Keep each watched viewer stream at >= view_rate_hz of wall-clock time: when a camera's own
+        frames come slower, an idle worker renders a view-only frame (scaled down, no mask)."""
+        rate = self.params.view_rate_hz
+        if rate <= 0 or not self.workers:
+            return
+        now = time.monotonic()
+        state = specs = None
+        for cam, w in self.workers.items():
+            if w.busy or now - self._last_view[cam] < 1.0 / rate:
+                continue
+            view = self._view(cam, only=True)
+            if view is None:
+                continue
+            if state is None:
+                state, specs = self.cell.kinematic_state(), self.cell.part_specs()
+            try:
+                w.submit(self.cell.time_s, state, specs, self._specs_version, mask=False, view=view)
+            except (OSError, BrokenPipeError, RuntimeError) as exc:
+                self.get_logger().error(f"render worker {cam} failed ({exc}); rendering inline from now on")
+                self._close_workers()
+                return
+            self._topup[cam] = True
+            self._last_view[cam] = now  # the next top-up waits a period even if this one is slow
+
     def _camera_tick(self) -> None:
         cell = self.cell
         every = self.params.gt_mask_every
@@ -179,13 +221,12 @@ class CellSimNode(Node):
         self._camera_ticks += 1
         if not self.workers:
             for cam in names.CAMERAS:
-                rgb, mask, _ = cell.render(cam, mask=with_mask)
-                self._publish_frame(Frame(cam, cell.time_s, rgb, mask, None, cell.camera_pose(cam), 0.0))
+                self._publish_frame(render_frame(cell, cam, cell.time_s, with_mask, False, self._view(cam)))
             return
         state = specs = None
         for cam, w in self.workers.items():
             if w.busy:
-                if self.params.real_time:
+                if self.params.real_time and not self._topup[cam]:
                     self._collect_frames(wait=False)
                     if w.busy:
                         self.dropped[cam] += 1
@@ -195,7 +236,8 @@ class CellSimNode(Node):
             if state is None:
                 state, specs = cell.kinematic_state(), cell.part_specs()
             try:
-                w.submit(cell.time_s, state, specs, self._specs_version, mask=with_mask)
+                w.submit(cell.time_s, state, specs, self._specs_version, mask=with_mask, view=self._view(cam))
+                self._topup[cam] = False
             except (OSError, BrokenPipeError, RuntimeError) as exc:
                 self.get_logger().error(f"render worker {cam} failed ({exc}); rendering inline from now on")
                 self._close_workers()
@@ -220,6 +262,13 @@ class CellSimNode(Node):
 
     def _publish_frame(self, f: Frame) -> None:
         h = header(names.camera_frame(f.camera), self._stamp_ns(f.stamp_s))
+        if f.view_jpeg is not None:
+            self.pub_view[f.camera].publish(CompressedImage(header=h, format=_JPEG_FORMAT, data=f.view_jpeg))
+            self.viewed[f.camera] += 1
+            self._last_view[f.camera] = time.monotonic()
+        if f.rgb is None:  # a view-only frame: not a camera frame of the cell's camera rate
+            self.view_only[f.camera] += 1
+            return
         self.pub_image[f.camera].publish(image_to_msg(f.rgb, "rgb8", h))
         self.pub_info[f.camera].publish(camera_info_to_msg(self._intr[f.camera], h))
         if f.mask is not None:
@@ -256,7 +305,9 @@ class CellSimNode(Node):
             "cell_sim: rate", level, f"real-time factor {self._rtf:.2f}", "cell_sim",
             {"rtf": f"{self._rtf:.3f}", "sim_time_s": f"{self.cell.time_s:.3f}",
              **{f"{c}_frames": str(self.published[c]) for c in names.CAMERAS},
-             **{f"{c}_dropped": str(self.dropped[c]) for c in names.CAMERAS}})
+             **{f"{c}_dropped": str(self.dropped[c]) for c in names.CAMERAS},
+             **{f"{c}_view_frames": str(self.viewed[c]) for c in names.CAMERAS},
+             **{f"{c}_view_only": str(self.view_only[c]) for c in names.CAMERAS}})
         self.pub_diag.publish(diagnostics.diagnostics_to_msg([st], header("", self._stamp_ns())))
 
     # ------------------------------------------------------------------ commands

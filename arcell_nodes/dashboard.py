@@ -1,7 +1,9 @@
 """Dashboard node: the cell's live web view (dissertation App. A.2's web app), fed only from the graph.
 
-Subscribes the cameras' ``image_raw`` (only while a page is open; scaled down, detections from
-/perception/detections and /perception/annotations drawn, JPEG at ``image_rate_hz``), /recording/progress
+Subscribes the cameras' viewer streams ``/cell/<camera>/view/compressed`` (JPEG, kept at a wall-clock
+floor by cell_sim, however slowly the cell's own cameras run) and their camera_info, only while a page is
+open; the newest frame is scaled, the detections from /perception/detections and /perception/annotations
+drawn (their pixels scaled from the camera's width), and sent as JPEG at ``image_rate_hz``, /recording/progress
 (the collection's coverage radar), the latched /planning/assembly_plan, /planning/fixing_plan and
 /cell/steps, and /diagnostics; watches which nodes are in the graph (a node that leaves it is shown down,
 a fault; coming back, a recovery). Serves the page from arcell.dashboard.server in its own thread on
@@ -25,7 +27,7 @@ from rcl_interfaces.srv import SetParameters
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, CompressedImage
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
@@ -37,7 +39,6 @@ from arcell.dashboard.state import DashboardState
 from arcell_msgs_py import detections, names, schemas
 from arcell_msgs_py.diagnostics import ERROR, OK, WARN, Status, diagnostics_from_msg, diagnostics_to_msg
 from arcell_msgs_py.fixing import FIXING_PLAN
-from arcell_msgs_py.images import rgb_from_msg
 from arcell_msgs_py.params import ParamBinding
 from arcell_msgs_py.plan import plan_from_msg
 from arcell_msgs_py.stamps import header, time_from_msg
@@ -77,6 +78,7 @@ class DashboardNode(Node):
         self._rates: dict[str, deque] = {}
         self._dets: dict[str, dict] = {}  # optical frame id -> latest detections payload
         self._image_subs: dict[str, object] = {}
+        self._widths: dict[str, int] = {}  # optical frame id -> the camera's image width (camera_info)
         self.create_subscription(String, names.ASSEMBLY_PLAN, self._on_plan, names.QOS_LATCHED)
         self.create_subscription(String, names.FIXING_PLAN, self._on_fixing, names.QOS_LATCHED)
         self.create_subscription(String, names.CELL_STEPS, self._on_steps, names.QOS_LATCHED)
@@ -189,11 +191,18 @@ class DashboardNode(Node):
         if on and not self._image_subs:
             for cam in self.binding.params.cameras:
                 self._image_subs[cam] = self.create_subscription(
-                    Image, names.image_topic(cam), lambda m, c=cam: self._on_image(c, m), _QOS_FRAMES, raw=True)
+                    CompressedImage, names.view_topic(cam), lambda m, c=cam: self._on_image(c, m), _QOS_FRAMES,
+                    raw=True)
+                self._image_subs[f"{cam}/info"] = self.create_subscription(
+                    CameraInfo, names.camera_info_topic(cam), self._on_info, names.QOS_SENSOR)
         elif not on and self._image_subs:
             for sub in self._image_subs.values():
                 self.destroy_subscription(sub)
             self._image_subs.clear()
+
+    def _on_info(self, msg: CameraInfo) -> None:
+        if msg.width > 0:
+            self._widths[msg.header.frame_id] = int(msg.width)
 
     def _on_image(self, cam: str, raw: bytes) -> None:
         self._latest[cam] = raw
@@ -208,12 +217,14 @@ class DashboardNode(Node):
                 continue
             self._encoded_seq[cam] = seq
             try:
-                msg = deserialize_message(raw, Image)
+                msg = deserialize_message(raw, CompressedImage)
                 stamp = time_from_msg(msg.header.stamp) * 1e-9
-                dets = self._dets.get(msg.header.frame_id)
+                frame_id = msg.header.frame_id
+                dets = self._dets.get(frame_id)
                 if dets is not None and abs(_seconds(dets) - stamp) > p.detection_max_age_s:
                     dets = None
-                jpeg, w, h = views.frame_jpeg(rgb_from_msg(msg), p.image_width, p.jpeg_quality, dets)
+                jpeg, w, h = views.frame_jpeg(views.decode_jpeg(bytes(msg.data)), p.image_width, p.jpeg_quality,
+                                              dets, self._widths.get(frame_id))
             except (ValueError, KeyError, TypeError, RuntimeError) as exc:  # RuntimeError: undecodable bytes
                 self._bad("image", exc)
                 continue

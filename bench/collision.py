@@ -43,7 +43,7 @@ def drop_test(bores_mm=(10.5, 10.2, 10.0, 9.8)) -> dict:
     from arcell.frames import translation
     from sim.cell import Cell
     from sim.params import CellParams
-    from tests.unit.test_sim_collision import PLATE_T, _pin, _plate
+    from sim.probes import PLATE_T, bored_plate, pin
 
     out = {}
     with tempfile.TemporaryDirectory() as cache:
@@ -51,9 +51,9 @@ def drop_test(bores_mm=(10.5, 10.2, 10.0, 9.8)) -> dict:
             cell = Cell(CellParams(renderer="tiny", part_collision="pieces", collision_cache=cache))
             try:
                 at = np.array([0.8, 0.2, 0.0])
-                cell.spawn_part("plate", _plate(d * 1e-3), translation(at), mass=0.1)
+                cell.spawn_part("plate", bored_plate(d * 1e-3), translation(at), mass=0.1)
                 cell.step(120)
-                cell.spawn_part("pin", _pin(), translation(at + [0, 0, PLATE_T + 0.005]), mass=0.02)
+                cell.spawn_part("pin", pin(), translation(at + [0, 0, PLATE_T + 0.005]), mass=0.02)
                 cell.step(480)
                 z = float(cell.part_pose("pin")[2, 3] - cell.part_pose("plate")[2, 3])
             finally:

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.ros.graph import stop
+from arcell.supervision.supervisor import terminate
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -264,7 +264,7 @@ def main(argv: list[str]) -> int:
                     if page is not None:
                         page.close()
                     if dash is not None:
-                        stop(dash, 20.0)
+                        terminate(dash, 20.0)
                         dash = None
                     fig["windows"].append(w)
                     print(f"round {r} {mode:4s}: RTF {rtf:.3f}, CPU s/s {cpu}" + (f", page frames {hz}" if hz else ""),
@@ -272,9 +272,9 @@ def main(argv: list[str]) -> int:
             browser.close()
     finally:
         if dash is not None:
-            stop(dash, 20.0)
+            terminate(dash, 20.0)
         probe.close()
-        stop(sim, 20.0)
+        terminate(sim, 20.0)
     for mode in ("off", "node", "page"):
         ws = [w for w in fig["windows"] if w["mode"] == mode]
         fig[f"rtf_{mode}_mean"] = round(float(np.mean([w["rtf"] for w in ws])), 3)

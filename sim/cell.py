@@ -983,13 +983,20 @@ class Cell:
             up = np.array([0.0, 1.0, 0.0])
         return look_at(P.overhead_eye, P.overhead_target, up)
 
-    def render(self, camera: str, mask: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    def render(self, camera: str, mask: bool = True, width: int | None = None
+               ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
         """rgb (h, w, 3) uint8, mask (h, w) int32 body ids (-1 background; None if mask=False),
-        depth (h, w) float32 metres along the optical axis."""
+        depth (h, w) float32 metres along the optical axis.
+
+        width: render the same view scaled to this many px across (the height to scale; a cheaper
+        preview: the projection is the camera's, so pixel (u, v) maps to (u, v) * camera width / width)."""
         m = self._camera(camera)
         flags = 0 if mask else p.ER_NO_SEGMENTATION_MASK
+        rw, rh = m.width, m.height
+        if width is not None and 0 < width < m.width:
+            rw, rh = int(width), max(1, int(round(m.height * width / m.width)))
         w, h, rgba, zbuf, seg = self.client.getCameraImage(
-            m.width, m.height, view_matrix(self.camera_pose(camera)), m.projection_matrix(),
+            rw, rh, view_matrix(self.camera_pose(camera)), m.projection_matrix(),
             shadow=int(self.params.shadows), renderer=self._renderer, flags=flags)
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
         depth = m.linear_depth(np.asarray(zbuf).reshape(h, w))

@@ -28,6 +28,12 @@ class CellParams:
     clock_rate_hz: float = doc("node: /clock publish rate (sim time)", default=100.0)
     gt_mask_every: int = doc("node: render the ground-truth body-id mask with every n-th frame (0: never); "
                              "frames without it skip the segmentation pass (EGL: ~2x faster)", default=1)
+    view_rate_hz: float = doc("node: wall-clock floor of each camera's viewer stream (/cell/<camera>/view/compressed) "
+                              "while it has subscribers: a camera whose own frames come slower (a low camera_rate_hz, "
+                              "a slow cell, cameras off) gets extra view-only renders at view_width; 0: the camera's "
+                              "own frames only", default=2.0)
+    view_width: int = doc("node: width of the viewer stream's JPEG frames px (height to scale)", default=320)
+    view_jpeg_quality: int = doc("node: JPEG quality of the viewer stream (1-100)", default=80)
     render_workers: bool = doc("node: render each camera in its own process mirroring the scene", default=True)
     renderer: str = doc("'tiny' (TinyRenderer) or 'egl' (EGL plugin, software without a GPU)", default="egl")
     robot_visual: str = doc("'light' renders the arms with their collision meshes (4x faster), 'full' with the visual meshes", default="light")
@@ -97,6 +103,10 @@ class CellParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= self.physics_hz):
                 raise ValueError(f"{name} must be in [0, physics_hz], got {v}")
+        if not (math.isfinite(self.view_rate_hz) and 0.0 <= self.view_rate_hz <= 30.0):
+            raise ValueError(f"view_rate_hz must be in [0, 30] Hz, got {self.view_rate_hz}")
+        if not (16 <= self.view_width <= 4096 and 1 <= self.view_jpeg_quality <= 100):
+            raise ValueError("view_width must be in [16, 4096] px and view_jpeg_quality in [1, 100]")
         if self.renderer not in RENDERERS:
             raise ValueError(f"renderer must be one of {RENDERERS}, got {self.renderer!r}")
         if self.robot_visual not in ROBOT_VISUALS:

@@ -20,15 +20,55 @@ from sim.params import CellParams
 
 @dataclass
 class Frame:
-    """One rendered camera frame: rgb (h, w, 3) uint8, mask (h, w) int32 or None, depth (h, w) float32 or None."""
+    """One rendered camera frame: rgb (h, w, 3) uint8, mask (h, w) int32 or None, depth (h, w) float32 or None.
+
+    view_jpeg: the frame for viewers (scaled to a view width, JPEG), when asked for. A view-only frame
+    (rendered only to keep a viewer's rate) has rgb None: it belongs on the viewer stream alone.
+    """
 
     camera: str
     stamp_s: float
-    rgb: np.ndarray
+    rgb: np.ndarray | None
     mask: np.ndarray | None
     depth: np.ndarray | None
     camera_pose: np.ndarray
     render_s: float
+    view_jpeg: bytes | None = None
+
+
+@dataclass(frozen=True)
+class View:
+    """What a viewer stream wants: JPEG frames ``width`` px across; ``only``: render just that (cheaper)."""
+
+    width: int
+    quality: int
+    only: bool = False
+
+
+def view_jpeg(rgb: np.ndarray, width: int, quality: int) -> bytes:
+    """rgb (h, w, 3) uint8 -> JPEG bytes scaled down to ``width`` px across (never up)."""
+    import cv2
+
+    h0, w0 = rgb.shape[:2]
+    if width < w0:
+        rgb = cv2.resize(rgb, (int(width), max(1, int(round(h0 * width / w0)))), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def render_frame(cell, cam: str, stamp: float, with_mask: bool, with_depth: bool, view: View | None) -> Frame:
+    """Render one camera of ``cell`` (a Cell) into a Frame, with its viewer JPEG when ``view`` asks."""
+    t0 = time.perf_counter()
+    if view is not None and view.only:
+        rgb, _, _ = cell.render(cam, mask=False, width=view.width)
+        return Frame(cam, stamp, None, None, None, cell.camera_pose(cam), time.perf_counter() - t0,
+                     view_jpeg(rgb, view.width, view.quality))
+    rgb, mask, depth = cell.render(cam, mask=with_mask)
+    jpeg = view_jpeg(rgb, view.width, view.quality) if view is not None else None
+    return Frame(cam, stamp, rgb, mask, depth if with_depth else None, cell.camera_pose(cam),
+                 time.perf_counter() - t0, jpeg)
 
 
 def _serve(conn, params: CellParams, cameras: list[str], threads: int) -> None:
@@ -47,8 +87,6 @@ def _serve(conn, params: CellParams, cameras: list[str], threads: int) -> None:
 def _loop(conn, params: CellParams, cameras: list[str], threads: int) -> None:
     if threads > 0:
         os.environ["LP_NUM_THREADS"] = str(threads)  # llvmpipe (EGL) threads; before the plugin loads
-    import time
-
     from sim.cell import Cell
 
     cell = Cell(params, render_only=True)
@@ -57,15 +95,10 @@ def _loop(conn, params: CellParams, cameras: list[str], threads: int) -> None:
         msg = conn.recv()
         if msg[0] == "stop":
             break
-        _, stamp, state, specs, with_mask, with_depth = msg
+        _, stamp, state, specs, with_mask, with_depth, view = msg
         try:
             cell.apply_kinematic_state(state, specs)
-            out = []
-            for cam in cameras:
-                t0 = time.perf_counter()
-                rgb, mask, depth = cell.render(cam, mask=with_mask)
-                out.append(Frame(cam, stamp, rgb, mask, depth if with_depth else None, cell.camera_pose(cam),
-                                 time.perf_counter() - t0))
+            out = [render_frame(cell, cam, stamp, with_mask, with_depth, view) for cam in cameras]
         except Exception as exc:  # report, keep serving
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
             continue
@@ -112,12 +145,14 @@ class RenderWorker:
         return self._proc.is_alive()
 
     def submit(self, stamp_s: float, state: dict, specs: dict, specs_version: int, mask: bool = True,
-               depth: bool = False) -> None:
-        """Start rendering a snapshot; part meshes travel only when specs_version changed."""
+               depth: bool = False, view: View | None = None) -> None:
+        """Start rendering a snapshot; part meshes travel only when specs_version changed.
+
+        view: also encode the viewer JPEG (``view.only``: render only that, scaled down)."""
         if self._busy:
             raise RuntimeError("render worker busy")
         send_specs = specs if specs_version != self._specs_version else None
-        self._conn.send(("render", stamp_s, state, send_specs, mask, depth))
+        self._conn.send(("render", stamp_s, state, send_specs, mask, depth, view))
         self._specs_version = specs_version
         self._busy = True
 

@@ -171,10 +171,22 @@ def _boxes(detections: dict | None) -> list[tuple[float, float, float, float, st
     return out
 
 
-def frame_jpeg(rgb: np.ndarray, width: int, quality: int, detections: dict | None = None) -> tuple[bytes, int, int]:
+def decode_jpeg(data: bytes) -> np.ndarray:
+    """JPEG (or PNG) bytes -> (h, w, 3) uint8 rgb; ValueError if they do not decode."""
+    import cv2
+
+    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"undecodable image ({len(data)} bytes)")
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+def frame_jpeg(rgb: np.ndarray, width: int, quality: int, detections: dict | None = None,
+               source_width: int | None = None) -> tuple[bytes, int, int]:
     """A frame scaled down to ``width`` px with the detections' boxes drawn, as JPEG; (bytes, w, h).
 
-    rgb : (h, w, 3) uint8; detections : an arcell.detections/1 payload in this frame's pixels
+    rgb : (h, w, 3) uint8; detections : an arcell.detections/1 payload in the pixels of the camera's
+    image, ``source_width`` px across (default: rgb's width, i.e. rgb is the camera's full image)
     """
     import cv2
 
@@ -186,8 +198,9 @@ def frame_jpeg(rgb: np.ndarray, width: int, quality: int, detections: dict | Non
     w, h = max(1, int(round(w0 * s))), max(1, int(round(h0 * s)))
     img = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA) if s < 1.0 else rgb.copy()
     bgr = np.ascontiguousarray(img[:, :, ::-1])
+    sb = w / float(source_width or w0)  # detection pixels -> output pixels
     for x, y, bw, bh, label in _boxes(detections):
-        p0, p1 = (int(x * s), int(y * s)), (int((x + bw) * s), int((y + bh) * s))
+        p0, p1 = (int(x * sb), int(y * sb)), (int((x + bw) * sb), int((y + bh) * sb))
         cv2.rectangle(bgr, p0, p1, (40, 220, 40), 1)
         cv2.putText(bgr, label, (p0[0], max(8, p0[1] - 3)), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (40, 220, 40), 1,
                     cv2.LINE_AA)

@@ -172,3 +172,39 @@ def test_cell_sim_streams_obeys_commands_and_survives_bad_input(ros_node, tmp_pa
     for reason in ("unknown joint names ['no_such_joint']", "point 0 has 6 positions for 7 joints",
                    "point 0 has NaN or inf positions", "stage angle must be finite, got nan"):
         assert reason in log, reason
+
+
+def test_viewer_stream_keeps_its_wall_clock_floor_when_the_cameras_are_slow(ros_node, tmp_path):
+    """With the cell's cameras at 0.1 Hz of sim time (the scenario runs them at 0.5 Hz), a watched viewer
+    stream still delivers frames: view-only renders fill in at view_rate_hz (wall clock), scaled to
+    view_width, and none of them appears on image_raw (perception and the bag see the camera rate only)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import CompressedImage, Image
+
+    from arcell.dashboard.views import decode_jpeg
+    from arcell_msgs_py import names
+    from arcell_msgs_py.diagnostics import diagnostics_from_msg
+
+    proc = start_node("cell_sim", tmp_path / "logs", params_file=PARAMS_DIR / "cell_sim.yaml",
+                      params={"camera_rate_hz": 0.1, "view_rate_hz": 2.0, "view_width": 160})
+    try:
+        node = ros_node
+        view, raw, diag = Last(), Last(), Last()
+        node.create_subscription(CompressedImage, names.view_topic("overhead"), view, names.QOS_SENSOR)
+        node.create_subscription(Image, names.image_topic("overhead"), raw, names.QOS_SENSOR)
+        node.create_subscription(DiagnosticArray, names.SIM_DIAGNOSTICS, diag, 10)
+        # 0.1 Hz of sim time at real_time: true gives at most one camera frame per 10 s; the floor gives 2 Hz
+        assert wait_for(lambda: view.n >= 6, 120, node), (view.n, raw.n)
+        img = decode_jpeg(bytes(view.msg.data))
+        assert img.shape == (120, 160, 3) and img.std() > 5  # a scene, not a blank
+        assert view.msg.format == "rgb8; jpeg compressed bgr8"
+        assert view.msg.header.frame_id == names.camera_frame("overhead")
+        assert wait_for(lambda: diag.msg is not None and any(
+            s.name == "cell_sim: rate" and int(s.values.get("overhead_view_only", 0)) > 0
+            for s in diagnostics_from_msg(diag.msg)), 30, node)
+        st = next(s for s in diagnostics_from_msg(diag.msg) if s.name == "cell_sim: rate")
+        # every view-only frame stayed off image_raw: the camera frames it published are its own ticks
+        assert int(st.values["overhead_frames"]) <= 1 + float(st.values["sim_time_s"]) * 0.1
+        assert raw.n <= int(st.values["overhead_frames"])
+    finally:
+        stop(proc)

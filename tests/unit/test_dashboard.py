@@ -152,6 +152,13 @@ def test_frame_jpeg_scales_and_draws_detections():
     assert img[120, 110, 1] > 150 and img[60, 30, 1] < 60  # the box's left edge is green, the corner not
     with pytest.raises(ValueError):
         views.frame_jpeg(np.zeros((4, 4), np.uint8), 320, 80)
+    # the same detections on a frame already scaled to half the camera's width land on the same place
+    half = cv2.resize(rgb, (320, 240))
+    jpeg2, w2, h2 = views.frame_jpeg(half, 320, 80, det, source_width=640)
+    img2 = views.decode_jpeg(jpeg2)
+    assert (w2, h2) == (320, 240) and img2[120, 110, 1] > 150 and img2[60, 30, 1] < 60
+    with pytest.raises(ValueError, match="undecodable"):
+        views.decode_jpeg(b"not a jpeg")
     cam = views.camera_view("overhead", jpeg, w, h, 3, 1.5, 4.0, 1)
     assert cam["seq"] == 3 and json.dumps(cam)
 

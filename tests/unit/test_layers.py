@@ -22,12 +22,18 @@ CORES = sorted(p for p in (REPO / "arcell").rglob("*.py") if "cli" not in p.rela
 SIM = sorted((REPO / "sim").rglob("*.py"))
 MSGS = sorted((REPO / "arcell_msgs_py").rglob("*.py"))
 NODES = sorted((REPO / "arcell_nodes").rglob("*.py"))
+CLI = sorted((REPO / "arcell" / "cli").rglob("*.py"))
+BENCH = sorted((REPO / "bench").rglob("*.py"))
 
-FORBIDDEN = {  # layer -> module prefixes it must not import
-    "cores": ("arcell.cli", "arcell_nodes", "arcell_msgs_py", "rclpy"),
-    "sim": ("arcell.cli", "arcell_nodes", "arcell_msgs_py", "rclpy"),
-    "msgs": ("arcell.cli", "arcell_nodes"),
-    "nodes": ("arcell.cli",),
+# layer -> module prefixes it must not import. Nothing shipped imports the tests: the installed `arcell`
+# command (its benches included) runs with no repository root on sys.path, where `tests` is not found.
+FORBIDDEN = {
+    "cores": ("arcell.cli", "arcell_nodes", "arcell_msgs_py", "rclpy", "tests"),
+    "sim": ("arcell.cli", "arcell_nodes", "arcell_msgs_py", "rclpy", "tests"),
+    "msgs": ("arcell.cli", "arcell_nodes", "tests"),
+    "nodes": ("arcell.cli", "tests"),
+    "cli": ("tests",),
+    "bench": ("tests",),
 }
 
 
@@ -51,7 +57,8 @@ def _violations(files, banned) -> list[str]:
     return bad
 
 
-@pytest.mark.parametrize("layer, files", [("cores", CORES), ("sim", SIM), ("msgs", MSGS), ("nodes", NODES)])
+@pytest.mark.parametrize("layer, files", [("cores", CORES), ("sim", SIM), ("msgs", MSGS), ("nodes", NODES),
+                                          ("cli", CLI), ("bench", BENCH)])
 def test_no_layer_imports_upward(layer, files):
     assert files, f"no files found for layer {layer}"
     assert _violations(files, FORBIDDEN[layer]) == []

@@ -3,7 +3,6 @@ gravity and does not enter a 9.8 mm one, with both parts dynamic in the cell."""
 
 from __future__ import annotations
 
-import manifold3d as mf
 import numpy as np
 import pytest
 import trimesh
@@ -12,22 +11,7 @@ from arcell.frames import translation
 from sim.cell import Cell
 from sim.collision import DecompositionParams, decompose, pieces_obj
 from sim.params import CellParams
-
-PIN_D, PIN_L, PLATE_T = 0.010, 0.030, 0.010
-
-
-def _plate(bore_d: float) -> trimesh.Trimesh:
-    """A 40 x 40 x 10 mm plate, frame at its bottom centre, with a through bore (a 128-gon, as CAD tessellates)."""
-    box = mf.Manifold.cube([40, 40, 10], center=True)
-    hole = mf.Manifold.cylinder(12, bore_d * 500, bore_d * 500, 128, center=True)
-    m = (box - hole).translate([0, 0, 5]).to_mesh()
-    return trimesh.Trimesh(np.asarray(m.vert_properties)[:, :3] * 1e-3, np.asarray(m.tri_verts))
-
-
-def _pin() -> trimesh.Trimesh:
-    m = trimesh.creation.cylinder(radius=PIN_D / 2, height=PIN_L, sections=64)
-    m.apply_translation([0, 0, PIN_L / 2])  # frame at its bottom face
-    return m
+from sim.probes import PLATE_T, bored_plate, pin
 
 
 @pytest.fixture(scope="module")
@@ -40,9 +24,9 @@ def test_a_pin_drops_into_a_bore_with_clearance_and_not_into_a_tighter_one(cache
     cell = Cell(CellParams(renderer="tiny", part_collision="pieces", collision_cache=str(cache)))
     try:
         at = np.array([0.8, 0.2, 0.0])  # on the bare table, clear of the jig, stage and tray
-        cell.spawn_part("plate", _plate(bore_mm * 1e-3), translation(at), mass=0.1)
+        cell.spawn_part("plate", bored_plate(bore_mm * 1e-3), translation(at), mass=0.1)
         cell.step(120)
-        cell.spawn_part("pin", _pin(), translation(at + [0, 0, PLATE_T + 0.005]), mass=0.02)
+        cell.spawn_part("pin", pin(), translation(at + [0, 0, PLATE_T + 0.005]), mass=0.02)
         cell.step(480)
         z = cell.part_pose("pin")[2, 3] - cell.part_pose("plate")[2, 3]  # pin bottom above plate bottom
         fid = cell.part_collision("plate")
@@ -58,7 +42,7 @@ def test_a_pin_drops_into_a_bore_with_clearance_and_not_into_a_tighter_one(cache
 
 def test_pieces_stay_within_tolerance_of_the_part_and_are_cached(cache):
     p = DecompositionParams(tol=5e-5)
-    mesh = _plate(0.0105)
+    mesh = bored_plate(0.0105)
     dec = decompose(mesh, p, cache_dir=cache)
     f = dec.fidelity
     # sampled on the pieces: no point more than tol outside the part (a hair over it where a sample
