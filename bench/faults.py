@@ -1,0 +1,340 @@
+"""`arcell bench faults`: SIGKILL each node of the graph, the supervisor restarts it, seconds until it serves again.
+
+`arcell bench faults [--nodes a,b] [--trials 5] [--json FILE]`
+The graph of params/supervisor.yaml comes up under the supervisor (as `arcell up` runs it). For each
+node, ``--trials`` times: SIGKILL, then seconds until the new instance serves: it answers
+``/<node>/list_parameters`` (its executor serves requests) and every topic it alone publishes
+delivers a message to a fresh subscription (measured here, from the kill, with our own rclpy
+participant; not the supervisor's readiness). The median is reported.
+
+While the nodes are killed the recorder records a 50 Hz tick topic this bench publishes into one
+bag; its own kills (the recorder's trials) measure the seconds of ticks lost per kill (target
+<= 1 s), and after every kill of any node the bag is opened with the rosbags reader and each
+MCAP file with the mcap reader (``readable``). Runs on its own ROS_DOMAIN_ID with localhost
+discovery unless ROS_DOMAIN_ID is set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import random
+import signal
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+TICK_TOPIC = "/bench_faults/tick"
+TICK_HZ = 50.0
+PING_RESEND_S = 0.2  # a request sent before the new server matched is lost: ask again
+TOPIC_SEEN_S = 3.0  # how long a node's topics are watched, before the kills, to find the ones it publishes
+IGNORED_TOPICS = {"/rosout", "/parameter_events", "/diagnostics", TICK_TOPIC}
+
+
+class _Probe:
+    """Our own rclpy participant (its own context, spun in a thread): pings, fresh subscriptions, ticks."""
+
+    def __init__(self):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from std_msgs.msg import String
+
+        from arcell_msgs_py import names
+
+        self._rclpy = rclpy
+        self.ctx = rclpy.Context()
+        rclpy.init(args=[], context=self.ctx)
+        self.node = rclpy.create_node("bench_faults", context=self.ctx, start_parameter_services=False)
+        self._ex = SingleThreadedExecutor(context=self.ctx)
+        self._ex.add_node(self.node)
+        self.ticks: list[float] = []  # monotonic publish time of tick i
+        self.ticking = False
+        self._String = String
+        self._tick_pub = self.node.create_publisher(String, TICK_TOPIC, names.QOS_RECORD)
+        self.node.create_timer(1.0 / TICK_HZ, self._tick)
+        self._clients: dict[str, object] = {}
+        self._thread = threading.Thread(target=self._spin, name="bench-faults", daemon=True)
+        self._thread.start()
+
+    def _spin(self):
+        try:
+            self._ex.spin()
+        except Exception:  # context shut down at close()
+            pass
+
+    def _tick(self):
+        if self.ticking:
+            self._tick_pub.publish(self._String(data=str(len(self.ticks))))
+            self.ticks.append(time.monotonic())
+
+    def call(self, srv_type, name: str, request, timeout: float = 20.0):
+        client = self.node.create_client(srv_type, name)
+        try:
+            if not client.wait_for_service(timeout_sec=timeout):
+                raise TimeoutError(f"service {name} not available")
+            fut = client.call_async(request)
+            done = threading.Event()
+            fut.add_done_callback(lambda _f: done.set())
+            if not done.wait(timeout) or fut.result() is None:
+                raise TimeoutError(f"service {name} did not answer")
+            return fut.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def own_topics(self, node: str) -> list[tuple[str, object]]:
+        """(topic, QoS) of the topics only ``node`` publishes that deliver a message within TOPIC_SEEN_S."""
+        try:
+            pubs = self.node.get_publisher_names_and_types_by_node(node, "/")
+        except Exception:
+            return []
+        cands = []
+        for topic, types in pubs:
+            infos = self.node.get_publishers_info_by_topic(topic)
+            if topic in IGNORED_TOPICS or not infos or any(i.node_name != node for i in infos):
+                continue
+            cands.append((topic, types[0], infos[0].qos_profile))
+        seen = self._first_messages([(t, ty, q) for t, ty, q in cands], TOPIC_SEEN_S)
+        return [(t, (ty, q)) for (t, ty, q), s in zip(cands, seen) if s is not None]
+
+    def _first_messages(self, topics, timeout: float, t0: float | None = None, stop=None) -> list[float | None]:
+        """Seconds from ``t0`` to the first message on each of ``topics`` (fresh subscriptions); None if none came."""
+        from rclpy.qos import QoSProfile
+
+        from arcell_nodes.recorder import message_class
+
+        t0 = time.monotonic() if t0 is None else t0
+        first: list[float | None] = [None] * len(topics)
+        subs = []
+        for k, (topic, msgtype, qos) in enumerate(topics):
+            q = QoSProfile(depth=1, reliability=qos.reliability, durability=qos.durability, history=qos.history)
+
+            def cb(_msg, k=k):
+                if first[k] is None:
+                    first[k] = time.monotonic() - t0
+            subs.append(self.node.create_subscription(message_class(msgtype), topic, cb, q, raw=True))
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and any(f is None for f in first) and not (stop and stop()):
+            time.sleep(0.01)
+        for s in subs:
+            self.node.destroy_subscription(s)
+        return first
+
+    def serving_again(self, node: str, topics, t_kill: float, timeout: float) -> dict:
+        """Seconds from ``t_kill`` until ``node`` answers ~/list_parameters and each of ``topics`` delivers."""
+        from rcl_interfaces.srv import ListParameters
+
+        client = self._clients.get(node)
+        if client is None:
+            client = self._clients[node] = self.node.create_client(ListParameters, f"/{node}/list_parameters")
+        answered: list[float] = []
+
+        def on_done(fut):
+            if fut.exception() is None and fut.result() is not None:
+                answered.append(time.monotonic() - t_kill)
+
+        result: dict = {}
+
+        def watch_topics():
+            result["topics"] = self._first_messages([(t, ty, q) for t, (ty, q) in topics], timeout, t_kill)
+
+        watcher = threading.Thread(target=watch_topics, daemon=True)
+        watcher.start()
+        futs, sent = [], 0.0
+        deadline = t_kill + timeout
+        while not answered and time.monotonic() < deadline:
+            if time.monotonic() - sent >= PING_RESEND_S:
+                fut = client.call_async(ListParameters.Request(depth=1))
+                fut.add_done_callback(on_done)
+                futs.append(fut)
+                sent = time.monotonic()
+            time.sleep(0.01)
+        watcher.join(max(0.0, deadline - time.monotonic()) + 1.0)
+        for f in futs:
+            f.cancel()
+        ping = min(answered) if answered else None
+        per_topic = dict(zip([t for t, _ in topics], result.get("topics", [None] * len(topics))))
+        times = [ping, *per_topic.values()]
+        return {"serving_again_s": None if any(t is None for t in times) else round(max(times), 3),
+                "answered_s": None if ping is None else round(ping, 3),
+                "topics_s": {t: (None if s is None else round(s, 3)) for t, s in per_topic.items()}}
+
+    def close(self):
+        try:
+            self._ex.shutdown(timeout_sec=1.0)
+            self.node.destroy_node()
+        finally:
+            self._rclpy.try_shutdown(context=self.ctx)
+            self._thread.join(2.0)
+
+
+def bag_readable(bag: Path) -> tuple[bool, str]:
+    """Whether the rosbags reader opens ``bag`` and the mcap reader reads every MCAP file's summary and messages."""
+    from mcap.reader import make_reader
+    from rosbags.rosbag2 import Reader
+
+    try:
+        with Reader(bag) as r:
+            n = sum(1 for _ in r.messages())
+    except Exception as exc:
+        return False, f"rosbags: {type(exc).__name__}: {exc}"
+    m = 0
+    for f in sorted(bag.glob("*.mcap")):
+        try:
+            with open(f, "rb") as fh:
+                reader = make_reader(fh)
+                if reader.get_summary() is None:
+                    return False, f"mcap: {f.name} has no summary"
+                m += sum(1 for _ in reader.iter_messages())
+        except Exception as exc:
+            return False, f"mcap: {f.name}: {type(exc).__name__}: {exc}"
+    if any(bag.glob("*.mcap")) and m != n:
+        return False, f"rosbags read {n} message(s), the mcap reader {m}"
+    return True, f"{n} message(s)"
+
+
+def tick_seqs(bag: Path) -> set[int]:
+    from rclpy.serialization import deserialize_message
+    from rosbags.rosbag2 import Reader
+    from std_msgs.msg import String
+
+    with Reader(bag) as r:
+        return {int(deserialize_message(bytes(d), String).data)
+                for c, _t, d in r.messages() if c.topic == TICK_TOPIC}
+
+
+def lost_per_kill(ticks: list[float], recorded: set[int], kills: list[float], end: float) -> list[float]:
+    """Seconds of ticks lost around each kill: the ticks published from 1.5 s before it (the unflushed tail)
+    until the next kill's window (or ``end``) that the bag lacks, times the tick period."""
+    out = []
+    for k, t in enumerate(kills):
+        lo, hi = t - 1.5, (kills[k + 1] - 1.5 if k + 1 < len(kills) else end)
+        missing = sum(1 for i, ti in enumerate(ticks) if lo <= ti < hi and i not in recorded)
+        out.append(round(missing / TICK_HZ, 3))
+    return out
+
+
+def _recorder_params(tmp: Path, bag: Path) -> Path:
+    """params/recorder.yaml with the tick as its only topic and ``output`` set to ``bag``."""
+    import yaml
+
+    from arcell.params import PARAMS_DIR
+
+    doc = yaml.safe_load((PARAMS_DIR / "recorder.yaml").read_text())
+    doc["recorder"]["ros__parameters"].update(topics=[TICK_TOPIC], output=str(bag))
+    pf = tmp / "recorder.yaml"
+    pf.write_text(yaml.safe_dump(doc))
+    return pf
+
+
+def main(argv: list[str]) -> int:
+    logging.getLogger("arcell.supervision").setLevel(logging.ERROR)  # the faults here are on purpose
+    ap = argparse.ArgumentParser(prog="arcell bench faults", description=__doc__.splitlines()[0])
+    ap.add_argument("--nodes", default="", help="comma-separated nodes of params/supervisor.yaml (default: all)")
+    ap.add_argument("--trials", type=int, default=5, help="SIGKILLs per node (default 5); the median is reported")
+    ap.add_argument("--timeout", type=float, default=180.0, help="seconds a killed node may take to serve again")
+    ap.add_argument("--json", type=Path, help="write the figures here")
+    args = ap.parse_args(argv)
+    if args.trials < 1:
+        ap.error("--trials must be >= 1")
+    if "ROS_DOMAIN_ID" not in os.environ:
+        os.environ["ROS_DOMAIN_ID"] = str(random.Random().randint(150, 230))
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+    from std_srvs.srv import Trigger
+
+    from arcell.supervision import load_config, specs_from_config, with_recorder_state
+    from arcell.supervision.spec import replace
+    from arcell_nodes.supervisor import CellSupervisor
+
+    cfg = load_config()
+    only = [n for n in args.nodes.split(",") if n]
+    unknown = [n for n in only if n not in cfg.nodes]
+    if unknown:
+        ap.error(f"unknown node(s) {unknown}; params/supervisor.yaml has {cfg.nodes}")
+    tmp = Path(tempfile.mkdtemp(prefix="arcell_bench_faults_"))
+    bag = tmp / "bag"
+    specs = with_recorder_state(specs_from_config(cfg, only or None), tmp / "run")
+    specs = [replace(s, restart=dataclasses.replace(s.restart, max_restarts=args.trials + 1),
+                     **({"params_file": str(_recorder_params(tmp, bag))} if s.name == "recorder" else {}))
+             for s in specs]
+    names = [s.name for s in specs]
+    recording = "recorder" in names
+    print(f"nodes {', '.join(names)}; {args.trials} SIGKILL(s) each; run folder {tmp / 'run'}", flush=True)
+
+    sup = CellSupervisor(specs, tmp / "run", poll_period_s=cfg.poll_period_s)
+    probe = None
+    nodes: dict[str, dict] = {}
+    kills_of_recorder: list[float] = []
+    checks: list[dict] = []
+    try:
+        t = time.monotonic()
+        sup.start()
+        print(f"graph up in {time.monotonic() - t:.1f} s", flush=True)
+        probe = _Probe()
+        if recording:
+            probe.ticking = True
+            time.sleep(1.0)  # the recorder discovers the tick topic
+            answer = probe.call(Trigger, "/recorder/start", Trigger.Request())
+            if not answer.success:
+                print(f"recorder did not start: {answer.message}")
+                return 1
+            time.sleep(2.0)
+        for name in names:
+            topics = probe.own_topics(name)
+            rows = []
+            for trial in range(args.trials):
+                t_kill = time.monotonic()
+                sup.kill(name, signal.SIGKILL, cause="bench faults")
+                if name == "recorder":
+                    kills_of_recorder.append(t_kill)
+                if recording:
+                    ok, why = bag_readable(bag)
+                    checks.append({"after_kill_of": name, "trial": trial, "readable": ok, "detail": why})
+                row = probe.serving_again(name, topics, t_kill, args.timeout)
+                rows.append(row)
+                print(f"  {name} #{trial + 1}: serving again {row['serving_again_s']} s (answered "
+                      f"{row['answered_s']} s; topics {row['topics_s']})", flush=True)
+                if row["serving_again_s"] is None or not sup.wait_ready(name, args.timeout):
+                    print(f"  {name} did not serve again: {sup.status()[name].get('reason', '')}")
+                    break
+                time.sleep(2.0 if name == "recorder" else 0.5)  # the recorder's new split holds ticks again
+            served = [r["serving_again_s"] for r in rows if r["serving_again_s"] is not None]
+            nodes[name] = {"serving_again_s": round(statistics.median(served), 3) if len(served) == len(rows) else None,
+                           "trials": len(rows), "each_s": [r["serving_again_s"] for r in rows],
+                           "answered_s": [r["answered_s"] for r in rows], "topics": [t for t, _ in topics]}
+        recorder_kill = None
+        if recording:
+            answer = probe.call(Trigger, "/recorder/stop", Trigger.Request())
+            end = time.monotonic()
+            probe.ticking = False
+            ok, why = bag_readable(bag)
+            checks.append({"after_kill_of": "(stopped)", "readable": ok, "detail": why})
+            lost = lost_per_kill(probe.ticks, tick_seqs(bag) if ok else set(), kills_of_recorder, end) \
+                if kills_of_recorder else []
+            recorder_kill = {"lost_s": max(lost) if lost else None, "lost_each_s": lost,
+                             "readable": all(c["readable"] for c in checks), "checks": checks,
+                             "stop": answer.message}
+    finally:
+        if probe is not None:
+            probe.close()
+        sup.stop()
+
+    print("SIGKILL -> serving again (median):")
+    for name, r in nodes.items():
+        print(f"  {name:18s} {r['serving_again_s']} s over {r['trials']} trial(s) (probes: list_parameters"
+              + "".join(f", {t}" for t in r["topics"]) + ")")
+    if recorder_kill is not None:
+        bad = [c for c in recorder_kill["checks"] if not c["readable"]]
+        print(f"recorder kill: ticks lost per kill {recorder_kill['lost_each_s']} s (worst {recorder_kill['lost_s']} s; "
+              f"target <= 1 s); bag readable after every kill: {recorder_kill['readable']}"
+              + (f" (not: {bad})" if bad else ""))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"nodes": nodes, "recorder_kill": recorder_kill}, indent=1) + "\n")
+    ok = all(r["serving_again_s"] is not None for r in nodes.values())
+    return 0 if ok and (recorder_kill is None or recorder_kill["readable"]) else 1
