@@ -54,6 +54,49 @@ class SequenceProblem:
                 for d in range(len(DIRECTIONS))]
 
 
+    @cached_property
+    def blocked_by(self) -> np.ndarray:
+        """(n, 6, n) int32: blocked_by[j, d, i] = 1 where j blocks i along d (what removing j frees)."""
+        return np.ascontiguousarray(self.blocked.transpose(2, 0, 1), dtype=np.int32)
+
+    @cached_property
+    def block_words(self) -> np.ndarray:
+        """(6, n, w) uint64: block_words[d, i] is the bit set of the parts that block i along d (w = ceil(n/64)).
+
+        Fitness tests "is a blocker placed already" on 64 parts per word: O(P n w) per population
+        instead of O(P n^2) booleans (a tiled product's part is blocked by a whole row of copies).
+        """
+        return _bit_words(self.blocked)
+
+    @cached_property
+    def constraint_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """(n, c) int neighbours j with C[i, j] != 0 (padded with n) and (n, c) their C values (0 on padding)."""
+        idx = _padded_rows(self.constraint != 0, self.n)
+        vals = np.concatenate([self.constraint, np.zeros((self.n, 1), dtype=np.int64)], axis=1)
+        return idx, np.take_along_axis(vals, idx, axis=1)
+
+
+def _bit_words(mask: np.ndarray) -> np.ndarray:
+    """(..., w) uint64 little-endian bit sets of the last axis of a bool array."""
+    n = mask.shape[-1]
+    w = max(1, -(-n // 64))
+    packed = np.packbits(mask, axis=-1, bitorder="little")
+    out = np.zeros((*mask.shape[:-1], 8 * w), dtype=np.uint8)
+    out[..., : packed.shape[-1]] = packed
+    return out.view(np.uint64)
+
+
+def _padded_rows(mask: np.ndarray, pad: int) -> np.ndarray:
+    """(r, w) int: the column indices of each row's True entries, in order, padded with ``pad``; w >= 1."""
+    counts = mask.sum(axis=1)
+    w = max(1, int(counts.max()) if len(counts) else 1)
+    out = np.full((mask.shape[0], w), pad, dtype=np.int64)
+    rows, cols = np.nonzero(mask)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    out[rows, np.arange(len(rows)) - starts[rows]] = cols
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # fitness (vectorised over a population)
 
@@ -69,15 +112,23 @@ def evaluate(problem: SequenceProblem, orders: np.ndarray, dirs: np.ndarray) -> 
     orders = np.atleast_2d(np.asarray(orders, dtype=np.int64))
     dirs = np.atleast_2d(np.asarray(dirs, dtype=np.int64))
     P, n = orders.shape
-    pos = np.empty_like(orders)
     rows = np.arange(P)[:, None]
+    pos = np.empty((P, n + 1), dtype=np.int64)  # pos[:, j]: the step of part j; column n: padding, never placed
+    pos[:, n] = n
     pos[rows, orders] = np.arange(n)[None, :]
-    steps = np.arange(n)
-    placed = pos[:, None, :] < steps[None, :, None]  # (P, k, j): part j placed before step k
-    blk = problem.blocked[dirs, orders]  # (P, k, j): the step-k part in its direction is blocked by j
-    feasible = ~np.any(blk & placed, axis=(1, 2))
-    Crow = problem.constraint[orders]  # (P, k, j)
-    cstd = np.where(placed, Crow, 0).sum(axis=2)
+    steps = np.arange(n)[None, :, None]
+    # placed before step k, as bit sets (P, k, w): the parts of steps 0..k-1
+    words = problem.block_words
+    w = words.shape[-1]
+    onehot = np.zeros((P, n + 1, w), dtype=np.uint64)
+    onehot[rows, np.arange(1, n + 1)[None, :], orders // 64] = np.left_shift(np.uint64(1), (orders % 64).astype(np.uint64))
+    before = np.bitwise_or.accumulate(onehot, axis=1)[:, :n]
+    blk = np.take(words.reshape(-1, w), dirs * n + orders, axis=0)  # (P, k, w): who blocks the step-k part
+    feasible = ~np.any(blk & before, axis=(1, 2))  # no step's part is blocked by one placed before it
+    cidx, cval = problem.constraint_rows
+    placed = np.take(pos, rows[:, :, None] * (n + 1) + cidx[orders]) < steps  # (P, k, c): neighbour placed
+    cstd = np.einsum("pkc,pkc->pk", cval[orders], placed.astype(np.int64))  # (P, k)
+    pos = pos[:, :n]
     H = cstd.max(axis=1) if n > 1 else np.zeros(P, dtype=np.int64)
     I = problem.insertion  # noqa: E741
     alpha = I[orders[:, 1:], orders[:, :-1]].sum(axis=1) if n > 1 else np.zeros(P, dtype=np.int64)
@@ -108,32 +159,48 @@ def _free_dirs(bits: list[list[int]], part: int, mask: int) -> list[int]:
 # initialisation (§3.5.1)
 
 
-def rearrange(problem: SequenceProblem, order: np.ndarray, dirs: np.ndarray,
-              rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _rearrange(problem: SequenceProblem, order: np.ndarray, dirs: np.ndarray,
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, bool]:
     """Rearrange initialisation (Fig 3.10), scanning the sequence from its start.
 
     A part blocked by an earlier one in its direction first tries another direction that is
     free with respect to everything placed (the previous step's direction preferred: fewer
     direction changes); failing that it moves to just before the first part that blocks it,
-    and the scan resumes there. Bounded by n^2 moves.
+    and the scan resumes there. Bounded by n^2 moves. Returns the order, the directions and whether
+    the scan settled (reached the end); one whose moves cycle stays as it stood after the last move.
+
+    The moves can cycle (parts that block each other in the scan's directions keep swapping):
+    every random chromosome of 40 x case_study_1 does, and ran to the n^2 bound (O(n^3) each).
+    A cycle with no random draw in it is deterministic, so it is found (Brent's method on the
+    state after each move, restarted at every draw) and its whole laps are skipped: the result
+    and the generator's state are the same as running the moves out.
     """
     bits = problem.block_bits
     seq = [int(x) for x in order]
     ds = [int(x) for x in dirs]
     n = len(seq)
+    limit = n * n
     k, moves = 1, 0
-    mask = 1 << seq[0] if n else 0
-    while k < n and moves <= n * n:
+    prefix = [0, 1 << seq[0]] if n else [0]  # prefix[i]: bit set of seq[:i]; len(prefix) == k + 1
+    snap: tuple | None = None  # (k, seq, ds) after some move, no draw since
+    power = lap = 1
+    detect = True
+    while k < n and moves <= limit:
         p = seq[k]
+        mask = prefix[k]
         blockers = bits[ds[k]][p] & mask
         if not blockers:
-            mask |= 1 << p
+            prefix.append(mask | 1 << p)
             k += 1
             continue
         ok = _free_dirs(bits, p, mask)
         if ok:
-            ds[k] = ds[k - 1] if ds[k - 1] in ok else ok[int(rng.integers(len(ok)))]
-            mask |= 1 << p
+            if ds[k - 1] in ok:
+                ds[k] = ds[k - 1]
+            else:
+                ds[k] = ok[int(rng.integers(len(ok)))]
+                snap = None  # a draw: what follows is not a repeat of what came before
+            prefix.append(mask | 1 << p)
             k += 1
             continue
         j = next(i for i in range(k) if (blockers >> seq[i]) & 1)
@@ -141,9 +208,67 @@ def rearrange(problem: SequenceProblem, order: np.ndarray, dirs: np.ndarray,
         ds.insert(j, ds.pop(k))
         moves += 1
         k = max(j, 1)
-        mask = 0
-        for q in seq[:k]:
-            mask |= 1 << q
+        del prefix[k + 1:]
+        if j == 0:
+            prefix[1] = 1 << seq[0]
+        if not detect:
+            continue
+        if snap is not None and k == snap[0] and seq == snap[1] and ds == snap[2]:
+            moves += (limit + 1 - moves) // lap * lap  # whole laps of the cycle end where they began
+            detect = False
+        elif snap is None or lap == power:
+            power = 1 if snap is None else 2 * power
+            snap, lap = (k, list(seq), list(ds)), 1
+        else:
+            lap += 1
+    return np.asarray(seq, dtype=np.int64), np.asarray(ds, dtype=np.int64), k >= n
+
+
+def rearrange(problem: SequenceProblem, order: np.ndarray, dirs: np.ndarray,
+              rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Rearrange initialisation (Fig 3.10): see :func:`_rearrange`."""
+    seq, ds, _settled = _rearrange(problem, order, dirs, rng)
+    return seq, ds
+
+
+def repair_by_disassembly(problem: SequenceProblem, order: np.ndarray, dirs: np.ndarray,
+                          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A feasible chromosome close to ``order``: take the assembly apart, each time removing, among the
+    parts that can leave the rest along some direction, the one latest in ``order``; the reversed
+    removals are the sequence. Taking a part away never blocks another, so this never dead-ends on a
+    product that has a feasible sequence (arcell.planning.explain); on one that has none, the parts
+    that cannot leave follow in their given order with their given directions. Each part keeps its
+    own direction where it is free, else a free one. Counts of the blockers left per part and
+    direction, updated per removal: O(n) array work per part, O(n^2) per chromosome.
+    """
+    import heapq
+
+    n = problem.n
+    order = [int(x) for x in order]
+    gene_dir = {p: int(d) for p, d in zip(order, dirs)}
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n)
+    by = problem.blocked_by  # (n, 6, n): by[p, d, i] p blocks i along d
+    left = problem.blocked.sum(axis=2, dtype=np.int32)  # (6, n): parts still in place that block i along d
+    alive = np.ones(n, dtype=bool)
+    waiting = (left != 0).all(axis=0)  # in place and not free yet
+    heap = [(-int(rank[p]), int(p)) for p in np.flatnonzero(~waiting)]
+    heapq.heapify(heap)
+    removed: list[tuple[int, int]] = []
+    while heap:
+        _, p = heapq.heappop(heap)
+        ok = [d for d, c in enumerate(left[:, p].tolist()) if c == 0]  # still free: removals only free parts
+        d = gene_dir[p] if gene_dir[p] in ok else ok[int(rng.integers(len(ok)))]
+        removed.append((p, d))
+        alive[p] = False
+        left -= by[p]
+        freed = (waiting & (left.min(axis=0) == 0)).nonzero()[0]
+        waiting[freed] = False
+        for q in freed.tolist():
+            heapq.heappush(heap, (-int(rank[q]), q))
+    stuck = [p for p in order if alive[p]]
+    seq = stuck + [p for p, _ in reversed(removed)]
+    ds = [gene_dir[p] for p in stuck] + [d for _, d in reversed(removed)]
     return np.asarray(seq, dtype=np.int64), np.asarray(ds, dtype=np.int64)
 
 
@@ -161,13 +286,27 @@ def initial_population(problem: SequenceProblem, size: int, rng: np.random.Gener
     for o, d in (seeds or [])[: max(1, size // 2)]:
         orders.append(np.asarray(o, dtype=np.int64))
         dirs.append(np.asarray(d, dtype=np.int64))
+    n_seeds = len(orders)
+    unsettled = []  # (index, random chromosome) of those whose rearrange moves cycled
     while len(orders) < size:
         o, d = random_chromosome(n, rng)
         if method == "rearrange":
-            o, d = rearrange(problem, o, d, rng)
+            r_o, r_d, settled = _rearrange(problem, o, d, rng)
+            if not settled:
+                unsettled.append((len(orders), o, d))
+            o, d = r_o, r_d
         orders.append(o)
         dirs.append(d)
-    return np.stack(orders), np.stack(dirs)
+    out_o, out_d = np.stack(orders), np.stack(dirs)
+    # Fig 3.10's moves can cycle: up to a quarter of the built-in products' random chromosomes do,
+    # over half of 4 x case_study_1's, all of 8 x and 40 x case_study_1's. Such a population gave
+    # the GA next to nothing to build on (200 parts ended infeasible), so where most of the
+    # rearranged chromosomes cycled, or none of the population is feasible, the cycled ones are
+    # repaired by disassembly; otherwise the population stays exactly as Fig 3.10 makes it.
+    if unsettled and (2 * len(unsettled) > size - n_seeds or not evaluate(problem, out_o, out_d)["feasible"].any()):
+        for k, o, d in unsettled:
+            out_o[k], out_d[k] = repair_by_disassembly(problem, o, d, rng)
+    return out_o, out_d
 
 
 # ---------------------------------------------------------------------------------------------
