@@ -5,7 +5,9 @@ Cold: belt_drive from an empty relation cache, relations + NSGA-II with the node
 (params/sequence_planner.yaml: 100 generations x 10 iterations), target <= 5 s. Replan: the node's
 core (SequencePlanner) after one part swap, belt_drive -> belt_drive_big_pulley and
 belt_drive_long_shaft (relation cache + warm start from the previous Pareto set), target <= 1 s.
-Scaling: relation extraction for about 10 / 33 / 66 / 100 parts (a belt_drive subset, belt_drive,
+``--tiled N``: a plan of N side-by-side copies of case_study_1 (40 = 200 parts, target <= 60 s),
+with the optimiser's cost per generation (median over the progress reports) and of a run's initial
+population. Scaling: relation extraction for about 10 / 33 / 66 / 100 parts (a belt_drive subset, belt_drive,
 2 and 4 side-by-side copies cut to 100), target <= 30 s at 100 parts. The dissertation took 0.336 h
 per generation and 6.3 h per plan. The best N of ``--repeats`` runs is reported (a shared machine).
 """
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import statistics
 import time
 from pathlib import Path
 
@@ -73,6 +76,35 @@ def _replans(repeats: int) -> list[dict]:
     return rows
 
 
+def _tiled(copies: int, ga) -> dict:
+    from arcell.planning.planner import plan_product
+    from arcell.planning.recheck import recheck_sequence
+    from arcell.planning.relations import RelationCache
+    from arcell.products import load_product
+    from arcell.products.builtin import replicate
+
+    product = replicate(load_product("case_study_1"), copies)
+    marks: list[tuple[float, float]] = []  # (runs done, time) at each generation and at each run's end
+
+    def progress(phase: str, frac: float) -> None:
+        if phase == "optimise":
+            marks.append((frac * ga.iterations, time.perf_counter()))
+
+    c = time.process_time()
+    plan = plan_product(product, ga, cache=RelationCache(), progress=progress)
+    cpu = time.process_time() - c
+    pairs = list(zip(marks, marks[1:]))
+    steps = [(tb - ta) / ((b - a) * ga.generations) for (a, ta), (b, tb) in pairs if b > a]
+    inits = [tb - ta for (a, ta), (b, tb) in pairs if b == a]  # a run's end, the next one's generation 0
+    b = plan.best
+    problems = recheck_sequence(product, b.order, b.directions, ring_scale=plan.relations.ring_scale)
+    return {"parts": len(product.parts), "relations_s": plan.timing_s["relations"],
+            "optimise_s": plan.timing_s["optimise"], "total_s": plan.timing_s["total"], "cpu_s": cpu,
+            "s_per_generation": statistics.median(steps) if steps else None,
+            "init_s": statistics.median(inits) if inits else None,
+            "feasible": b.feasible, "recheck_ok": not problems, "A": b.A, "C": b.C, "max_cstd": b.max_cstd}
+
+
 def _scaling(bd, repeats: int, with_ga: bool, ga) -> list[dict]:
     from arcell.planning.ga import SequenceProblem
     from arcell.planning.nsga import optimise
@@ -102,6 +134,8 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="arcell bench plan", description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=2, help="runs per figure, the best is reported (default 2)")
     ap.add_argument("--ga-scaling", action="store_true", help="also time NSGA-II (100 x 10) at each scale")
+    ap.add_argument("--tiled", type=int, default=0, metavar="N",
+                    help="only plan N copies of case_study_1 (40 = 200 parts, target <= 60 s)")
     ap.add_argument("--json", type=Path, help="write the results here")
     args = ap.parse_args(argv)
 
@@ -110,6 +144,18 @@ def main(argv: list[str]) -> int:
     from arcell.products import load_product
 
     ga = load(SequencePlannerParams, "sequence_planner").ga()
+    if args.tiled:
+        r = _tiled(args.tiled, ga)
+        print(f"{r['parts']} parts ({args.tiled} x case_study_1), NSGA-II {ga.generations} generations x "
+              f"{ga.iterations} runs: relations {r['relations_s']:.1f} s + NSGA-II {r['optimise_s']:.1f} s = "
+              f"{r['total_s']:.1f} s (CPU {r['cpu_s']:.1f} s; target <= 60 s)")
+        print(f"  {1e3 * r['s_per_generation']:.1f} ms per generation; a run's initial population "
+              f"{r['init_s']:.2f} s; best {'feasible' if r['feasible'] else 'INFEASIBLE'}, "
+              f"fcl re-check {'ok' if r['recheck_ok'] else 'FAILED'}, A={r['A']:g} C={r['C']:g} max CSTD {r['max_cstd']}")
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps({"tiled": r}, indent=1) + "\n")
+        return 0 if r["feasible"] and r["recheck_ok"] and r["total_s"] <= 60.0 else 1
     t = time.perf_counter()
     bd = load_product("belt_drive")
     load_s = time.perf_counter() - t

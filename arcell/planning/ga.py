@@ -69,11 +69,10 @@ class SequenceProblem:
         return _bit_words(self.blocked)
 
     @cached_property
-    def constraint_rows(self) -> tuple[np.ndarray, np.ndarray]:
-        """(n, c) int neighbours j with C[i, j] != 0 (padded with n) and (n, c) their C values (0 on padding)."""
-        idx = _padded_rows(self.constraint != 0, self.n)
-        vals = np.concatenate([self.constraint, np.zeros((self.n, 1), dtype=np.int64)], axis=1)
-        return idx, np.take_along_axis(vals, idx, axis=1)
+    def constraint_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(m,) int i, j and C[i, j] of the nonzero constraints (both orders of each pair: C is symmetric)."""
+        i, j = np.nonzero(self.constraint)
+        return i, j, self.constraint[i, j]
 
 
 def _bit_words(mask: np.ndarray) -> np.ndarray:
@@ -84,17 +83,6 @@ def _bit_words(mask: np.ndarray) -> np.ndarray:
     out = np.zeros((*mask.shape[:-1], 8 * w), dtype=np.uint8)
     out[..., : packed.shape[-1]] = packed
     return out.view(np.uint64)
-
-
-def _padded_rows(mask: np.ndarray, pad: int) -> np.ndarray:
-    """(r, w) int: the column indices of each row's True entries, in order, padded with ``pad``; w >= 1."""
-    counts = mask.sum(axis=1)
-    w = max(1, int(counts.max()) if len(counts) else 1)
-    out = np.full((mask.shape[0], w), pad, dtype=np.int64)
-    rows, cols = np.nonzero(mask)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-    out[rows, np.arange(len(rows)) - starts[rows]] = cols
-    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -113,22 +101,23 @@ def evaluate(problem: SequenceProblem, orders: np.ndarray, dirs: np.ndarray) -> 
     dirs = np.atleast_2d(np.asarray(dirs, dtype=np.int64))
     P, n = orders.shape
     rows = np.arange(P)[:, None]
-    pos = np.empty((P, n + 1), dtype=np.int64)  # pos[:, j]: the step of part j; column n: padding, never placed
-    pos[:, n] = n
+    pos = np.empty_like(orders)  # pos[:, j]: the step of part j
     pos[rows, orders] = np.arange(n)[None, :]
-    steps = np.arange(n)[None, :, None]
     # placed before step k, as bit sets (P, k, w): the parts of steps 0..k-1
     words = problem.block_words
     w = words.shape[-1]
+    parts = np.arange(n)
     onehot = np.zeros((P, n + 1, w), dtype=np.uint64)
-    onehot[rows, np.arange(1, n + 1)[None, :], orders // 64] = np.left_shift(np.uint64(1), (orders % 64).astype(np.uint64))
+    bit = np.left_shift(np.uint64(1), (parts % 64).astype(np.uint64))
+    onehot[rows, parts[None, :] + 1, (parts // 64)[orders]] = bit[orders]
     before = np.bitwise_or.accumulate(onehot, axis=1)[:, :n]
     blk = np.take(words.reshape(-1, w), dirs * n + orders, axis=0)  # (P, k, w): who blocks the step-k part
     feasible = ~np.any(blk & before, axis=(1, 2))  # no step's part is blocked by one placed before it
-    cidx, cval = problem.constraint_rows
-    placed = np.take(pos, rows[:, :, None] * (n + 1) + cidx[orders]) < steps  # (P, k, c): neighbour placed
-    cstd = np.einsum("pkc,pkc->pk", cval[orders], placed.astype(np.int64))  # (P, k)
-    pos = pos[:, :n]
+    # CSTD of step k: C[i, j] summed over the constraint pairs whose i is the step-k part and j came before
+    ci, cj, cc = problem.constraint_pairs
+    pi, pj = pos[:, ci], pos[:, cj]  # (P, m)
+    weights = np.where(pj < pi, cc, 0).ravel().astype(np.float64)  # integers, exact in float64
+    cstd = np.bincount((rows * n + pi).ravel(), weights, minlength=P * n).reshape(P, n).astype(np.int64)
     H = cstd.max(axis=1) if n > 1 else np.zeros(P, dtype=np.int64)
     I = problem.insertion  # noqa: E741
     alpha = I[orders[:, 1:], orders[:, :-1]].sum(axis=1) if n > 1 else np.zeros(P, dtype=np.int64)

@@ -301,12 +301,15 @@ def _run_fast(sp, params: GAParams, pop: int, seeds, rng: np.random.Generator,
             kids.append(np.concatenate(ca))
             kids.append(np.concatenate(cb))
         Xall = np.concatenate([X, np.asarray(kids, dtype=np.int64)[:pop]])
-        Xall = Xall[_first_unique(Xall)]  # drop duplicates, parents first
-        Fall, evall = _objectives(sp, Xall, params.objective)
+        Xall = Xall[_first_unique(Xall)]  # drop duplicates, parents first (all of them: they are distinct)
+        Fnew, evnew = _objectives(sp, Xall[len(X):], params.objective)  # the parents' fitness is known
+        Fall = np.concatenate([F, Fnew])
+        evall = {k: np.concatenate([ev[k], evnew[k]]) for k in ev}
         # survival: whole fronts, the last one cut by crowding distance
         rank, crowd = rank_and_crowding(Fall)
         order = np.lexsort((-crowd, rank))[:pop]
         X, F = Xall[order], Fall[order]
+        ev = {k: v[order] for k, v in evall.items()}
         rank, crowd = rank[order], crowd[order]  # the survivors keep them for the next tournament (as pymoo)
         rows.append((float(evall["A"][order].mean()), float(evall["Cfit"][order].mean()),
                      int(evall["feasible"][order].sum())))
