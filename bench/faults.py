@@ -2,7 +2,8 @@
 
 `arcell bench faults [--nodes a,b] [--trials 5] [--json FILE]`
 The graph of params/supervisor.yaml comes up under the supervisor (as `arcell up` runs it). For each
-node, ``--trials`` times: SIGKILL, then seconds until the new instance serves: it answers
+node, ``--trials`` times (each timed as a first fault: the restart backoff does not grow from
+trial to trial): SIGKILL, then seconds until the new instance serves: it answers
 ``/<node>/list_parameters`` (its executor serves requests) and every topic it alone publishes
 delivers a message to a fresh subscription (measured here, from the kill, with our own rclpy
 participant; not the supervisor's readiness). The median is reported.
@@ -22,6 +23,7 @@ import json
 import logging
 import os
 import random
+import shutil
 import signal
 import statistics
 import tempfile
@@ -103,7 +105,7 @@ class _Probe:
 
     def _first_messages(self, topics, timeout: float, t0: float | None = None, stop=None) -> list[float | None]:
         """Seconds from ``t0`` to the first message on each of ``topics`` (fresh subscriptions); None if none came."""
-        from rclpy.qos import QoSProfile
+        from rclpy.qos import HistoryPolicy, QoSProfile
 
         from arcell_nodes.recorder import message_class
 
@@ -111,7 +113,9 @@ class _Probe:
         first: list[float | None] = [None] * len(topics)
         subs = []
         for k, (topic, msgtype, qos) in enumerate(topics):
-            q = QoSProfile(depth=1, reliability=qos.reliability, durability=qos.durability, history=qos.history)
+            # the graph reports the writer's reliability and durability; its history reads UNKNOWN
+            q = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=qos.reliability,
+                           durability=qos.durability)
 
             def cb(_msg, k=k):
                 if first[k] is None:
@@ -173,28 +177,34 @@ class _Probe:
 
 
 def bag_readable(bag: Path) -> tuple[bool, str]:
-    """Whether the rosbags reader opens ``bag`` and the mcap reader reads every MCAP file's summary and messages."""
+    """Whether ``bag`` is readable as it stands: a copy of its folder (what a kill of the recorder right now
+    would leave) opens in the rosbags reader, every MCAP file's summary and messages read with the mcap
+    reader, and both count the same messages. The copy keeps a live recorder's later writes out."""
     from mcap.reader import make_reader
     from rosbags.rosbag2 import Reader
 
-    try:
-        with Reader(bag) as r:
-            n = sum(1 for _ in r.messages())
-    except Exception as exc:
-        return False, f"rosbags: {type(exc).__name__}: {exc}"
-    m = 0
-    for f in sorted(bag.glob("*.mcap")):
+    with tempfile.TemporaryDirectory(prefix="arcell_faults_bag_") as tmp:
+        copy = Path(tmp) / bag.name
+        shutil.copytree(bag, copy)
         try:
-            with open(f, "rb") as fh:
-                reader = make_reader(fh)
-                if reader.get_summary() is None:
-                    return False, f"mcap: {f.name} has no summary"
-                m += sum(1 for _ in reader.iter_messages())
+            with Reader(copy) as r:
+                n = sum(1 for _ in r.messages())
         except Exception as exc:
-            return False, f"mcap: {f.name}: {type(exc).__name__}: {exc}"
-    if any(bag.glob("*.mcap")) and m != n:
-        return False, f"rosbags read {n} message(s), the mcap reader {m}"
-    return True, f"{n} message(s)"
+            return False, f"rosbags: {type(exc).__name__}: {exc}"
+        m = 0
+        files = sorted(copy.glob("*.mcap"))
+        for f in files:
+            try:
+                with open(f, "rb") as fh:
+                    reader = make_reader(fh)
+                    if reader.get_summary() is None:
+                        return False, f"mcap: {f.name} has no summary"
+                    m += sum(1 for _ in reader.iter_messages())
+            except Exception as exc:
+                return False, f"mcap: {f.name}: {type(exc).__name__}: {exc}"
+        if files and m != n:
+            return False, f"rosbags read {n} message(s), the mcap reader {m}"
+        return True, f"{n} message(s) in {len(files)} file(s)"
 
 
 def tick_seqs(bag: Path) -> set[int]:
@@ -259,7 +269,9 @@ def main(argv: list[str]) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="arcell_bench_faults_"))
     bag = tmp / "bag"
     specs = with_recorder_state(specs_from_config(cfg, only or None), tmp / "run")
-    specs = [replace(s, restart=dataclasses.replace(s.restart, max_restarts=args.trials + 1),
+    # every kill is timed as a first fault: a restart budget for all trials and no backoff growth
+    # (back-to-back kills would otherwise wait 0.5, 1, 2, 4, 8 s; stable_after_s restores it in a real run)
+    specs = [replace(s, restart=dataclasses.replace(s.restart, max_restarts=args.trials + 1, backoff_factor=1.0),
                      **({"params_file": str(_recorder_params(tmp, bag))} if s.name == "recorder" else {}))
              for s in specs]
     names = [s.name for s in specs]
