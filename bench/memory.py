@@ -5,7 +5,8 @@ The planner core (what the sequence_planner node runs in its worker thread, with
 a 100x-scaled mesh (one part) and the whole product read with the wrong units (x 1000), both refused
 before any ray is cast, and the bolts scaled 30x (0.9 m: under the size limit, so their ray layers
 are cast, about 1 GB) with the plate sunk into the motor, so the plan fails on that overlap after the
-rays are cast. The target: RSS back within 20 % of its start after each.
+rays are cast; last, a plan of belt_drive cancelled half-way through NSGA-II (as the node's worker
+cancels a plan when a new product comes). The target: RSS back within 20 % of its start after each.
 
 `arcell bench memory [--json FILE]`
 """
@@ -55,7 +56,7 @@ def main(argv: list[str]) -> int:
     import tempfile
 
     from arcell.planning.planner import SequencePlanner, SequencePlannerParams
-    from arcell.planning.worker import release_memory
+    from arcell.planning.worker import PlanCancelled, release_memory
     from arcell.products import load_product, save_product
 
     ap = argparse.ArgumentParser(prog="arcell bench memory")
@@ -87,6 +88,23 @@ def main(argv: list[str]) -> int:
         rows.append(row)
         print(f"{name}: {'failed' if not ok else 'planned'} in {row['s']:.1f} s, RSS after {after:.0f} MB "
               f"({100 * (after / start - 1):+.0f} %), peak so far {row['peak_mb']:.0f} MB\n    {msg}")
+    def cancel_half_way(phase: str, frac: float) -> None:
+        if phase == "optimise" and frac >= 0.5:
+            raise PlanCancelled("a new product")
+
+    name = "belt_drive, cancelled half-way through NSGA-II"
+    t = time.perf_counter()
+    core.set_params(dataclasses.replace(core.params, product="belt_drive"))
+    try:
+        ok, msg = core.plan(progress=cancel_half_way)
+    except PlanCancelled:
+        ok, msg = False, "cancelled"
+    release_memory()
+    after = _rss_mb()
+    rows.append({"case": name, "failed": not ok, "message": msg, "s": time.perf_counter() - t,
+                 "rss_after_mb": after, "peak_mb": _peak_mb(), "within_20pct": after <= 1.2 * start})
+    print(f"{name}: {msg} after {rows[-1]['s']:.1f} s, RSS after {after:.0f} MB ({100 * (after / start - 1):+.0f} %), "
+          f"peak so far {rows[-1]['peak_mb']:.0f} MB")
     out = {"start_rss_mb": start, "cases": rows}
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))

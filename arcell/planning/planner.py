@@ -253,6 +253,9 @@ class SequencePlanner:
             self.cache.rollback(mark)  # a failed product's ray layers are not kept (memory returns to its start)
             kept = f"; keeping the last good plan ({self.data['product']})" if self.data else ""
             return False, f"cannot plan {spec!r}: {exc}{kept}"
+        except BaseException:  # cancelled (worker.PlanCancelled) or stopping: its ray layers go too
+            self.cache.rollback(mark)
+            raise
         self.data, self.product = data, product
         self._planned_spec, self._stamp, self._failed = spec, stamp, None
         return True, summarise(data)

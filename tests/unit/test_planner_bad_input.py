@@ -112,3 +112,22 @@ def test_binary_stl_with_a_latin1_header_plans(tmp_path):
     core = SequencePlanner(SequencePlannerParams(product=str(folder), generations=3, iterations=1))
     ok, msg = core.plan()
     assert ok, msg
+
+
+def test_a_cancelled_plan_leaves_neither_its_ray_layers_nor_a_plan():
+    """A plan cancelled in the optimiser (the worker's PlanCancelled, raised from progress) drops what it added
+    to the relation cache, as a failed plan does: arcell bench memory saw RSS +112 % after one, kept."""
+    from arcell.planning.worker import PlanCancelled
+
+    core = SequencePlanner(SequencePlannerParams(product="motor_plate_bolts", generations=5, iterations=2))
+    assert core.plan()[0]
+    before, held = core.data, core.cache.mark()
+
+    def cancel(phase, frac):
+        if phase == "optimise" and frac >= 0.5:
+            raise PlanCancelled("a new product")
+
+    core.set_params(dataclasses.replace(core.params, product="case_study_1"))
+    with pytest.raises(PlanCancelled):
+        core.plan(progress=cancel)
+    assert core.cache.mark() == held and core.data is before
