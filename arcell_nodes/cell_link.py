@@ -8,8 +8,8 @@ interfaces:
   planned by the simulator's IK (``/cell/command`` plan_move), grippers and vacuum as
   ``std_srvs/SetBool``, spawn/remove as ``AddDiagnostics``, waits in sim time from ``/clock``;
 - the latched assembly and fixing plans, the planner's ``~/replan`` (Trigger) and its product
-  parameter (SetParameters), any node's parameters, the latest overhead frame, the recorder's
-  start/stop;
+  parameter (SetParameters), any node's parameters, the latest overhead frame, the detector node's
+  detections (the executor picks from them), the recorder's start/stop;
 - the run's step states, published latched on /cell/steps (arcell.cell_steps/1) for live views.
 """
 
@@ -31,7 +31,7 @@ from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from arcell.cell.graph import LinkError
-from arcell_msgs_py import names, schemas
+from arcell_msgs_py import detections, names, schemas
 from arcell_msgs_py.fixing import FIXING_PLAN
 from arcell_msgs_py.images import image_from_msg
 from arcell_msgs_py.joints import Trajectory, trajectory_to_msg
@@ -66,6 +66,9 @@ class CellLink:
         self.assembly_plans: list[dict] = []
         self.fixing_plans: list[dict] = []
         self._images: dict[str, Image] = {}  # camera -> latest frame, for the cameras watch_image() named
+        self._detections: list[dict] = []  # the detector's latest payloads (watch_detections), oldest first
+        self._det_cv = threading.Condition()
+        self._det_sub = None
         self.bad_messages = 0
         n = self.node
         n.create_subscription(Clock, names.CLOCK, self._on_clock, 10)
@@ -174,6 +177,35 @@ class CellLink:
                     return None
             time.sleep(0.02)
         return None
+
+    def watch_detections(self) -> None:
+        """Keep the detector node's latest detections (detections_after() waits on them)."""
+        if self._det_sub is None:
+            self._det_sub = self.node.create_subscription(String, names.DETECTIONS, self._on_detections,
+                                                          names.QOS_SENSOR)
+
+    def _on_detections(self, msg: String) -> None:
+        try:
+            data = detections.detections_from_msg(msg)
+        except ValueError:
+            self.bad_messages += 1
+            return
+        with self._det_cv:
+            self._detections = [*self._detections[-19:], data]
+            self._det_cv.notify_all()
+
+    def detections_after(self, t_sim: float, timeout: float = 30.0) -> dict | None:
+        """The detector's payload of the first frame stamped at or after sim time ``t_sim``, or None."""
+
+        def first():
+            for d in self._detections:
+                st = d["header"]["stamp"]
+                if st["sec"] + st["nanosec"] * 1e-9 >= t_sim:
+                    return d
+            return None
+
+        with self._det_cv:
+            return self._det_cv.wait_for(first, timeout)
 
     # ------------------------------------------------------------------ sim time
     def sim_time(self, timeout: float = 30.0) -> float:

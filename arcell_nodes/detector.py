@@ -1,5 +1,8 @@
 """Detector node: a camera's images -> detections (arcell.detections/1) + visualization markers.
 
+It serves a detector checkpoint of ``arcell train`` or the cell's tray detector (arcell.learning.tray,
+the one the whole-cell scenario picks from: ``arcell.learning.infer.load_detector`` tells them apart).
+
 Subscribes the camera's ``image_raw`` (parameter ``camera``); publishes /perception/detections
 (std_msgs/String, the image's header) and /perception/detection_markers (visualization_msgs/MarkerArray:
 a cylinder and a label at each table position). The checkpoint is a parameter: a new value is loaded
@@ -26,7 +29,7 @@ from std_msgs.msg import String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from arcell.learning.checkpoint import CheckpointError
-from arcell.learning.infer import Detector, DetectorParams, detections_payload
+from arcell.learning.infer import Detector, DetectorParams, detections_payload, load_detector
 from arcell_msgs_py import detections, names
 from arcell_msgs_py.diagnostics import ERROR, OK, WARN, Status, diagnostics_to_msg
 from arcell_msgs_py.images import COLOUR_ENCODINGS, rgb_from_msg
@@ -81,7 +84,7 @@ class DetectorNode(Node):
     # --- model loading ---
     def _try_load(self, path: str) -> Detector:
         p = self.binding.params
-        return Detector.load(path, device=p.device, expected_classes=p.classes)
+        return load_detector(path, device=p.device, expected_classes=p.classes)
 
     def _load(self, path: str) -> bool:
         if not path:
@@ -119,7 +122,7 @@ class DetectorNode(Node):
         expected = str(new.get("expected_classes", self.binding.params.expected_classes) or "")
         classes = [c.strip() for c in expected.split(",") if c.strip()] or None
         try:
-            det = Detector.load(path, device=self.binding.params.device, expected_classes=classes)
+            det = load_detector(path, device=self.binding.params.device, expected_classes=classes)
         except (CheckpointError, OSError, RuntimeError) as exc:
             self.counts["rejected_checkpoints"] += 1
             self._model_error = f"rejected {path}: {exc}"

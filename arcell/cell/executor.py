@@ -5,8 +5,10 @@ The executor talks to the cell through a :class:`CellPort`: :class:`DirectPort` 
 running ``cell_sim`` node over its topics and services. Per step:
 
 1. the part arrives in a kitting-tray holder in the orientation it will be assembled in;
-   the camera arm looks at it and the detector locates it (``locate``), the pick uses the
-   detected position (the nominal slot when the detector misses it: reported per step);
+   the detector locates it (``locate``, a :data:`Locate`), and the pick uses the detected
+   position. A part the first look misses is looked at once more from another view (the free
+   arms home, out of the overhead camera's view); missed again, it is not picked at all (no
+   nominal-pose fallback): the step fails and says so;
 2. the assembly arm picks it top-down, lifts it, measures the in-hand pose at the
    pre-insertion pose (the cell's part pose stands in for in-hand vision), and lowers it along
    the planned direction, which the fixing plan has turned to point down (jig -z);
@@ -73,6 +75,8 @@ SHORTCUTS: dict[str, str] = {
     "refix": "the sub-assembly was turned to its new posture by a teleport, not by the arms",
     "arm_hold": "a fixed constraint stood in for the second arm holding the assembly",
     "rebase": "the sub-assembly was put onto the new base by a teleport",
+    "tray_truth": "the pick took the part's presented tray pose, not a detection (no detector)",
+    "tray_yaw_truth": "the pick took the part's presented azimuth (the detector gives its position only)",
 }
 
 
@@ -110,7 +114,14 @@ class ExecState:
     arm_hold_part: str | None = None
 
 
-Locate = Callable[[str, int, np.ndarray], "tuple[np.ndarray | None, dict]"]
+class Locate(Protocol):
+    """Where the presented part lies: (part_id, tray slot, T_tray (4, 4) as presented, look 0 or 1) ->
+    (xy (2,) of the part frame in the world | None, info). ``look`` 1 is the second look, from another
+    view. A locator takes from T_tray the part's height and azimuth (the shortcut ``tray_yaw_truth``) and
+    searches near it; the position it returns comes from the detections (T_tray's is for scoring)."""
+
+    def __call__(self, part_id: str, slot: int, T_tray: np.ndarray, look: int = 0
+                 ) -> tuple[np.ndarray | None, dict]: ...
 
 
 class Executor:
@@ -216,10 +227,10 @@ class Executor:
             return False
         for attempt in range(2):
             grasped = self._pick(part_id, R_world, rec)
-            if grasped:
+            if grasped or rec.detected is False:  # unseen: no second presentation, no pick at a nominal pose
                 break
             rec.note = (rec.note + "; " if rec.note else "") + f"grasp {attempt + 1} failed"
-        else:
+        if not grasped:
             rec.note += "; placed by the scripted primitive so the run can go on"
             if join:
                 self._scripted_place(part_id, target, rec, "after failed grasps", success=False)
@@ -247,14 +258,12 @@ class Executor:
     def _pick(self, part_id: str, R_world: np.ndarray, rec: StepRecord) -> bool:
         arm = self.p.assembly_arm
         slot, T_tray = self._present(part_id, R_world)
-        T_guess = T_tray
-        if self.locate is not None:
-            xy, info = self.locate(part_id, slot, T_tray)
-            rec.detected = xy is not None
-            if xy is not None:
-                rec.detection_error_mm = float(np.linalg.norm(np.asarray(xy) - T_tray[:2, 3]) * 1000)
-                T_guess = T_tray.copy()
-                T_guess[:2, 3] = xy
+        T_guess = self._believed_pose(part_id, slot, T_tray, rec)
+        if T_guess is None:
+            rec.note = (rec.note + "; " if rec.note else "") + "not detected on either look: not picked"
+            self.port.primitive("forget", part=part_id)
+            self.port.remove(part_id)
+            return False
         # grasp from the believed pose; the fingers centre the part as they close
         verts = self.product.part(part_id).mesh.vertices
         g = asm.top_grasp(verts @ T_guess[:3, :3].T + T_guess[:3, 3], depth=self.p.grasp_depth)
@@ -276,6 +285,30 @@ class Executor:
             return False
         self._pre = pre
         return True
+
+    def _believed_pose(self, part_id: str, slot: int, T_tray: np.ndarray, rec: StepRecord) -> np.ndarray | None:
+        """The pose the pick aims at: the detected position (first look, else a second look from another
+        view: the free arms home, out of the overhead camera's view), None when neither look found the
+        part. Without a locator, the presented pose itself (a shortcut, labelled)."""
+        if self.locate is None:
+            self._shortcut(rec, "tray_truth")
+            return T_tray
+        xy, _info = self.locate(part_id, slot, T_tray, look=0)
+        rec.looks = 1
+        if xy is None:
+            self.port.home(self.p.assembly_arm)
+            if not self.state.arm_hold:  # a holding arm stays where it is
+                self.port.home(self.p.camera_arm)
+            xy, _info = self.locate(part_id, slot, T_tray, look=1)
+            rec.looks = 2
+        rec.detected = xy is not None
+        if xy is None:
+            return None
+        rec.detection_error_mm = float(np.linalg.norm(np.asarray(xy) - T_tray[:2, 3]) * 1000)  # scoring only
+        self._shortcut(rec, "tray_yaw_truth")
+        T = T_tray.copy()
+        T[:2, 3] = xy
+        return T
 
     def _insert(self, part_id: str, target: np.ndarray, rec: StepRecord, join: bool) -> bool | str:
         """Bring the grasped part to ``target`` and fasten it. True, or "jig_let_go" when the jig lost the

@@ -40,6 +40,13 @@ class GraphLink(Protocol):
     def image_after(self, camera: str, t_sim: float, timeout: float = 30.0):
         """The first frame of a watched camera stamped at or after sim time ``t_sim`` ((h, w, 3) uint8)."""
 
+    def watch_detections(self) -> None:
+        """Start keeping the detector node's detections (/perception/detections)."""
+
+    def detections_after(self, t_sim: float, timeout: float = 30.0) -> dict | None:
+        """The detector node's arcell.detections/1 payload of the first frame stamped at or after sim time
+        ``t_sim`` (None: none came within ``timeout`` wall seconds, e.g. the node is down)."""
+
     def sim_time(self, timeout: float = 30.0) -> float:
         """The cell's current simulation time, s."""
 

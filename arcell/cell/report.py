@@ -42,7 +42,8 @@ class StepRecord:
     step_position_error_mm: float | None = None  # measured right after the step (the fields above: at the end)
     step_angle_error_deg: float | None = None
     detected: bool | None = None
-    detection_error_mm: float | None = None
+    detection_error_mm: float | None = None  # detected vs presented position (scoring only)
+    looks: int | None = None  # detector looks at the presentation (2: the first one missed it)
     plan: str = "initial"
     jig_lost: bool = False
     arm_hold: bool = False  # the second arm held the assembly (the jig could not in this posture)

@@ -11,10 +11,13 @@ product (built-in name or folder; then without a surprise part). Phases, each ti
 3. plan: the sequence planner's latched plan and the jig planner's fixing plan for it;
 4. perception: the tray detector for the product (trained from simulator frames in a child
    process that :func:`prepare` starts before bring-up, so it overlaps bring-up, collection,
-   planning and the first steps; cached per product in ``~/.cache/arcell/detectors/``); the first
-   pick that needs it waits for it; it runs here, on the overhead frames the cell publishes;
-5. execute: every part is presented in the kitting tray, located by the detector, picked and
-   assembled by the arms through the cell port the caller gave (``arcell up``: the cell_sim node);
+   planning and the first steps; cached per product in ``~/.cache/arcell/detectors/``); the
+   ``detector`` node serves it (its checkpoint parameter is the cache path: the node loads the file
+   when the training writes it); the first pick that needs it waits for it;
+5. execute: every part is presented in the kitting tray, located from the detector node's
+   detections of the overhead camera (GraphLink.detections_after; a miss is looked at once more
+   from another view, and a part missed twice is not picked: the step fails), picked and assembled
+   by the arms through the cell port the caller gave (``arcell up``: the cell_sim node);
 6. surprise: after ``swap_after`` of the steps one not-yet-placed part is swapped for its
    variant: the planner's ``product`` parameter is set (SetParameters), it replans, the jig
    planner follows, and the remaining steps continue with the new plan (placed parts stay);
@@ -91,7 +94,13 @@ class ScenarioParams:
                               default="~/.cache/arcell/detectors")
     detector_nice: int = doc("CPU niceness of the tray detector's training process (it trains while the run goes "
                              "on: collection and planning come first)", default=5)
-    use_detector: bool = doc("locate tray parts with the detector (false: nominal slot poses)", default=True)
+    use_detector: bool = doc("locate tray parts with the detector node (false: the pick takes the presented pose, "
+                             "a labelled shortcut)", default=True)
+    detect_score: float = doc("detection score a first look accepts", default=0.3)
+    second_look_score: float = doc("detection score the second look (another view) accepts; the detector node "
+                                   "publishes from this score on", default=0.15)
+    detection_wait_s: float = doc("longest wall wait for the detector node's detections of a frame (a node that "
+                                  "is down holds the pick this long, then the look counts as a miss)", default=90.0)
     record_topics: list[str] = doc("topics the run's bag records", default_factory=lambda: [
         "/clock", "/cell/joint_states", "/cell/part_ids", "/cell/ground_truth/part_poses",
         "/cell/overhead/image_raw", "/cell/overhead/camera_info", "/planning/assembly_plan",
@@ -130,15 +139,21 @@ def prepare(name: str, specs, args):
         args.run_dir = default_run_dir()
     run_dir = Path(args.run_dir).resolve()
     args.run_dir = run_dir
+    extra = {}
     if P.use_detector:  # a first run trains the tray detector from now on, beside the nodes' bring-up
         args.tray_job = _start_detector(spec.product, run_dir, P)
-    extra = {
+        try:  # the detector node serves it: it loads the file once the training has written it
+            extra["detector"] = ["-p", f"checkpoint:={_detector_path(spec.product, P)}", "-p", "camera:=overhead",
+                                 "-p", f"score_threshold:={min(P.detect_score, P.second_look_score)}"]
+        except Exception as exc:  # noqa: BLE001 - the product does not load: the run reports it
+            log.warning("no tray detector path for %s: %s", spec.product, exc)
+    extra.update({
         "sequence_planner": ["-p", f"product:={spec.product}"],
         "recorder": ["-p", f"output:={run_dir / 'bag'}", "-p", f"topics:={_ros_list(P.record_topics)}"],
         "cell_sim": ["-p", f"camera_rate_hz:={0.0 if P.idle_cell else P.camera_rate_hz}",
                      "-p", f"real_time:={str(P.idle_cell or P.real_time).lower()}",
                      "-p", f"clock_rate_hz:={P.clock_rate_hz}"],
-    }
+    })
     return [dataclasses.replace(s, ros_args=(*s.ros_args, *extra.get(s.name, ()))) for s in specs]
 
 
@@ -288,8 +303,8 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
                               "needs it waits for it")
         frames = _FrameGrabber(link, run_dir)
         ex_ref: list = []
-        ex = Executor(port, product, meshes, ExecParams(), locate=_Locator(link, report, detector.get, ex_ref),
-                      frame=frames.grab)
+        locator = _NodeLocator(link, detector.get, ex_ref, P, progress) if P.use_detector else None
+        ex = Executor(port, product, meshes, ExecParams(), locate=locator, frame=frames.grab)
         ex_ref.append(ex)
         if getattr(args, "chaos", False):
             from arcell.supervision import Chaos
@@ -334,6 +349,7 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
         _cell_pace(link, P, False, progress)
         with phase("verify", "every part's pose at the end"):
             final = ex.final_errors()
+            report.detection.update(_detection_figures(report.steps, locator, P))
             report.detection["final_errors"] = {p: [round(e, 2), round(a, 2)] for p, (e, a) in final.items()}
             bad = [p for p, (e, a) in final.items() if e > ex.p.tolerance_mm or a > ex.p.tolerance_deg]
             for st in report.steps:  # what counts is where the part is at the end
@@ -544,49 +560,81 @@ class _FrameGrabber:
         return str(path.relative_to(self.dir.parent))
 
 
-class _Locator:
-    """Tray location by the tray detector (arcell.learning.tray) on the overhead camera's frames.
+class _NodeLocator:
+    """The executor's Locate over the detector node (arcell.cell.executor.Locate).
 
-    The frame is the first one the cell publishes after the part was presented; the detection
-    nearest the slot gives the part's position (the pick uses it; None: the nominal slot is used).
+    A look takes the detector node's detections (arcell.detections/1 via GraphLink.detections_after) of the
+    first overhead frame stamped after the look began: the part was presented by then. While the node is
+    down (a crash, --chaos) the pick is held until it answers again (at most ``detection_wait_s``; then
+    the look counts as a miss). The keypoint nearest the presented slot, projected at the part's height
+    with the cell's camera calibration, gives its position (arcell.learning.tray.locate_presented).
     """
 
-    def __init__(self, link, report: rpt.RunReport, ckpt_fn, executor_ref):
-        self.link = link
-        self.report = report
-        self.ckpt_fn = ckpt_fn  # the checkpoint (None: no detector); waits for a training that is not done yet
-        self.ex = executor_ref  # a one-item list: the executor (its product changes at the surprise)
-        self.errors: list[float] = []
-        self.misses = 0
+    def __init__(self, link, ckpt_fn, executor_ref, P, progress: Progress):
+        self.link, self.ckpt_fn, self.ex, self.P, self.progress = link, ckpt_fn, executor_ref, P, progress
         self.cam = None
-        link.watch_image("overhead")
+        self.looks: list[dict] = []  # per look: part, look, found, wait_s, detections
+        self.held_s = 0.0  # the longest a look waited for the node's detections
+        link.watch_detections()
 
-    def __call__(self, part_id: str, slot: int, T_tray):
-        ckpt = self.ckpt_fn()
-        if ckpt is None or not self.ex:
-            return None, {}
+    def __call__(self, part_id: str, slot: int, T_tray, look: int = 0):
         from arcell.learning import tray
 
+        rec = {"part": part_id, "look": look, "found": False}
+        self.looks.append(rec)
+        if self.ckpt_fn() is None or not self.ex:  # no detector: nothing is seen (no nominal pose either)
+            rec["error"] = "no tray detector"
+            return None, rec
         if self.cam is None:
             c = self.link.cmd("camera", camera="overhead")
             fx, fy, cx, cy = c["K"]
             self.cam = (np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), np.asarray(c["pose"]))
-        img = self.link.image_after("overhead", self.link.sim_time() + 1e-3)
-        if img is None:
-            self.misses += 1
-            return None, {"error": "no overhead frame"}
+        t0 = time.monotonic()
+        t_frame = self.link.sim_time() + 1e-3
+        data = self.link.detections_after(t_frame, timeout=5.0)
+        if data is None:
+            self.progress.status(f"picking {part_id} held: waiting for the detector node's detections")
+            data = self.link.detections_after(t_frame, timeout=max(self.P.detection_wait_s - 5.0, 0.0))
+        rec["wait_s"] = round(time.monotonic() - t0, 1)
+        self.held_s = max(self.held_s, rec["wait_s"])
+        if data is None:
+            rec["error"] = f"no detections from the detector node within {self.P.detection_wait_s:.0f} s"
+            return None, rec
         K, T_cam = self.cam
-        table_z = float(self.ex[0].port.tray_slot(slot)[2, 3])
-        fn = tray.executor_locate(ckpt, lambda: (img, K, T_cam), table_z, self.ex[0].product)
-        xy, info = fn(part_id, slot, T_tray)
-        if xy is None:
-            self.misses += 1
-        else:
-            self.errors.append(float(np.linalg.norm(np.asarray(xy) - T_tray[:2, 3]) * 1000))
-        self.report.detection.update(located=len(self.errors), missed=self.misses,
-                                     mean_error_mm=round(float(np.mean(self.errors)), 2) if self.errors else None,
-                                     max_error_mm=round(float(np.max(self.errors)), 2) if self.errors else None)
-        return xy, info
+        score = self.P.detect_score if look == 0 else self.P.second_look_score
+        xy, info = tray.locate_presented(tray.keypoints_from_payload(data), K, T_cam,
+                                         self.ex[0].product.part(part_id).mesh.vertices, T_tray, score_threshold=score)
+        rec.update(found=xy is not None, detections=info["candidates"], score=info.get("score"))
+        return xy, rec
+
+
+def _detection_figures(steps, locator, P) -> dict:
+    """report.json's detection figures: presentations, detected on the first look, on the second, fallbacks
+    (picks at a pose no detection gave: the ``tray_truth`` shortcut), location error vs the presented pose
+    (scoring only), azimuth, the training source."""
+    looked = [s for s in steps if s.looks]
+    errs = np.array([s.detection_error_mm for s in looked if s.detected and s.detection_error_mm is not None])
+    out = {
+        "presentations": len(looked),
+        "detected_first_look": sum(1 for s in looked if s.detected and s.looks == 1),
+        "detected_second_look": sum(1 for s in looked if s.detected and s.looks == 2),
+        "undetected": sum(1 for s in looked if not s.detected),
+        "fallbacks": sum(1 for s in steps if any(k.startswith("tray_truth:") for k in s.shortcuts)),
+        "location_error_mm": None if not errs.size else {
+            "mean": round(float(errs.mean()), 2), "median": round(float(np.median(errs)), 2),
+            "max": round(float(errs.max()), 2)},
+        "azimuth_error_deg": None,
+        "azimuth": "not estimated: the tray detector has no orientation head; the pick takes the presented "
+                   "azimuth (shortcut tray_yaw_truth)",
+        "training_source": "simulator" if P.use_detector else None,
+        "via": "detector node (/perception/detections)" if locator is not None else "none (use_detector: false)",
+    }
+    if looked:
+        out["detected_first_look_rate"] = round(out["detected_first_look"] / len(looked), 3)
+    if locator is not None:
+        out["longest_hold_s"] = locator.held_s
+        out["looks"] = locator.looks
+    return out
 
 
 def _collect(product: str, report: rpt.RunReport, run_dir: Path, P, supervisor,
@@ -639,6 +687,14 @@ class _CachedDetector:
 
     def cancel(self) -> None:
         pass
+
+
+def _detector_path(product_name: str, P) -> Path:
+    """Where the product's tray detector is (or will be, once trained) in the cache."""
+    from arcell.learning import tray
+    from arcell.products import load_product
+
+    return tray.cached_path(load_product(product_name), P.detector_cache, budget_s=P.detector_budget_s)
 
 
 def _start_detector(product_name: str, run_dir: Path, P) -> tuple:

@@ -164,6 +164,18 @@ class Detector:
         return dets
 
 
+def load_detector(path: str | Path, device: str | None = "cpu", expected_classes: list[str] | None = None):
+    """What the detector node serves: a :class:`Detector`, or a tray detector
+    (arcell.learning.tray.TrayDetector) when the checkpoint is one. Both have ``classes``, ``source`` and
+    ``detect(rgb, score_threshold)``; CheckpointError names what is wrong."""
+    ck = load_checkpoint(path, expected_classes)
+    if ck.get("tray") is not None:
+        from arcell.learning.tray import TrayDetector
+
+        return TrayDetector.load(path, expected_classes)
+    return Detector.load(path, device=device, expected_classes=expected_classes)
+
+
 # ----------------------------------------------------------------------------- node parameters + payload
 
 @dataclass(frozen=True)
@@ -218,7 +230,7 @@ def detections_payload(dets: list[dict], stamp_ns: int, frame_id: str, counts: d
             "azimuth_deg": float(az) % 360.0 if az is not None else None,
             "azimuth_bin": int(d["azimuth_bin"]) if d.get("azimuth_bin", -1) >= 0 else None,
             "table_position_mm": list(d["position_mm"]) if d.get("position_mm") is not None else None,
-            "method": "centernet",
+            "method": d.get("method", "centernet"),
         })
     data = {"header": hdr, "detections": out, "source": "detector"}
     if counts:

@@ -681,29 +681,113 @@ def nearest(dets: list[dict], xy, max_dist: float = 0.045) -> dict | None:
     return best
 
 
+def locate_presented(dets: list[dict], K, T_world_cam, vertices_local: np.ndarray, T_tray: np.ndarray, *,
+                     score_threshold: float = 0.3, max_dist: float = 0.045) -> tuple[np.ndarray | None, dict]:
+    """The presented part's position from a frame's detections: (xy (2,) of the part frame | None, info).
+
+    dets : [{keypoint [u, v] px, score, label}] (:func:`locate`'s or :func:`keypoints_from_payload`'s);
+    K (3, 3), T_world_cam (4, 4) world_T_optical of the frame; vertices_local (n, 3) the part's mesh;
+    T_tray (4, 4) where the part was presented (its nominal pose: only its centre height and the slot
+    are used). Each keypoint is projected onto the plane at the part's centre height; the detection
+    nearest the nominal footprint centre (within ``max_dist`` m, scoring at least ``score_threshold``)
+    gives the footprint centre, turned back into the part frame's xy (what the pick puts into
+    T_guess[:2, 3]).
+    """
+    c = centre_of(vertices_local, T_tray)
+    K = np.asarray(K, np.float64).reshape(3, 3)
+    T = np.asarray(T_world_cam, np.float64).reshape(4, 4)
+    cands = []
+    for d in dets:
+        if d["score"] < score_threshold:
+            continue
+        p = pixel_to_plane(K, T, d["keypoint"], float(c[2]))
+        cands.append({**d, "xy_world": None if p is None else [float(p[0]), float(p[1])]})
+    info = {"detections": len(dets), "candidates": len(cands)}
+    best = nearest(cands, c[:2], max_dist)
+    if best is None:
+        return None, info
+    xy = pose_at_located(T_tray, vertices_local, best["xy_world"])[:2, 3]
+    return xy, {**info, "score": best["score"], "label": best["label"], "centre_xy": best["xy_world"],
+                "keypoint": list(best["keypoint"])}
+
+
+def keypoints_from_payload(data: dict) -> list[dict]:
+    """An arcell.detections/1 payload (the detector node's) -> [{keypoint [u, v] px, score, label}]: the
+    tray detector's keypoint is its box centre (vision_msgs' bbox.center)."""
+    out = []
+    for d in data.get("detections", ()):
+        hyp = d["results"][0]["hypothesis"]
+        pos = d["bbox"]["center"]["position"]
+        out.append({"keypoint": [float(pos["x"]), float(pos["y"])], "score": float(hyp["score"]),
+                    "label": str(hyp["class_id"])})
+    return out
+
+
 def executor_locate(ckpt: str | Path, frame: Callable[[], tuple[np.ndarray, np.ndarray, np.ndarray]], table_z: float,
                     product, *, score_threshold: float = 0.3, max_dist: float = 0.045):
-    """A ``Locate`` callback for arcell.cell.executor: (part_id, slot, T_tray) -> (xy | None, info).
+    """A ``Locate`` callback for arcell.cell.executor run in-process: (part_id, slot, T_tray) -> (xy | None, info).
 
-    frame() returns the current overhead (rgb, K (3, 3), world_T_optical (4, 4)). The detection nearest
-    the presented part's nominal footprint centre (within ``max_dist`` m) is taken; its footprint centre
-    is turned back into the part frame's xy (what the executor puts into T_guess[:2, 3]).
+    frame() returns the current overhead (rgb, K (3, 3), world_T_optical (4, 4)); see :func:`locate_presented`.
     """
     model = load_tray(ckpt)
 
-    def _locate(part_id: str, slot: int, T_tray: np.ndarray):
+    def _locate(part_id: str, slot: int, T_tray: np.ndarray, look: int = 0):
         verts = product.part(part_id).mesh.vertices
         c = centre_of(verts, T_tray)
         rgb, K, T = frame()
-        dets = locate(model, rgb, K, T, table_z, score_threshold=score_threshold, centre_z=float(c[2]))
-        d = nearest(dets, c[:2], max_dist)
-        info = {"detections": len(dets), "slot": slot}
-        if d is None:
-            return None, info
-        xy = pose_at_located(T_tray, verts, d["xy_world"])[:2, 3]
-        return xy, {**info, "score": d["score"], "label": d["label"], "centre_xy": d["xy_world"], "box": d["box"]}
+        dets = locate(model, rgb, K, T, table_z, score_threshold=0.0, centre_z=float(c[2]))
+        xy, info = locate_presented(dets, K, T, verts, T_tray, score_threshold=score_threshold, max_dist=max_dist)
+        info.update(slot=slot, detections=sum(d["score"] >= score_threshold for d in dets))
+        if "keypoint" in info:
+            best = next(d for d in dets if list(d["keypoint"]) == info["keypoint"])
+            info["box"] = best["box"]
+        return xy, info
 
     return _locate
+
+
+class TrayDetector:
+    """A tray checkpoint served as the detector node serves arcell.learning.infer.Detector: ``detect(rgb)``.
+
+    The frames must come from the camera it was trained for: the checkpoint carries that camera's
+    calibration (``train_K``, ``train_camera_pose``, the tray region), which is part of its cache key.
+    Each detection's box is centred on the keypoint (the projection of the part's world box centre), and
+    ``position_mm`` is that keypoint on the plane at the class's typical centre height above the tray
+    (a consumer that knows which part it presented re-projects the keypoint at that part's height).
+    There is no orientation head: ``azimuth_deg`` is None.
+    """
+
+    method = "tray_centernet"
+
+    def __init__(self, model: TrayModel):
+        self.model = model
+        self.classes = list(model.classes)
+        self.source = model.source
+        meta = model.meta
+        self.K = np.asarray(meta["train_K"], np.float64)
+        self.T_cam = np.asarray(meta["train_camera_pose"], np.float64)
+        self.image_wh = tuple(int(v) for v in meta["train_image_wh"])
+        self.table_z = float(meta["region"]["z"])
+
+    @classmethod
+    def load(cls, path: str | Path, expected_classes: list[str] | None = None) -> TrayDetector:
+        model = load_tray(path)
+        if expected_classes and list(expected_classes) != model.classes:
+            raise CheckpointError(f"checkpoint {path} is for classes {model.classes}, expected {list(expected_classes)}")
+        return cls(model)
+
+    def detect(self, rgb: np.ndarray, score_threshold: float = 0.3) -> list[dict]:
+        """(h, w, 3) uint8 RGB of the trained camera -> detections in infer.Detector's format. ValueError: an
+        image of another size (another camera) or a bad array."""
+        if getattr(rgb, "shape", None) is not None and tuple(rgb.shape[1::-1]) != self.image_wh:
+            raise ValueError(f"the tray detector was trained on {self.image_wh[0]}x{self.image_wh[1]} frames of its "
+                             f"camera, got {tuple(getattr(rgb, 'shape', ()))}")
+        dets = locate(self.model, rgb, self.K, self.T_cam, self.table_z, score_threshold=score_threshold)
+        return [{"label": d["label"], "class_index": self.classes.index(d["label"]), "score": d["score"],
+                 "bbox": d["box"], "azimuth_bin": -1, "azimuth_deg": None, "azimuth_score": 0.0,
+                 "position_mm": None if d["xy_world"] is None else [1000 * d["xy_world"][0], 1000 * d["xy_world"][1]],
+                 "method": self.method}
+                for d in dets]
 
 
 # ----------------------------------------------------------------------------- evaluation

@@ -115,3 +115,44 @@ def test_belt_drive_long_shaft_assembled_in_process_within_tolerance(tmp_path):
     assert all(r.success for r in recs), [(r.part, r.note) for r in recs if not r.success]
     shaft = next(r for r in recs if r.part == "output_shaft")
     assert shaft.arm_hold and "into the bed" in shaft.note
+
+
+def test_an_unseen_part_is_looked_at_again_and_never_picked_at_a_nominal_pose(tmp_path):
+    """The pick aims at what the locator found: a part missed on the first look gets a second look, and one
+    missed on both is not picked (no nominal-pose fallback): its step fails and says why; nothing is labelled
+    a detection that was not one."""
+    from arcell.planning.planner import plan_product, plan_to_dict
+    from sim.cell import Cell
+
+    product, meshes = _export("motor_plate_bolts", tmp_path / "p")
+    plan = plan_to_dict(plan_product(product))
+    order, dirs, _, fixing = _execution_plan(product, plan, [])
+    second, unseen = order[1], order[2]
+    calls = []
+
+    def locate(part_id, slot, T_tray, look=0):  # a stand-in detector: sees `second` on its second look only
+        calls.append((part_id, look))
+        if part_id == unseen or (part_id == second and look == 0):
+            return None, {}
+        return T_tray[:2, 3] + [0.001, 0.0], {}  # 1 mm off the presented position
+
+    cell = Cell()
+    try:
+        ex = Executor(DirectPort(cell), product, meshes, locate=locate)
+        recs = [ex.start(order[0], fixing["steps"][0])]
+        for k in range(1, len(order)):
+            recs.append(ex.step(k, order[k], dirs[k], fixing["steps"][k - 1]))
+    finally:
+        cell.close()
+    by = {r.part: r for r in recs}
+    assert calls.count((unseen, 0)) == calls.count((unseen, 1)) == 1  # two looks, one presentation
+    assert calls.count((second, 0)) == calls.count((second, 1)) >= 1
+    r = by[unseen]
+    assert r.detected is False and r.looks == 2 and r.detection_error_mm is None and not r.success
+    assert "not detected on either look: not picked" in r.note
+    kinds = {k.split(":")[0] for k in r.shortcuts}
+    assert "grasp_constraint" not in kinds and "tray_truth" not in kinds  # no grasp, no pick at the presented pose
+    r = by[second]
+    assert r.detected is True and r.looks == 2 and r.success, r.note
+    assert r.detection_error_mm == pytest.approx(1.0, abs=1e-6)
+    assert "tray_yaw_truth" in {k.split(":")[0] for k in r.shortcuts}

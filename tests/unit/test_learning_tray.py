@@ -188,3 +188,58 @@ def test_bad_checkpoints(tmp_path, product, tiny):
         mod.train_tray_detector = orig
     assert calls == [key_path]
     assert tray.load_tray(key_path).classes == ["part"]
+
+
+def test_locate_presented_projects_at_the_part_height_and_takes_the_nearest(product):
+    """Keypoints made by projecting known world points come back exactly (1e-9 m: round-off) as the part
+    frame's xy; a detection below the score or beyond max_dist is not taken."""
+    from sim.cameras import look_at
+
+    K = np.array([[554.0, 0, 320], [0, 554.0, 240], [0, 0, 1]])
+    T_cam = look_at([0.5, 0.0, 1.3], [0.5, 0.0, 0.0], [1.0, 0, 0])
+    verts = product.parts[0].mesh.vertices + [0.02, -0.01, 0]  # frame origin off the footprint centre
+    T_tray = np.eye(4)
+    T_tray[:3, 3] = [0.4, 0.3, 0.05]
+    c = tray.centre_of(verts, T_tray)
+    true_c = c + [0.006, -0.004, 0.0]  # where the part's footprint centre really is
+    far = c + [0.06, 0.0, 0.0]  # beyond the 45 mm search radius
+    uv = tray.project(K, T_cam, np.array([true_c, far, c + [0.001, 0.0, 0.0]]))
+    dets = [{"keypoint": list(uv[0]), "score": 0.6, "label": "part"},
+            {"keypoint": list(uv[1]), "score": 0.9, "label": "part"},
+            {"keypoint": list(uv[2]), "score": 0.2, "label": "part"}]  # nearer, but below the score
+    xy, info = tray.locate_presented(dets, K, T_cam, verts, T_tray, score_threshold=0.3)
+    assert info["detections"] == 3 and info["candidates"] == 2 and info["score"] == 0.6
+    assert np.allclose(xy, T_tray[:2, 3] + [0.006, -0.004], rtol=0, atol=1e-9)
+    xy2, info2 = tray.locate_presented(dets, K, T_cam, verts, T_tray, score_threshold=0.1)
+    assert info2["score"] == 0.2 and np.allclose(xy2, T_tray[:2, 3] + [0.001, 0.0], rtol=0, atol=1e-9)
+    assert tray.locate_presented(dets[1:2], K, T_cam, verts, T_tray)[0] is None
+    assert tray.locate_presented([], K, T_cam, verts, T_tray) == (None, {"detections": 0, "candidates": 0})
+
+
+def test_the_detector_node_core_serves_a_tray_checkpoint(product, tiny, tmp_path):
+    """load_detector tells a tray checkpoint from a plain one; TrayDetector.detect gives locate()'s detections
+    in the node's format, and its payload's box centres are the keypoints (what the scenario projects)."""
+    from arcell.learning.infer import Detector, detections_payload, load_detector
+    from arcell.learning.train import save_untrained
+    from arcell_msgs_py import detections
+
+    _, _, path = tiny
+    det = load_detector(path)
+    assert isinstance(det, tray.TrayDetector) and det.classes == ["part"]
+    plain = save_untrained(tmp_path / "plain.pt", ["a"], width=4, orientation_width=4)
+    assert isinstance(load_detector(plain), Detector)
+    with pytest.raises(CheckpointError, match="is for classes"):
+        load_detector(path, expected_classes=["bolt"])
+    rgb, K, T, z = tray.overhead_frame()
+    got = det.detect(rgb, score_threshold=0.0)
+    ref = tray.locate(path, rgb, K, T, z, score_threshold=0.0)
+    assert len(got) == len(ref) > 0
+    for g, r in zip(got, ref):
+        assert g["bbox"] == r["box"] and g["score"] == r["score"] and g["azimuth_deg"] is None
+        assert np.allclose(g["position_mm"], np.asarray(r["xy_world"]) * 1000, rtol=0, atol=1e-9)
+    data = detections.loads(detections.dumps(detections_payload(got, 2_000_000_000, "overhead_optical")))
+    assert all(d["method"] == "tray_centernet" for d in data["detections"])
+    kps = tray.keypoints_from_payload(data)
+    assert np.allclose([k["keypoint"] for k in kps], [r["keypoint"] for r in ref], rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="trained on 640x480"):
+        det.detect(rgb[:240, :320].copy())
