@@ -175,6 +175,10 @@ class DetectorNode(Node):
         t0 = time.perf_counter()
         try:
             dets = self.detector.detect(rgb, score_threshold=p.score_threshold)
+        except ValueError as exc:  # a frame this model cannot take (the tray detector: another camera's size)
+            self.counts["bad_images"] += 1
+            self.get_logger().warning(f"skipping image: {exc}", throttle_duration_sec=5.0)
+            return
         except Exception as exc:  # a core bug must not take the node down
             self.counts["errors"] += 1
             self.get_logger().error(f"detection failed: {exc}", throttle_duration_sec=5.0)

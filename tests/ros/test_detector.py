@@ -103,3 +103,92 @@ def test_detector_node_detects_rejects_bad_input_and_keeps_the_last_good_model(r
     finally:
         rc = stop(proc)
     assert rc == 0, (tmp_path / "detector.log").read_text()[-3000:]
+
+
+def test_detector_node_serves_the_tray_checkpoint_reloads_it_and_the_link_reads_its_detections(ros_node, tmp_path):
+    """The cell's tray detector in the node (what the scenario picks from): the file appears, is loaded; its
+    detections of an overhead frame are the in-process TrayDetector's; a rewritten file is reloaded; the
+    scenario's CellLink gets the detections of a frame stamped after a given sim time; a frame of another
+    size is skipped and the node goes on."""
+    import shutil
+
+    import torch
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import Image
+
+    from arcell.learning import tray
+    from arcell.learning.checkpoint import save_checkpoint
+    from arcell.products.registry import builtin_product
+    from arcell_msgs_py import images, names
+    from arcell_msgs_py.stamps import header
+    from arcell_nodes.cell_link import CellLink
+    from tests.unit.test_learning_tray import TINY
+
+    cfg = tray.TrayConfig(**TINY)
+    trained = tray.ensure_tray_detector(builtin_product("motor_plate_bolts"), tmp_path / "cache",
+                                        budget_s=cfg.budget_s, config=cfg)
+    ck = torch.load(trained, map_location="cpu", weights_only=True)  # a second model: other heatmap biases
+    ck["detector"] = {k: (v + 0.5 if k.endswith("bias") else v) for k, v in ck["detector"].items()}
+    other = save_checkpoint(tmp_path / "other.pt", {k: v for k, v in ck.items() if k != "format"})
+    ckpt = tmp_path / "tray.pt"  # not there yet: the training has not written it
+    proc = start_node("detector", tmp_path, REPO / "params" / "detector.yaml",
+                      {"checkpoint": str(ckpt), "score_threshold": 0.0, "watch_period_s": 0.3, "camera": "overhead"})
+    link = CellLink("test_detector_link")
+    try:
+        node = ros_node
+        pub = node.create_publisher(Image, names.image_topic("overhead"), names.QOS_SENSOR)
+        diag_msgs: list = []
+        node.create_subscription(DiagnosticArray, names.SIM_DIAGNOSTICS,
+                                 lambda m: diag_msgs.extend(s for s in m.status if s.name == names.DETECTOR), 10)
+
+        def diag() -> dict:
+            return {kv.key: kv.value for kv in diag_msgs[-1].values} if diag_msgs else {}
+
+        link.watch_detections()
+        assert wait_for(lambda: pub.get_subscription_count() > 0, 30.0, node), "detector never subscribed"
+        rgb, _, _, _ = tray.overhead_frame()
+        stamp = [10]
+
+        def publish(frame) -> float:
+            stamp[0] += 1
+            pub.publish(images.image_to_msg(frame, "rgb8", header(names.camera_frame("overhead"),
+                                                                  stamp[0] * 1_000_000_000)))
+            return float(stamp[0])
+
+        def detections_of(frame, path) -> tuple[dict, list]:
+            """The node's payload for a fresh frame (through the link) and the in-process model's detections."""
+            t = publish(frame)
+            data = None
+            for _ in range(20):  # the sensor QoS may drop one: publish again until the link has a payload
+                data = link.detections_after(t, timeout=2.0)
+                if data is not None:
+                    break
+                t = publish(frame)
+            assert data is not None, diag()
+            return data, tray.TrayDetector.load(path).detect(frame, score_threshold=0.0)
+
+        shutil.copyfile(trained, ckpt)  # the training writes the file: the watch loads it
+        assert wait_for(lambda: diag().get("classes") == "part", 15.0, node), diag()
+        for path in (trained, other):
+            if path == other:
+                shutil.copyfile(other, ckpt)
+                os.utime(ckpt, (time.time() + 5, time.time() + 5))  # a newer mtime even on coarse clocks
+                time.sleep(1.0)  # a few watch periods
+            data, ref = detections_of(rgb, path)
+            got = data["detections"]
+            assert len(got) == len(ref) > 0 and data["source"] == "detector"
+            assert all(d["method"] == "tray_centernet" and d["azimuth_deg"] is None for d in got)
+            kps = tray.keypoints_from_payload(data)
+            ref_c = [((r["bbox"][0] + r["bbox"][2]) / 2, (r["bbox"][1] + r["bbox"][3]) / 2) for r in ref]
+            assert np.allclose([k["keypoint"] for k in kps], ref_c, rtol=0, atol=1e-3)  # the same model's output
+            assert np.allclose([k["score"] for k in kps], [r["score"] for r in ref], rtol=0, atol=1e-5)
+        # another camera's frame size: skipped with a reason, the node keeps detecting
+        n_bad = int(diag().get("bad_images", "0"))
+        publish(rgb[:240, :320].copy())
+        assert wait_for(lambda: int(diag().get("bad_images", "0")) > n_bad, 15.0, node), diag()
+        data, _ = detections_of(rgb, other)
+        assert data["detections"] and proc.poll() is None, "the detector died"
+    finally:
+        link.close()
+        rc = stop(proc)
+    assert rc == 0, (tmp_path / "detector.log").read_text()[-3000:]
