@@ -342,6 +342,42 @@ def _train_boxes(objs: list[dict], A: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 # ----------------------------------------------------------------------------- train / cache
+def fit_tray_net(n_classes: int, config: TrayConfig, batch: Callable, train_budget: float,
+                 rng: np.random.Generator, progress: Callable[[dict], None] | None = None, t0: float | None = None):
+    """Train a tray CenterNet for ``train_budget`` s (at least ``config.min_steps`` steps) on the batches
+    ``batch(rng)`` gives: (images (size, size, 3) uint8, boxes (n, 4) input px centred on the keypoints,
+    labels (n,)) per image. Returns (net, steps, smoothed loss, bf16 used)."""
+    t0 = time.monotonic() if t0 is None else t0
+    fmt = torch.channels_last  # oneDNN's fast layout; with bf16 where native (arcell.learning.infer.autocast)
+    net = CenterNet(n_classes, DetectorConfig(width=config.width, head=2 * config.width)).to(memory_format=fmt)
+    amp, bf16 = autocast(torch.device("cpu"))
+    opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=1e-4)
+    t1 = time.monotonic()
+    step, ema = 0, None
+    net.train()
+    while time.monotonic() - t1 < train_budget or step < config.min_steps:
+        frac = (time.monotonic() - t1) / train_budget
+        lr = config.lr * min(1.0, (step + 1) / 30) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        imgs, boxes, labels = batch(rng)
+        imgs = [color_jitter(img, rng, 0.7) if rng.random() < 0.8 else img for img in imgs]
+        tgt = gaussian_targets(boxes, labels, n_classes, size=config.input_size)
+        with amp:
+            pred = net(to_tensor(np.stack(imgs)).contiguous(memory_format=fmt))
+        loss, _parts = centernet_loss({k: v.float() for k, v in pred.items()}, tgt)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+        opt.step()
+        step += 1
+        ema = loss.item() if ema is None else 0.97 * ema + 0.03 * loss.item()
+        if progress is not None and step % 10 == 0:
+            progress({"phase": "train", "step": step, "min_steps": config.min_steps, "loss": ema,
+                      "train_s": time.monotonic() - t1, "budget_s": train_budget, "t": time.monotonic() - t0})
+    return net, step, ema, bf16
+
+
 def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfig(), cell_params=None,
                         progress: Callable[[dict], None] | None = None) -> dict:
     """Render frames, train, write the checkpoint ``out``. Returns a summary dict."""
@@ -377,44 +413,21 @@ def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfi
     finally:
         scene.close()
     render_s = time.monotonic() - t0
-    fmt = torch.channels_last  # oneDNN's fast layout; with bf16 where native (arcell.learning.infer.autocast)
-    net = CenterNet(len(classes), DetectorConfig(width=config.width, head=2 * config.width)).to(memory_format=fmt)
-    amp, _bf16 = autocast(torch.device("cpu"))
-    opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=1e-4)
-    train_budget = max(config.budget_s - render_s, 10.0)
-    t1 = time.monotonic()
-    step, ema = 0, None
     side = roi[2]
-    local_roi = (0, 0, side)
-    net.train()
-    while time.monotonic() - t1 < train_budget or step < config.min_steps:
-        frac = (time.monotonic() - t1) / train_budget
-        lr = config.lr * min(1.0, (step + 1) / 30) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
-        for g in opt.param_groups:
-            g["lr"] = lr
+
+    def batch(rng):
         imgs, boxes, labels = [], [], []
         for j in rng.integers(len(frames), size=config.batch):
             f = frames[int(j)]
-            img, A = _roi_input(f["rgb"], local_roi, config.input_size, rng)
-            if rng.random() < 0.8:
-                img = color_jitter(img, rng, 0.7)
+            img, A = _roi_input(f["rgb"], (0, 0, side), config.input_size, rng)
             b, lab = _train_boxes(f["objects"], A)
             imgs.append(img)
             boxes.append(b)
             labels.append(lab)
-        tgt = gaussian_targets(boxes, labels, len(classes), size=config.input_size)
-        with amp:
-            pred = net(to_tensor(np.stack(imgs)).contiguous(memory_format=fmt))
-        loss, parts = centernet_loss({k: v.float() for k, v in pred.items()}, tgt)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
-        opt.step()
-        step += 1
-        ema = loss.item() if ema is None else 0.97 * ema + 0.03 * loss.item()
-        if progress is not None and step % 10 == 0:
-            progress({"phase": "train", "step": step, "min_steps": config.min_steps, "loss": ema,
-                      "train_s": time.monotonic() - t1, "budget_s": train_budget, "t": time.monotonic() - t0})
+        return imgs, boxes, labels
+
+    net, step, ema, _bf16 = fit_tray_net(len(classes), config, batch, max(config.budget_s - render_s, 10.0), rng,
+                                         progress, t0)
     wall = time.monotonic() - t0
     meta = {
         "format": TRAY_FORMAT, "product": product.name, "grouping": config.grouping, "part_class": part_class,
@@ -422,17 +435,22 @@ def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfi
         "train_camera_pose": np.asarray(T_cam).tolist(), "train_image_wh": list(cam_wh),
         "centre_height": {classes[k]: float(np.median(v)) for k, v in heights.items()},
         "config": asdict(config), "frames": len(frames), "steps": step, "render_s": render_s, "seconds": wall,
-        "final_loss": ema, "bf16": _bf16,
+        "final_loss": ema, "bf16": _bf16, "training_source": "simulator",
     }
-    save_checkpoint(out, {
-        "classes": classes, "detector_config": DetectorConfig(width=config.width, head=2 * config.width).to_dict(),
-        "detector": {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}, "orientation": None,
-        "position": None, "position_image_size": None, "tray": meta})
+    save_tray(out, classes, config, net, meta)
     if config.threads > 0:
         torch.set_num_threads(old_threads)
     log.info("tray detector for %s: %d frames, %d steps in %.0f s -> %s", product.name, len(frames), step, wall, out)
     return {"checkpoint": str(out), "frames": len(frames), "steps": step, "seconds": wall, "render_s": render_s,
             "classes": classes, "final_loss": ema}
+
+
+def save_tray(out: str | Path, classes: list[str], config: TrayConfig, net: CenterNet, meta: dict) -> Path:
+    """Write a tray checkpoint (atomically: a node watching the file never reads half of it)."""
+    return save_checkpoint(out, {
+        "classes": classes, "detector_config": DetectorConfig(width=config.width, head=2 * config.width).to_dict(),
+        "detector": {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}, "orientation": None,
+        "position": None, "position_image_size": None, "tray": meta})
 
 
 def cached_path(product, cache_dir: str | Path, *, budget_s: float = 240.0, config: TrayConfig | None = None,
