@@ -8,7 +8,12 @@ scenario:
     detector_budget_s: 240.0   # tray detector training budget when none is cached for the product
     detector_cache: ~/.cache/arcell/detectors  # once per machine: shared by every checkout and run
     detector_nice: 5           # the training process yields the CPU to collection and planning
-    use_detector: true
+    use_detector: true         # the executor picks from the detector node's detections (false: the presented pose, a labelled shortcut)
+    detector_training: collection  # collection: the collect phase's set adapted to the tray scene; simulator: renders + sim labels
+    detector_adapt: BS         # Original | BS | Mixed (arcell.learning.tray_adapt)
+    detect_score: 0.3          # a first look accepts detections from this score
+    second_look_score: 0.15    # the second look (another view) from this one
+    detection_wait_s: 90.0     # longest hold of a pick for the detector node's detections (a node that is down)
     chaos_first_after_s: 3.0
     chaos_interval_s: 8.0
     collect: true              # short collection of the product's distinct parts on the rotating stage (radar charts)

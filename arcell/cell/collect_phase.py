@@ -93,6 +93,15 @@ def radar_charts(folder: Path, parts: list[dict], elevations, bins: int, per_bin
     return names
 
 
+def dataset_folder(product, cache_dir: str | Path, *, max_parts: int = 12, max_frames: int = 24, params=None,
+                   cell_params=None) -> Path:
+    """Where :func:`collect_product` keeps (or will keep) this session's COCO set, before it has run."""
+    params = params or short_params()
+    chosen = distinct_parts(product)[0][:max_parts]
+    key = cache_key(product, chosen, params, max_frames, cell_params)
+    return Path(cache_dir).expanduser() / f"{file_stem(product.name, keep='-_', limit=40)}_{key}"
+
+
 def collect_product(product, cache_dir: str | Path, out_dir: str | Path | None = None, *, max_parts: int = 12,
                     budget_s: float = 90.0, max_frames: int = 24, params=None, cell_params=None, db=None,
                     progress=None) -> dict:
@@ -115,8 +124,8 @@ def collect_product(product, cache_dir: str | Path, out_dir: str | Path | None =
     params = params or short_params()
     firsts, same = distinct_parts(product)
     chosen, over_cap = firsts[:max_parts], firsts[max_parts:]
-    key = cache_key(product, chosen, params, max_frames, cell_params)
-    folder = Path(cache_dir).expanduser() / f"{file_stem(product.name, keep='-_', limit=40)}_{key}"
+    folder = dataset_folder(product, cache_dir, max_parts=max_parts, max_frames=max_frames, params=params,
+                            cell_params=cell_params)
     summary = _load_cached(folder)
     if summary is not None:
         summary["cached"] = True

@@ -90,6 +90,11 @@ class ScenarioParams:
                                "messages per wall second that every client must take in", default=25.0)
     plan_timeout_s: float = doc("longest wait for the planners' latched plans", default=180.0)
     detector_budget_s: float = doc("training budget of the tray detector when none is cached", default=240.0)
+    detector_training: str = doc("what the tray detector learns from: 'collection' (the collect phase's "
+                                 "marker-annotated set adapted to the tray scene; it trains after the collection) "
+                                 "or 'simulator' (renders with the simulator's labels)", default="collection")
+    detector_adapt: str = doc("adaptation of the collection to the tray scene: Original, BS or Mixed "
+                              "(arcell.learning.tray_adapt)", default="BS")
     detector_cache: str = doc("folder of cached tray detectors (keyed by product content; ~ is the home folder)",
                               default="~/.cache/arcell/detectors")
     detector_nice: int = doc("CPU niceness of the tray detector's training process (it trains while the run goes "
@@ -117,6 +122,16 @@ class ScenarioParams:
                           "runs at wall-clock pace with its cameras off: flat out it burns a core and fills the bag",
                           default=True)
 
+    def __post_init__(self):
+        from arcell.learning.tray_adapt import METHODS
+
+        if self.detector_training not in ("collection", "simulator"):
+            raise ValueError(f"detector_training must be 'collection' or 'simulator', got {self.detector_training!r}")
+        if self.detector_adapt not in METHODS:
+            raise ValueError(f"detector_adapt must be one of {METHODS}, got {self.detector_adapt!r}")
+        if not 0 < self.second_look_score <= self.detect_score <= 1:
+            raise ValueError("0 < second_look_score <= detect_score <= 1 required")
+
 
 def load_params(args) -> ScenarioParams:
     d = Path(getattr(args, "params_dir", None) or PARAMS_DIR)
@@ -140,7 +155,7 @@ def prepare(name: str, specs, args):
     run_dir = Path(args.run_dir).resolve()
     args.run_dir = run_dir
     extra = {}
-    if P.use_detector:  # a first run trains the tray detector from now on, beside the nodes' bring-up
+    if P.use_detector and P.detector_training == "simulator":  # trains from now on, beside the bring-up
         args.tray_job = _start_detector(spec.product, run_dir, P)
         try:  # the detector node serves it: it loads the file once the training has written it
             extra["detector"] = ["-p", f"checkpoint:={_detector_path(spec.product, P)}", "-p", "camera:=overhead",
@@ -258,16 +273,10 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
         _cell_pace(link, P, False, progress)
         # the tray detector trains (first run only) in a child process while bring-up, collection, planning
         # and the first steps go on (prepare() started it; a caller without prepare() starts it here)
-        started = getattr(args, "tray_job", None) or (_start_detector(spec.product, run_dir, P) if P.use_detector
-                                                      else (None, ""))
-        job, why = started
-        report.detection.update(cached=isinstance(job, _CachedDetector) if job is not None else None)
-        if why:
-            progress.note(why, phase="detector")
-        if job is None and P.use_detector:
-            report.detection.update(active=False, note=why)
-            report.notes.append(why)
-        watch = _DetectorWatch(job, progress).start()
+        # (from the collection: once it is done, below)
+        if P.use_detector and P.detector_training == "simulator":
+            job, watch = _begin_detector(getattr(args, "tray_job", None) or _start_detector(spec.product, run_dir, P),
+                                         report, progress, P)
         with phase("record"):
             try:
                 ok, msg = link.trigger("/recorder/start")
@@ -279,6 +288,12 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
         if P.collect:
             with phase("collect", "the product's distinct parts on the rotating stage"):
                 _collect(spec.product, report, run_dir, P, supervisor, progress)
+        if P.use_detector and P.detector_training == "collection":
+            dataset = report.coverage.get("dataset") if not report.coverage.get("error") else None
+            job, watch = _begin_detector(
+                _start_detector(spec.product, run_dir, P, dataset=dataset) if dataset else
+                (None, f"no tray detector: it is trained from the collection, and there is none "
+                       f"({report.coverage.get('error') or 'collect: false'})"), report, progress, P)
         with phase("plan", "waiting for the sequence planner's plan"):
             plan = _wait_for(lambda: next((p for p in reversed(link.assembly_plans) if p.get("product") == spec.product),
                                           None), P.plan_timeout_s)
@@ -349,7 +364,7 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
         _cell_pace(link, P, False, progress)
         with phase("verify", "every part's pose at the end"):
             final = ex.final_errors()
-            report.detection.update(_detection_figures(report.steps, locator, P))
+            report.detection.update(_detection_figures(report.steps, locator, detector.ckpt if P.use_detector else None))
             report.detection["final_errors"] = {p: [round(e, 2), round(a, 2)] for p, (e, a) in final.items()}
             bad = [p for p, (e, a) in final.items() if e > ex.p.tolerance_mm or a > ex.p.tolerance_deg]
             for st in report.steps:  # what counts is where the part is at the end
@@ -608,7 +623,7 @@ class _NodeLocator:
         return xy, rec
 
 
-def _detection_figures(steps, locator, P) -> dict:
+def _detection_figures(steps, locator, ckpt) -> dict:
     """report.json's detection figures: presentations, detected on the first look, on the second, fallbacks
     (picks at a pose no detection gave: the ``tray_truth`` shortcut), location error vs the presented pose
     (scoring only), azimuth, the training source."""
@@ -626,7 +641,7 @@ def _detection_figures(steps, locator, P) -> dict:
         "azimuth_error_deg": None,
         "azimuth": "not estimated: the tray detector has no orientation head; the pick takes the presented "
                    "azimuth (shortcut tray_yaw_truth)",
-        "training_source": "simulator" if P.use_detector else None,
+        **_training_figures(ckpt),
         "via": "detector node (/perception/detections)" if locator is not None else "none (use_detector: false)",
     }
     if looked:
@@ -689,29 +704,75 @@ class _CachedDetector:
         pass
 
 
-def _detector_path(product_name: str, P) -> Path:
-    """Where the product's tray detector is (or will be, once trained) in the cache."""
+def _training_figures(ckpt) -> dict:
+    """The detector's training source (``collection`` / ``adapted:<method>`` / ``simulator``), set size and
+    time, from its checkpoint."""
+    if ckpt is None:
+        return {"training_source": None}
+    from arcell.learning import tray
+
+    try:
+        meta = tray.load_tray(ckpt).meta
+    except Exception as exc:  # noqa: BLE001 - the figures say why they are missing
+        return {"training_source": None, "training_error": str(exc)}
+    out = {"training_source": meta.get("training_source", "simulator"),
+           "training_set": {k: meta[k] for k in ("dataset", "cutouts", "collected_parts", "frames") if k in meta},
+           "training_steps": meta.get("steps"), "training_s": round(float(meta.get("seconds", 0.0)), 1),
+           "training_bf16": meta.get("bf16")}
+    return out
+
+
+def _detector_path(product_name: str, P, product=None) -> Path:
+    """Where the product's tray detector is (or will be, once trained) in the cache: trained from the
+    collection (its COCO folder is known before it is collected) or from simulator renders."""
     from arcell.learning import tray
     from arcell.products import load_product
 
-    return tray.cached_path(load_product(product_name), P.detector_cache, budget_s=P.detector_budget_s)
+    product = product or load_product(product_name)
+    if P.detector_training == "simulator":
+        return tray.cached_path(product, P.detector_cache, budget_s=P.detector_budget_s)
+    from arcell.cell.collect_phase import dataset_folder
+    from arcell.learning import tray_adapt
+
+    folder = dataset_folder(product, Path(P.collect_cache).expanduser(), max_parts=P.collect_max_parts)
+    return tray_adapt.cached_path(product, folder, P.detector_cache, P.detector_adapt,
+                                  tray.TrayConfig(budget_s=float(P.detector_budget_s)))
 
 
-def _start_detector(product_name: str, run_dir: Path, P) -> tuple:
+def _begin_detector(started: tuple, report: rpt.RunReport, progress: Progress, P):
+    """Report what _start_detector said and watch the training's progress: (job, watch)."""
+    job, why = started
+    report.detection.update(cached=isinstance(job, _CachedDetector) if job is not None else None)
+    if why:
+        progress.note(why, phase="detector")
+    if job is None:
+        report.detection.update(active=False, note=why)
+        report.notes.append(why)
+    return job, _DetectorWatch(job, progress).start()
+
+
+def _start_detector(product_name: str, run_dir: Path, P, dataset: str | None = None) -> tuple:
     """(the tray detector: cached, or a TrainingJob training it in a child process from now on, or None;
-    what to say about it)."""
+    what to say about it). With ``dataset`` (the collection) it is trained from that, adapted to the tray
+    scene by ``P.detector_adapt``, else from simulator renders."""
     try:
         from arcell.learning import tray
         from arcell.products import load_product
 
         product = load_product(product_name)
-        path = tray.cached(product, P.detector_cache, budget_s=P.detector_budget_s)
-        if path is not None:
-            return _CachedDetector(path), f"tray detector from the cache: {path}"
+        path = _detector_path(product_name, P, product)
+        source = "simulator renders" if dataset is None else f"the collection, adapted ({P.detector_adapt})"
+        if path.is_file():
+            try:
+                tray.load_tray(path)
+                return _CachedDetector(path), f"tray detector ({source}) from the cache: {path}"
+            except tray.CheckpointError as exc:
+                log.warning("cached tray detector unusable (%s); training again", exc)
         (run_dir / "logs").mkdir(parents=True, exist_ok=True)
         job = tray.TrainingJob(product_name, P.detector_cache, budget_s=P.detector_budget_s,
-                               log_file=run_dir / "logs" / "tray_detector.log", nice=P.detector_nice)
-        return job, (f"no cached tray detector for {product_name}: training one (about "
+                               log_file=run_dir / "logs" / "tray_detector.log", nice=P.detector_nice,
+                               dataset=dataset, method=P.detector_adapt)
+        return job, (f"no cached tray detector for {product_name}: training one from {source} (about "
                      f"{fmt_duration(P.detector_budget_s)}) while the run goes on; its log: logs/tray_detector.log")
     except Exception as exc:  # noqa: BLE001 - the run goes on with nominal tray poses
         return None, f"tray detector unavailable: {type(exc).__name__}: {exc}"

@@ -496,14 +496,16 @@ class TrainingJob:
     """:func:`ensure_tray_detector` in a child process, so the run goes on while it trains.
 
     ``product`` is a built-in product name or folder (the child loads it: the same content hash as
-    the parent's ``load_product(product)``). The child's stdout/stderr (pybullet and EGL banners
+    the parent's ``load_product(product)``). With ``dataset`` (a collection's COCO folder) the detector is
+    trained from it, adapted by ``method`` (arcell.learning.tray_adapt), instead of from simulator renders. The child's stdout/stderr (pybullet and EGL banners
     included) and its log records go to ``log_file``; its progress dicts (``train_tray_detector``'s)
     come back through :meth:`poll`. ``nice`` lowers the child's CPU priority, so work the run waits
     for first (collection, planning, the cell) is not slowed by it on a small machine.
     """
 
     def __init__(self, product: str, cache_dir: str | Path, *, budget_s: float = 240.0,
-                 log_file: str | Path | None = None, nice: int = 0):
+                 log_file: str | Path | None = None, nice: int = 0, dataset: str | Path | None = None,
+                 method: str = "BS"):
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")  # no fork of a process with ROS / render threads
@@ -514,7 +516,8 @@ class TrainingJob:
         self._lock = threading.Lock()
         self._proc = ctx.Process(target=_training_child, name="tray-detector-training", daemon=True,
                                  args=(product, str(cache_dir), float(budget_s),
-                                       None if log_file is None else str(log_file), int(nice), self._queue))
+                                       None if log_file is None else str(log_file), int(nice), self._queue,
+                                       None if dataset is None else str(dataset), method))
         self._proc.start()
 
     def poll(self) -> list[dict]:
@@ -575,7 +578,8 @@ class TrainingJob:
             self._proc.join(timeout=5.0)
 
 
-def _training_child(product: str, cache_dir: str, budget_s: float, log_file: str | None, nice: int, q) -> None:
+def _training_child(product: str, cache_dir: str, budget_s: float, log_file: str | None, nice: int, q,
+                    dataset: str | None = None, method: str = "BS") -> None:
     if log_file is not None:
         fd = os.open(log_file, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
         os.dup2(fd, 1)
@@ -592,8 +596,16 @@ def _training_child(product: str, cache_dir: str, budget_s: float, log_file: str
     try:
         from arcell.products import load_product
 
-        path = ensure_tray_detector(load_product(product), cache_dir, budget_s=budget_s,
-                                    progress=lambda d: q.put(("progress", _plain(d))))
+        def progress(d):
+            q.put(("progress", _plain(d)))
+
+        if dataset is None:
+            path = ensure_tray_detector(load_product(product), cache_dir, budget_s=budget_s, progress=progress)
+        else:  # from the cell's collection, adapted to the tray scene
+            from arcell.learning.tray_adapt import ensure_from_collection
+
+            path = ensure_from_collection(load_product(product), dataset, cache_dir, method=method,
+                                          budget_s=budget_s, progress=progress)
         q.put(("done", str(path)))
     except BaseException as exc:  # noqa: BLE001 - the parent must hear why
         log.exception("tray detector training failed")
