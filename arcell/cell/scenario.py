@@ -157,6 +157,7 @@ def prepare(name: str, specs, args):
     extra = {}
     if P.use_detector and P.detector_training == "simulator":  # trains from now on, beside the bring-up
         args.tray_job = _start_detector(spec.product, run_dir, P)
+    if P.use_detector:
         try:  # the detector node serves it: it loads the file once the training has written it
             extra["detector"] = ["-p", f"checkpoint:={_detector_path(spec.product, P)}", "-p", "camera:=overhead",
                                  "-p", f"score_threshold:={min(P.detect_score, P.second_look_score)}"]

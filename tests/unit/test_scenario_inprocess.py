@@ -177,3 +177,26 @@ def test_case_study_1_with_a_surprise_part_in_process(tmp_path):
     running = [next(s["index"] for s in p["steps"] if s["state"] == "running") for p in shown
                if any(s["state"] == "running" for s in p["steps"])]
     assert running == sorted(running) and running[-1] == len(steps) - 1
+
+
+@pytest.mark.parametrize("training", ["collection", "simulator"])
+def test_prepare_points_the_detector_node_at_the_checkpoint_the_run_will_use(tmp_path, training, monkeypatch):
+    """The detector node (and its restarts: the supervisor keeps its arguments) serves the file the
+    training writes; the scenario resolves the same path (both start from ScenarioParams)."""
+    from arcell.supervision.spec import load_config, specs_from_config
+
+    params = tmp_path / "params"
+    params.mkdir()
+    sc = yaml.safe_load((PARAMS_DIR / "scenario.yaml").read_text())
+    sc["scenario"]["ros__parameters"].update(detector_training=training, detector_cache=str(tmp_path / "det"),
+                                             collect_cache=str(tmp_path / "coll"))
+    (params / "scenario.yaml").write_text(yaml.safe_dump(sc))
+    monkeypatch.setattr(scenario, "_start_detector", lambda *a, **k: (None, "not started in this test"))
+    args = types.SimpleNamespace(run_dir=tmp_path / "run", params_dir=params)
+    specs = scenario.prepare("case_study_1", specs_from_config(load_config()), args)
+    det = next(s for s in specs if s.name == "detector").ros_args
+    P = scenario.load_params(args)
+    want = str(scenario._detector_path("case_study_1", P))
+    assert f"checkpoint:={want}" in det and "camera:=overhead" in det, det
+    assert want.startswith(str(tmp_path / "det")) and ("_BS_" in want) == (training == "collection")
+    assert f"score_threshold:={P.second_look_score}" in det
