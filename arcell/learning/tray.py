@@ -28,6 +28,7 @@ import os
 import threading
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -342,6 +343,37 @@ def _train_boxes(objs: list[dict], A: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 # ----------------------------------------------------------------------------- train / cache
+@contextmanager
+def seeded_threads(config: TrayConfig):
+    """A training's torch threads and seeds: yields its rng; the old thread count is back afterwards."""
+    old = torch.get_num_threads()
+    if config.threads > 0:
+        torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    try:
+        yield np.random.default_rng(config.seed)
+    finally:
+        torch.set_num_threads(old)
+
+
+def roi_batches(next_frame: Callable[[np.random.Generator], dict], side: int, config: TrayConfig) -> Callable:
+    """batch(rng) for :func:`fit_tray_net` from ROI frames ({rgb (side, side, 3), objects [{label, keypoint,
+    box}]} in ROI px) that ``next_frame(rng)`` gives, each cropped with jitter to the net's input."""
+
+    def batch(rng):
+        imgs, boxes, labels = [], [], []
+        for _ in range(config.batch):
+            f = next_frame(rng)
+            img, A = _roi_input(f["rgb"], (0, 0, side), config.input_size, rng)
+            b, lab = _train_boxes(f["objects"], A)
+            imgs.append(img)
+            boxes.append(b)
+            labels.append(lab)
+        return imgs, boxes, labels
+
+    return batch
+
+
 def fit_tray_net(n_classes: int, config: TrayConfig, batch: Callable, train_budget: float,
                  rng: np.random.Generator, progress: Callable[[dict], None] | None = None, t0: float | None = None):
     """Train a tray CenterNet for ``train_budget`` s (at least ``config.min_steps`` steps) on the batches
@@ -381,12 +413,12 @@ def fit_tray_net(n_classes: int, config: TrayConfig, batch: Callable, train_budg
 def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfig(), cell_params=None,
                         progress: Callable[[dict], None] | None = None) -> dict:
     """Render frames, train, write the checkpoint ``out``. Returns a summary dict."""
+    with seeded_threads(config) as rng:
+        return _train_rendered(product, out, config, cell_params, progress, rng)
+
+
+def _train_rendered(product, out, config: TrayConfig, cell_params, progress, rng) -> dict:
     t0 = time.monotonic()
-    old_threads = torch.get_num_threads()
-    if config.threads > 0:
-        torch.set_num_threads(config.threads)
-    torch.manual_seed(config.seed)
-    rng = np.random.default_rng(config.seed)
     classes, part_class = part_classes(product, config.grouping)
     scene = TrayScene(product, classes, part_class, config, cell_params, seed=config.seed)
     frames = []
@@ -413,19 +445,7 @@ def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfi
     finally:
         scene.close()
     render_s = time.monotonic() - t0
-    side = roi[2]
-
-    def batch(rng):
-        imgs, boxes, labels = [], [], []
-        for j in rng.integers(len(frames), size=config.batch):
-            f = frames[int(j)]
-            img, A = _roi_input(f["rgb"], (0, 0, side), config.input_size, rng)
-            b, lab = _train_boxes(f["objects"], A)
-            imgs.append(img)
-            boxes.append(b)
-            labels.append(lab)
-        return imgs, boxes, labels
-
+    batch = roi_batches(lambda r: frames[int(r.integers(len(frames)))], roi[2], config)
     net, step, ema, _bf16 = fit_tray_net(len(classes), config, batch, max(config.budget_s - render_s, 10.0), rng,
                                          progress, t0)
     wall = time.monotonic() - t0
@@ -438,8 +458,6 @@ def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfi
         "final_loss": ema, "bf16": _bf16, "training_source": "simulator",
     }
     save_tray(out, classes, config, net, meta)
-    if config.threads > 0:
-        torch.set_num_threads(old_threads)
     log.info("tray detector for %s: %d frames, %d steps in %.0f s -> %s", product.name, len(frames), step, wall, out)
     return {"checkpoint": str(out), "frames": len(frames), "steps": step, "seconds": wall, "render_s": render_s,
             "classes": classes, "final_loss": ema}

@@ -31,7 +31,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 from arcell.learning import tray
 from arcell.learning.checkpoint import CheckpointError
@@ -197,30 +196,22 @@ def train_from_collection(product, dataset: str | Path, out: str | Path, method:
                           progress: Callable[[dict], None] | None = None) -> dict:
     """Train a tray detector on tray frames composed from ``dataset``'s cut-outs (a fresh frame per image,
     ``config.budget_s`` s, at least ``config.min_steps`` steps); write ``out``. Returns a summary."""
+    with tray.seeded_threads(config) as rng:
+        return _train(product, dataset, out, method, config, cell_params, progress, rng)
+
+
+def _train(product, dataset, out, method: str, config: tray.TrayConfig, cell_params, progress, rng) -> dict:
     t0 = time.monotonic()
-    old_threads = torch.get_num_threads()
-    if config.threads > 0:
-        torch.set_num_threads(config.threads)
-    torch.manual_seed(config.seed)
-    rng = np.random.default_rng(config.seed)
     cutouts = load_cutouts(dataset, product)
     comp = TrayCompositor(product, cutouts, method, config, cell_params, seed=config.seed)
     prep_s = time.monotonic() - t0
-    side = comp.roi[2]
     seen = [0]
 
-    def batch(rng):
-        imgs, boxes, labels = [], [], []
-        for _ in range(config.batch):
-            f = comp.sample(rng)
-            seen[0] += 1
-            img, A = tray._roi_input(f["rgb"], (0, 0, side), config.input_size, rng)
-            b, lab = tray._train_boxes(f["objects"], A)
-            imgs.append(img)
-            boxes.append(b)
-            labels.append(lab)
-        return imgs, boxes, labels
+    def frame(r):
+        seen[0] += 1
+        return comp.sample(r)
 
+    batch = tray.roi_batches(frame, comp.roi[2], config)
     net, step, ema, bf16 = tray.fit_tray_net(len(comp.classes), config, batch, max(config.budget_s - prep_s, 10.0),
                                              rng, progress, t0)
     wall = time.monotonic() - t0
@@ -236,8 +227,6 @@ def train_from_collection(product, dataset: str | Path, out: str | Path, method:
         "dataset": str(dataset), "cutouts": len(cutouts), "collected_parts": parts,
     }
     tray.save_tray(out, comp.classes, config, net, meta)
-    if config.threads > 0:
-        torch.set_num_threads(old_threads)
     log.info("tray detector for %s from %d collected cut-outs (%s): %d steps in %.0f s -> %s", product.name,
              len(cutouts), method, step, wall, out)
     return {"checkpoint": str(out), "cutouts": len(cutouts), "frames": seen[0], "steps": step, "seconds": wall,

@@ -3,7 +3,6 @@ marker-annotated COCO set, tray frames composed at the overhead camera's scale, 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import numpy as np
@@ -11,27 +10,26 @@ import pytest
 
 from arcell.cell import collect_phase as cp
 from arcell.learning import tray, tray_adapt
+from tests.unit.test_collect_phase import _tiny
 from tests.unit.test_learning_tray import TINY
 
 
 @pytest.fixture(scope="module")
-def product():
+def collected(tmp_path_factory):
+    """(case_study_1, the COCO folder of a tiny collection of its first two distinct parts)."""
     from arcell.products import load_product
 
-    return load_product("case_study_1")
-
-
-@pytest.fixture(scope="module")
-def collection(product, tmp_path_factory):
+    product = load_product("case_study_1")
     tmp = tmp_path_factory.mktemp("coll")
-    params = dataclasses.replace(cp.short_params(), elevations_deg=(45.0,), orientations=8, azimuth_bins=4)
+    params = _tiny()
     folder = cp.dataset_folder(product, tmp / "cache", max_parts=2, max_frames=6, params=params)
     s = cp.collect_product(product, tmp / "cache", None, max_parts=2, max_frames=6, params=params)
     assert s["dataset"] == str(folder)  # the scenario names the detector's file before the collection ran
-    return folder
+    return product, folder
 
 
-def test_cutouts_come_from_the_annotated_collection(product, collection):
+def test_cutouts_come_from_the_annotated_collection(collected):
+    product, collection = collected
     cuts = tray_adapt.load_cutouts(collection, product)
     n_ann = len(json.loads((collection / "annotations.json").read_text())["annotations"])
     assert len(cuts) == n_ann == 8 and {c["part"] for c in cuts} == {"p1", "p2"}
@@ -40,7 +38,8 @@ def test_cutouts_come_from_the_annotated_collection(product, collection):
         assert c["alpha"].max() > 0.5 and 0.1 < c["z"] < 1.0 and c["fx"] > 0  # the marker pose's depth
 
 
-def test_paste_scales_and_places_the_label_where_the_part_goes(product, collection):
+def test_paste_scales_and_places_the_label_where_the_part_goes(collected):
+    product, collection = collected
     cuts = tray_adapt.load_cutouts(collection, product)
     with pytest.raises(ValueError, match="work scene"):
         tray_adapt.TrayCompositor(product, cuts, "BS+HM+EQ", tray.TrayConfig())
@@ -69,7 +68,8 @@ def test_paste_scales_and_places_the_label_where_the_part_goes(product, collecti
             assert x0 <= o["keypoint"][0] <= x1 and y0 <= o["keypoint"][1] <= y1
 
 
-def test_tiny_training_from_the_collection(product, collection, tmp_path, monkeypatch):
+def test_tiny_training_from_the_collection(collected, tmp_path, monkeypatch):
+    product, collection = collected
     cfg = tray.TrayConfig(**TINY)
     path = tray_adapt.ensure_from_collection(product, collection, tmp_path, method="Mixed", budget_s=cfg.budget_s,
                                              config=cfg)
