@@ -138,6 +138,7 @@ class Executor:
         self.frame = frame
         self.rng = np.random.default_rng(params.seed)
         self.state = ExecState()
+        self._pick_failed = False  # the last _pick_and_place gave up on the pick (unseen, or grasps failed)
 
     # ------------------------------------------------------------------ helpers
     def set_product(self, product: Product, mesh_files: dict[str, str]) -> None:
@@ -193,8 +194,8 @@ class Executor:
         self.port.primitive("set_base", part=base_id)
         self._refresh_product_frame()
         self._shortcut(rec, "pose_truth")
-        rec.success = base_id in held
-        if not rec.success:
+        rec.success = base_id in held and not self._pick_failed  # a part not picked stays a failed step
+        if base_id not in held:
             rec.note += "; the jig did not take the base part"
         rec.position_error_mm, rec.angle_error_deg = 0.0, 0.0
         rec.duration_s = time.monotonic() - t0
@@ -221,6 +222,7 @@ class Executor:
         marked failed and the part is placed by the scripted primitive so the run can go on.
         """
         R_world = target[:3, :3]
+        self._pick_failed = False
         g0 = self._graspable(part_id, R_world)
         if not g0.feasible:
             rec.note = g0.reason
@@ -231,6 +233,7 @@ class Executor:
                 break
             rec.note = (rec.note + "; " if rec.note else "") + f"grasp {attempt + 1} failed"
         if not grasped:
+            self._pick_failed = True
             rec.note += "; placed by the scripted primitive so the run can go on"
             if join:
                 self._scripted_place(part_id, target, rec, "after failed grasps", success=False)
@@ -519,7 +522,7 @@ class Executor:
             if part_id in fixing_step.get("fixed_parts", ()):
                 self._new_base(part_id, fixing_step, rec)
                 placed = True
-                rec.success = part_id in self._known_parts()
+                rec.success = part_id in self._known_parts() and not self._pick_failed
             else:
                 R = np.asarray(fixing_step["rotation"], dtype=float)
                 if self.state.rotation is None or not np.allclose(R, self.state.rotation, atol=1e-6):

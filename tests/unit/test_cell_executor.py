@@ -132,7 +132,7 @@ def test_an_unseen_part_is_looked_at_again_and_never_picked_at_a_nominal_pose(tm
 
     def locate(part_id, slot, T_tray, look=0):  # a stand-in detector: sees `second` on its second look only
         calls.append((part_id, look))
-        if part_id == unseen or (part_id == second and look == 0):
+        if part_id in (unseen, order[0]) or (part_id == second and look == 0):
             return None, {}
         return T_tray[:2, 3] + [0.001, 0.0], {}  # 1 mm off the presented position
 
@@ -145,6 +145,9 @@ def test_an_unseen_part_is_looked_at_again_and_never_picked_at_a_nominal_pose(tm
     finally:
         cell.close()
     by = {r.part: r for r in recs}
+    base = by[order[0]]  # the base part (graspable), unseen too: not picked, its step failed, the jig took it
+    assert base.looks == 2 and base.detected is False and not base.success, base
+    assert "not detected on either look" in base.note and "the jig did not take" not in base.note
     assert calls.count((unseen, 0)) == calls.count((unseen, 1)) == 1  # two looks, one presentation
     assert calls.count((second, 0)) == calls.count((second, 1)) >= 1
     r = by[unseen]
