@@ -6,8 +6,9 @@ running ``cell_sim`` node over its topics and services. Per step:
 
 1. the part arrives in a kitting-tray holder in the orientation it will be assembled in;
    the detector locates it (``locate``, a :data:`Locate`), and the pick uses the detected
-   position. A part the first look misses is looked at once more from another view (the free
-   arms home, out of the overhead camera's view); missed again, it is not picked at all (no
+   position, seen with the assembly arm's hand moved aside (at home it hides two tray slots from the
+   overhead camera). A part the first look misses is looked at once more in a new frame (the
+   locator may accept a lower score then); missed again, it is not picked at all (no
    nominal-pose fallback): the step fails and says so;
 2. the assembly arm picks it top-down, lifts it, measures the in-hand pose at the
    pre-insertion pose (the cell's part pose stands in for in-hand vision), and lowers it along
@@ -100,6 +101,8 @@ class ExecParams:
     camera_arm: str = "right"
     tray_yaw_jitter: float = 0.15  # rad: parts arrive turned a little, the detector must see it
     tray_xy_jitter: float = 0.004
+    look_aside: float = 0.2  # m: before a look the assembly arm's hand moves this far outward (at home it is on
+    # the overhead camera's line of sight to two tray slots)
     seed: int = 0
 
 
@@ -290,18 +293,21 @@ class Executor:
         return True
 
     def _believed_pose(self, part_id: str, slot: int, T_tray: np.ndarray, rec: StepRecord) -> np.ndarray | None:
-        """The pose the pick aims at: the detected position (first look, else a second look from another
-        view: the free arms home, out of the overhead camera's view), None when neither look found the
-        part. Without a locator, the presented pose itself (a shortcut, labelled)."""
+        """The pose the pick aims at: the detected position (first look, with the assembly arm's hand moved
+        ``look_aside`` outward, off the overhead camera's line of sight; else a second look at a new frame),
+        None when neither look found the part. Without a locator, the presented pose itself (a shortcut)."""
         if self.locate is None:
             self._shortcut(rec, "tray_truth")
             return T_tray
+        # the assembly arm's hand out of the overhead camera's line of sight first (at home it hides two of the
+        # six tray slots)
+        arm = self.p.assembly_arm
+        T = self.port.ee_pose(arm).copy()
+        T[1, 3] += (1.0 if T[1, 3] >= 0 else -1.0) * self.p.look_aside
+        self.port.move(arm, T, linear=False, speed=self.p.free_speed)
         xy, _info = self.locate(part_id, slot, T_tray, look=0)
         rec.looks = 1
-        if xy is None:
-            self.port.home(self.p.assembly_arm)
-            if not self.state.arm_hold:  # a holding arm stays where it is
-                self.port.home(self.p.camera_arm)
+        if xy is None:  # a second look: a new frame, judged with the locator's second-look threshold
             xy, _info = self.locate(part_id, slot, T_tray, look=1)
             rec.looks = 2
         rec.detected = xy is not None

@@ -128,10 +128,11 @@ def test_an_unseen_part_is_looked_at_again_and_never_picked_at_a_nominal_pose(tm
     plan = plan_to_dict(plan_product(product))
     order, dirs, _, fixing = _execution_plan(product, plan, [])
     second, unseen = order[1], order[2]
-    calls = []
+    calls, hand_y = [], []
 
     def locate(part_id, slot, T_tray, look=0):  # a stand-in detector: sees `second` on its second look only
         calls.append((part_id, look))
+        hand_y.append(float(cell.ee_pose("left")[1, 3]))
         if part_id in (unseen, order[0]) or (part_id == second and look == 0):
             return None, {}
         return T_tray[:2, 3] + [0.001, 0.0], {}  # 1 mm off the presented position
@@ -145,6 +146,9 @@ def test_an_unseen_part_is_looked_at_again_and_never_picked_at_a_nominal_pose(tm
     finally:
         cell.close()
     by = {r.part: r for r in recs}
+    # every look with the assembly arm's hand aside (ExecParams.look_aside 0.2 m outward of its home y, 0.3 m):
+    # at home it hides tray slots 1 and 2 from the overhead camera
+    assert hand_y and all(abs(y) >= 0.3 + 0.15 for y in hand_y), hand_y
     base = by[order[0]]  # the base part (graspable), unseen too: not picked, its step failed, the jig took it
     assert base.looks == 2 and base.detected is False and not base.success, base
     assert "not detected on either look" in base.note and "the jig did not take" not in base.note
