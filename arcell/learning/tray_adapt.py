@@ -49,9 +49,11 @@ def _check_method(method: str) -> str:
     return method
 
 
-def load_cutouts(dataset: str | Path, product, db=None) -> list[dict]:
+def load_cutouts(dataset: str | Path, product, db=None, min_elevation_deg: float = 0.0) -> list[dict]:
     """Every annotated part of a collection as a cut-out: rgb (h, w, 3) uint8 and alpha (h, w) float of its
-    box, the part id, the stage camera's fx and the part's depth Z (m) in that frame (the marker pose)."""
+    box, the part id, the stage camera's fx and the part's depth Z (m) in that frame (the marker pose).
+    ``min_elevation_deg``: only frames whose camera looks down at least this steeply (the overhead camera
+    looks down at about 73° onto the tray)."""
     from arcell.perception import adaptation as da
     from arcell.perception.adapted_sets import CHROMA, _silhouette
     from arcell.perception.objects import load_db
@@ -69,6 +71,10 @@ def load_cutouts(dataset: str | Path, product, db=None) -> list[dict]:
         intr = rec.get("intrinsics")
         if a is None or not intr or a.get("pose") is None:
             continue
+        if min_elevation_deg > 0 and rec.get("camera_pose") is not None:
+            down = -float(np.asarray(rec["camera_pose"], float)[2, 2])  # the optical axis' downward component
+            if np.degrees(np.arcsin(np.clip(down, -1, 1))) < min_elevation_deg - 1e-6:
+                continue
         bgr = cv2.imread(str(root / rec["file_name"]), cv2.IMREAD_COLOR)
         if bgr is None:
             continue
