@@ -239,7 +239,8 @@ class Executor:
             self._pick_failed = True
             rec.note += "; placed by the scripted primitive so the run can go on"
             if join:
-                self._scripted_place(part_id, target, rec, "after failed grasps", success=False)
+                self._scripted_place(part_id, target, rec, "not detected" if rec.detected is False
+                                     else "after failed grasps", success=False)
             else:
                 self.port.spawn(part_id, self.mesh_files[part_id], asm.translation([0, 0, 0.003]) @ target)
                 self._shortcut(rec, "placed")

@@ -47,6 +47,9 @@ class GraphLink(Protocol):
         """The detector node's arcell.detections/1 payload of the first frame stamped at or after sim time
         ``t_sim`` (None: none came within ``timeout`` wall seconds, e.g. the node is down)."""
 
+    def wait_sim(self, seconds: float) -> None:
+        """Return once the cell's simulation time has advanced ``seconds``."""
+
     def sim_time(self, timeout: float = 30.0) -> float:
         """The cell's current simulation time, s."""
 

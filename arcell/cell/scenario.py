@@ -606,12 +606,15 @@ class _NodeLocator:
             fx, fy, cx, cy = c["K"]
             self.cam = (np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), np.asarray(c["pose"]))
         t0 = time.monotonic()
+        if look > 0:  # a new frame: one camera period on (the first look's frame was the one after presenting)
+            self.link.wait_sim(1.0 / max(self.P.camera_rate_hz, 1e-3))
         t_frame = self.link.sim_time() + 1e-3
         data = self.link.detections_after(t_frame, timeout=5.0)
         if data is None:
             self.progress.status(f"picking {part_id} held: waiting for the detector node's detections")
             data = self.link.detections_after(t_frame, timeout=max(self.P.detection_wait_s - 5.0, 0.0))
         rec["wait_s"] = round(time.monotonic() - t0, 1)
+        rec["t_sim"] = round(t_frame, 2)  # the frame is the first one stamped at or after this (sim s)
         self.held_s = max(self.held_s, rec["wait_s"])
         if data is None:
             rec["error"] = f"no detections from the detector node within {self.P.detection_wait_s:.0f} s"
