@@ -335,4 +335,7 @@ class RosPort:
         return float(self.link.cmd("peak_contact", part=part_id, stop=bool(stop))["force_n"])
 
     def home(self, arm):
-        return self.move(arm, np.asarray(self.link.cmd("home_pose", arm=arm)["pose"], dtype=float))
+        return self.move(arm, self.home_pose(arm))
+
+    def home_pose(self, arm):
+        return np.asarray(self.link.cmd("home_pose", arm=arm)["pose"], dtype=float)

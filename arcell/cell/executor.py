@@ -60,6 +60,7 @@ class CellPort(Protocol):
     def tray_slots(self) -> int: ...
     def wait(self, seconds: float) -> None: ...
     def home(self, arm: str) -> bool: ...
+    def home_pose(self, arm: str) -> np.ndarray: ...
     def watch_contacts(self, part_id: str) -> None: ...
     def peak_contact(self, part_id: str, stop: bool = False) -> float: ...
 
@@ -303,7 +304,7 @@ class Executor:
         # the assembly arm's hand out of the overhead camera's line of sight first (at home it hides two of the
         # six tray slots)
         arm = self.p.assembly_arm
-        T = self.port.ee_pose(arm).copy()
+        T = np.array(self.port.home_pose(arm), dtype=float)  # from home: wherever the last step left the arm
         T[1, 3] += (1.0 if T[1, 3] >= 0 else -1.0) * self.p.look_aside
         self.port.move(arm, T, linear=False, speed=self.p.free_speed)
         xy, _info = self.locate(part_id, slot, T_tray, look=0)
@@ -676,7 +677,10 @@ class DirectPort:
         self.cell.step(max(1, int(seconds * self.cell.params.physics_hz)))
 
     def home(self, arm):
-        return self.cell.move_arm_to(arm, self.cell.fk(arm, self.cell.params.arm_home))
+        return self.cell.move_arm_to(arm, self.home_pose(arm))
+
+    def home_pose(self, arm):
+        return self.cell.fk(arm, self.cell.params.arm_home)
 
     def watch_contacts(self, part_id):
         self._cmd("watch_contacts", part=part_id)

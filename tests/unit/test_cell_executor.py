@@ -140,6 +140,10 @@ def test_an_unseen_part_is_looked_at_again_and_never_picked_at_a_nominal_pose(tm
     cell = Cell()
     try:
         ex = Executor(DirectPort(cell), product, meshes, locate=locate)
+        # the arm left somewhere over the cell (a scripted step can leave it anywhere): the look pose is from home
+        away = cell.ee_pose("left").copy()
+        away[:3, 3] = [0.45, 0.1, 0.45]
+        cell.move_arm_to("left", away)
         recs = [ex.start(order[0], fixing["steps"][0])]
         for k in range(1, len(order)):
             recs.append(ex.step(k, order[k], dirs[k], fixing["steps"][k - 1]))
