@@ -5,8 +5,11 @@ The executor talks to the cell through a :class:`CellPort`: :class:`DirectPort` 
 running ``cell_sim`` node over its topics and services. Per step:
 
 1. the part arrives in a kitting-tray holder in the orientation it will be assembled in;
-   the camera arm looks at it and the detector locates it (``locate``), the pick uses the
-   detected position (the nominal slot when the detector misses it: reported per step);
+   the detector locates it (``locate``, a :data:`Locate`), and the pick uses the detected
+   position, seen with the assembly arm's hand moved aside (at home it hides two tray slots from the
+   overhead camera). A part the first look misses is looked at once more in a new frame (the
+   locator may accept a lower score then); missed again, it is not picked at all (no
+   nominal-pose fallback): the step fails and says so;
 2. the assembly arm picks it top-down, lifts it, measures the in-hand pose at the
    pre-insertion pose (the cell's part pose stands in for in-hand vision), and lowers it along
    the planned direction, which the fixing plan has turned to point down (jig -z);
@@ -57,6 +60,7 @@ class CellPort(Protocol):
     def tray_slots(self) -> int: ...
     def wait(self, seconds: float) -> None: ...
     def home(self, arm: str) -> bool: ...
+    def home_pose(self, arm: str) -> np.ndarray: ...
     def watch_contacts(self, part_id: str) -> None: ...
     def peak_contact(self, part_id: str, stop: bool = False) -> float: ...
 
@@ -73,6 +77,8 @@ SHORTCUTS: dict[str, str] = {
     "refix": "the sub-assembly was turned to its new posture by a teleport, not by the arms",
     "arm_hold": "a fixed constraint stood in for the second arm holding the assembly",
     "rebase": "the sub-assembly was put onto the new base by a teleport",
+    "tray_truth": "the pick took the part's presented tray pose, not a detection (no detector)",
+    "tray_yaw_truth": "the pick took the part's presented azimuth (the detector gives its position only)",
 }
 
 
@@ -96,6 +102,8 @@ class ExecParams:
     camera_arm: str = "right"
     tray_yaw_jitter: float = 0.15  # rad: parts arrive turned a little, the detector must see it
     tray_xy_jitter: float = 0.004
+    look_aside: float = 0.2  # m: before a look the assembly arm's hand moves this far outward (at home it is on
+    # the overhead camera's line of sight to two tray slots)
     seed: int = 0
 
 
@@ -110,7 +118,14 @@ class ExecState:
     arm_hold_part: str | None = None
 
 
-Locate = Callable[[str, int, np.ndarray], "tuple[np.ndarray | None, dict]"]
+class Locate(Protocol):
+    """Where the presented part lies: (part_id, tray slot, T_tray (4, 4) as presented, look 0 or 1) ->
+    (xy (2,) of the part frame in the world | None, info). ``look`` 1 is the second look, from another
+    view. A locator takes from T_tray the part's height and azimuth (the shortcut ``tray_yaw_truth``) and
+    searches near it; the position it returns comes from the detections (T_tray's is for scoring)."""
+
+    def __call__(self, part_id: str, slot: int, T_tray: np.ndarray, look: int = 0
+                 ) -> tuple[np.ndarray | None, dict]: ...
 
 
 class Executor:
@@ -127,6 +142,7 @@ class Executor:
         self.frame = frame
         self.rng = np.random.default_rng(params.seed)
         self.state = ExecState()
+        self._pick_failed = False  # the last _pick_and_place gave up on the pick (unseen, or grasps failed)
 
     # ------------------------------------------------------------------ helpers
     def set_product(self, product: Product, mesh_files: dict[str, str]) -> None:
@@ -182,8 +198,8 @@ class Executor:
         self.port.primitive("set_base", part=base_id)
         self._refresh_product_frame()
         self._shortcut(rec, "pose_truth")
-        rec.success = base_id in held
-        if not rec.success:
+        rec.success = base_id in held and not self._pick_failed  # a part not picked stays a failed step
+        if base_id not in held:
             rec.note += "; the jig did not take the base part"
         rec.position_error_mm, rec.angle_error_deg = 0.0, 0.0
         rec.duration_s = time.monotonic() - t0
@@ -210,19 +226,22 @@ class Executor:
         marked failed and the part is placed by the scripted primitive so the run can go on.
         """
         R_world = target[:3, :3]
+        self._pick_failed = False
         g0 = self._graspable(part_id, R_world)
         if not g0.feasible:
             rec.note = g0.reason
             return False
         for attempt in range(2):
             grasped = self._pick(part_id, R_world, rec)
-            if grasped:
+            if grasped or rec.detected is False:  # unseen: no second presentation, no pick at a nominal pose
                 break
             rec.note = (rec.note + "; " if rec.note else "") + f"grasp {attempt + 1} failed"
-        else:
+        if not grasped:
+            self._pick_failed = True
             rec.note += "; placed by the scripted primitive so the run can go on"
             if join:
-                self._scripted_place(part_id, target, rec, "after failed grasps", success=False)
+                self._scripted_place(part_id, target, rec, "not detected" if rec.detected is False
+                                     else "after failed grasps", success=False)
             else:
                 self.port.spawn(part_id, self.mesh_files[part_id], asm.translation([0, 0, 0.003]) @ target)
                 self._shortcut(rec, "placed")
@@ -247,14 +266,12 @@ class Executor:
     def _pick(self, part_id: str, R_world: np.ndarray, rec: StepRecord) -> bool:
         arm = self.p.assembly_arm
         slot, T_tray = self._present(part_id, R_world)
-        T_guess = T_tray
-        if self.locate is not None:
-            xy, info = self.locate(part_id, slot, T_tray)
-            rec.detected = xy is not None
-            if xy is not None:
-                rec.detection_error_mm = float(np.linalg.norm(np.asarray(xy) - T_tray[:2, 3]) * 1000)
-                T_guess = T_tray.copy()
-                T_guess[:2, 3] = xy
+        T_guess = self._believed_pose(part_id, slot, T_tray, rec)
+        if T_guess is None:
+            rec.note = (rec.note + "; " if rec.note else "") + "not detected on either look: not picked"
+            self.port.primitive("forget", part=part_id)
+            self.port.remove(part_id)
+            return False
         # grasp from the believed pose; the fingers centre the part as they close
         verts = self.product.part(part_id).mesh.vertices
         g = asm.top_grasp(verts @ T_guess[:3, :3].T + T_guess[:3, 3], depth=self.p.grasp_depth)
@@ -276,6 +293,33 @@ class Executor:
             return False
         self._pre = pre
         return True
+
+    def _believed_pose(self, part_id: str, slot: int, T_tray: np.ndarray, rec: StepRecord) -> np.ndarray | None:
+        """The pose the pick aims at: the detected position (first look, with the assembly arm's hand moved
+        ``look_aside`` outward, off the overhead camera's line of sight; else a second look at a new frame),
+        None when neither look found the part. Without a locator, the presented pose itself (a shortcut)."""
+        if self.locate is None:
+            self._shortcut(rec, "tray_truth")
+            return T_tray
+        # the assembly arm's hand out of the overhead camera's line of sight first (at home it hides two of the
+        # six tray slots)
+        arm = self.p.assembly_arm
+        T = np.array(self.port.home_pose(arm), dtype=float)  # from home: wherever the last step left the arm
+        T[1, 3] += (1.0 if T[1, 3] >= 0 else -1.0) * self.p.look_aside
+        self.port.move(arm, T, linear=False, speed=self.p.free_speed)
+        xy, _info = self.locate(part_id, slot, T_tray, look=0)
+        rec.looks = 1
+        if xy is None:  # a second look: a new frame, judged with the locator's second-look threshold
+            xy, _info = self.locate(part_id, slot, T_tray, look=1)
+            rec.looks = 2
+        rec.detected = xy is not None
+        if xy is None:
+            return None
+        rec.detection_error_mm = float(np.linalg.norm(np.asarray(xy) - T_tray[:2, 3]) * 1000)  # scoring only
+        self._shortcut(rec, "tray_yaw_truth")
+        T = T_tray.copy()
+        T[:2, 3] = xy
+        return T
 
     def _insert(self, part_id: str, target: np.ndarray, rec: StepRecord, join: bool) -> bool | str:
         """Bring the grasped part to ``target`` and fasten it. True, or "jig_let_go" when the jig lost the
@@ -486,7 +530,7 @@ class Executor:
             if part_id in fixing_step.get("fixed_parts", ()):
                 self._new_base(part_id, fixing_step, rec)
                 placed = True
-                rec.success = part_id in self._known_parts()
+                rec.success = part_id in self._known_parts() and not self._pick_failed
             else:
                 R = np.asarray(fixing_step["rotation"], dtype=float)
                 if self.state.rotation is None or not np.allclose(R, self.state.rotation, atol=1e-6):
@@ -633,7 +677,10 @@ class DirectPort:
         self.cell.step(max(1, int(seconds * self.cell.params.physics_hz)))
 
     def home(self, arm):
-        return self.cell.move_arm_to(arm, self.cell.fk(arm, self.cell.params.arm_home))
+        return self.cell.move_arm_to(arm, self.home_pose(arm))
+
+    def home_pose(self, arm):
+        return self.cell.fk(arm, self.cell.params.arm_home)
 
     def watch_contacts(self, part_id):
         self._cmd("watch_contacts", part=part_id)

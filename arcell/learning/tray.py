@@ -28,6 +28,7 @@ import os
 import threading
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -342,15 +343,82 @@ def _train_boxes(objs: list[dict], A: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 # ----------------------------------------------------------------------------- train / cache
-def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfig(), cell_params=None,
-                        progress: Callable[[dict], None] | None = None) -> dict:
-    """Render frames, train, write the checkpoint ``out``. Returns a summary dict."""
-    t0 = time.monotonic()
-    old_threads = torch.get_num_threads()
+@contextmanager
+def seeded_threads(config: TrayConfig):
+    """A training's torch threads and seeds: yields its rng; the old thread count is back afterwards."""
+    old = torch.get_num_threads()
     if config.threads > 0:
         torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
-    rng = np.random.default_rng(config.seed)
+    try:
+        yield np.random.default_rng(config.seed)
+    finally:
+        torch.set_num_threads(old)
+
+
+def roi_batches(next_frame: Callable[[np.random.Generator], dict], side: int, config: TrayConfig) -> Callable:
+    """batch(rng) for :func:`fit_tray_net` from ROI frames ({rgb (side, side, 3), objects [{label, keypoint,
+    box}]} in ROI px) that ``next_frame(rng)`` gives, each cropped with jitter to the net's input."""
+
+    def batch(rng):
+        imgs, boxes, labels = [], [], []
+        for _ in range(config.batch):
+            f = next_frame(rng)
+            img, A = _roi_input(f["rgb"], (0, 0, side), config.input_size, rng)
+            b, lab = _train_boxes(f["objects"], A)
+            imgs.append(img)
+            boxes.append(b)
+            labels.append(lab)
+        return imgs, boxes, labels
+
+    return batch
+
+
+def fit_tray_net(n_classes: int, config: TrayConfig, batch: Callable, train_budget: float,
+                 rng: np.random.Generator, progress: Callable[[dict], None] | None = None, t0: float | None = None):
+    """Train a tray CenterNet for ``train_budget`` s (at least ``config.min_steps`` steps) on the batches
+    ``batch(rng)`` gives: (images (size, size, 3) uint8, boxes (n, 4) input px centred on the keypoints,
+    labels (n,)) per image. Returns (net, steps, smoothed loss, bf16 used)."""
+    t0 = time.monotonic() if t0 is None else t0
+    fmt = torch.channels_last  # oneDNN's fast layout; with bf16 where native (arcell.learning.infer.autocast)
+    net = CenterNet(n_classes, DetectorConfig(width=config.width, head=2 * config.width)).to(memory_format=fmt)
+    amp, bf16 = autocast(torch.device("cpu"))
+    opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=1e-4)
+    t1 = time.monotonic()
+    step, ema = 0, None
+    net.train()
+    while time.monotonic() - t1 < train_budget or step < config.min_steps:
+        frac = (time.monotonic() - t1) / train_budget
+        lr = config.lr * min(1.0, (step + 1) / 30) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        imgs, boxes, labels = batch(rng)
+        imgs = [color_jitter(img, rng, 0.7) if rng.random() < 0.8 else img for img in imgs]
+        tgt = gaussian_targets(boxes, labels, n_classes, size=config.input_size)
+        with amp:
+            pred = net(to_tensor(np.stack(imgs)).contiguous(memory_format=fmt))
+        loss, _parts = centernet_loss({k: v.float() for k, v in pred.items()}, tgt)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+        opt.step()
+        step += 1
+        ema = loss.item() if ema is None else 0.97 * ema + 0.03 * loss.item()
+        if progress is not None and step % 10 == 0:
+            progress({"phase": "train", "step": step, "min_steps": config.min_steps, "loss": ema,
+                      "train_s": time.monotonic() - t1, "budget_s": train_budget, "t": time.monotonic() - t0})
+    return net, step, ema, bf16
+
+
+def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfig(), cell_params=None,
+                        progress: Callable[[dict], None] | None = None) -> dict:
+    """Render frames, train, write the checkpoint ``out``. Returns a summary dict."""
+    with seeded_threads(config) as rng:
+        return _train_rendered(product, out, config, cell_params, progress, rng)
+
+
+def _train_rendered(product, out, config: TrayConfig, cell_params, progress, rng) -> dict:
+    t0 = time.monotonic()
     classes, part_class = part_classes(product, config.grouping)
     scene = TrayScene(product, classes, part_class, config, cell_params, seed=config.seed)
     frames = []
@@ -377,44 +445,9 @@ def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfi
     finally:
         scene.close()
     render_s = time.monotonic() - t0
-    fmt = torch.channels_last  # oneDNN's fast layout; with bf16 where native (arcell.learning.infer.autocast)
-    net = CenterNet(len(classes), DetectorConfig(width=config.width, head=2 * config.width)).to(memory_format=fmt)
-    amp, _bf16 = autocast(torch.device("cpu"))
-    opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=1e-4)
-    train_budget = max(config.budget_s - render_s, 10.0)
-    t1 = time.monotonic()
-    step, ema = 0, None
-    side = roi[2]
-    local_roi = (0, 0, side)
-    net.train()
-    while time.monotonic() - t1 < train_budget or step < config.min_steps:
-        frac = (time.monotonic() - t1) / train_budget
-        lr = config.lr * min(1.0, (step + 1) / 30) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
-        for g in opt.param_groups:
-            g["lr"] = lr
-        imgs, boxes, labels = [], [], []
-        for j in rng.integers(len(frames), size=config.batch):
-            f = frames[int(j)]
-            img, A = _roi_input(f["rgb"], local_roi, config.input_size, rng)
-            if rng.random() < 0.8:
-                img = color_jitter(img, rng, 0.7)
-            b, lab = _train_boxes(f["objects"], A)
-            imgs.append(img)
-            boxes.append(b)
-            labels.append(lab)
-        tgt = gaussian_targets(boxes, labels, len(classes), size=config.input_size)
-        with amp:
-            pred = net(to_tensor(np.stack(imgs)).contiguous(memory_format=fmt))
-        loss, parts = centernet_loss({k: v.float() for k, v in pred.items()}, tgt)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
-        opt.step()
-        step += 1
-        ema = loss.item() if ema is None else 0.97 * ema + 0.03 * loss.item()
-        if progress is not None and step % 10 == 0:
-            progress({"phase": "train", "step": step, "min_steps": config.min_steps, "loss": ema,
-                      "train_s": time.monotonic() - t1, "budget_s": train_budget, "t": time.monotonic() - t0})
+    batch = roi_batches(lambda r: frames[int(r.integers(len(frames)))], roi[2], config)
+    net, step, ema, _bf16 = fit_tray_net(len(classes), config, batch, max(config.budget_s - render_s, 10.0), rng,
+                                         progress, t0)
     wall = time.monotonic() - t0
     meta = {
         "format": TRAY_FORMAT, "product": product.name, "grouping": config.grouping, "part_class": part_class,
@@ -422,17 +455,20 @@ def train_tray_detector(product, out: str | Path, config: TrayConfig = TrayConfi
         "train_camera_pose": np.asarray(T_cam).tolist(), "train_image_wh": list(cam_wh),
         "centre_height": {classes[k]: float(np.median(v)) for k, v in heights.items()},
         "config": asdict(config), "frames": len(frames), "steps": step, "render_s": render_s, "seconds": wall,
-        "final_loss": ema, "bf16": _bf16,
+        "final_loss": ema, "bf16": _bf16, "training_source": "simulator",
     }
-    save_checkpoint(out, {
-        "classes": classes, "detector_config": DetectorConfig(width=config.width, head=2 * config.width).to_dict(),
-        "detector": {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}, "orientation": None,
-        "position": None, "position_image_size": None, "tray": meta})
-    if config.threads > 0:
-        torch.set_num_threads(old_threads)
+    save_tray(out, classes, config, net, meta)
     log.info("tray detector for %s: %d frames, %d steps in %.0f s -> %s", product.name, len(frames), step, wall, out)
     return {"checkpoint": str(out), "frames": len(frames), "steps": step, "seconds": wall, "render_s": render_s,
             "classes": classes, "final_loss": ema}
+
+
+def save_tray(out: str | Path, classes: list[str], config: TrayConfig, net: CenterNet, meta: dict) -> Path:
+    """Write a tray checkpoint (atomically: a node watching the file never reads half of it)."""
+    return save_checkpoint(out, {
+        "classes": classes, "detector_config": DetectorConfig(width=config.width, head=2 * config.width).to_dict(),
+        "detector": {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}, "orientation": None,
+        "position": None, "position_image_size": None, "tray": meta})
 
 
 def cached_path(product, cache_dir: str | Path, *, budget_s: float = 240.0, config: TrayConfig | None = None,
@@ -478,14 +514,16 @@ class TrainingJob:
     """:func:`ensure_tray_detector` in a child process, so the run goes on while it trains.
 
     ``product`` is a built-in product name or folder (the child loads it: the same content hash as
-    the parent's ``load_product(product)``). The child's stdout/stderr (pybullet and EGL banners
+    the parent's ``load_product(product)``). With ``dataset`` (a collection's COCO folder) the detector is
+    trained from it, adapted by ``method`` (arcell.learning.tray_adapt), instead of from simulator renders. The child's stdout/stderr (pybullet and EGL banners
     included) and its log records go to ``log_file``; its progress dicts (``train_tray_detector``'s)
     come back through :meth:`poll`. ``nice`` lowers the child's CPU priority, so work the run waits
     for first (collection, planning, the cell) is not slowed by it on a small machine.
     """
 
     def __init__(self, product: str, cache_dir: str | Path, *, budget_s: float = 240.0,
-                 log_file: str | Path | None = None, nice: int = 0):
+                 log_file: str | Path | None = None, nice: int = 0, dataset: str | Path | None = None,
+                 method: str = "BS"):
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")  # no fork of a process with ROS / render threads
@@ -496,7 +534,8 @@ class TrainingJob:
         self._lock = threading.Lock()
         self._proc = ctx.Process(target=_training_child, name="tray-detector-training", daemon=True,
                                  args=(product, str(cache_dir), float(budget_s),
-                                       None if log_file is None else str(log_file), int(nice), self._queue))
+                                       None if log_file is None else str(log_file), int(nice), self._queue,
+                                       None if dataset is None else str(dataset), method))
         self._proc.start()
 
     def poll(self) -> list[dict]:
@@ -557,7 +596,8 @@ class TrainingJob:
             self._proc.join(timeout=5.0)
 
 
-def _training_child(product: str, cache_dir: str, budget_s: float, log_file: str | None, nice: int, q) -> None:
+def _training_child(product: str, cache_dir: str, budget_s: float, log_file: str | None, nice: int, q,
+                    dataset: str | None = None, method: str = "BS") -> None:
     if log_file is not None:
         fd = os.open(log_file, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
         os.dup2(fd, 1)
@@ -574,8 +614,16 @@ def _training_child(product: str, cache_dir: str, budget_s: float, log_file: str
     try:
         from arcell.products import load_product
 
-        path = ensure_tray_detector(load_product(product), cache_dir, budget_s=budget_s,
-                                    progress=lambda d: q.put(("progress", _plain(d))))
+        def progress(d):
+            q.put(("progress", _plain(d)))
+
+        if dataset is None:
+            path = ensure_tray_detector(load_product(product), cache_dir, budget_s=budget_s, progress=progress)
+        else:  # from the cell's collection, adapted to the tray scene
+            from arcell.learning.tray_adapt import ensure_from_collection
+
+            path = ensure_from_collection(load_product(product), dataset, cache_dir, method=method,
+                                          budget_s=budget_s, progress=progress)
         q.put(("done", str(path)))
     except BaseException as exc:  # noqa: BLE001 - the parent must hear why
         log.exception("tray detector training failed")
@@ -681,29 +729,113 @@ def nearest(dets: list[dict], xy, max_dist: float = 0.045) -> dict | None:
     return best
 
 
+def locate_presented(dets: list[dict], K, T_world_cam, vertices_local: np.ndarray, T_tray: np.ndarray, *,
+                     score_threshold: float = 0.3, max_dist: float = 0.045) -> tuple[np.ndarray | None, dict]:
+    """The presented part's position from a frame's detections: (xy (2,) of the part frame | None, info).
+
+    dets : [{keypoint [u, v] px, score, label}] (:func:`locate`'s or :func:`keypoints_from_payload`'s);
+    K (3, 3), T_world_cam (4, 4) world_T_optical of the frame; vertices_local (n, 3) the part's mesh;
+    T_tray (4, 4) where the part was presented (its nominal pose: only its centre height and the slot
+    are used). Each keypoint is projected onto the plane at the part's centre height; the detection
+    nearest the nominal footprint centre (within ``max_dist`` m, scoring at least ``score_threshold``)
+    gives the footprint centre, turned back into the part frame's xy (what the pick puts into
+    T_guess[:2, 3]).
+    """
+    c = centre_of(vertices_local, T_tray)
+    K = np.asarray(K, np.float64).reshape(3, 3)
+    T = np.asarray(T_world_cam, np.float64).reshape(4, 4)
+    cands = []
+    for d in dets:
+        if d["score"] < score_threshold:
+            continue
+        p = pixel_to_plane(K, T, d["keypoint"], float(c[2]))
+        cands.append({**d, "xy_world": None if p is None else [float(p[0]), float(p[1])]})
+    info = {"detections": len(dets), "candidates": len(cands)}
+    best = nearest(cands, c[:2], max_dist)
+    if best is None:
+        return None, info
+    xy = pose_at_located(T_tray, vertices_local, best["xy_world"])[:2, 3]
+    return xy, {**info, "score": best["score"], "label": best["label"], "centre_xy": best["xy_world"],
+                "keypoint": list(best["keypoint"])}
+
+
+def keypoints_from_payload(data: dict) -> list[dict]:
+    """An arcell.detections/1 payload (the detector node's) -> [{keypoint [u, v] px, score, label}]: the
+    tray detector's keypoint is its box centre (vision_msgs' bbox.center)."""
+    out = []
+    for d in data.get("detections", ()):
+        hyp = d["results"][0]["hypothesis"]
+        pos = d["bbox"]["center"]["position"]
+        out.append({"keypoint": [float(pos["x"]), float(pos["y"])], "score": float(hyp["score"]),
+                    "label": str(hyp["class_id"])})
+    return out
+
+
 def executor_locate(ckpt: str | Path, frame: Callable[[], tuple[np.ndarray, np.ndarray, np.ndarray]], table_z: float,
                     product, *, score_threshold: float = 0.3, max_dist: float = 0.045):
-    """A ``Locate`` callback for arcell.cell.executor: (part_id, slot, T_tray) -> (xy | None, info).
+    """A ``Locate`` callback for arcell.cell.executor run in-process: (part_id, slot, T_tray) -> (xy | None, info).
 
-    frame() returns the current overhead (rgb, K (3, 3), world_T_optical (4, 4)). The detection nearest
-    the presented part's nominal footprint centre (within ``max_dist`` m) is taken; its footprint centre
-    is turned back into the part frame's xy (what the executor puts into T_guess[:2, 3]).
+    frame() returns the current overhead (rgb, K (3, 3), world_T_optical (4, 4)); see :func:`locate_presented`.
     """
     model = load_tray(ckpt)
 
-    def _locate(part_id: str, slot: int, T_tray: np.ndarray):
+    def _locate(part_id: str, slot: int, T_tray: np.ndarray, look: int = 0):
         verts = product.part(part_id).mesh.vertices
         c = centre_of(verts, T_tray)
         rgb, K, T = frame()
-        dets = locate(model, rgb, K, T, table_z, score_threshold=score_threshold, centre_z=float(c[2]))
-        d = nearest(dets, c[:2], max_dist)
-        info = {"detections": len(dets), "slot": slot}
-        if d is None:
-            return None, info
-        xy = pose_at_located(T_tray, verts, d["xy_world"])[:2, 3]
-        return xy, {**info, "score": d["score"], "label": d["label"], "centre_xy": d["xy_world"], "box": d["box"]}
+        dets = locate(model, rgb, K, T, table_z, score_threshold=0.0, centre_z=float(c[2]))
+        xy, info = locate_presented(dets, K, T, verts, T_tray, score_threshold=score_threshold, max_dist=max_dist)
+        info.update(slot=slot, detections=sum(d["score"] >= score_threshold for d in dets))
+        if "keypoint" in info:
+            best = next(d for d in dets if list(d["keypoint"]) == info["keypoint"])
+            info["box"] = best["box"]
+        return xy, info
 
     return _locate
+
+
+class TrayDetector:
+    """A tray checkpoint served as the detector node serves arcell.learning.infer.Detector: ``detect(rgb)``.
+
+    The frames must come from the camera it was trained for: the checkpoint carries that camera's
+    calibration (``train_K``, ``train_camera_pose``, the tray region), which is part of its cache key.
+    Each detection's box is centred on the keypoint (the projection of the part's world box centre), and
+    ``position_mm`` is that keypoint on the plane at the class's typical centre height above the tray
+    (a consumer that knows which part it presented re-projects the keypoint at that part's height).
+    There is no orientation head: ``azimuth_deg`` is None.
+    """
+
+    method = "tray_centernet"
+
+    def __init__(self, model: TrayModel):
+        self.model = model
+        self.classes = list(model.classes)
+        self.source = model.source
+        meta = model.meta
+        self.K = np.asarray(meta["train_K"], np.float64)
+        self.T_cam = np.asarray(meta["train_camera_pose"], np.float64)
+        self.image_wh = tuple(int(v) for v in meta["train_image_wh"])
+        self.table_z = float(meta["region"]["z"])
+
+    @classmethod
+    def load(cls, path: str | Path, expected_classes: list[str] | None = None) -> TrayDetector:
+        model = load_tray(path)
+        if expected_classes and list(expected_classes) != model.classes:
+            raise CheckpointError(f"checkpoint {path} is for classes {model.classes}, expected {list(expected_classes)}")
+        return cls(model)
+
+    def detect(self, rgb: np.ndarray, score_threshold: float = 0.3) -> list[dict]:
+        """(h, w, 3) uint8 RGB of the trained camera -> detections in infer.Detector's format. ValueError: an
+        image of another size (another camera) or a bad array."""
+        if getattr(rgb, "shape", None) is not None and tuple(rgb.shape[1::-1]) != self.image_wh:
+            raise ValueError(f"the tray detector was trained on {self.image_wh[0]}x{self.image_wh[1]} frames of its "
+                             f"camera, got {tuple(getattr(rgb, 'shape', ()))}")
+        dets = locate(self.model, rgb, self.K, self.T_cam, self.table_z, score_threshold=score_threshold)
+        return [{"label": d["label"], "class_index": self.classes.index(d["label"]), "score": d["score"],
+                 "bbox": d["box"], "azimuth_bin": -1, "azimuth_deg": None, "azimuth_score": 0.0,
+                 "position_mm": None if d["xy_world"] is None else [1000 * d["xy_world"][0], 1000 * d["xy_world"][1]],
+                 "method": self.method}
+                for d in dets]
 
 
 # ----------------------------------------------------------------------------- evaluation
