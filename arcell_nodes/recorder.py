@@ -12,6 +12,7 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -21,7 +22,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile
 from std_srvs.srv import Trigger
 
-from arcell.recording.bag import BagWriter, known_type
+from arcell.recording.bag import STATE_KEY, BagWriter, bag_info, known_type, read_metadata
 from arcell.recording.recorder import (
     RecorderParams,
     bag_compression,
@@ -29,6 +30,7 @@ from arcell.recording.recorder import (
     resume_target,
     write_state,
 )
+from arcell.recording.standby import RingBuffer, WriterLock, lock_holder, take_over, writer_alive
 from arcell_msgs_py import names
 from arcell_msgs_py.diagnostics import WARN, Status, diagnostics_to_msg
 from arcell_msgs_py.params import ParamBinding
@@ -36,6 +38,8 @@ from arcell_msgs_py.stamps import header
 from arcell_nodes._main import run_node
 
 PARAMS_CLASS = RecorderParams
+STOP_REQUEST = "stop.request"  # a standby asked to stop: the writer closes the bag when it sees this
+STOP_WAIT_S = 10.0
 
 
 def message_class(msgtype: str):
@@ -64,12 +68,18 @@ class RecorderNode(Node):
         self.create_service(Trigger, "~/stop", self._on_stop)
         self._diag_pub = self.create_publisher(DiagnosticArray, names.SIM_DIAGNOSTICS, 10)
         p = self.binding.params
+        self._lock: WriterLock | None = None
+        self._buffer = RingBuffer(p.standby_buffer_s, int(p.standby_buffer_mb * 2**20)) if p.standby else None
         self.create_timer(p.discovery_period_s, self._discover)
         self.create_timer(min(p.flush_period_s, 0.5), self._flush)
         self.create_timer(p.diagnostics_period_s, self._publish_diagnostics)
+        if p.standby:
+            self.create_timer(0.05, self._watch)
         self._discover()
         resume = resume_target(p)
-        if resume is not None:  # this recorder restarts after a kill: carry on with its session
+        if resume is not None and p.standby and writer_alive(resume):
+            self.get_logger().info(f"standing by: {lock_holder(resume)} records {resume}")
+        elif resume is not None:  # this recorder restarts after a kill: carry on with its session
             ok, why = self.start(str(resume), resume=True)
             if not ok:
                 raise RuntimeError(why)
@@ -84,14 +94,29 @@ class RecorderNode(Node):
             return False, f"already recording to {self._bag.path}"
         p = self.binding.params
         path = Path(output or p.output) if (output or p.output) else default_output()
+        if p.standby and resume_target(p) is not None and writer_alive(resume_target(p)) and not resume:
+            target = resume_target(p)
+            return False, f"already recording to {target} (by {lock_holder(target)})"
+        lock = WriterLock(path)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
+            if resume and not lock.try_acquire(self.get_name()):
+                return False, f"cannot resume {path}: {lock_holder(path)} still writes it"
+            if resume and ((read_metadata(path) or {}).get("custom_data") or {}).get(STATE_KEY) != "recording":
+                lock.release()  # its writer closed it between our look and the lock
+                return False, f"{path} was closed by its writer"
             bag = BagWriter(path, p.storage, p.flush_period_s, bag_compression(p), resume=resume)
             bag.open(now_ns=self.get_clock().now().nanoseconds)
+            if not lock.try_acquire(self.get_name()):  # a new bag: nobody else can know it yet
+                bag.close()
+                return False, f"cannot lock {path}: {lock_holder(path)} writes it"
             for topic, (_, msgtype) in self._subs.items():
                 bag.add_topic(topic, msgtype)
+            taken = take_over(bag, self._buffer, self.get_name()) if resume and self._buffer else None
         except Exception as exc:  # exists already, unwritable, a damaged bag to resume, ...
+            lock.release()
             return False, f"cannot record to {path}: {exc}"
+        self._lock = lock
         self.received.clear()
         self.lost.clear()
         self.failed.clear()
@@ -102,8 +127,10 @@ class RecorderNode(Node):
             self.get_logger().error(f"cannot write state_file {p.state_file}: {exc}")
         if resume:
             gap = bag.gaps[-1]["gap_s"] if bag.gaps else 0.0
+            took = (f"; took over with {taken.written} buffered message(s) ({taken.duplicates} already in "
+                    f"the bag)") if taken else ""
             self.get_logger().warning(f"resumed recording to {path} (split {bag.splits - 1}) after a gap of "
-                                      f"{gap:.2f} s")
+                                      f"{gap:.2f} s{took}")
         else:
             self.get_logger().info(f"recording {len(p.topics)} topic(s) to {path} ({p.storage}, "
                                    f"compression {bag.compression})")
@@ -117,6 +144,11 @@ class RecorderNode(Node):
             bag.close()
         except Exception as exc:
             return False, f"closing {bag.path} failed: {exc}"
+        finally:
+            if self._lock is not None:
+                self._lock.release()
+                self._lock = None
+        (bag.path / STOP_REQUEST).unlink(missing_ok=True)
         write_state(self.binding.params.state_file, None)
         total = bag.total_counts
         counts = ", ".join(f"{t}: {n}" for t, n in sorted(total.items()))
@@ -132,12 +164,52 @@ class RecorderNode(Node):
         return response
 
     def _on_stop(self, request, response):
-        response.success, response.message = self.stop()
+        if self._bag is None and self._buffer is not None:
+            response.success, response.message = self._stop_other()
+        else:
+            response.success, response.message = self.stop()
         return response
+
+    # --- hot standby ---
+    def _watch(self) -> None:
+        """Standby: take the session over when its writer died; writer: honour a standby's stop request."""
+        if self._bag is not None:
+            if (self._bag.path / STOP_REQUEST).exists():
+                ok, text = self.stop()
+                (self.get_logger().info if ok else self.get_logger().error)(f"stop asked through the standby: {text}")
+            return
+        target = resume_target(self.binding.params)
+        if target is None or writer_alive(target):
+            return
+        ok, why = self.start(str(target), resume=True)
+        if not ok:
+            self.get_logger().error(f"taking over {target} failed: {why}")
+
+    def _stop_other(self) -> tuple[bool, str]:
+        """~/stop on the standby: ask the writer (through a file in the bag) to close, wait until it has."""
+        target = resume_target(self.binding.params)
+        if target is None:
+            return False, "not recording"
+        (target / STOP_REQUEST).touch()
+        deadline = time.monotonic() + STOP_WAIT_S
+        while time.monotonic() < deadline:
+            meta = read_metadata(target) or {}
+            if (meta.get("custom_data") or {}).get(STATE_KEY) == "closed" and not writer_alive(target):
+                info = bag_info(target)
+                counts = ", ".join(f"{t}: {n}" for t, n in sorted(info.counts.items()))
+                text = f"recorded {info.messages} message(s) to {target} ({counts})"
+                if info.gaps:
+                    text += (f"; {len(info.gaps)} gap(s) from recorder restarts: "
+                             + ", ".join(f"{g.get('gap_s', 0):.2f} s" for g in info.gaps))
+                return True, text
+            time.sleep(0.05)
+        return False, f"{lock_holder(target)} did not close {target} within {STOP_WAIT_S:.0f} s"
 
     def _write(self, topic: str, msgtype: str, data: bytes) -> None:
         bag = self._bag
         if bag is None:
+            if self._buffer is not None:
+                self._buffer.append(topic, msgtype, self.get_clock().now().nanoseconds, data)
             return
         self.received[topic] += 1
         try:
@@ -220,7 +292,8 @@ class RecorderNode(Node):
         values["not_yet_seen"] = " ".join(missing)
         dropped = sum(self.lost.values()) + sum(self.failed.values())
         level = WARN if dropped else 0
-        message = f"{dropped} message(s) dropped" if dropped else ("recording" if bag else "idle")
+        idle = "standby" if self._buffer is not None else "idle"
+        message = f"{dropped} message(s) dropped" if dropped else ("recording" if bag else idle)
         status = Status(names.RECORDER, level, message, hardware_id=names.RECORDER, values=values)
         self._diag_pub.publish(diagnostics_to_msg([status], header("", self.get_clock().now().nanoseconds)))
 

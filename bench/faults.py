@@ -228,14 +228,16 @@ def lost_per_kill(ticks: list[float], recorded: set[int], kills: list[float], en
     return out
 
 
-def _recorder_params(tmp: Path, bag: Path) -> Path:
-    """params/recorder.yaml with the tick as its only topic and ``output`` set to ``bag``."""
+def _recorder_params(tmp: Path, bag: Path, standby: bool = False) -> Path:
+    """params/recorder.yaml with the tick as its only topic, ``output`` set to ``bag`` (and ``standby``)."""
     import yaml
 
     from arcell.params import PARAMS_DIR
 
     doc = yaml.safe_load((PARAMS_DIR / "recorder.yaml").read_text())
     doc["recorder"]["ros__parameters"].update(topics=[TICK_TOPIC], output=str(bag))
+    if standby:
+        doc["recorder"]["ros__parameters"]["standby"] = True
     pf = tmp / "recorder.yaml"
     pf.write_text(yaml.safe_dump(doc))
     return pf
@@ -248,6 +250,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--trials", type=int, default=5, help="SIGKILLs per node (default 5); the median is reported")
     ap.add_argument("--timeout", type=float, default=180.0, help="seconds a killed node may take to serve again")
     ap.add_argument("--json", type=Path, help="write the figures here")
+    ap.add_argument("--standby", action="store_true",
+                    help="hot-standby recorder (standby: true): each recorder trial kills the one writing the bag")
     args = ap.parse_args(argv)
     if args.trials < 1:
         ap.error("--trials must be >= 1")
@@ -257,7 +261,8 @@ def main(argv: list[str]) -> int:
 
     from std_srvs.srv import Trigger
 
-    from arcell.supervision import load_config, specs_from_config, with_recorder_state
+    from arcell.recording.standby import lock_holder
+    from arcell.supervision import load_config, specs_from_config, with_recorder_standby, with_recorder_state
     from arcell.supervision.spec import replace
     from arcell_nodes.supervisor import CellSupervisor
 
@@ -272,9 +277,10 @@ def main(argv: list[str]) -> int:
     # every kill is timed as a first fault: a restart budget for all trials and no backoff growth
     # (back-to-back kills would otherwise wait 0.5, 1, 2, 4, 8 s; stable_after_s restores it in a real run)
     specs = [replace(s, restart=dataclasses.replace(s.restart, max_restarts=args.trials + 1, backoff_factor=1.0),
-                     **({"params_file": str(_recorder_params(tmp, bag))} if s.name == "recorder" else {}))
+                     **({"params_file": str(_recorder_params(tmp, bag, args.standby))} if s.name == "recorder" else {}))
              for s in specs]
-    names = [s.name for s in specs]
+    names = [s.name for s in specs]  # a standby recorder is killed as the recorder, when it writes
+    specs = with_recorder_standby(specs)
     recording = "recorder" in names
     print(f"nodes {', '.join(names)}; {args.trials} SIGKILL(s) each; run folder {tmp / 'run'}", flush=True)
 
@@ -300,19 +306,20 @@ def main(argv: list[str]) -> int:
             topics = probe.own_topics(name)
             rows = []
             for trial in range(args.trials):
+                victim = (lock_holder(bag) or name) if name == "recorder" else name
                 t_kill = time.monotonic()
-                sup.kill(name, signal.SIGKILL, cause="bench faults")
+                sup.kill(victim, signal.SIGKILL, cause="bench faults")
                 if name == "recorder":
                     kills_of_recorder.append(t_kill)
                 if recording:
                     ok, why = bag_readable(bag)
                     checks.append({"after_kill_of": name, "trial": trial, "readable": ok, "detail": why})
-                row = probe.serving_again(name, topics, t_kill, args.timeout)
+                row = probe.serving_again(victim, topics, t_kill, args.timeout)
                 rows.append(row)
-                print(f"  {name} #{trial + 1}: serving again {row['serving_again_s']} s (answered "
+                print(f"  {victim} #{trial + 1}: serving again {row['serving_again_s']} s (answered "
                       f"{row['answered_s']} s; topics {row['topics_s']})", flush=True)
-                if row["serving_again_s"] is None or not sup.wait_ready(name, args.timeout):
-                    print(f"  {name} did not serve again: {sup.status()[name].get('reason', '')}")
+                if row["serving_again_s"] is None or not sup.wait_ready(victim, args.timeout):
+                    print(f"  {victim} did not serve again: {sup.status()[victim].get('reason', '')}")
                     break
                 time.sleep(2.0 if name == "recorder" else 0.5)  # the recorder's new split holds ticks again
             served = [r["serving_again_s"] for r in rows if r["serving_again_s"] is not None]

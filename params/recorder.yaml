@@ -19,6 +19,9 @@ recorder:
     resume: true
     state_file: ""
     flush_period_s: 1.0
+    standby: false
+    standby_buffer_s: 3.0
+    standby_buffer_mb: 64.0
     autostart: false
     discovery_period_s: 0.5
     diagnostics_period_s: 1.0

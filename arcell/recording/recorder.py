@@ -42,6 +42,11 @@ class RecorderParams:
     state_file: str = doc("file that names the bag being recorded, so a restarted recorder finds it "
                           "when `output` is empty; empty: none", default="")
     flush_period_s: float = doc("at most this much is lost when the recorder is killed (s)", default=1.0)
+    standby: bool = doc("hot standby (the supervisor then runs a second recorder, recorder_standby): the "
+                        "recorder that does not hold the bag's writer.lock buffers what it receives and, "
+                        "when the writer dies, takes the session over into a new split", default=False)
+    standby_buffer_s: float = doc("seconds of messages a standby keeps (must exceed flush_period_s)", default=3.0)
+    standby_buffer_mb: float = doc("at most this much payload a standby keeps (MiB)", default=64.0)
     autostart: bool = doc("start recording to `output` as soon as the node is up", default=False)
     discovery_period_s: float = doc("how often the graph is polled for new recorded topics (s)", default=0.5)
     diagnostics_period_s: float = doc("period of the recorder's DiagnosticArray on /diagnostics (s)",
@@ -52,9 +57,13 @@ class RecorderParams:
             raise ValueError(f"compression must be one of {COMPRESSIONS}, got {self.compression!r}")
         if self.storage not in STORAGES:
             raise ValueError(f"storage must be one of {sorted(STORAGES)}, got {self.storage!r}")
-        for name in ("flush_period_s", "discovery_period_s", "diagnostics_period_s"):
+        for name in ("flush_period_s", "discovery_period_s", "diagnostics_period_s", "standby_buffer_s",
+                     "standby_buffer_mb"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.standby and self.standby_buffer_s <= self.flush_period_s:
+            raise ValueError(f"standby_buffer_s ({self.standby_buffer_s}) must exceed flush_period_s "
+                             f"({self.flush_period_s}): the buffer must reach back past the last checkpoint")
         bad = [t for t in self.topics if not t.startswith("/")]
         if bad:
             raise ValueError(f"topics must be absolute names, got {bad}")

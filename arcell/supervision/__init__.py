@@ -12,6 +12,7 @@ from arcell.supervision.spec import (
     missing_modules,
     node_spec,
     specs_from_config,
+    with_recorder_standby,
     with_recorder_state,
 )
 from arcell.supervision.supervisor import GraphProbe, StartError, Supervisor, terminate
@@ -19,5 +20,5 @@ from arcell.supervision.supervisor import GraphProbe, StartError, Supervisor, te
 __all__ = [
     "Chaos", "Event", "EventLog", "GraphProbe", "NodeSpec", "Readiness", "RestartPolicy", "StartError",
     "Supervisor", "SupervisorParams", "default_run_dir", "load_config", "missing_modules", "node_spec", "specs_from_config",
-    "terminate", "with_recorder_state",
+    "terminate", "with_recorder_standby", "with_recorder_state",
 ]

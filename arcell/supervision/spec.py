@@ -266,6 +266,35 @@ def replace(spec: NodeSpec, **changes) -> NodeSpec:
     return dataclasses.replace(spec, **changes)
 
 
+STANDBY = "recorder_standby"
+
+
+def with_recorder_standby(specs: Sequence[NodeSpec]) -> list[NodeSpec]:
+    """When the recorder's params file sets ``standby: true``, a second recorder process
+    ``recorder_standby`` (same module, params and arguments) follows the recorder: whichever of the two
+    does not hold the bag's writer lock buffers and takes over when the writer dies."""
+    import yaml
+
+    out = list(specs)
+    rec = next((s for s in out if s.name == "recorder"), None)
+    if rec is None or any(s.name == STANDBY for s in out):
+        return out
+    try:
+        doc = yaml.safe_load(Path(rec.params_file).read_text()) or {}
+        standby = bool(((doc.get("recorder") or {}).get("ros__parameters") or {}).get("standby", False))
+    except (OSError, yaml.YAMLError, AttributeError):
+        standby = False
+    if "standby:=true" in " ".join(rec.ros_args):
+        standby = True
+    if not standby:
+        return out
+    twin = replace(rec, name=STANDBY, module=rec.module or "arcell_nodes.recorder",
+                   readiness=dataclasses.replace(
+                       rec.readiness, services=tuple(f"/{STANDBY}/{op}" for op in ("start", "stop"))))
+    out.insert(out.index(rec) + 1, twin)
+    return out
+
+
 def with_recorder_state(specs: Sequence[NodeSpec], run_dir: str | Path) -> list[NodeSpec]:
     """Give the recorder a ``state_file`` in ``run_dir``, so that after a restart it finds and resumes
     the bag its killed predecessor was recording (one started through ~/start with no ``output``)."""
