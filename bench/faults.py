@@ -280,7 +280,7 @@ def main(argv: list[str]) -> int:
                      **({"params_file": str(_recorder_params(tmp, bag, args.standby))} if s.name == "recorder" else {}))
              for s in specs]
     names = [s.name for s in specs]  # a standby recorder is killed as the recorder, when it writes
-    specs = with_recorder_standby(specs)
+    specs = with_recorder_standby(specs, tmp / "run")
     recording = "recorder" in names
     print(f"nodes {', '.join(names)}; {args.trials} SIGKILL(s) each; run folder {tmp / 'run'}", flush=True)
 

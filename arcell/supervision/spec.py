@@ -269,10 +269,11 @@ def replace(spec: NodeSpec, **changes) -> NodeSpec:
 STANDBY = "recorder_standby"
 
 
-def with_recorder_standby(specs: Sequence[NodeSpec]) -> list[NodeSpec]:
+def with_recorder_standby(specs: Sequence[NodeSpec], run_dir: str | Path) -> list[NodeSpec]:
     """When the recorder's params file sets ``standby: true``, a second recorder process
-    ``recorder_standby`` (same module, params and arguments) follows the recorder: whichever of the two
-    does not hold the bag's writer lock buffers and takes over when the writer dies."""
+    ``recorder_standby`` (same module, arguments, and the same parameters, in
+    ``run_dir/recorder_standby.yaml`` under its own node name) follows the recorder: whichever of the
+    two does not hold the bag's writer lock buffers and takes over when the writer dies."""
     import yaml
 
     out = list(specs)
@@ -281,14 +282,15 @@ def with_recorder_standby(specs: Sequence[NodeSpec]) -> list[NodeSpec]:
         return out
     try:
         doc = yaml.safe_load(Path(rec.params_file).read_text()) or {}
-        standby = bool(((doc.get("recorder") or {}).get("ros__parameters") or {}).get("standby", False))
+        params = (doc.get("recorder") or {}).get("ros__parameters") or {}
     except (OSError, yaml.YAMLError, AttributeError):
-        standby = False
-    if "standby:=true" in " ".join(rec.ros_args):
-        standby = True
-    if not standby:
+        params = {}
+    if not params.get("standby", False):
         return out
-    twin = replace(rec, name=STANDBY, module=rec.module or "arcell_nodes.recorder",
+    pf = Path(run_dir) / f"{STANDBY}.yaml"
+    pf.parent.mkdir(parents=True, exist_ok=True)
+    pf.write_text(yaml.safe_dump({STANDBY: {"ros__parameters": params}}))
+    twin = replace(rec, name=STANDBY, module=rec.module or "arcell_nodes.recorder", params_file=str(pf),
                    readiness=dataclasses.replace(
                        rec.readiness, services=tuple(f"/{STANDBY}/{op}" for op in ("start", "stop"))))
     out.insert(out.index(rec) + 1, twin)
