@@ -3,7 +3,9 @@
 Services ``~/start`` / ``~/stop`` (std_srvs/Trigger); ``~/start`` writes to the ``output``
 parameter (set it beforehand) or to runs/bags/session-<UTC time>. Subscriptions are raw
 (no deserialisation) with the type resolved from the graph. On SIGINT/SIGTERM the bag is
-closed; a SIGKILL loses at most ``flush_period_s``. Diagnostics on /diagnostics count,
+closed; a SIGKILL loses at most ``flush_period_s``. With ``standby`` (a second recorder process beside it), the
+recorder that does not hold the bag's writer lock buffers and takes over when the writer dies
+(arcell.recording.standby). Diagnostics on /diagnostics count,
 per topic, what was received, recorded and reported lost by the middleware.
 """
 
@@ -193,6 +195,11 @@ class RecorderNode(Node):
         (target / STOP_REQUEST).touch()
         deadline = time.monotonic() + STOP_WAIT_S
         while time.monotonic() < deadline:
+            if not writer_alive(target) and resume_target(self.binding.params) is not None:
+                # the writer died and this standby, busy here, has not taken over yet: do it, then stop
+                (target / STOP_REQUEST).unlink(missing_ok=True)
+                ok, why = self.start(str(target), resume=True)
+                return self.stop() if ok else (False, why)
             meta = read_metadata(target) or {}
             if (meta.get("custom_data") or {}).get(STATE_KEY) == "closed" and not writer_alive(target):
                 info = bag_info(target)

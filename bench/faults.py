@@ -1,6 +1,6 @@
 """`arcell bench faults`: SIGKILL each node of the graph, the supervisor restarts it, seconds until it serves again.
 
-`arcell bench faults [--nodes a,b] [--trials 5] [--json FILE]`
+`arcell bench faults [--nodes a,b] [--trials 5] [--json FILE] [--standby]`
 The graph of params/supervisor.yaml comes up under the supervisor (as `arcell up` runs it). For each
 node, ``--trials`` times (each timed as a first fault: the restart backoff does not grow from
 trial to trial): SIGKILL, then seconds until the new instance serves: it answers
@@ -11,7 +11,8 @@ participant; not the supervisor's readiness). The median is reported.
 While the nodes are killed the recorder records a 50 Hz tick topic this bench publishes into one
 bag; its own kills (the recorder's trials) measure the seconds of ticks lost per kill (target
 <= 1 s), and after every kill of any node the bag is opened with the rosbags reader and each
-MCAP file with the mcap reader (``readable``). Runs on its own ROS_DOMAIN_ID with localhost
+MCAP file with the mcap reader (``readable``). ``--standby`` runs the recorder with a hot standby
+(``standby: true``): each recorder kill then SIGKILLs whichever recorder holds the bag's writer lock. Runs on its own ROS_DOMAIN_ID with localhost
 discovery unless ROS_DOMAIN_ID is set.
 """
 
