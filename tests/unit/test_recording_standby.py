@@ -90,3 +90,31 @@ def test_takeover_records_the_uncovered_gap(tmp_path):
     t = take_over(w, buf, "standby")
     w.close()
     assert t.written == 1 and t.gap_s == 0.5 and bag_info(bag).gaps[-1]["gap_s"] == 0.5
+
+
+def test_supervisor_adds_a_standby_twin_only_when_asked(tmp_path):
+    import pytest
+    import yaml
+
+    from arcell.recording.recorder import RecorderParams
+    from arcell.supervision import load_config, specs_from_config, with_recorder_standby
+
+    specs = specs_from_config(load_config(), ["recorder"])
+    assert [s.name for s in with_recorder_standby(specs, tmp_path)] == ["recorder"]  # standby: false
+    doc = yaml.safe_load(open(specs[0].params_file))
+    doc["recorder"]["ros__parameters"]["standby"] = True
+    pf = tmp_path / "recorder.yaml"
+    pf.write_text(yaml.safe_dump(doc))
+    from arcell.supervision.spec import replace
+
+    rec = replace(specs[0], params_file=str(pf), ros_args=("-p", "output:=/x"))
+    out = with_recorder_standby([rec], tmp_path / "run")
+    assert [s.name for s in out] == ["recorder", "recorder_standby"]
+    twin = out[1]
+    assert twin.ros_args == rec.ros_args and twin.module_name == "arcell_nodes.recorder"
+    assert "__node:=recorder_standby" in twin.command()
+    # its parameters under its own node name (a params file is keyed by node name)
+    assert yaml.safe_load(open(twin.params_file)) == {"recorder_standby": doc["recorder"]}
+    assert twin.readiness.services == ("/recorder_standby/start", "/recorder_standby/stop")
+    with pytest.raises(ValueError, match="standby_buffer_s"):
+        RecorderParams(standby=True, flush_period_s=1.0, standby_buffer_s=1.0)
