@@ -42,6 +42,7 @@ from arcell_nodes._main import run_node
 PARAMS_CLASS = RecorderParams
 STOP_REQUEST = "stop.request"  # a standby asked to stop: the writer closes the bag when it sees this
 STOP_WAIT_S = 10.0
+LOOKUP_S = 0.5  # how often a standby with no known session looks for one
 
 
 def message_class(msgtype: str):
@@ -71,6 +72,8 @@ class RecorderNode(Node):
         self._diag_pub = self.create_publisher(DiagnosticArray, names.SIM_DIAGNOSTICS, 10)
         p = self.binding.params
         self._lock: WriterLock | None = None
+        self._target: Path | None = None  # the session a standby watches
+        self._next_lookup = 0.0
         self._buffer = RingBuffer(p.standby_buffer_s, int(p.standby_buffer_mb * 2**20)) if p.standby else None
         self.create_timer(p.discovery_period_s, self._discover)
         self.create_timer(min(p.flush_period_s, 0.5), self._flush)
@@ -180,9 +183,18 @@ class RecorderNode(Node):
                 ok, text = self.stop()
                 (self.get_logger().info if ok else self.get_logger().error)(f"stop asked through the standby: {text}")
             return
-        target = resume_target(self.binding.params)
+        # While the session's writer lives only its lock is probed (cheap); metadata.yaml and the state
+        # file are parsed at most every LOOKUP_S while no session is known, and at once when its writer died.
+        if self._target is not None and writer_alive(self._target):
+            return
+        now = time.monotonic()
+        if self._target is None and now < self._next_lookup:
+            return
+        self._next_lookup = now + LOOKUP_S
+        target = self._target = resume_target(self.binding.params)
         if target is None or writer_alive(target):
             return
+        self._target = None
         ok, why = self.start(str(target), resume=True)
         if not ok:
             self.get_logger().error(f"taking over {target} failed: {why}")
