@@ -329,9 +329,11 @@ def main(argv: list[str]) -> int:
                            "answered_s": [r["answered_s"] for r in rows], "topics": [t for t, _ in topics]}
         recorder_kill = None
         if recording:
-            answer = probe.call(Trigger, "/recorder/stop", Trigger.Request())
-            end = time.monotonic()
+            # the ticks end before the stop: those published while the stop is under way are no loss
             probe.ticking = False
+            end = time.monotonic()
+            time.sleep(1.0)  # the last ticks reach the recorder
+            answer = probe.call(Trigger, "/recorder/stop", Trigger.Request())
             ok, why = bag_readable(bag)
             checks.append({"after_kill_of": "(stopped)", "readable": ok, "detail": why})
             lost = lost_per_kill(probe.ticks, tick_seqs(bag) if ok else set(), kills_of_recorder, end) \
