@@ -640,7 +640,9 @@ class BagInfo:
                  f"{self.duration_s:.1f} s, {'readable' if self.readable else 'NOT readable (arcell bag repair)'}"
                  + (f", {self.state}" if self.state else "")]
         lines += [f"  {t}: {n}" for t, n in sorted(self.counts.items())]
-        lines += [f"  gap of {g.get('gap_s', 0):.2f} s before split {g.get('split')} (recorder restart)"
+        lines += [f"  gap of {g.get('gap_s', 0):.2f} s before split {g.get('split')} "
+                  + (f"(standby {g['takeover']} took over: {g.get('from_buffer', 0)} message(s) from its buffer, "
+                     f"{g.get('deduplicated', 0)} already in the bag)" if g.get("takeover") else "(recorder restart)")
                   for g in self.gaps]
         return "\n".join(lines)
 

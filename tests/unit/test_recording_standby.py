@@ -77,6 +77,8 @@ def test_takeover_writes_only_what_the_dead_writer_lacked(tmp_path):
     gap = bag_info(bag).gaps[-1]
     assert gap["takeover"] == "recorder_standby" and gap["from_buffer"] == 20 and gap["deduplicated"] == 20
     assert read_metadata(bag)["message_count"] == 70
+    assert "standby recorder_standby took over: 20 message(s) from its buffer, 20 already in the bag" \
+        in bag_info(bag).describe()
 
 
 def test_takeover_records_the_uncovered_gap(tmp_path):
