@@ -266,6 +266,37 @@ def replace(spec: NodeSpec, **changes) -> NodeSpec:
     return dataclasses.replace(spec, **changes)
 
 
+STANDBY = "recorder_standby"
+
+
+def with_recorder_standby(specs: Sequence[NodeSpec], run_dir: str | Path) -> list[NodeSpec]:
+    """When the recorder's params file sets ``standby: true``, a second recorder process
+    ``recorder_standby`` (same module, arguments, and the same parameters, in
+    ``run_dir/recorder_standby.yaml`` under its own node name) follows the recorder: whichever of the
+    two does not hold the bag's writer lock buffers and takes over when the writer dies."""
+    import yaml
+
+    out = list(specs)
+    rec = next((s for s in out if s.name == "recorder"), None)
+    if rec is None or any(s.name == STANDBY for s in out):
+        return out
+    try:
+        doc = yaml.safe_load(Path(rec.params_file).read_text()) or {}
+        params = (doc.get("recorder") or {}).get("ros__parameters") or {}
+    except (OSError, yaml.YAMLError, AttributeError):
+        params = {}
+    if not params.get("standby", False):
+        return out
+    pf = Path(run_dir) / f"{STANDBY}.yaml"
+    pf.parent.mkdir(parents=True, exist_ok=True)
+    pf.write_text(yaml.safe_dump({STANDBY: {"ros__parameters": params}}))
+    twin = replace(rec, name=STANDBY, module=rec.module or "arcell_nodes.recorder", params_file=str(pf),
+                   readiness=dataclasses.replace(
+                       rec.readiness, services=tuple(f"/{STANDBY}/{op}" for op in ("start", "stop"))))
+    out.insert(out.index(rec) + 1, twin)
+    return out
+
+
 def with_recorder_state(specs: Sequence[NodeSpec], run_dir: str | Path) -> list[NodeSpec]:
     """Give the recorder a ``state_file`` in ``run_dir``, so that after a restart it finds and resumes
     the bag its killed predecessor was recording (one started through ~/start with no ``output``)."""
