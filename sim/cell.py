@@ -150,6 +150,7 @@ class Cell:
         self._holds: dict[str, _Hold] = {}
         self._watch: dict[str, float] = {}  # part id -> peak contact force (N) since watch_contacts
         self._pushes: list[_Push] = []
+        self._anchors: dict[str, int] = {}  # part id -> its world constraint (anchor_part)
         self._vacuum = False
         self._dislodged: dict[str, str] = {}
         self._grasped: dict[str, tuple[str, int] | None] = {a: None for a in ARMS}
@@ -195,7 +196,8 @@ class Cell:
         self.base = self._box([0.15, P.arm_spacing / 2 + 0.12, base_h / 2], [-0.05, 0, base_h / 2], [0.3, 0.3, 0.35, 1])
         self.arms: dict[str, Arm] = {}
         for arm, sign in (("left", 1.0), ("right", -1.0)):
-            self.arms[arm] = load_arm(c, arm, [0.0, sign * P.arm_spacing / 2, base_h], 0.0, P.robot_visual)
+            self.arms[arm] = load_arm(c, arm, [0.0, sign * P.arm_spacing / 2, base_h], 0.0, P.robot_visual,
+                                      P.finger_friction, P.finger_spinning_friction)
         # rotating stage: fixed pedestal + a turntable link on a revolute z joint
         r, h, disc = P.stage_radius, P.stage_height, 0.01
         ped_col = c.createCollisionShape(p.GEOM_CYLINDER, radius=r * 0.9, height=h - disc)
@@ -235,8 +237,18 @@ class Cell:
         for arm in ARMS:
             self.set_arm_positions(arm, P.arm_home)
             self._finger_targets(arm, FINGER_OPEN)
+            if P.grasp_model == "friction":
+                self._couple_fingers(arm)
         c.setJointMotorControl2(self.stage, 0, p.POSITION_CONTROL, targetPosition=0.0,
                                 maxVelocity=P.stage_max_speed, force=20.0)
+
+    def _couple_fingers(self, arm: str) -> None:
+        """The Franka hand drives both fingers from one motor: they move together, so a squeezed part is
+        centred between them instead of pushed to the side of the weaker finger."""
+        a = self.arms[arm]
+        cid = self.client.createConstraint(a.body, a.fingers[0], a.body, a.fingers[1], p.JOINT_GEAR, [1, 0, 0],
+                                           [0, 0, 0], [0, 0, 0])
+        self.client.changeConstraint(cid, gearRatio=-1, erp=0.1, maxForce=2 * self.params.gripper_force)
 
     def _set_bed(self, jammed: bool) -> None:
         P = self.params
@@ -542,6 +554,29 @@ class Cell:
         (ValueError from plan_path unless speed is finite and > 0)."""
         return self._move_along(arm, T_world_ee, True, speed, steps, tol)
 
+    def servo_ee(self, arm: str, T_world_ee) -> np.ndarray:
+        """Set the arm's joint targets to the IK of T_world_ee (4, 4), seeded by the current targets, for
+        a streaming (servo) controller that calls this every few steps; cancels a running trajectory.
+        Returns the (7,) targets. The joints' position motors, limited by arm_max_force, do the rest."""
+        a = self._arm(arm)
+        T = as_pose(T_world_ee, "T_world_ee")
+        q = self.arm_ik(a.name, T, q_seed=self._targets[a.name][:7])
+        self._traj[a.name] = None
+        t = self._targets[a.name].copy()
+        t[:7] = q
+        self._motor(a.name, t)
+        return q
+
+    def anchor_part(self, part_id: str) -> None:
+        """Fix a dynamic part to the world where it is now (a block bolted to the table). Unlike a part
+        spawned fixed, it keeps its dynamic collision shape (``part_collision='pieces'`` keeps its holes)."""
+        part = self._get(part_id)
+        pos, quat = self.client.getBasePositionAndOrientation(part.body)
+        cid = self.client.createConstraint(part.body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos,
+                                           childFrameOrientation=quat)
+        self.client.changeConstraint(cid, maxForce=1.0e5)
+        self._anchors[part_id] = cid
+
     def gripper_push(self, arm: str, start, end, speed: float = 0.1, approach_height: float = 0.08) -> bool:
         """Push with the closed fingertips along the straight line start (3,) -> end (3,), world metres.
 
@@ -578,6 +613,39 @@ class Cell:
                     return True
         return bool(np.linalg.norm(self.ee_pose(arm)[:3, 3] - T[:3, 3]) < tol)
 
+    # ------------------------------------------------------------------ wrist force/torque sensor
+    def wrench(self, arm: str) -> np.ndarray:
+        """(6,) [fx, fy, fz, tx, ty, tz] N, N*m: the wrench the surroundings apply to the hand and its
+        fingers, in the panda_hand frame, torque about the hand origin: a wrist F/T sensor with the
+        hand's own weight compensated.
+
+        Summed from the contact forces (normal + both friction directions) on the hand and finger links
+        from every other body, the held part included: so, as on a real sensor, a held part's weight and
+        what touches it reach the reading through the fingers, and the fingers' squeeze cancels out. The
+        hand joint's reaction (``enableJointForceTorqueSensor``) was probed first and not used: at rest
+        it read 10.15 N for the 9.91 N hand, and its torque was not about the hand origin.
+        Inertial forces of the hand are not in it (it is a contact sum): small at insertion speeds.
+        """
+        a = self._arm(arm)
+        H = self.hand_pose(arm)
+        R_inv, o = H[:3, :3].T, H[:3, 3]
+        f = np.zeros(3)
+        t = np.zeros(3)
+        links = {a.hand_link, *a.finger_links}
+        for cp in self.client.getContactPoints(bodyA=a.body):
+            if cp[3] not in links or cp[2] == a.body:
+                continue
+            fc = cp[9] * np.asarray(cp[7]) + cp[10] * np.asarray(cp[11]) + cp[12] * np.asarray(cp[13])
+            f += fc
+            t += np.cross(np.asarray(cp[5]) - o, fc)
+        return np.concatenate([R_inv @ f, R_inv @ t])
+
+    def wrench_world(self, arm: str) -> np.ndarray:
+        """(6,) the :meth:`wrench` with force and torque turned into world axes (torque still about the hand origin)."""
+        w = self.wrench(arm)
+        R = self.hand_pose(arm)[:3, :3]
+        return np.concatenate([R @ w[:3], R @ w[3:]])
+
     # ------------------------------------------------------------------ gripper
     def set_gripper(self, arm: str, closed: bool) -> None:
         """Close (a part between the fingers gets attached when both touch it) or open (releases it)."""
@@ -592,11 +660,22 @@ class Cell:
     def gripper_closed(self, arm: str) -> bool:
         return self._gripper_closed[self._arm(arm).name]
 
+    def gripper_width(self, arm: str) -> float:
+        """Distance between the finger pads in m (the sum of the two finger joints): what the hand measures."""
+        a = self._arm(arm)
+        return float(sum(s[0] for s in self.client.getJointStates(a.body, a.fingers)))
+
     def grasped_part(self, arm: str) -> str | None:
-        g = self._grasped[self._arm(arm).name]
+        """The part held in the hand. 'constraint' grasps: the part fixed to the hand; 'friction': the part
+        squeezed between both fingers now (read from the contacts: the simulator's truth, for scoring)."""
+        arm = self._arm(arm).name
+        if self.params.grasp_model == "friction":
+            return self._between_fingers(arm) if self._gripper_closed[arm] else None
+        g = self._grasped[arm]
         return g[0] if g else None
 
-    def _try_grasp(self, arm: str) -> None:
+    def _between_fingers(self, arm: str) -> str | None:
+        """The dynamic part both finger pads touch, with the fingers not closed on each other."""
         a = self.arms[arm]
         c = self.client
         touching = []
@@ -604,22 +683,31 @@ class Cell:
             bodies = {cp[2] for cp in c.getContactPoints(bodyA=a.body, linkIndexA=link)}
             touching.append(bodies)
         common = touching[0] & touching[1]
-        gap = sum(s[0] for s in c.getJointStates(a.body, a.fingers))
-        if gap < _MIN_GRASP_GAP:  # closed on nothing: touching a part with the fingertips is a push, not a grasp
-            return
+        if not common or self.gripper_width(arm) < _MIN_GRASP_GAP:
+            return None  # closed on nothing: touching a part with the fingertips is a push, not a grasp
         for pid, part in self._parts.items():
             if part.body in common and not part.fixed:
-                hand = c.getLinkState(a.body, a.hand_link)
-                T_w_hand = pose_from_pq(hand[0], hand[1])  # link inertial frame: constraint frames are relative to it
-                T_w_com = self._com_pose(part)
-                T_rel = np.linalg.inv(T_w_hand) @ T_w_com
-                pos, quat = pq_from_pose(T_rel)
-                cid = c.createConstraint(a.body, a.hand_link, part.body, -1, p.JOINT_FIXED, [0, 0, 0], pos, [0, 0, 0],
-                                         parentFrameOrientation=quat)
-                c.changeConstraint(cid, maxForce=500.0)
-                self._grasped[arm] = (pid, cid)
-                log.debug("%s gripper grasped %s", arm, pid)
-                return
+                return pid
+        return None
+
+    def _try_grasp(self, arm: str) -> None:
+        if self.params.grasp_model == "friction":
+            return  # friction alone holds the part: nothing is attached
+        a = self.arms[arm]
+        c = self.client
+        pid = self._between_fingers(arm)
+        if pid is None:
+            return
+        part = self._parts[pid]
+        hand = c.getLinkState(a.body, a.hand_link)
+        T_w_hand = pose_from_pq(hand[0], hand[1])  # link inertial frame: constraint frames are relative to it
+        T_rel = np.linalg.inv(T_w_hand) @ self._com_pose(part)
+        pos, quat = pq_from_pose(T_rel)
+        cid = c.createConstraint(a.body, a.hand_link, part.body, -1, p.JOINT_FIXED, [0, 0, 0], pos, [0, 0, 0],
+                                 parentFrameOrientation=quat)
+        c.changeConstraint(cid, maxForce=500.0)
+        self._grasped[arm] = (pid, cid)
+        log.debug("%s gripper grasped %s", arm, pid)
 
     def _release(self, arm: str) -> None:
         g = self._grasped[arm]
@@ -774,6 +862,8 @@ class Cell:
             if self._grasped[arm] and self._grasped[arm][0] == part_id:
                 self._release(arm)
         self._unhold(part_id)
+        if part_id in self._anchors:
+            self.client.removeConstraint(self._anchors.pop(part_id))
         self._pushes = [ps for ps in self._pushes if ps.part != part_id]
         self.client.removeBody(part.body)
         del self._parts[part_id]

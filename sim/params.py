@@ -56,6 +56,12 @@ class CellParams:
     arm_home: list[float] = doc("home joint positions of each arm (7)",
                                 default_factory=lambda: [0.0, -0.5, 0.0, -2.2, 0.0, 1.7, 0.785])
     gripper_force: float = doc("finger motor force N", default=40.0)
+    grasp_model: str = doc("'constraint': a closed hand holding a part between both fingers fixes it to the hand "
+                           "(a simulator shortcut, labelled grasp_constraint in the record); 'friction': the fingers "
+                           "squeeze it under gripper_force and only contact friction holds it", default="constraint")
+    finger_friction: float = doc("lateral friction of the finger pads (rubber-tipped Franka fingers)", default=1.2)
+    finger_spinning_friction: float = doc("spinning friction of the finger pads, m (resists a part turning "
+                                          "about the squeeze axis)", default=0.01)
     stage_xy: list[float] = doc("rotating stage centre on the table (x, y)", default_factory=lambda: [0.55, -0.3])
     stage_radius: float = doc("turntable radius", default=0.1)
     stage_height: float = doc("turntable top height above the table", default=0.06)
@@ -128,6 +134,10 @@ class CellParams:
             raise ValueError("jig_vacuum_pressure and jig_conform_depth must be >= 0")
         if not (self.jig_mass > 0.5 and self.jig_height > 0.025):
             raise ValueError("jig_mass must be > 0.5 kg (beads 0.45 kg) and jig_height > 25 mm")
+        if self.grasp_model not in ("constraint", "friction"):
+            raise ValueError(f"grasp_model must be 'constraint' or 'friction', got {self.grasp_model!r}")
+        if not (math.isfinite(self.finger_friction) and self.finger_friction > 0 and self.finger_spinning_friction >= 0):
+            raise ValueError("finger_friction must be > 0 and finger_spinning_friction >= 0")
         if self.part_collision not in ("hull", "pieces"):
             raise ValueError(f"part_collision must be 'hull' or 'pieces', got {self.part_collision!r}")
         if not (self.part_collision_tol > 0 and self.part_collision_margin >= 0):

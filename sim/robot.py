@@ -61,7 +61,9 @@ class Arm:
         return finger_joint_names(self.name)
 
 
-def load_arm(client, name: str, base_xyz, base_yaw: float, visual: str) -> Arm:
+def load_arm(client, name: str, base_xyz, base_yaw: float, visual: str, finger_friction: float = 1.2,
+             finger_spinning_friction: float = 0.01) -> Arm:
+    """Load one Panda (fixed base, self-collision off between neighbours)."""
     orn = client.getQuaternionFromEuler([0.0, 0.0, base_yaw])
     body = client.loadURDF(panda_urdf(visual), list(base_xyz), orn, useFixedBase=True,
                            flags=client.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT)
@@ -77,6 +79,6 @@ def load_arm(client, name: str, base_xyz, base_yaw: float, visual: str) -> Arm:
     for j in range(client.getNumJoints(body)):
         client.changeDynamics(body, j, linearDamping=0.0, angularDamping=0.0)
     for f in fingers:
-        client.changeDynamics(body, f, lateralFriction=1.2, spinningFriction=0.01)
+        client.changeDynamics(body, f, lateralFriction=finger_friction, spinningFriction=finger_spinning_friction)
     return Arm(name, body, joints, fingers, by_link[EE_LINK], by_link[HAND_LINK],
                [by_link["panda_leftfinger"], by_link["panda_rightfinger"]], lower, upper)
