@@ -1,9 +1,19 @@
-"""geometry_msgs conversions: 4x4 homogeneous poses <-> Pose / PoseStamped / PoseArray / Transform."""
+"""geometry_msgs conversions: 4x4 homogeneous poses <-> Pose / PoseStamped / PoseArray / Transform; (6,) wrenches <-> WrenchStamped."""
 
 from __future__ import annotations
 
 import numpy as np
-from geometry_msgs.msg import Point, Pose, PoseArray, PoseStamped, Quaternion, Transform, Vector3
+from geometry_msgs.msg import (
+    Point,
+    Pose,
+    PoseArray,
+    PoseStamped,
+    Quaternion,
+    Transform,
+    Vector3,
+    Wrench,
+    WrenchStamped,
+)
 from std_msgs.msg import Header
 
 from arcell.frames import as_pose, matrix_from_quat, quat_from_matrix
@@ -66,3 +76,18 @@ def transform_from_msg(msg: Transform) -> np.ndarray:
             orientation=msg.rotation,
         )
     )
+
+
+def wrench_to_msg(w, header: Header) -> WrenchStamped:
+    """(6,) [fx, fy, fz, tx, ty, tz] N, N*m in header.frame_id -> WrenchStamped (ValueError unless 6 finite numbers)."""
+    w = np.asarray(w, dtype=np.float64)
+    if w.shape != (6,) or not np.all(np.isfinite(w)):
+        raise ValueError(f"a wrench is 6 finite numbers, got shape {w.shape}")
+    return WrenchStamped(header=header, wrench=Wrench(force=Vector3(x=float(w[0]), y=float(w[1]), z=float(w[2])),
+                                                      torque=Vector3(x=float(w[3]), y=float(w[4]), z=float(w[5]))))
+
+
+def wrench_from_msg(msg: WrenchStamped) -> np.ndarray:
+    """WrenchStamped -> (6,) [fx, fy, fz, tx, ty, tz]."""
+    f, t = msg.wrench.force, msg.wrench.torque
+    return np.array([f.x, f.y, f.z, t.x, t.y, t.z], dtype=np.float64)

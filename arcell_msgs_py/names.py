@@ -49,6 +49,11 @@ def finger_joint_names(arm: str) -> list[str]:
 
 STAGE_JOINT = "stage_yaw"
 
+
+def hand_frame(arm: str) -> str:
+    """The panda_hand link of one arm: the wrist wrench's frame."""
+    return f"{arm}_panda_hand"
+
 # --- cell simulator topics ---
 CLOCK = "/clock"
 JOINT_STATES = "/cell/joint_states"
@@ -64,6 +69,12 @@ SIM_DIAGNOSTICS = "/diagnostics"
 def arm_trajectory_topic(arm: str) -> str:
     """trajectory_msgs/JointTrajectory commands for one arm."""
     return f"/cell/{arm}_arm/joint_trajectory"
+
+
+def wrench_topic(arm: str) -> str:
+    """geometry_msgs/WrenchStamped: the wrench the surroundings apply to one hand (hand_frame, hand weight
+    compensated; sim.cell.Cell.wrench)."""
+    return f"/cell/{arm}/wrench"
 
 
 def image_topic(camera: str) -> str:

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from diagnostic_msgs.srv import AddDiagnostics
-from geometry_msgs.msg import PoseArray
+from geometry_msgs.msg import PoseArray, WrenchStamped
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
@@ -32,7 +32,7 @@ from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from arcell_msgs_py import diagnostics, names, schemas
-from arcell_msgs_py.geometry import pose_to_msg
+from arcell_msgs_py.geometry import pose_to_msg, wrench_to_msg
 from arcell_msgs_py.images import Intrinsics, camera_info_to_msg, image_to_msg
 from arcell_msgs_py.joints import JointSample, joint_state_to_msg, trajectory_from_msg
 from arcell_msgs_py.params import ParamBinding
@@ -46,7 +46,8 @@ from sim.render_worker import Frame, RenderWorker, close_all
 PARAMS_CLASS = CellParams
 _MAX_CATCHUP_S = 0.1  # real-time mode: never run more than this much sim time in one tick
 _RESTART_FIELDS_NOTE = "takes effect when the node restarts"
-_LIVE_FIELDS = {"real_time", "camera_rate_hz", "gt_mask_every", "joint_state_rate_hz", "part_pose_rate_hz", "clock_rate_hz"}
+_LIVE_FIELDS = {"real_time", "camera_rate_hz", "gt_mask_every", "joint_state_rate_hz", "wrench_rate_hz",
+                "part_pose_rate_hz", "clock_rate_hz"}
 
 
 def _every(params: CellParams, rate: float) -> int:
@@ -82,6 +83,8 @@ class CellSimNode(Node):
 
         self.pub_clock = self.create_publisher(Clock, names.CLOCK, 10)
         self.pub_joints = self.create_publisher(JointState, names.JOINT_STATES, names.QOS_SENSOR)
+        self.pub_wrench = {a: self.create_publisher(WrenchStamped, names.wrench_topic(a), names.QOS_SENSOR)
+                           for a in names.ARMS}
         self.pub_gt_poses = self.create_publisher(PoseArray, names.GT_PART_POSES, names.QOS_SENSOR)
         self.pub_ids = self.create_publisher(String, names.PART_IDS, names.QOS_LATCHED)
         self.pub_jig = self.create_publisher(DiagnosticArray, names.JIG_STATE, names.QOS_SENSOR)
@@ -164,7 +167,7 @@ class CellSimNode(Node):
             return
         k = cell.steps
         for rate, fn in ((P.clock_rate_hz, self._publish_clock), (P.joint_state_rate_hz, self._publish_joints),
-                         (P.part_pose_rate_hz, self._publish_poses)):
+                         (P.wrench_rate_hz, self._publish_wrenches), (P.part_pose_rate_hz, self._publish_poses)):
             every = _every(P, rate)
             if every and k % every == 0:
                 fn()
@@ -233,6 +236,11 @@ class CellSimNode(Node):
         s = self.cell.joint_state()
         sample = JointSample(s.names, s.positions, s.velocities, np.zeros(len(s.names)))
         self.pub_joints.publish(joint_state_to_msg(sample, header(names.FRAME_WORLD, self._stamp_ns())))
+
+    def _publish_wrenches(self) -> None:
+        t = self._stamp_ns()
+        for arm in names.ARMS:
+            self.pub_wrench[arm].publish(wrench_to_msg(self.cell.wrench(arm), header(names.hand_frame(arm), t)))
 
     def _publish_poses(self) -> None:
         h = header(names.FRAME_WORLD, self._stamp_ns())

@@ -174,10 +174,15 @@ def main(argv=None) -> int:
             decompose(block_mesh(PEG_D + c * 1e-3), DecompositionParams(), cache_dir=cache)
         jobs = [(c, a.seed, i, cache) for c in clearances for i in range(a.trials)]
         if a.jobs > 1:
+            import importlib
             import multiprocessing as mp
+            import sys
 
+            # `arcell bench` loads this file under another name: the workers import it as bench.insert
+            sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+            run = importlib.import_module("bench.insert")._run
             with mp.get_context("spawn").Pool(a.jobs) as pool:
-                results = pool.map(_run, jobs, chunksize=1)
+                results = pool.map(run, jobs, chunksize=1)
         else:
             results = [_run(j) for j in jobs]
         for c in clearances:

@@ -5,6 +5,7 @@ cell_sim:
     real_time: true
     camera_rate_hz: 10.0
     joint_state_rate_hz: 50.0
+    wrench_rate_hz: 100.0
     part_pose_rate_hz: 10.0
     clock_rate_hz: 100.0
     gt_mask_every: 1
@@ -34,6 +35,9 @@ cell_sim:
     arm_max_speed: 1.0
     arm_home: [0.0, -0.5, 0.0, -2.2, 0.0, 1.7, 0.785]
     gripper_force: 40.0
+    grasp_model: constraint
+    finger_friction: 1.2
+    finger_spinning_friction: 0.01
     stage_xy: [0.55, -0.3]
     stage_radius: 0.1
     stage_height: 0.06

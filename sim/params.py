@@ -24,6 +24,7 @@ class CellParams:
     real_time: bool = doc("node: pace the simulation to wall-clock time (false: as fast as possible)", default=True)
     camera_rate_hz: float = doc("rendered frames per camera per simulated second", default=10.0)
     joint_state_rate_hz: float = doc("node: JointState publish rate (sim time)", default=50.0)
+    wrench_rate_hz: float = doc("node: WrenchStamped publish rate per arm (sim time)", default=100.0)
     part_pose_rate_hz: float = doc("node: part pose PoseArray publish rate (sim time)", default=10.0)
     clock_rate_hz: float = doc("node: /clock publish rate (sim time)", default=100.0)
     gt_mask_every: int = doc("node: render the ground-truth body-id mask with every n-th frame (0: never); "
@@ -99,7 +100,7 @@ class CellParams:
     def __post_init__(self) -> None:
         if self.physics_hz < 30 or self.physics_hz > 2000:
             raise ValueError(f"physics_hz must be in [30, 2000], got {self.physics_hz}")
-        for name in ("camera_rate_hz", "joint_state_rate_hz", "part_pose_rate_hz", "clock_rate_hz"):
+        for name in ("camera_rate_hz", "joint_state_rate_hz", "wrench_rate_hz", "part_pose_rate_hz", "clock_rate_hz"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= self.physics_hz):
                 raise ValueError(f"{name} must be in [0, physics_hz], got {v}")

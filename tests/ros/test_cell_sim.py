@@ -28,7 +28,7 @@ class Last:
 def test_cell_sim_streams_obeys_commands_and_survives_bad_input(ros_node, tmp_path):
     from diagnostic_msgs.msg import DiagnosticArray
     from diagnostic_msgs.srv import AddDiagnostics
-    from geometry_msgs.msg import PoseArray
+    from geometry_msgs.msg import PoseArray, WrenchStamped
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
     from rosgraph_msgs.msg import Clock
@@ -38,6 +38,7 @@ def test_cell_sim_streams_obeys_commands_and_survives_bad_input(ros_node, tmp_pa
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
     from arcell_msgs_py import names, schemas
+    from arcell_msgs_py.geometry import wrench_from_msg
     from arcell_msgs_py.images import image_from_msg
     from arcell_msgs_py.joints import joint_state_from_msg
 
@@ -51,6 +52,9 @@ def test_cell_sim_streams_obeys_commands_and_survives_bad_input(ros_node, tmp_pa
         node.create_subscription(String, names.PART_IDS, subs["ids"], names.QOS_LATCHED)
         node.create_subscription(DiagnosticArray, names.JIG_STATE, subs["jig"], names.QOS_SENSOR)
         node.create_subscription(DiagnosticArray, names.SIM_DIAGNOSTICS, subs["diag"], 10)
+        wrenches = {a: Last() for a in names.ARMS}
+        for a in names.ARMS:
+            node.create_subscription(WrenchStamped, names.wrench_topic(a), wrenches[a], names.QOS_SENSOR)
         cams = {}
         for cam in names.CAMERAS:
             for kind, typ, topic in (("image", Image, names.image_topic(cam)),
@@ -59,8 +63,13 @@ def test_cell_sim_streams_obeys_commands_and_survives_bad_input(ros_node, tmp_pa
                 cams[cam, kind] = Last()
                 node.create_subscription(typ, topic, cams[cam, kind], names.QOS_SENSOR)
         assert wait_for(lambda: all(s.n > 0 for s in cams.values()) and subs["joints"].n > 0
-                        and subs["clock"].n > 0 and subs["ids"].n > 0, 90, node), \
-            {**{k: s.n for k, s in subs.items()}, **{str(k): s.n for k, s in cams.items()}}
+                        and subs["clock"].n > 0 and subs["ids"].n > 0 and all(w.n > 0 for w in wrenches.values()),
+                        90, node), \
+            {**{k: s.n for k, s in subs.items()}, **{str(k): s.n for k, s in cams.items()},
+             **{f"wrench {a}": w.n for a, w in wrenches.items()}}
+        for a, w in wrenches.items():  # the wrist wrench: in the hand frame; empty hands touch nothing
+            assert w.msg.header.frame_id == names.hand_frame(a)
+            assert np.array_equal(wrench_from_msg(w.msg), np.zeros(6)), wrench_from_msg(w.msg)
         img = image_from_msg(cams["overhead", "image"].msg)
         mask = image_from_msg(cams["overhead", "mask"].msg)
         assert img.shape == (480, 640, 3) and mask.shape == (480, 640) and mask.dtype == np.int32

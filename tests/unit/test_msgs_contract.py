@@ -47,6 +47,17 @@ def test_pose_array_and_stamped_round_trip():
     assert np.allclose(geometry.pose_stamped_from_msg(ps), poses[0])
 
 
+def test_wrench_round_trip_and_bad_input():
+    w = np.array([1.5, -2.0, 9.81, 0.01, -0.2, 3.0])
+    msg = geometry.wrench_to_msg(w, stamps.header(names.hand_frame("left"), 5))
+    assert msg.header.frame_id == "left_panda_hand" and msg.wrench.force.z == pytest.approx(9.81)
+    assert np.array_equal(geometry.wrench_from_msg(msg), w)
+    h = stamps.header("x", 0)
+    for bad in (np.zeros(5), [0, 0, math.nan, 0, 0, 0]):
+        with pytest.raises(ValueError):
+            geometry.wrench_to_msg(bad, h)
+
+
 def test_pose_rejects_bad_input():
     with pytest.raises(ValueError):
         geometry.pose_to_msg(np.eye(3))

@@ -212,6 +212,54 @@ def test_gripper_grasps_lifts_and_releases_a_part(cell):
     assert cell.grasped_part("right") is None and cell.part_pose("cube")[2, 3] < 0.03
 
 
+def _lift_box(c: Cell, mass: float) -> tuple[float, float, float]:
+    """Grasp a 30 mm box from above with the right hand, lift it 12 cm: (width while held, box height
+    after the lift, world z force at the wrist once still)."""
+    xy = np.array([0.45, -0.15])
+    T = np.eye(4)
+    T[:2, 3] = xy
+    c.spawn_part("box", _bar([0.03, 0.03, 0.05]), T, mass=mass)
+    c.step(30)
+    down = np.diag([1.0, -1.0, -1.0, 1.0])
+    down[:3, 3] = [*xy, 0.12]
+    assert c.move_arm_to("right", down)
+    down[2, 3] = 0.03
+    assert c.move_arm_linear("right", down, speed=0.2)
+    c.set_gripper("right", True)
+    c.step(120)
+    width = c.gripper_width("right")
+    down[2, 3] = 0.15
+    c.move_arm_linear("right", down, speed=0.1)
+    c.step(120)
+    return width, c.part_pose("box")[2, 3], c.wrench_world("right")[2]
+
+
+@pytest.mark.parametrize("finger_friction, held", [(1.2, True), (0.05, False)])
+def test_a_friction_grasp_holds_by_friction_alone_and_the_wrist_feels_the_weight(finger_friction, held):
+    # 0.5 kg (4.9 N) squeezed at 40 N per finger: friction 1.2 x 0.8 (pad x part) holds up to 77 N,
+    # 0.05 x 0.8 only 3.2 N, so it slips out; no constraint joins hand and part either way
+    c = Cell(CellParams(renderer="tiny", grasp_model="friction", finger_friction=finger_friction))
+    try:
+        constraints = c.client.getNumConstraints()
+        width, z, fz = _lift_box(c, 0.5)
+        assert c.client.getNumConstraints() == constraints
+        if held:
+            # the fingers stop on the 30 mm box, held off it by Bullet's collision margins (part hull and
+            # finger mesh: 0.8 mm a side measured here), less the contact slop
+            assert 0.0295 < width < 0.0325, width
+            assert c.grasped_part("right") == "box" and z > 0.1
+            # the part hangs from the pads: the wrist carries its weight (solver residual: a few %)
+            assert fz == pytest.approx(-0.5 * 9.81, rel=0.03)
+            c.set_gripper("right", False)
+            c.step(240)
+            assert c.grasped_part("right") is None and c.part_pose("box")[2, 3] < 0.03
+            assert np.array_equal(c.wrench("right"), np.zeros(6))  # nothing touches the hand
+        else:
+            assert c.grasped_part("right") is None and z < 0.03 and abs(fz) < 1e-9
+    finally:
+        c.close()
+
+
 def test_render_matches_the_camera_model(cell):
     cell.spawn_part("cube", _bar([0.05, 0.05, 0.05]), cell.jig_top_pose(), mass=0.1, rgba=[1, 0, 0, 1])
     cell.step(60)
