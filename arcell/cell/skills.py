@@ -49,27 +49,32 @@ class InsertParams:
     """How the skill moves and what it tolerates. Forces N, lengths m, speeds m/s, times s."""
 
     approach_speed: float = 0.01  # guarded approach along the axis
-    approach_margin: float = 0.01  # start the guarded approach this far before the planned entry
     approach_overrun: float = 0.01  # no contact this far past the planned entry: nothing there, abort
     contact_force: float = 3.0  # axial force that says the part touched something
     search_force: float = 3.0  # axial force held during the search
     seat_force: float = 12.0  # axial force pushing the part home
+    seat_speed: float = 0.01  # m/s at most while pushing home
     max_force: float = 30.0  # axial force that says jammed (abort)
-    spiral_pitch: float = 0.0006  # m per turn: at most twice the capture radius (entry chamfer + half the clearance)
+    spiral_pitch: float = 0.0006  # m per turn: at most twice the radius within which the tip dips drop_detect
+    # into the opening (a lead-in chamfer plus half the clearance, less drop_detect)
     spiral_speed: float = 0.006  # m/s along the spiral path
-    search_radius: float = 0.0035  # m, how far from the planned entry the search looks (in-hand error + tilt x lever)
-    drop_detect: float = 0.0003  # m below the contact height: the tip has found the opening
+    search_radius: float = 0.0035  # m, how far from the planned entry the search looks (in-hand + planning error)
+    drop_detect: float = 0.00015  # m below the contact height: the tip has found the opening
     depth: float = 0.015  # m the part must travel below the entry to be seated
     depth_tol: float = 0.0015  # m short of depth still counts as seated
+    shallow: float = 0.0025  # m: a push that stalls above this depth had dipped over an edge (search on)
+    same_spot: float = 0.0008  # m: a second shallow stall this close to an earlier one: the part does not fit
+    retries: int = 4  # shallow stalls the search goes on after
     settle_time: float = 0.5  # s without progress: the part stopped
     k_axial: float = 0.004  # m/s of target motion per N of axial force error
     k_lateral: float = 0.002  # m/s of target motion per N of lateral force
     dt: float = 0.004  # s per control tick
     timeout: float = 30.0  # s for the whole skill
+    min_width: float = 0.001  # m: fingers closer than this hold nothing
 
     def __post_init__(self):
         for name in ("approach_speed", "contact_force", "search_force", "seat_force", "max_force", "spiral_pitch",
-                     "spiral_speed", "search_radius", "drop_detect", "depth", "settle_time", "k_axial", "dt",
+                     "spiral_speed", "search_radius", "drop_detect", "depth", "settle_time", "k_axial", "dt", "seat_speed",
                      "timeout"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -80,8 +85,9 @@ class InsertParams:
 
 @dataclass
 class InsertResult:
-    """What the skill did and measured. ``outcome``: 'seated', 'jammed' (force limit before the seat),
-    'no_contact' (nothing met along the axis), 'not_found' (search radius exhausted), 'timeout'."""
+    """What the skill did and measured. ``outcome``: 'seated'; 'jammed' (over max_force, or stalled under
+    seat_force short of the depth); 'no_contact' (nothing met along the axis); 'not_found' (search radius
+    exhausted); 'not_held' (the fingers are closed on nothing); 'timeout'."""
 
     outcome: str
     reason: str
@@ -148,8 +154,8 @@ def insert(arm: ForceArm, entry: np.ndarray, axis: np.ndarray, tip_offset: float
            p: InsertParams = InsertParams()) -> InsertResult:
     """Insert the held part along ``axis`` (3,) (unit, world; the direction of motion) into the opening
     whose entry point is planned at ``entry`` (3,) world, the part's tip being ``tip_offset`` m ahead of
-    the end effector along the axis (the nominal in-hand pose). The arm should be still, with the
-    part aligned to the axis; the skill starts ``approach_margin`` before the entry."""
+    the end effector along the axis (the nominal in-hand pose). The arm should be still, with the part
+    aligned to the axis and its tip short of the entry; ValueError on bad arguments."""
     axis = np.asarray(axis, float)
     entry = np.asarray(entry, float)
     if axis.shape != (3,) or entry.shape != (3,) or not (np.all(np.isfinite(axis)) and np.all(np.isfinite(entry))):
@@ -160,6 +166,9 @@ def insert(arm: ForceArm, entry: np.ndarray, axis: np.ndarray, tip_offset: float
     u, v = _frame(axis)
     L = _Loop(arm, axis, p)
     phases: dict = {}
+    width = float(arm.gripper_width())
+    if width < p.min_width:
+        return InsertResult("not_held", f"the fingers are {width * 1e3:.2f} mm apart: they hold nothing")
 
     def done(outcome: str, reason: str, depth: float = 0.0, offset=np.zeros(3)) -> InsertResult:
         return InsertResult(outcome, reason, float(depth), L.peak, L.elapsed(), np.asarray(offset), phases)
@@ -188,46 +197,60 @@ def insert(arm: ForceArm, entry: np.ndarray, axis: np.ndarray, tip_offset: float
     already_in = travelled - to_go > p.drop_detect  # the contact is below the planned entry: the part went in
     if already_in:
         h0 -= travelled - to_go  # depth is counted from the planned entry
-    # 2. spiral search under a held axial force, until the tip drops into the opening
-    t_phase = L.elapsed()
+    # 2-3. spiral search under a held axial force until the tip drops into the opening, then push to
+    # seat. A push that stalls shallow had the tip dipped over an edge, not into the opening: lift back to
+    # the contact height and search on; a second shallow stall at one spot is a part that does not fit.
     centre = L.T[:3, 3].copy()
     s = 0.0
     found = already_in
-    while not found:
-        f = L.force()
-        fa = L.axial(f)
-        if fa > p.max_force:
-            phases["search"] = L.elapsed() - t_phase
-            return done("jammed", f"force {fa:.1f} N over the limit during the search", float(L.pos() @ axis) - h0)
-        if float(L.pos() @ axis) - h0 > p.drop_detect:
+    offset = np.zeros(3)
+    stalls: list[np.ndarray] = []  # where pushes stalled shallow, across the axis
+    while True:
+        t_phase = L.elapsed()
+        while not found:
+            f = L.force()
+            fa = L.axial(f)
+            if fa > p.max_force:
+                phases["search"] = phases.get("search", 0.0) + L.elapsed() - t_phase
+                return done("jammed", f"force {fa:.1f} N over the limit during the search", float(L.pos() @ axis) - h0)
+            if float(L.pos() @ axis) - h0 > p.drop_detect:
+                break
+            s += p.spiral_speed * p.dt
+            d = spiral_offset(s, p.spiral_pitch)
+            if np.linalg.norm(d) > p.search_radius:
+                phases["search"] = phases.get("search", 0.0) + L.elapsed() - t_phase
+                return done("not_found", f"no opening within {p.search_radius * 1e3:.1f} mm of the planned entry "
+                            f"(force held {p.search_force:g} N, {len(stalls)} false drops)")
+            if L.elapsed() > p.timeout:
+                return done("timeout", "search timed out")
+            lateral = centre + d[0] * u + d[1] * v
+            along = float(L.T[:3, 3] @ axis) + p.k_axial * (p.search_force - fa) * p.dt
+            L.T[:3, 3] = lateral - axis * float(lateral @ axis) + axis * along
+            L.tick(np.zeros(3))
+        phases["search"] = phases.get("search", 0.0) + L.elapsed() - t_phase
+        offset = L.pos() - contact
+        t_phase = L.elapsed()
+        depth = _seat(L, h0)
+        phases["seat"] = phases.get("seat", 0.0) + L.elapsed() - t_phase
+        if isinstance(depth, InsertResult):
+            depth.phases, depth.contact_offset = phases, offset
+            return depth
+        if depth >= p.shallow:
             break
-        s += p.spiral_speed * p.dt
-        d = spiral_offset(s, p.spiral_pitch)
-        if np.linalg.norm(d) > p.search_radius:
-            phases["search"] = L.elapsed() - t_phase
-            return done("not_found", f"no opening within {p.search_radius * 1e3:.1f} mm of the planned entry "
-                        f"(force held {p.search_force:g} N)")
-        if L.elapsed() > p.timeout:
-            return done("timeout", "search timed out")
-        lateral = centre + d[0] * u + d[1] * v
-        along = float(L.T[:3, 3] @ axis) + p.k_axial * (p.search_force - fa) * p.dt
-        L.T[:3, 3] = lateral - axis * float(lateral @ axis) + axis * along
-        L.tick(np.zeros(3))
-    phases["search"] = L.elapsed() - t_phase
-    offset = L.pos() - contact
-    # 3. push to seat: force-regulated along the axis, yielding across it, until the part stops
-    t_phase = L.elapsed()
-    depth = _seat(L, h0)
-    phases["seat"] = L.elapsed() - t_phase
-    if isinstance(depth, InsertResult):
-        depth.phases, depth.contact_offset = phases, offset
-        return depth
+        here = L.pos() - (L.pos() @ axis) * axis
+        if any(np.linalg.norm(here - q) < p.same_spot for q in stalls) or len(stalls) >= p.retries:
+            break
+        stalls.append(here)
+        found = False
+        # back up over the spiral's last point, just above the contact height
+        for _ in range(int(0.15 / p.dt)):
+            L.tick(-axis * (float(L.T[:3, 3] @ axis) - h0 + p.drop_detect) * 0.1)
     # back off to zero force so the part is left resting, not pressed
     for _ in range(int(0.1 / p.dt)):
         L.tick(-axis * p.k_axial * max(L.axial(L.force()), 0.0) * p.dt)
     if depth < p.depth - p.depth_tol:
         return done("jammed", f"stalled at depth {depth * 1e3:.1f} mm of {p.depth * 1e3:.1f} mm: {p.seat_force:g} N "
-                    f"does not push it further", depth, offset)
+                    f"does not push it further ({len(stalls)} earlier shallow stalls)", depth, offset)
     return done("seated", f"seated at depth {depth * 1e3:.1f} mm", depth, offset)
 
 
@@ -241,6 +264,8 @@ def _seat(L: _Loop, h0: float) -> float | InsertResult:
         fa = L.axial(f)
         depth = float(L.pos() @ axis) - h0
         if fa > p.max_force:
+            if depth >= p.depth - p.depth_tol:  # the part hit the bottom of its seat
+                return depth
             return InsertResult("jammed", f"force {fa:.1f} N over the limit at depth {depth * 1e3:.1f} mm "
                                 f"of {p.depth * 1e3:.1f} mm", depth, L.peak, L.elapsed())
         if depth > best + 1e-4:
@@ -251,7 +276,9 @@ def _seat(L: _Loop, h0: float) -> float | InsertResult:
             return InsertResult("timeout", f"seating timed out at depth {depth * 1e3:.1f} mm", depth, L.peak,
                                 L.elapsed())
         lateral = (f - (f @ axis) * axis) * p.k_lateral * p.dt  # yield to the walls: move as they push
-        L.tick(axis * p.k_axial * (p.seat_force - fa) * p.dt + lateral)
+        # the admittance speed is capped: a part that drops free must not hit what is below it hard
+        speed = min(p.k_axial * (p.seat_force - fa), p.seat_speed)
+        L.tick(axis * speed * p.dt + lateral)
 
 
 class CellArm:

@@ -190,28 +190,6 @@ def test_trajectories_are_validated_and_followed(cell):
     assert not cell.trajectory_active("left")
 
 
-def test_gripper_grasps_lifts_and_releases_a_part(cell):
-    box_xy = np.array([0.45, -0.15])
-    T = np.eye(4)
-    T[:2, 3] = box_xy
-    cell.spawn_part("cube", _bar([0.03, 0.03, 0.05]), T, mass=0.05)
-    cell.step(30)
-    down = np.diag([1.0, -1.0, -1.0, 1.0])  # approach straight down
-    down[:3, 3] = [*box_xy, 0.12]
-    assert cell.move_arm_to("right", down)
-    down[2, 3] = 0.03
-    assert cell.move_arm_linear("right", down, speed=0.2)
-    cell.set_gripper("right", True)
-    cell.step(120)
-    assert cell.grasped_part("right") == "cube"
-    down[2, 3] = 0.15
-    cell.move_arm_linear("right", down, speed=0.2)
-    assert cell.part_pose("cube")[2, 3] > 0.08
-    cell.set_gripper("right", False)
-    cell.step(240)
-    assert cell.grasped_part("right") is None and cell.part_pose("cube")[2, 3] < 0.03
-
-
 def _lift_box(c: Cell, mass: float) -> tuple[float, float, float]:
     """Grasp a 30 mm box from above with the right hand, lift it 12 cm: (width while held, box height
     after the lift, world z force at the wrist once still)."""
@@ -220,7 +198,7 @@ def _lift_box(c: Cell, mass: float) -> tuple[float, float, float]:
     T[:2, 3] = xy
     c.spawn_part("box", _bar([0.03, 0.03, 0.05]), T, mass=mass)
     c.step(30)
-    down = np.diag([1.0, -1.0, -1.0, 1.0])
+    down = np.diag([1.0, -1.0, -1.0, 1.0])  # approach straight down
     down[:3, 3] = [*xy, 0.12]
     assert c.move_arm_to("right", down)
     down[2, 3] = 0.03
@@ -232,6 +210,15 @@ def _lift_box(c: Cell, mass: float) -> tuple[float, float, float]:
     c.move_arm_linear("right", down, speed=0.1)
     c.step(120)
     return width, c.part_pose("box")[2, 3], c.wrench_world("right")[2]
+
+
+def test_gripper_grasps_lifts_and_releases_a_part(cell):
+    # the default 'constraint' grasp: the part is fixed to the hand once both fingers touch it
+    _, z, _ = _lift_box(cell, 0.05)
+    assert cell.grasped_part("right") == "box" and z > 0.08
+    cell.set_gripper("right", False)
+    cell.step(240)
+    assert cell.grasped_part("right") is None and cell.part_pose("box")[2, 3] < 0.03
 
 
 @pytest.mark.parametrize("finger_friction, held", [(1.2, True), (0.05, False)])

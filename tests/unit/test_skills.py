@@ -60,6 +60,8 @@ def test_nothing_met_along_the_axis_is_reported_not_pushed_through():
     assert r.outcome == "no_contact" and not r.success
     # it went the planned distance, the seat depth and the overrun, and no further
     assert -arm.T[2, 3] == pytest.approx(0.02 + p.depth + p.approach_overrun, abs=2 * p.approach_speed * p.dt)
+    arm.gripper_width = lambda: 0.0  # closed on nothing
+    assert insert(arm, np.zeros(3), np.array([0.0, 0.0, -1.0]), 0.0).outcome == "not_held"
     with pytest.raises(ValueError):
         insert(arm, np.zeros(3), np.zeros(3), 0.0)
     with pytest.raises(ValueError):
