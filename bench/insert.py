@@ -1,9 +1,10 @@
 """Compliant peg-in-hole insertion (arcell.cell.skills.insert) in the simulated cell, by physics only.
 
-`arcell bench insert [-- --trials N] [--clearances 0.2,0.5,1.0] [--seed S] [--jobs J] [--json FILE]`
+`arcell bench insert [-- --trials N] [--clearances 0.2,0.5,1.0] [--seed S] [--jobs J] [--json FILE] [--cache DIR]`
 
-Per trial: a 10 mm x 50 mm steel-like peg (20 g) is squeezed by the left Panda hand's fingers
-(grasp_model 'friction': no constraint holds it), at a random in-hand error of up to +-1 mm (each axis)
+Per trial (500 Hz physics): a 10 mm x 50 mm steel-like peg (20 g) is squeezed at 70 N by the left
+Panda hand's fingers (grasp_model 'friction': no constraint holds it; a fixture holds the peg while
+they close and lets go, the trial's set-up), at a random in-hand error of up to +-1 mm (each axis)
 and +-2 deg (each tilt) from its nominal pose; a 40 x 40 x 25 mm block, anchored to the table, has a
 blind bore 15 mm deep of diameter 10 mm + the diametral clearance, colliding through sim.collision
 convex pieces; the peg's tip has a 0.5 mm x 45 deg lead-in chamfer (a chamfer on the bore would be cut
