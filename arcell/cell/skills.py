@@ -63,8 +63,7 @@ class InsertParams:
     depth: float = 0.015  # m the part must travel below the entry to be seated
     depth_tol: float = 0.0015  # m short of depth still counts as seated
     shallow: float = 0.0025  # m: a push that stalls above this depth had dipped over an edge (search on)
-    same_spot: float = 0.0008  # m: a second shallow stall this close to an earlier one: the part does not fit
-    retries: int = 4  # shallow stalls the search goes on after
+    retries: int = 3  # shallow stalls the search goes on after; one more: the part does not fit
     settle_time: float = 0.5  # s without progress: the part stopped
     k_axial: float = 0.004  # m/s of target motion per N of axial force error
     k_lateral: float = 0.002  # m/s of target motion per N of lateral force
@@ -199,7 +198,7 @@ def insert(arm: ForceArm, entry: np.ndarray, axis: np.ndarray, tip_offset: float
         h0 -= travelled - to_go  # depth is counted from the planned entry
     # 2-3. spiral search under a held axial force until the tip drops into the opening, then push to
     # seat. A push that stalls shallow had the tip dipped over an edge, not into the opening: lift back to
-    # the contact height and search on; a second shallow stall at one spot is a part that does not fit.
+    # the contact height and search on; after `retries` of them the part does not fit.
     centre = L.T[:3, 3].copy()
     s = 0.0
     found = already_in
@@ -237,11 +236,12 @@ def insert(arm: ForceArm, entry: np.ndarray, axis: np.ndarray, tip_offset: float
             return depth
         if depth >= p.shallow:
             break
-        here = L.pos() - (L.pos() @ axis) * axis
-        if any(np.linalg.norm(here - q) < p.same_spot for q in stalls) or len(stalls) >= p.retries:
+        if len(stalls) >= p.retries:
             break
-        stalls.append(here)
+        stalls.append(L.pos() - (L.pos() @ axis) * axis)
         found = False
+        # search on from half a turn further along the spiral, away from the rim it stalled on
+        s += math.pi * float(np.linalg.norm(spiral_offset(s, p.spiral_pitch)))
         # back up over the spiral's last point, just above the contact height
         for _ in range(int(0.15 / p.dt)):
             L.tick(-axis * (float(L.T[:3, 3] @ axis) - h0 + p.drop_detect) * 0.1)
