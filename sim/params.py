@@ -24,6 +24,7 @@ class CellParams:
     real_time: bool = doc("node: pace the simulation to wall-clock time (false: as fast as possible)", default=True)
     camera_rate_hz: float = doc("rendered frames per camera per simulated second", default=10.0)
     joint_state_rate_hz: float = doc("node: JointState publish rate (sim time)", default=50.0)
+    wrench_rate_hz: float = doc("node: WrenchStamped publish rate per arm (sim time)", default=100.0)
     part_pose_rate_hz: float = doc("node: part pose PoseArray publish rate (sim time)", default=10.0)
     clock_rate_hz: float = doc("node: /clock publish rate (sim time)", default=100.0)
     gt_mask_every: int = doc("node: render the ground-truth body-id mask with every n-th frame (0: never); "
@@ -62,6 +63,12 @@ class CellParams:
     arm_home: list[float] = doc("home joint positions of each arm (7)",
                                 default_factory=lambda: [0.0, -0.5, 0.0, -2.2, 0.0, 1.7, 0.785])
     gripper_force: float = doc("finger motor force N", default=40.0)
+    grasp_model: str = doc("'constraint': a closed hand holding a part between both fingers fixes it to the hand "
+                           "(a simulator shortcut, labelled grasp_constraint in the record); 'friction': the fingers "
+                           "squeeze it under gripper_force and only contact friction holds it", default="constraint")
+    finger_friction: float = doc("lateral friction of the finger pads (rubber-tipped Franka fingers)", default=1.2)
+    finger_spinning_friction: float = doc("spinning friction of the finger pads, m (resists a part turning "
+                                          "about the squeeze axis)", default=0.01)
     stage_xy: list[float] = doc("rotating stage centre on the table (x, y)", default_factory=lambda: [0.55, -0.3])
     stage_radius: float = doc("turntable radius", default=0.1)
     stage_height: float = doc("turntable top height above the table", default=0.06)
@@ -99,7 +106,7 @@ class CellParams:
     def __post_init__(self) -> None:
         if self.physics_hz < 30 or self.physics_hz > 2000:
             raise ValueError(f"physics_hz must be in [30, 2000], got {self.physics_hz}")
-        for name in ("camera_rate_hz", "joint_state_rate_hz", "part_pose_rate_hz", "clock_rate_hz"):
+        for name in ("camera_rate_hz", "joint_state_rate_hz", "wrench_rate_hz", "part_pose_rate_hz", "clock_rate_hz"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= self.physics_hz):
                 raise ValueError(f"{name} must be in [0, physics_hz], got {v}")
@@ -138,6 +145,10 @@ class CellParams:
             raise ValueError("jig_vacuum_pressure and jig_conform_depth must be >= 0")
         if not (self.jig_mass > 0.5 and self.jig_height > 0.025):
             raise ValueError("jig_mass must be > 0.5 kg (beads 0.45 kg) and jig_height > 25 mm")
+        if self.grasp_model not in ("constraint", "friction"):
+            raise ValueError(f"grasp_model must be 'constraint' or 'friction', got {self.grasp_model!r}")
+        if not (math.isfinite(self.finger_friction) and self.finger_friction > 0 and self.finger_spinning_friction >= 0):
+            raise ValueError("finger_friction must be > 0 and finger_spinning_friction >= 0")
         if self.part_collision not in ("hull", "pieces"):
             raise ValueError(f"part_collision must be 'hull' or 'pieces', got {self.part_collision!r}")
         if not (self.part_collision_tol > 0 and self.part_collision_margin >= 0):
