@@ -223,8 +223,13 @@ class DashboardNode(Node):
                 dets = self._dets.get(frame_id)
                 if dets is not None and abs(_seconds(dets) - stamp) > p.detection_max_age_s:
                     dets = None
-                jpeg, w, h = views.frame_jpeg(views.decode_jpeg(bytes(msg.data)), p.image_width, p.jpeg_quality,
-                                              dets, self._widths.get(frame_id))
+                data = bytes(msg.data)
+                size = None if dets else views.jpeg_size(data)
+                if size is not None and size[0] <= p.image_width:  # nothing to draw or scale: pass it on
+                    jpeg, (w, h) = data, size
+                else:
+                    jpeg, w, h = views.frame_jpeg(views.decode_jpeg(data), p.image_width, p.jpeg_quality,
+                                                  dets, self._widths.get(frame_id))
             except (ValueError, KeyError, TypeError, RuntimeError) as exc:  # RuntimeError: undecodable bytes
                 self._bad("image", exc)
                 continue

@@ -181,6 +181,32 @@ def decode_jpeg(data: bytes) -> np.ndarray:
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's start-of-frame header, without decoding it; None if ``data`` is
+    not a JPEG or has no frame header."""
+    if len(data) < 4 or data[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 9 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # markers without a length
+            i += 2
+            continue
+        seg = int.from_bytes(data[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # SOFn: P, height, width
+            h, w = int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big")
+            return (w, h) if w > 0 and h > 0 else None
+        if marker == 0xDA or seg < 2:  # scan data before any frame header: not a valid JPEG
+            return None
+        i += 2 + seg
+    return None
+
+
 def frame_jpeg(rgb: np.ndarray, width: int, quality: int, detections: dict | None = None,
                source_width: int | None = None) -> tuple[bytes, int, int]:
     """A frame scaled down to ``width`` px with the detections' boxes drawn, as JPEG; (bytes, w, h).

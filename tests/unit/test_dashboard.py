@@ -159,6 +159,13 @@ def test_frame_jpeg_scales_and_draws_detections():
     assert (w2, h2) == (320, 240) and img2[120, 110, 1] > 150 and img2[60, 30, 1] < 60
     with pytest.raises(ValueError, match="undecodable"):
         views.decode_jpeg(b"not a jpeg")
+    # a frame with nothing to draw is passed on as it came: its size read from the JPEG header
+    for quality, shape in ((80, (240, 320)), (30, (7, 13)), (95, (481, 641))):
+        ok, buf = cv2.imencode(".jpg", np.zeros((*shape, 3), np.uint8), [cv2.IMWRITE_JPEG_QUALITY, quality])
+        assert views.jpeg_size(buf.tobytes()) == (shape[1], shape[0])
+    ok, png = cv2.imencode(".png", np.zeros((4, 4, 3), np.uint8))
+    assert views.jpeg_size(png.tobytes()) is None and views.jpeg_size(b"\xff\xd8\xff") is None
+    assert views.jpeg_size(jpeg[:20]) is None  # cut off before its frame header
     cam = views.camera_view("overhead", jpeg, w, h, 3, 1.5, 4.0, 1)
     assert cam["seq"] == 3 and json.dumps(cam)
 
