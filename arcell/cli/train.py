@@ -25,6 +25,14 @@ def add_arguments(p) -> None:
     p.add_argument("--width", type=int, default=16, help="detector width multiplier")
     p.add_argument("--orientation-batch", type=int, default=None,
                    help="azimuth-classifier crops per step (default: TrainConfig's)")
+    p.add_argument("--orientation-crop", type=int, default=None,
+                   help="azimuth-crop side in px, a multiple of 16 (default: TrainConfig's)")
+    p.add_argument("--orientation-frames", type=int, default=None,
+                   help="frames the azimuth crops may come from per step (default: TrainConfig's)")
+    p.add_argument("--orientation-updates", type=int, default=None,
+                   help="azimuth-classifier optimiser steps per training step (default: TrainConfig's)")
+    p.add_argument("--no-adapt", action="store_true",
+                   help="with --minutes: keep threads, renderer and batch fixed even on a contended CPU")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto (CUDA when present)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
@@ -70,8 +78,11 @@ def run(args) -> int:
         cfg = TrainConfig(minutes=minutes, max_steps=args.steps, seed=args.seed, batch=args.batch, lr=args.lr,
                           width=args.width, sim_fresh=args.sim_fresh, sim_workers=args.sim_workers,
                           sim_fraction=args.sim_fraction, device=args.device, threads=args.threads,
-                          precision=args.precision,
-                          **({"orientation_batch": args.orientation_batch} if args.orientation_batch is not None else {}))
+                          precision=args.precision, adapt=not args.no_adapt,
+                          **{k: v for k, v in (("orientation_batch", args.orientation_batch),
+                                               ("orientation_crop", args.orientation_crop),
+                                               ("orientation_frames", args.orientation_frames),
+                                               ("orientation_updates", args.orientation_updates)) if v is not None})
     except ValueError as exc:
         print(f"arcell train: {exc}", file=sys.stderr)
         return 2

@@ -225,8 +225,21 @@ def orientation_crops(sample: dict, rng: np.random.Generator | None = None, size
 
 
 # ----------------------------------------------------------------------------- on-line simulator source
-def _sim_worker(out_q, stop, scene_kwargs: dict, seed: int, parent: int) -> None:
-    """Render scenes forever into out_q (runs in its own process so rendering overlaps training)."""
+def _take(allowance) -> bool:
+    """One frame off the shared allowance (-1: unlimited)."""
+    with allowance.get_lock():
+        if allowance.value < 0:
+            return True
+        if allowance.value > 0:
+            allowance.value -= 1
+            return True
+        return False
+
+
+def _sim_worker(out_q, stop, scene_kwargs: dict, seed: int, parent: int, allowance=None) -> None:
+    """Render scenes forever into out_q (runs in its own process so rendering overlaps training).
+
+    With ``allowance`` (a shared int) each frame takes one off it and the worker waits while it is 0."""
     from arcell.learning.synth import SceneConfig, SynthScene
 
     try:
@@ -237,6 +250,9 @@ def _sim_worker(out_q, stop, scene_kwargs: dict, seed: int, parent: int) -> None
     try:
         # A parent killed without cleanup must not leave its renderer running.
         while not stop.is_set() and os.getppid() == parent:
+            if allowance is not None and not _take(allowance):
+                stop.wait(0.05)
+                continue
             item = scene.sample()
             while not stop.is_set() and os.getppid() == parent:
                 try:
@@ -254,6 +270,10 @@ class SimSource:
 
     ``sample(rng)`` returns a random buffered frame; ``refresh()`` moves whatever the workers rendered
     into the buffer (oldest frames are replaced first). Use as a context manager.
+
+    The workers render flat out until ``throttle(n)`` is called: from then on they render only the frames
+    ``allow(k)`` grants (a trainer grants a few per step, so a contended CPU goes to training, not to
+    frames that would be overwritten unseen); ``throttle(None)`` lifts the limit.
     """
 
     def __init__(self, classes: list[str], workers: int = 1, capacity: int = 256, seed: int = 0,
@@ -263,9 +283,12 @@ class SimSource:
         ctx = mp.get_context("spawn")  # torch + fork do not mix; the worker never imports torch
         self._q = ctx.Queue(maxsize=64)
         self._stop = ctx.Event()
+        self._allowance = ctx.Value("i", -1)
+        self.per_step: int | None = None  # frames granted per training step (None: unlimited)
         kwargs = dict(scene or {})
         kwargs.setdefault("classes", tuple(c for c in self.classes))
-        self._procs = [ctx.Process(target=_sim_worker, args=(self._q, self._stop, kwargs, seed * 1000 + i, os.getpid()),
+        self._procs = [ctx.Process(target=_sim_worker, args=(self._q, self._stop, kwargs, seed * 1000 + i, os.getpid(),
+                                                             self._allowance),
                                    daemon=True) for i in range(workers)]
         for p in self._procs:
             p.start()
@@ -309,6 +332,21 @@ class SimSource:
         self.fresh += n
         del self.records[:-20000]
         return n
+
+    def throttle(self, per_step: int | None) -> None:
+        """Render only ``per_step`` frames per ``allow()`` call from now on (None: flat out again)."""
+        self.per_step = None if per_step is None else max(0, int(per_step))
+        with self._allowance.get_lock():
+            self._allowance.value = -1 if per_step is None else 0
+
+    def allow(self, n: int | None = None) -> None:
+        """Grant ``n`` (default ``per_step``) more frames while throttled; no-op when not throttled.
+        Unused grants do not pile up beyond two steps' worth."""
+        if self.per_step is None:
+            return
+        n = self.per_step if n is None else n
+        with self._allowance.get_lock():
+            self._allowance.value = min(self._allowance.value + n, 2 * max(n, 1))
 
     def _read(self) -> None:
         while not self._stop.is_set():

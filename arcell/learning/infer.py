@@ -92,8 +92,10 @@ class Detector:
             ori = None
             if ck.get("orientation") is not None:
                 # checkpoints without the key have the plain 8-way head
+                # and those without orientation_crop were trained on 128 px crops
                 ori = OrientationNet(len(classes), width=int(ck.get("orientation_width", 16)),
-                                     fine_bins=int(ck.get("orientation_fine_bins", N_AZIMUTH)))
+                                     fine_bins=int(ck.get("orientation_fine_bins", N_AZIMUTH)),
+                                     crop_size=int(ck.get("orientation_crop", CROP_SIZE)))
                 ori.load_state_dict(ck["orientation"])
         except (RuntimeError, TypeError, KeyError, ValueError) as exc:
             raise CheckpointError(f"checkpoint {path}: weights do not fit the model: {exc}") from None
@@ -138,7 +140,7 @@ class Detector:
         az_score = np.zeros(n)
         sel = np.flatnonzero(np.asarray(scores) >= orientation_min_score) if n else np.zeros(0, np.int64)
         if sel.size and self.orientation is not None:
-            crops = np.stack([crop_square(img, boxes[i], CROP_SIZE) for i in sel])
+            crops = np.stack([crop_square(img, boxes[i], self.orientation.crop_size) for i in sel])
             logits = self.orientation(to_tensor(crops).to(self.device),
                                       torch.as_tensor(np.asarray(classes)[sel], device=self.device))
             prob = self.orientation.class_probs(logits).cpu().numpy()

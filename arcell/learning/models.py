@@ -15,7 +15,7 @@ from torch import nn
 
 INPUT_SIZE = 300  # SSD300 input, §2.3.3
 STRIDE = 4  # heatmap resolution: 300 / 4 = 75
-CROP_SIZE = 128  # orientation classifier input, §2.3.3
+CROP_SIZE = 128  # orientation classifier input, §2.3.3 (checkpoints that do not name their crop size)
 N_AZIMUTH = 8  # 45 degree bins
 N_FINE = 40  # the orientation head's training bins: 9 degrees, 5 per azimuth class
 
@@ -214,9 +214,9 @@ def decode(out: dict[str, torch.Tensor], top_k: int = 50, score_threshold: float
 
 # ----------------------------------------------------------------------------- orientation (Fig 2.15)
 class OrientationNet(nn.Module):
-    """VGG-like azimuth classifier on 128x128 crops: 5x5 then 3x3 convolutions, FC layers at the end.
+    """VGG-like azimuth classifier on square crops: 5x5 then 3x3 convolutions, FC layers at the end.
 
-    forward(x : (b, 3, 128, 128), labels (b,)) -> logits (b, fine_bins); ``class_probs`` turns them into
+    forward(x : (b, 3, crop_size, crop_size), labels (b,)) -> logits (b, fine_bins); ``class_probs`` turns them into
     the probabilities of the 8 azimuth classes (class k means azimuth in [45k - 22.5, 45k + 22.5) deg).
     Class-conditional: the detected label is given as a one-hot so one net serves all objects.
 
@@ -227,11 +227,14 @@ class OrientationNet(nn.Module):
     """
 
     def __init__(self, num_classes: int, width: int = 16, n_bins: int = N_AZIMUTH, fine_bins: int = N_FINE,
-                 sigma_bins: float = 1.0):
+                 sigma_bins: float = 1.0, crop_size: int = CROP_SIZE):
         super().__init__()
         if fine_bins % n_bins or (fine_bins // n_bins) % 2 == 0:
             raise ValueError(f"fine_bins must be an odd multiple of n_bins ({n_bins}), got {fine_bins}")
+        if crop_size < 32 or crop_size % 16:
+            raise ValueError(f"crop_size must be a multiple of 16 and >= 32 (four 2x poolings), got {crop_size}")
         w = width
+        self.crop_size = crop_size
         self.num_classes = num_classes
         self.n_bins, self.fine_bins, self.sigma_bins = n_bins, fine_bins, sigma_bins
         per = fine_bins // n_bins
@@ -239,13 +242,14 @@ class OrientationNet(nn.Module):
         self.register_buffer("fine_to_class", ((torch.arange(fine_bins) + per // 2) // per) % n_bins,
                              persistent=False)
         self.features = nn.Sequential(
-            _conv(3, w, 5), nn.MaxPool2d(2),  # 64
-            _conv(w, 2 * w, 5), nn.MaxPool2d(2),  # 32
-            _conv(2 * w, 4 * w, 3), _conv(4 * w, 4 * w, 3), nn.MaxPool2d(2),  # 16
-            _conv(4 * w, 4 * w, 3), nn.MaxPool2d(2),  # 8
+            _conv(3, w, 5), nn.MaxPool2d(2),  # crop / 2 (64 at 128)
+            _conv(w, 2 * w, 5), nn.MaxPool2d(2),  # / 4
+            _conv(2 * w, 4 * w, 3), _conv(4 * w, 4 * w, 3), nn.MaxPool2d(2),  # / 8
+            _conv(4 * w, 4 * w, 3), nn.MaxPool2d(2),  # / 16
         )
+        cells = (crop_size // 16) ** 2
         self.fc = nn.Sequential(
-            nn.Linear(4 * w * 8 * 8 + num_classes, 128), nn.ReLU(inplace=True), nn.Dropout(0.2),
+            nn.Linear(4 * w * cells + num_classes, 128), nn.ReLU(inplace=True), nn.Dropout(0.2),
             nn.Linear(128, fine_bins),
         )
 

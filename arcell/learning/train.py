@@ -25,6 +25,7 @@ from arcell.learning.models import (
     gaussian_targets,
     to_tensor,
 )
+from arcell.learning.pace import Pace
 from arcell.learning.synth import CLASSES as SYNTH_CLASSES
 
 log = logging.getLogger(__name__)
@@ -43,6 +44,10 @@ class TrainConfig:
     width: int = 16
     orientation_width: int = 16
     orientation_batch: int = 24
+    orientation_crop: int = 64  # px side of the azimuth crops (objects are 27-72 px in a 320x240 frame)
+    orientation_updates: int = 4  # orientation optimiser steps per training step
+    orientation_frames: int = 0  # > 0: draw crops from up to this many frames (the batch's, then more
+    #                              buffered ones) to fill orientation_batch; 0: the batch's frames only
     sim_fresh: bool = False
     sim_workers: int = 1
     sim_fraction: float = 0.7  # share of a batch drawn from the simulator when a dataset is given too
@@ -51,13 +56,17 @@ class TrainConfig:
     precision: str = "auto"  # auto: bf16 autocast where the CPU has native bf16 (AMX / AVX512-BF16) or on CUDA
     threads: int = 0  # 0: leave torch's default
     checkpoint_every_s: float = 60.0
+    adapt: bool = True  # with a time budget: fewer threads / a throttled renderer / a smaller batch when contended
     sim_scene: tuple[tuple[str, object], ...] = ()  # SceneConfig overrides for the sim workers
 
     def __post_init__(self):
         if self.minutes <= 0 and self.max_steps <= 0:
             raise ValueError("give minutes > 0 or max_steps > 0")
-        if self.batch < 1 or self.orientation_batch < 0:
-            raise ValueError("batch must be >= 1 and orientation_batch >= 0")
+        if self.batch < 1 or self.orientation_batch < 0 or self.orientation_frames < 0 or self.orientation_updates < 1:
+            raise ValueError("batch and orientation_updates must be >= 1, orientation_batch and "
+                             "orientation_frames >= 0")
+        if self.orientation_crop < 32 or self.orientation_crop % 16:
+            raise ValueError(f"orientation_crop must be a multiple of 16 and >= 32, not {self.orientation_crop}")
         if not 0.0 <= self.sim_fraction <= 1.0:
             raise ValueError("sim_fraction must be in [0, 1]")
         if self.precision not in ("auto", "fp32", "bf16"):
@@ -85,6 +94,26 @@ def _fit_position(records: list[tuple[np.ndarray, list[str], np.ndarray]]) -> Po
 def _lr_factor(frac: float, step: int, warmup: int = 30) -> float:
     warm = min(1.0, (step + 1) / warmup)
     return warm * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+
+
+def _crop_batch(samples: list[dict], draw: Callable[[], dict], rng: np.random.Generator,
+                config: TrainConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Jittered azimuth crops of the batch's frames, and of further drawn frames (up to
+    ``orientation_frames`` in all) while there are fewer than ``orientation_batch``."""
+    cs, cl, ca = [], [], []
+    n = 0
+    frames = list(samples)
+    i = 0
+    while i < len(frames):
+        c, lab, az = orientation_crops(frames[i], rng, size=config.orientation_crop)
+        cs.append(c)
+        cl.append(lab)
+        ca.append(az)
+        n += len(c)
+        i += 1
+        if i == len(frames) and n < config.orientation_batch and len(frames) < config.orientation_frames:
+            frames.append(draw())
+    return np.concatenate(cs), np.concatenate(cl), np.concatenate(ca)
 
 
 def train(dataset: str | Path | None, out: str | Path, config: TrainConfig = TrainConfig(),
@@ -121,7 +150,8 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
     # channels_last: oneDNN's fast convolution layout on CPU (about 1.4x per step here), fine on CUDA
     fmt = torch.channels_last
     net = CenterNet(len(classes), DetectorConfig(width=config.width)).to(device, memory_format=fmt)
-    ori = OrientationNet(len(classes), width=config.orientation_width).to(device, memory_format=fmt)
+    ori = OrientationNet(len(classes), width=config.orientation_width,
+                         crop_size=config.orientation_crop).to(device, memory_format=fmt)
     amp, bf16 = autocast(device, config.precision)
     log.info("training on %s, %s", device, "bf16 autocast" if bf16 else "fp32")
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -141,6 +171,13 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
         image_size = (int(first.get("width", 0)), int(first.get("height", 0)))
     seen_fresh = 0
     ema = None
+    batch = config.batch
+    # A --steps run is a fixed computation (the same frames and batches on any machine): only a time
+    # budget adapts to the CPU it gets.
+    pace = None
+    if config.adapt and not config.max_steps:
+        pace = Pace(threads=torch.get_num_threads(), batch=config.batch, min_batch=max(1, config.batch // 2),
+                    renderer=sim is not None)
 
     def payload(final: bool) -> dict:
         records = pos_records if ds is not None else sim.records
@@ -152,26 +189,31 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
             "orientation": {k: v.detach().cpu().contiguous() for k, v in ori.state_dict().items()},
             "orientation_width": config.orientation_width,
             "orientation_fine_bins": ori.fine_bins,
+            "orientation_crop": ori.crop_size,
             "position": _fit_position(records).to_dict(),
             "position_image_size": list(size) if size else None,
             "train_config": config.to_dict(),
             "history": history[-200:] if not final else history,
             "steps": step,
             "sim_frames": seen_fresh,
+            "pace": pace.actions if pace is not None else [],
             "dataset": str(ds.json_path) if ds is not None else None,
         }
+
+    def draw():
+        from_sim = sim is not None and (ds is None or rng.random() < config.sim_fraction)
+        return sim.sample(rng) if from_sim else ds[int(rng.integers(len(ds)))]
 
     while True:
         elapsed = time.monotonic() - t0
         if (config.max_steps and step >= config.max_steps) or (not config.max_steps and elapsed >= budget):
             break
+        w_step, c_step = time.monotonic(), time.process_time()
         if sim is not None:
+            sim.allow()
             sim.refresh()
             seen_fresh = sim.fresh
-        samples = []
-        for _ in range(config.batch):
-            from_sim = sim is not None and (ds is None or rng.random() < config.sim_fraction)
-            samples.append(sim.sample(rng) if from_sim else ds[int(rng.integers(len(ds)))])
+        samples = [draw() for _ in range(batch)]
         frac = step / config.max_steps if config.max_steps else elapsed / budget
         f = _lr_factor(frac, step)
         for g in opt.param_groups:
@@ -190,32 +232,45 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
         opt.step()
-        # --- orientation step on jittered crops of the same frames
+        # --- orientation updates: the first on jittered crops of the same frames, further ones
+        # (orientation_updates > 1) on crops of other buffered frames
         o_loss = float("nan")
-        if config.orientation_batch:
-            cs, cl, ca = [], [], []
-            for s in samples:
-                c, lab, az = orientation_crops(s, rng)
-                cs.append(c)
-                cl.append(lab)
-                ca.append(az)
-            crops, clabels, cazim = np.concatenate(cs), np.concatenate(cl), np.concatenate(ca)
-            if len(crops):
-                pick = rng.permutation(len(crops))[:config.orientation_batch]
-                ori.train()
-                with amp:
-                    logits = ori(to_tensor(crops[pick]).to(device, memory_format=fmt),
-                                 torch.as_tensor(clabels[pick], device=device))
-                lo = torch.nn.functional.cross_entropy(logits.float(), ori.soft_targets(cazim[pick]).to(device))
-                opt_o.zero_grad(set_to_none=True)
-                lo.backward()
-                opt_o.step()
-                o_loss = lo.item()
+        for u in range(config.orientation_updates if config.orientation_batch else 0):
+            frames = samples if u == 0 else [draw() for _ in samples]
+            crops, clabels, cazim = _crop_batch(frames, draw, rng, config)
+            if not len(crops):
+                continue
+            pick = rng.permutation(len(crops))[:config.orientation_batch]
+            ori.train()
+            with amp:
+                logits = ori(to_tensor(crops[pick]).to(device, memory_format=fmt),
+                             torch.as_tensor(clabels[pick], device=device))
+            lo = torch.nn.functional.cross_entropy(logits.float(), ori.soft_targets(cazim[pick]).to(device))
+            opt_o.zero_grad(set_to_none=True)
+            lo.backward()
+            opt_o.step()
+            o_loss = lo.item()
         step += 1
+        acted = []
+        if pace is not None:
+            now = time.monotonic()
+            acted = pace.observe(step, now - w_step, time.process_time() - c_step, now - t0, budget)
+            for a in acted:
+                log.info("contended CPU (share %.2f, %.2f s/step): %s -> %s", a["share"], a["step_s"], a["what"],
+                         a["value"])
+                if a["what"] == "threads":
+                    torch.set_num_threads(a["value"])
+                elif a["what"] == "throttle" and sim is not None:
+                    sim.throttle(a["value"])
+                elif a["what"] == "batch":
+                    batch = a["value"]
         ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
         rec = {"step": step, "t": round(time.monotonic() - t0, 2), "loss": round(loss.item(), 4),
                "ema": round(ema, 4), "orientation_loss": round(o_loss, 4) if o_loss == o_loss else None,
-               **{k: round(v, 4) for k, v in parts.items()}, "sim_frames": seen_fresh, "lr": config.lr * f}
+               **{k: round(v, 4) for k, v in parts.items()}, "sim_frames": seen_fresh, "lr": config.lr * f,
+               "batch": batch}
+        if acted:
+            rec["pace"] = acted
         history.append(rec)
         if progress is not None:
             progress({**rec, "frac": min(1.0, frac), "budget_s": budget, "max_steps": config.max_steps})
@@ -226,18 +281,19 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
     wall = time.monotonic() - t0
     log.info("trained %d steps in %.0f s (%d fresh sim frames) -> %s", step, wall, seen_fresh, out)
     return {"checkpoint": str(out), "steps": step, "seconds": wall, "sim_frames": seen_fresh,
-            "final_loss": ema, "classes": list(classes), "device": str(device), "bf16": bf16}
+            "final_loss": ema, "classes": list(classes), "device": str(device), "bf16": bf16,
+            "pace": pace.actions if pace is not None else []}
 
 
 def save_untrained(path: str | Path, classes: list[str], width: int = 8, orientation_width: int = 8,
-                   seed: int = 0) -> Path:
+                   seed: int = 0, orientation_crop: int = TrainConfig.orientation_crop) -> Path:
     """A randomly initialised checkpoint (tests, smoke runs of the node): same format as ``train`` writes."""
     torch.manual_seed(seed)
     net = CenterNet(len(classes), DetectorConfig(width=width))
-    ori = OrientationNet(len(classes), width=orientation_width)
+    ori = OrientationNet(len(classes), width=orientation_width, crop_size=orientation_crop)
     return save_checkpoint(path, {
         "classes": list(classes), "detector_config": DetectorConfig(width=width).to_dict(),
         "detector": net.state_dict(), "orientation": ori.state_dict(), "orientation_width": orientation_width,
-        "orientation_fine_bins": ori.fine_bins,
+        "orientation_fine_bins": ori.fine_bins, "orientation_crop": ori.crop_size,
         "position": PositionRegressor().to_dict(), "position_image_size": None, "train_config": {},
         "history": [], "steps": 0, "sim_frames": 0, "dataset": None})

@@ -172,13 +172,18 @@ def test_checkpoint_errors_are_clear(tmp_path):
     save_checkpoint(tmp_path / "misfit.pt", ck)
     with pytest.raises(CheckpointError, match="do not fit"):
         Detector.load(tmp_path / "misfit.pt")
-    # a checkpoint from before the fine azimuth bins (plain 8-way head, no orientation_fine_bins) still loads
+    # a checkpoint from before the fine azimuth bins (plain 8-way head, no orientation_fine_bins) and the
+    # crop size (128 px crops, no orientation_crop) still loads
+    assert Detector.load(good).orientation.crop_size == TrainConfig().orientation_crop
     old = load_checkpoint(good)
     old.pop("format")
     old.pop("orientation_fine_bins")
+    old.pop("orientation_crop")
     old["orientation"] = M.OrientationNet(len(CLASSES), width=4, fine_bins=8).state_dict()
     save_checkpoint(tmp_path / "old.pt", old)
     assert Detector.load(tmp_path / "old.pt").orientation.fine_bins == 8
+    assert Detector.load(tmp_path / "old.pt").orientation.crop_size == M.CROP_SIZE == 128
+    assert Detector.load(tmp_path / "old.pt").detect(np.zeros((120, 160, 3), np.uint8), score_threshold=0.0)
     old["orientation_fine_bins"] = 12  # not an odd multiple of the 8 classes
     save_checkpoint(tmp_path / "odd.pt", old)
     with pytest.raises(CheckpointError, match="do not fit"):
@@ -206,8 +211,10 @@ def test_detect_rejects_bad_images(tmp_path):
 def test_tiny_training_run_is_deterministic_and_loads(fixture_set, tiny_ckpt, tmp_path):
     path, summary = tiny_ckpt
     assert summary["steps"] == 3 and summary["classes"] == CLASSES
+    assert summary["pace"] == []  # a --steps run never adapts to the CPU
     det = Detector.load(path)
     assert det.classes == CLASSES and det.orientation is not None
+    assert det.orientation.crop_size == TrainConfig().orientation_crop  # the crop size travels in the checkpoint
     assert det.position.coef  # Eq 2.4 fitted on the fixture's table positions
     dets = det.detect(np.zeros((120, 160, 3), np.uint8), score_threshold=0.0)
     for d in dets:
@@ -217,6 +224,43 @@ def test_tiny_training_run_is_deterministic_and_loads(fixture_set, tiny_ckpt, tm
                                           orientation_batch=4, device="cpu", threads=1, seed=5))
     h1, h2 = load_checkpoint(path)["history"], load_checkpoint(again)["history"]
     assert [r["loss"] for r in h1] == [r["loss"] for r in h2]
+
+
+def test_orientation_crops_fill_up_from_more_frames():
+    """orientation_frames > 0 draws further frames while the batch's give fewer crops than orientation_batch;
+    crops come at orientation_crop px."""
+    from arcell.learning.train import _crop_batch
+
+    rng = np.random.default_rng(0)
+
+    def frame(k):
+        rgb = np.full((120, 160, 3), 40 * k, np.uint8)
+        return {"rgb": rgb, "boxes": np.array([[20.0, 20.0, 60.0, 50.0]]), "labels": np.array([k % 3]),
+                "azimuth": np.array([10.0 * k])}
+
+    drawn = []
+
+    def draw():
+        drawn.append(frame(len(drawn) + 2))
+        return drawn[-1]
+
+    cfg = TrainConfig(minutes=0, max_steps=1, orientation_batch=5, orientation_frames=4, orientation_crop=48)
+    crops, labels, az = _crop_batch([frame(0), frame(1)], draw, rng, cfg)
+    assert crops.shape == (4, 48, 48, 3) and len(drawn) == 2  # 2 + 2 drawn frames: the frame limit
+    assert labels.tolist() == [0, 1, 2, 0] and az.tolist() == [0.0, 10.0, 20.0, 30.0]
+    cfg = dataclasses.replace(cfg, orientation_frames=0)
+    crops, _, _ = _crop_batch([frame(0), frame(1)], draw, rng, cfg)
+    assert crops.shape[0] == 2 and len(drawn) == 2  # the batch's frames only
+    cfg = dataclasses.replace(cfg, orientation_batch=2, orientation_frames=9)
+    assert _crop_batch([frame(0), frame(1)], draw, rng, cfg)[0].shape[0] == 2 and len(drawn) == 2  # enough
+    with pytest.raises(ValueError, match="orientation_crop"):
+        TrainConfig(orientation_crop=40)
+    with pytest.raises(ValueError):
+        TrainConfig(orientation_updates=0)
+    with pytest.raises(ValueError, match="crop_size"):
+        M.OrientationNet(2, width=4, crop_size=40)
+    ori = M.OrientationNet(2, width=4, crop_size=48).eval()
+    assert ori(torch.zeros(3, 3, 48, 48), torch.tensor([0, 1, 1])).shape == (3, ori.fine_bins)
 
 
 def test_sim_source_hands_over_frames_while_the_trainer_is_busy():
