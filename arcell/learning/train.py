@@ -117,10 +117,12 @@ def _crop_batch(samples: list[dict], draw: Callable[[], dict], rng: np.random.Ge
 
 
 def train(dataset: str | Path | None, out: str | Path, config: TrainConfig = TrainConfig(),
-          progress: Callable[[dict], None] | None = None) -> dict:
+          progress: Callable[[dict], bool | None] | None = None) -> dict:
     """Train on a COCO dataset and/or fresh simulator frames; write the checkpoint ``out``.
 
-    dataset None means simulator frames only (``sim_fresh`` implied). Returns a summary dict.
+    dataset None means simulator frames only (``sim_fresh`` implied). ``progress`` gets each step's
+    record; when it returns True the training stops there (checkpoint written, as at the end of the
+    budget). Returns a summary dict.
     """
     rng = np.random.default_rng(config.seed)
     torch.manual_seed(config.seed)
@@ -272,8 +274,10 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
         if acted:
             rec["pace"] = acted
         history.append(rec)
-        if progress is not None:
-            progress({**rec, "frac": min(1.0, frac), "budget_s": budget, "max_steps": config.max_steps})
+        if progress is not None and progress({**rec, "frac": min(1.0, frac), "budget_s": budget,
+                                              "max_steps": config.max_steps}) is True:
+            log.info("stopped by the caller after %d steps", step)
+            break
         if time.monotonic() - last_save >= config.checkpoint_every_s:
             save_checkpoint(out, payload(final=False))
             last_save = time.monotonic()

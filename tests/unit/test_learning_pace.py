@@ -113,3 +113,39 @@ def test_throttled_renderer_renders_only_what_is_granted():
             got += src.refresh(block=0.2)
         assert got >= 3
         assert src.sample(np.random.default_rng(0))["rgb"].shape == (120, 160, 3)
+
+
+def test_a_time_budgeted_training_applies_what_pace_decides(tmp_path, monkeypatch):
+    """The loop applies the decisions: a Pace that always finds the CPU contended (busy > 1) takes the
+    trainer to one thread and to min_batch; the history and the checkpoint record it. A 60 min budget
+    (so Pace is on) that the progress callback ends after 6 steps: no clock decides the outcome."""
+    import torch
+
+    from arcell.learning import train as T
+    from arcell.learning.checkpoint import load_checkpoint
+    from arcell.learning.synth import SceneConfig, write_coco
+
+    cfg = SceneConfig(width=160, height=120, min_objects=1, max_objects=2, distractors=0, classes=("PB-A", "C-A"),
+                      min_visible_px=10)
+    ds = write_coco(tmp_path / "set", 4, seed=3, config=cfg).parent
+
+    class Contended(T.Pace):
+        def __init__(self, **kw):
+            super().__init__(**{**kw, "busy": 2.0, "window": 2, "skip": 0, "min_steps": 10**6})
+
+    monkeypatch.setattr(T, "Pace", Contended)
+    threads = torch.get_num_threads()
+    try:
+        out = tmp_path / "p.pt"
+        summary = T.train(ds, out, T.TrainConfig(minutes=60, batch=4, width=4, orientation_width=4,
+                                                 orientation_batch=4, device="cpu", threads=2, seed=1),
+                          progress=lambda r: r["step"] >= 6)
+        now = torch.get_num_threads()
+    finally:
+        torch.set_num_threads(threads)
+    assert summary["steps"] == 6
+    whats = [a["what"] for a in summary["pace"]]
+    assert whats[0] == "threads" and now == 1 and "throttle" not in whats  # no renderer: a dataset run
+    hist = load_checkpoint(out)["history"]
+    assert hist[0]["batch"] == 4 and hist[-1]["batch"] == 2  # min_batch = batch // 2
+    assert [a["what"] for a in load_checkpoint(out)["pace"]] == whats
