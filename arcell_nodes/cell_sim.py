@@ -48,7 +48,8 @@ PARAMS_CLASS = CellParams
 _MAX_CATCHUP_S = 0.1  # real-time mode: never run more than this much sim time in one tick
 _RESTART_FIELDS_NOTE = "takes effect when the node restarts"
 _LIVE_FIELDS = {"real_time", "camera_rate_hz", "gt_mask_every", "joint_state_rate_hz", "wrench_rate_hz",
-                "part_pose_rate_hz", "clock_rate_hz", "view_rate_hz", "view_width", "view_jpeg_quality"}
+                "part_pose_rate_hz", "clock_rate_hz", "view_rate_hz", "view_max_rate_hz", "view_width",
+                "view_jpeg_quality"}
 _JPEG_FORMAT = "rgb8; jpeg compressed bgr8"  # image_transport's compressed format string
 
 
@@ -185,10 +186,13 @@ class CellSimNode(Node):
         return int(round((self.cell.time_s if t_s is None else t_s) * 1e9))
 
     def _view(self, cam: str, only: bool = False) -> View | None:
-        """The viewer stream's request for a frame of ``cam``: None while nobody subscribes it."""
+        """The viewer stream's request for a frame of ``cam``: None while nobody subscribes it, or (for a
+        camera frame) while the last viewer frame is younger than 1 / view_max_rate_hz."""
+        P = self.params
         if self.pub_view[cam].get_subscription_count() == 0:
             return None
-        P = self.params
+        if not only and time.monotonic() - self._last_view[cam] < 1.0 / P.view_max_rate_hz:
+            return None
         return View(P.view_width, P.view_jpeg_quality, only)
 
     def _view_tick(self) -> None:

@@ -33,6 +33,9 @@ class CellParams:
                               "while it has subscribers: a camera whose own frames come slower (a low camera_rate_hz, "
                               "a slow cell, cameras off) gets extra view-only renders at view_width; 0: the camera's "
                               "own frames only", default=2.0)
+    view_max_rate_hz: float = doc("node: most viewer-stream frames per second and camera (wall clock): a camera "
+                                  "frame gets its viewer JPEG only when one is due, so a fast cell does not encode "
+                                  "every frame for a page that shows a few", default=4.0)
     view_width: int = doc("node: width of the viewer stream's JPEG frames px (height to scale)", default=320)
     view_jpeg_quality: int = doc("node: JPEG quality of the viewer stream (1-100)", default=80)
     render_workers: bool = doc("node: render each camera in its own process mirroring the scene", default=True)
@@ -112,6 +115,9 @@ class CellParams:
                 raise ValueError(f"{name} must be in [0, physics_hz], got {v}")
         if not (math.isfinite(self.view_rate_hz) and 0.0 <= self.view_rate_hz <= 30.0):
             raise ValueError(f"view_rate_hz must be in [0, 30] Hz, got {self.view_rate_hz}")
+        if not (math.isfinite(self.view_max_rate_hz) and 0.0 < self.view_max_rate_hz <= 60.0
+                and self.view_max_rate_hz >= self.view_rate_hz):
+            raise ValueError(f"view_max_rate_hz must be in (0, 60] Hz and >= view_rate_hz, got {self.view_max_rate_hz}")
         if not (16 <= self.view_width <= 4096 and 1 <= self.view_jpeg_quality <= 100):
             raise ValueError("view_width must be in [16, 4096] px and view_jpeg_quality in [1, 100]")
         if self.renderer not in RENDERERS:
