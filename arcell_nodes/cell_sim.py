@@ -207,7 +207,8 @@ class CellSimNode(Node):
             if w.busy or now - self._last_view[cam] < 1.0 / rate:
                 continue
             view = self._view(cam, only=True)
-            if view is None:
+            if view is None:  # nobody watches: ask the graph again a period later, not every physics tick
+                self._last_view[cam] = now
                 continue
             if state is None:
                 state, specs = self.cell.kinematic_state(), self.cell.part_specs()
