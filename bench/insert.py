@@ -42,15 +42,10 @@ PART_FRICTION = 0.3  # machined metal on metal
 
 def block_mesh(bore_d: float):
     """The block, frame at its bottom centre, with a blind bore (a 128-gon, as CAD tessellates) from the top."""
-    import manifold3d as mf
-    import trimesh
+    from sim.probes import bored_plate
 
-    w, d, h = (x * 1e3 for x in BLOCK)
-    r = bore_d * 500
-    box = mf.Manifold.cube([w, d, h], center=True).translate([0, 0, h / 2])
-    bore = mf.Manifold.cylinder(BORE_DEPTH * 1e3 + 1.0, r, r, 128).translate([0, 0, h - BORE_DEPTH * 1e3])
-    m = (box - bore).to_mesh()
-    return trimesh.Trimesh(np.asarray(m.vert_properties)[:, :3] * 1e-3, np.asarray(m.tri_verts))
+    assert BLOCK[0] == BLOCK[1], "sim.probes makes square blocks"
+    return bored_plate(bore_d, size=BLOCK[0], thickness=BLOCK[2], depth=BORE_DEPTH)
 
 
 def peg_mesh():

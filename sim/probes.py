@@ -10,13 +10,16 @@ import trimesh
 PIN_D, PIN_L, PLATE_T = 0.010, 0.030, 0.010  # m
 
 
-def bored_plate(bore_d: float, size: float = 0.040, thickness: float = PLATE_T) -> trimesh.Trimesh:
-    """A size x size x thickness plate, frame at its bottom centre, with a through bore of diameter
-    ``bore_d`` (a 128-gon, as CAD tessellates). Metres."""
+def bored_plate(bore_d: float, size: float = 0.040, thickness: float = PLATE_T,
+                depth: float | None = None) -> trimesh.Trimesh:
+    """A size x size x thickness plate (or block), frame at its bottom centre, with a bore of diameter
+    ``bore_d`` (a 128-gon, as CAD tessellates) from the top: through, or blind ``depth`` deep. Metres."""
     mm = 1e3
-    box = mf.Manifold.cube([size * mm, size * mm, thickness * mm], center=True)
-    hole = mf.Manifold.cylinder(thickness * mm + 2, bore_d * mm / 2, bore_d * mm / 2, 128, center=True)
-    m = (box - hole).translate([0, 0, thickness * mm / 2]).to_mesh()
+    t, r = thickness * mm, bore_d * mm / 2
+    box = mf.Manifold.cube([size * mm, size * mm, t], center=True).translate([0, 0, t / 2])
+    z0 = -1.0 if depth is None else t - depth * mm  # a through bore starts 1 mm below the bottom
+    hole = mf.Manifold.cylinder(t + 1.0 - z0, r, r, 128).translate([0, 0, z0])
+    m = (box - hole).to_mesh()
     return trimesh.Trimesh(np.asarray(m.vert_properties)[:, :3] / mm, np.asarray(m.tri_verts))
 
 
