@@ -882,6 +882,13 @@ class Cell:
         self._reset_com(part.body, as_pose(pose) @ translation(part.com))
         self.client.resetBaseVelocity(part.body, [0, 0, 0], [0, 0, 0])
 
+    def touching(self, part_id: str) -> list[str]:
+        """The other parts in contact with the part now, sorted (the simulator's contact query: what an
+        insertion that stopped short ran into; the arms, the jig and the tray are not parts)."""
+        body = self._get(part_id).body
+        bodies = {cp[2] for cp in self.client.getContactPoints(bodyA=body)}
+        return sorted(pid for pid, part in self._parts.items() if part.body in bodies and pid != part_id)
+
     def part_velocity(self, part_id: str) -> tuple[np.ndarray, np.ndarray]:
         lin, ang = self.client.getBaseVelocity(self._get(part_id).body)
         return np.asarray(lin), np.asarray(ang)

@@ -21,7 +21,7 @@ from sim.cell import Cell
 from sim.names import CAMERAS
 
 OPS_QUERY = ("part_pose", "part_poses", "ee_pose", "home_pose", "in_hand", "jig_top", "tray_slot", "tray_slots", "grasped", "held_parts", "part_ids",
-             "plan_move", "arm_status", "camera", "sim_time", "snapshot", "watch_contacts", "peak_contact")
+             "plan_move", "arm_status", "camera", "sim_time", "snapshot", "watch_contacts", "peak_contact", "touching")
 OPS_PRIMITIVE = ("hold_in_tray", "release_from_tray", "set_base", "join", "fasten", "unfasten", "forget",
                  "set_arm_contact", "settle_grip", "unsettle_grip", "place", "place_all", "rebase", "spawn", "reset_assembly")
 OPS = OPS_QUERY + OPS_PRIMITIVE
@@ -159,6 +159,8 @@ class CommandServer:
         if op == "watch_contacts":  # start recording a part's peak contact force (a wrist F/T stand-in)
             c.watch_contacts(self._part(req))
             return {"watching": req["part"]}
+        if op == "touching":  # the parts in contact with this one (contact query)
+            return {"parts": c.touching(self._part(req))}
         if op == "peak_contact":
             return {"force_n": c.peak_contact_force(self._part(req), stop=bool(req.get("stop", False)))}
         if op == "camera":

@@ -63,6 +63,13 @@ class CellPort(Protocol):
     def home_pose(self, arm: str) -> np.ndarray: ...
     def watch_contacts(self, part_id: str) -> None: ...
     def peak_contact(self, part_id: str, stop: bool = False) -> float: ...
+    # the physics insertion path (ExecParams.insertion 'skill'): what a real cell measures and one servo command
+    def wrench(self, arm: str) -> np.ndarray: ...  # (6,) on the hand, world axes, torque about the grasp frame
+    def gripper_width(self, arm: str) -> float: ...  # measured finger opening, m
+    def servo(self, arm: str, T: np.ndarray) -> None: ...  # stream one grasp-frame target
+    def sim_time(self) -> float: ...  # the cell's clock, s
+    def touching(self, part_id: str) -> list[str]: ...  # the parts in contact with this one (contact query)
+    def grasp_model(self) -> str: ...  # 'friction' or 'constraint' (the simulator's shortcut)
 
 
 # What the simulator does in place of the robot, by kind. A step that used any of them is recorded as
@@ -105,6 +112,34 @@ class ExecParams:
     look_aside: float = 0.2  # m: before a look the assembly arm's hand moves this far outward (at home it is on
     # the overhead camera's line of sight to two tray slots)
     seed: int = 0
+    # 'join': the last part of each insertion passes through the assembly (join) and is locked to it (fasten), with
+    # the in-hand pose read from the simulator (all labelled); 'skill': friction grasp, the in-hand pose estimated
+    # from the planned grasp and the measured gripper width, insertion by arcell.cell.skills.insert on the wrist
+    # wrench, nothing joined or fastened; the cell should collide parts through convex pieces (part_collision)
+    insertion: str = "join"
+    seat_tol_mm: float = 2.0  # skill: the hand stopping further short of its planned seat is no seat
+    finger_clearance: float = 0.002  # skill: at the seat the fingertips stay this far above the mates beside the part
+    min_entry_depth: float = 0.002  # skill: a part that sits on its mates (no bore) meets them this far below the entry
+    insert_timeout_s: float = 30.0  # skill: sim seconds for one insertion
+
+    def __post_init__(self):
+        if self.insertion not in ("join", "skill"):
+            raise ValueError(f"insertion must be 'join' or 'skill', got {self.insertion!r}")
+        for name in ("seat_tol_mm", "finger_clearance", "min_entry_depth", "insert_timeout_s"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v}")
+
+
+# the Franka finger pads beside a grasped part (grasp frame): how far they reach past the part along the
+# closing axis (y) and across it (x), for the grasp's clearance above the mates at the seat
+FINGER_REACH, FINGER_HALF_WIDTH = 0.012, 0.011
+FINGERTIP_BELOW = 0.0112  # m: the fingertips reach this far past the grasp frame along its z (the finger links' box)
+MIN_GRASP_DEPTH = 0.004  # m of the part between the pads above the fingertips, at the least (3 mm missed
+# case_study_1's 5 mm plate: the pads' round ends sit inside the finger links' box)
+MIN_FINGER_GAP = 0.001  # m: fingers closer than this hold nothing (as arcell.cell.skills.InsertParams.min_width)
+FINGER_SLACK = 0.005  # m: a closed hand reads up to this much wider than the part (pads tilting on a thin edge,
+# the collision margin of the part's pieces: 42.2 mm on case_study_1's 40 mm plate)
 
 
 @dataclass
@@ -116,6 +151,7 @@ class ExecState:
     slot: int = 0
     arm_hold: bool = False  # the jig cannot hold this posture: the camera arm holds the assembly
     arm_hold_part: str | None = None
+    frame_truth: bool = False  # skill: the product frame was read from the simulator (after a teleport)
 
 
 class Locate(Protocol):
@@ -143,6 +179,9 @@ class Executor:
         self.rng = np.random.default_rng(params.seed)
         self.state = ExecState()
         self._pick_failed = False  # the last _pick_and_place gave up on the pick (unseen, or grasps failed)
+        self._grasp_d = params.grasp_depth  # skill: the grasp depth planned for the step's seat
+        self._grasp_axis = 0  # skill: the fingers close across the footprint's narrower (0) or wider (1) extent
+        self._T_ee_part: np.ndarray | None = None  # skill: the in-hand pose estimated at the last grasp
 
     # ------------------------------------------------------------------ helpers
     def set_product(self, product: Product, mesh_files: dict[str, str]) -> None:
@@ -150,7 +189,13 @@ class Executor:
         self.product = product
         self.mesh_files = mesh_files
 
+    @property
+    def _skill(self) -> bool:
+        return self.p.insertion == "skill"
+
     def _refresh_product_frame(self) -> None:
+        """The product frame from the base part's pose in the simulator (a truth read: the caller labels it)."""
+        self.state.frame_truth = True
         base = self.state.members[0]
         self.state.T_world_product = self.port.part_pose(base) @ np.linalg.inv(self.product.part(base).pose)
 
@@ -196,8 +241,11 @@ class Executor:
         self.port.wait(self.p.settle_s)
         self.state = ExecState(members=[base_id], rotation=R, fixed=fixed, slot=self.state.slot)
         self.port.primitive("set_base", part=base_id)
-        self._refresh_product_frame()
-        self._shortcut(rec, "pose_truth")
+        if self._skill:  # the frame the base was put down in (the plan), not the simulator's pose of it
+            self.state.T_world_product = T_wp
+        else:
+            self._refresh_product_frame()
+            self._shortcut(rec, "pose_truth")
         rec.success = base_id in held and not self._pick_failed  # a part not picked stays a failed step
         if base_id not in held:
             rec.note += "; the jig did not take the base part"
@@ -231,6 +279,12 @@ class Executor:
         if not g0.feasible:
             rec.note = g0.reason
             return False
+        if self._skill:
+            depth, why = self._grasp_depth(part_id, target)
+            if depth is None:
+                rec.note = why
+                return False
+            self._grasp_d = depth
         for attempt in range(2):
             grasped = self._pick(part_id, R_world, rec)
             if grasped or rec.detected is False:  # unseen: no second presentation, no pick at a nominal pose
@@ -274,7 +328,9 @@ class Executor:
             return False
         # grasp from the believed pose; the fingers centre the part as they close
         verts = self.product.part(part_id).mesh.vertices
-        g = asm.top_grasp(verts @ T_guess[:3, :3].T + T_guess[:3, 3], depth=self.p.grasp_depth)
+        v = verts @ T_guess[:3, :3].T + T_guess[:3, 3]
+        g = self._top_grasp(v, self._grasp_d, self._grasp_axis) if self._skill else asm.top_grasp(
+            v, depth=self.p.grasp_depth)
         pre = asm.translation([0, 0, self.p.approach]) @ g.T_world_ee
         self.port.gripper(arm, False)
         self.port.move(arm, pre, linear=False, speed=self.p.free_speed)
@@ -283,7 +339,12 @@ class Executor:
             self.port.move(arm, pre, linear=False, speed=self.p.free_speed)
             self.port.move(arm, g.T_world_ee, linear=True, speed=self.p.free_speed / 4)
         grasped = self.port.gripper(arm, True)
-        if grasped == part_id:
+        if self._skill:  # held or not by the measured finger opening; the in-hand pose is the planned grasp's
+            grasped = part_id if self._grasp_measured(g, rec) else None
+            self._T_ee_part = np.linalg.inv(g.T_world_ee) @ T_guess
+            if grasped and self.port.grasp_model() != "friction":
+                self._shortcut(rec, "grasp_constraint")
+        elif grasped == part_id:
             self._shortcut(rec, "grasp_constraint")
         if grasped != part_id:
             self.port.gripper(arm, False)
@@ -324,6 +385,8 @@ class Executor:
     def _insert(self, part_id: str, target: np.ndarray, rec: StepRecord, join: bool) -> bool | str:
         """Bring the grasped part to ``target`` and fasten it. True, or "jig_let_go" when the jig lost the
         assembly under the push (nothing fastened, the part removed: the caller re-fixes and retries)."""
+        if self._skill:
+            return self._insert_by_skill(part_id, target, rec) if join else self._place_by_arm(part_id, target, rec)
         arm = self.p.assembly_arm
         pre = self._pre
         ok = True
@@ -377,6 +440,179 @@ class Executor:
         if join:
             self.port.primitive("set_arm_contact", arm=arm, enabled=True)
         rec.success = bool(ok)
+        return True
+
+    # ------------------------------------------------------------------ the physics insertion path ('skill')
+    def _member_poses(self) -> dict[str, np.ndarray]:
+        """The assembly's parts where the executor believes they are: in the skill path, where the plan put
+        them in the product frame (no simulator read) unless that frame came from the simulator anyway."""
+        if self._skill and not self.state.frame_truth:
+            return {m: self.state.T_world_product @ self.product.part(m).pose for m in self.state.members}
+        return self.port.part_poses(self.state.members)
+
+    def _mates_top(self, normals: np.ndarray, offsets: np.ndarray) -> float | None:
+        """The highest point (world z) of the assembly's parts, as believed (_member_poses), inside the vertical
+        prism {xy: normals (k, 2) @ xy + offsets (k,) <= 0} (unit normals), or None when none reaches into it.
+        The meshes are cut by the prism's sides, so a face crossing it counts where it has no vertex."""
+        import trimesh
+
+        best = None
+        for m, T in self._member_poses().items():
+            mesh = self.product.part(m).mesh.copy()
+            mesh.apply_transform(T)
+            for n, off in zip(normals, offsets):
+                if not len(mesh.faces):
+                    break
+                n3 = np.array([n[0], n[1], 0.0])
+                mesh = trimesh.intersections.slice_mesh_plane(mesh, -n3, -off * n3)
+            if mesh is not None and len(mesh.faces):
+                top = float(mesh.vertices[:, 2].max())
+                best = top if best is None else max(best, top)
+        return best
+
+    def _top_grasp(self, v: np.ndarray, depth: float, axis: int) -> asm.Grasp:
+        """asm.top_grasp of world vertices (n, 3), closing across the narrower (axis 0) or, turned a quarter
+        about its z, the wider (axis 1) extent of the footprint."""
+        g = asm.top_grasp(v, depth=depth)
+        if axis == 0:
+            return g
+        T = g.T_world_ee @ asm.rot_z(np.pi / 2)
+        width = float(np.ptp((v - T[:3, 3]) @ T[:3, 1]))
+        return asm.Grasp(T, width, width <= asm.GRIPPER_MAX_OPENING,
+                         "" if width <= asm.GRIPPER_MAX_OPENING else f"part is {width * 1000:.0f} mm wide")
+
+    def _grasp_depth(self, part_id: str, target: np.ndarray) -> tuple[float | None, str]:
+        """Plan the grasp for the seat: across the narrower extent of the part, else the wider one within the
+        stroke, as deep (m below the part's top) as lets the fingertips stay ``finger_clearance`` above the
+        mates beside them at the seat (no join lets them pass through). Sets the closing axis; returns the
+        depth, or None and why when no grasp keeps MIN_GRASP_DEPTH of the part between the fingers."""
+        why = ""
+        for axis in (0, 1):
+            depth, why = self._grasp_depth_on(part_id, target, axis)
+            if depth is not None:
+                self._grasp_axis = axis
+                return depth, ""
+        return None, why
+
+    def _grasp_depth_on(self, part_id: str, target: np.ndarray, axis: int) -> tuple[float | None, str]:
+        v = self.product.part(part_id).mesh.vertices @ target[:3, :3].T + target[:3, 3]
+        g = self._top_grasp(v, self.p.grasp_depth, axis)
+        if not g.feasible:
+            return None, g.reason
+        top = float(v[:, 2].max())
+        # the grasp frame (the pads' middle) on the part's widest section (a bolt's head): the pads close on it
+        across = (v - g.T_world_ee[:3, 3]) @ g.T_world_ee[:3, 1]
+        widest = float(v[np.abs(across) >= g.width / 2 - 0.0005, 2].min())
+        depth = min(self.p.grasp_depth, max(top - widest, MIN_GRASP_DEPTH))
+        # the fingers' prisms at the seat: from 1 mm inside the part's width to FINGER_REACH past it, each side
+        c, gx, gy = g.T_world_ee[:3, 3], g.T_world_ee[:2, 0], g.T_world_ee[:2, 1]
+        tops = []
+        for side in (1.0, -1.0):
+            y = side * gy
+            normals = np.array([-y, y, gx, -gx])
+            offsets = np.array([y @ c[:2] + g.width / 2 - 0.001, -(y @ c[:2]) - g.width / 2 - FINGER_REACH,
+                                -(gx @ c[:2]) - FINGER_HALF_WIDTH, gx @ c[:2] - FINGER_HALF_WIDTH])
+            top_here = self._mates_top(normals, offsets)
+            if top_here is not None:
+                tops.append(top_here)
+        if not tops:
+            return depth, ""
+        # the fingertips (FINGERTIP_BELOW past the grasp frame) above the mates beside them, with MIN_GRASP_DEPTH
+        # of the part still between the pads: the frame may rise above the part's top (depth < 0)
+        mates_top = max(tops)
+        lowest_tip = mates_top + self.p.finger_clearance
+        if lowest_tip > top - MIN_GRASP_DEPTH:
+            return None, (f"no collision-free grasp: at the seat {part_id} stands {(top - mates_top) * 1000:.1f} mm "
+                          f"above the mates beside the fingers, which need "
+                          f"{(MIN_GRASP_DEPTH + self.p.finger_clearance) * 1000:.1f} mm")
+        return min(depth, top - lowest_tip - FINGERTIP_BELOW), ""
+
+    def _grasp_measured(self, g: asm.Grasp, rec: StepRecord) -> bool:
+        """The fingers closed on something no wider than the planned grasp (the measured opening)."""
+        width = float(self.port.gripper_width(self.p.assembly_arm))
+        if MIN_FINGER_GAP <= width <= g.width + FINGER_SLACK:
+            return True
+        rec.note = (rec.note + "; " if rec.note else "") + (
+            f"the fingers closed to {width * 1000:.1f} mm for a {g.width * 1000:.1f} mm grasp")
+        return False
+
+    def _entry(self, part_id: str, target: np.ndarray) -> tuple[float, float]:
+        """(depth, z of the planned entry) of the insertion along world -z: the entry is where the part's tip
+        meets the highest mate under its footprint (parts of the assembly within 1 mm of its outline seen from
+        above), ``depth`` above the tip's seat; a part that sits on its mates gets min_entry_depth."""
+        from scipy.spatial import ConvexHull
+
+        v = self.product.part(part_id).mesh.vertices @ target[:3, :3].T + target[:3, 3]
+        tip = float(v[:, 2].min())
+        depth = 0.0
+        if self.state.members:
+            eq = ConvexHull(v[:, :2]).equations  # unit outward normals: offsets - 1 mm grow the outline by 1 mm
+            top = self._mates_top(eq[:, :2], eq[:, 2] - 0.001)
+            if top is not None:
+                depth = top - tip
+        depth = max(depth, self.p.min_entry_depth)
+        return depth, tip + depth
+
+    def _place_by_arm(self, part_id: str, target: np.ndarray, rec: StepRecord) -> bool:
+        """A base part onto the jig: down to its target with the estimated in-hand pose, and let go."""
+        arm = self.p.assembly_arm
+        self.port.primitive("release_from_tray", part=part_id)
+        self.port.move(arm, self._pre, linear=True, speed=self.p.free_speed / 2)
+        Th = asm.hand_target(target, self._T_ee_part)
+        above = asm.translation([0, 0, self.p.approach])
+        self.port.move(arm, above @ Th, linear=False, speed=self.p.free_speed)
+        ok = self.port.move(arm, Th, linear=True, speed=self.p.insert_speed)
+        self.port.wait(self.p.settle_s)
+        self.port.gripper(arm, False)
+        self.port.move(arm, above @ Th, linear=True, speed=self.p.free_speed / 2)
+        rec.success = bool(ok)
+        return True
+
+    def _insert_by_skill(self, part_id: str, target: np.ndarray, rec: StepRecord) -> bool:
+        """The held part into its seat by the compliant skill (arcell.cell.skills.insert) on the wrist wrench:
+        no join, no fastening. Seated when the skill says so and the hand (its forward kinematics) stopped no
+        more than seat_tol_mm short of its planned seat; otherwise the step failed: the record names the parts
+        the inserted one touched (what blocked it) and the part is taken back out and set aside."""
+        from arcell.cell.skills import InsertParams, insert
+
+        arm = self.p.assembly_arm
+        self.port.primitive("release_from_tray", part=part_id)
+        self.port.move(arm, self._pre, linear=True, speed=self.p.free_speed / 2)
+        Th = asm.hand_target(target, self._T_ee_part)
+        depth, entry_z = self._entry(part_id, target)
+        tip_offset = float(Th[2, 3] - (entry_z - depth))  # the tip below the grasp frame
+        above = asm.translation([0, 0, self.p.approach]) @ Th
+        self.port.move(arm, above, linear=False, speed=self.p.free_speed)
+        # straight down to 5 mm above the entry, then the skill's guarded approach
+        self.port.move(arm, asm.translation([0, 0, depth + 0.005]) @ Th, linear=True, speed=self.p.insert_speed)
+        watch = PortArm(self.port, arm, part_id)
+        res = insert(watch, np.array([Th[0, 3], Th[1, 3], entry_z]), np.array([0.0, 0.0, -1.0]), tip_offset,
+                     InsertParams(depth=depth, timeout=self.p.insert_timeout_s))
+        short = float(self.port.ee_pose(arm)[2, 3] - Th[2, 3])  # m the hand stopped above its seat
+        rec.insertion, rec.seated_depth_mm = res.outcome, round(res.depth * 1000, 2)
+        rec.note = (rec.note + "; " if rec.note else "") + f"insertion {res.outcome}: {res.reason}"
+        if not res.success or short > self.p.seat_tol_mm / 1000:
+            members = set(self.state.members)
+            rec.blocked_by = sorted(watch.touched & members)
+            rec.note += f"; the hand stopped {short * 1000:.1f} mm above its seat"
+            if rec.blocked_by:
+                rec.note += f"; blocked by {', '.join(rec.blocked_by)} (touched)"
+            # back out with the part and set it aside: it is not in the assembly
+            self.port.move(arm, above, linear=True, speed=self.p.free_speed / 2)
+            self.port.gripper(arm, False)
+            self.port.primitive("forget", part=part_id)
+            self.port.remove(part_id)
+            rec.note += "; taken back out and set aside"
+            rec.success = False
+            return True
+        self.port.gripper(arm, False)
+        self.port.move(arm, above, linear=True, speed=self.p.free_speed / 2)
+        self.port.wait(self.p.settle_s)
+        # scoring (contact query): the part rests in contact with its mates
+        rec.touching = sorted(set(self.port.touching(part_id)) & set(self.state.members))
+        rec.success = bool(rec.touching)
+        if not rec.touching:
+            rec.note += "; after release it touches none of its mates"
         return True
 
     def _scripted_place(self, part_id: str, target: np.ndarray, rec: StepRecord, why: str,
@@ -457,7 +693,7 @@ class Executor:
         def over_bed(v: np.ndarray) -> np.ndarray:
             return v[np.linalg.norm(v[:, :2] - top[:2, 3], axis=1) < radius]
 
-        now = self.port.part_poses(self.state.members)
+        now = self._member_poses()
         low = float(top[2, 3])
         for m in self.state.members:
             v = over_bed(self.product.part(m).mesh.vertices @ now[m][:3, :3].T + now[m][:3, 3])
@@ -536,8 +772,9 @@ class Executor:
                 if self.state.rotation is None or not np.allclose(R, self.state.rotation, atol=1e-6):
                     self._refix(fixing_step, rec)
         if not placed:
-            self._refresh_product_frame()
-            self._shortcut(rec, "pose_truth")  # the target comes from the base's simulated pose
+            if not self._skill or self.state.frame_truth:
+                self._refresh_product_frame()
+                self._shortcut(rec, "pose_truth")  # the target comes from the base's simulated pose
             target = asm.part_target(self.product, part_id, self.state.T_world_product)
             d_world = self.state.T_world_product[:3, :3] @ asm.direction_vector(direction)
             if part.deformable == "ring":
@@ -575,6 +812,15 @@ class Executor:
             rec.frame = self.frame(f"step_{index:02d}_{part_id}")
         return rec
 
+    def scripted_step(self, index: int, part_id: str, why: str) -> StepRecord:
+        """Put the part at its place in the assembly by the scripted primitive (spawned there, fastened:
+        labelled 'placed'), e.g. to set up a state the arms are not asked to build."""
+        rec = StepRecord(index=index, part=part_id, direction="-z", arm=self.p.assembly_arm)
+        target = asm.part_target(self.product, part_id, self.state.T_world_product)
+        self._scripted_place(part_id, target, rec, why)
+        self.state.members.append(part_id)
+        return rec
+
     def _peak_contact(self, part_id: str) -> float | None:
         """The step's peak contact force on the part (watched since it was presented), or None. The watch
         ends here: the cell samples a watched part's contacts every physics step."""
@@ -602,6 +848,37 @@ class Executor:
     def final_errors(self) -> dict[str, tuple[float, float]]:
         """Pose error of every assembled part, measured at the end (parts may move later)."""
         return {m: self.part_error(m) for m in self.state.members}
+
+
+class PortArm:
+    """arcell.cell.skills.ForceArm over a CellPort's arm; also collects the parts ``watched`` touches meanwhile
+    (the contact query every ``every`` ticks: what an insertion ran into)."""
+
+    def __init__(self, port: CellPort, arm: str, watched: str | None = None, every: int = 5):
+        self.port, self.arm, self.watched, self.every = port, arm, watched, every
+        self.touched: set[str] = set()
+        self._n = 0
+
+    def ee_pose(self) -> np.ndarray:
+        return self.port.ee_pose(self.arm)
+
+    def wrench_world(self) -> np.ndarray:
+        return np.asarray(self.port.wrench(self.arm), dtype=float)
+
+    def gripper_width(self) -> float:
+        return float(self.port.gripper_width(self.arm))
+
+    def servo(self, T_world_ee: np.ndarray) -> None:
+        self.port.servo(self.arm, T_world_ee)
+
+    def wait(self, seconds: float) -> None:
+        self.port.wait(seconds)
+        self._n += 1
+        if self.watched is not None and self._n % self.every == 0:
+            self.touched.update(self.port.touching(self.watched))
+
+    def now(self) -> float:
+        return float(self.port.sim_time())
 
 
 class DirectPort:
@@ -687,3 +964,23 @@ class DirectPort:
 
     def peak_contact(self, part_id, stop=False):
         return float(self._cmd("peak_contact", part=part_id, stop=bool(stop))["force_n"])
+
+    def wrench(self, arm):
+        from arcell.cell.skills import CellArm
+
+        return CellArm(self.cell, arm).wrench_world()
+
+    def gripper_width(self, arm):
+        return self.cell.gripper_width(arm)
+
+    def servo(self, arm, T):
+        self.cell.servo_ee(arm, T)
+
+    def sim_time(self):
+        return float(self.cell.time_s)
+
+    def touching(self, part_id):
+        return list(self._cmd("touching", part=part_id)["parts"])
+
+    def grasp_model(self):
+        return str(self.cell.params.grasp_model)

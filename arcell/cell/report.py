@@ -18,7 +18,7 @@ REPORT_VERSION = 1
 MM_DIGITS, DEG_DIGITS, S_DIGITS = 2, 2, 1
 _STEP_DIGITS = {"position_error_mm": MM_DIGITS, "angle_error_deg": DEG_DIGITS, "step_position_error_mm": MM_DIGITS,
                 "step_angle_error_deg": DEG_DIGITS, "detection_error_mm": MM_DIGITS, "duration_s": S_DIGITS,
-                "peak_contact_force_n": 2}
+                "peak_contact_force_n": 2, "seated_depth_mm": MM_DIGITS}
 
 
 def rnd(v, digits: int):
@@ -53,6 +53,13 @@ class StepRecord:
     method: str = "arm"  # 'arm': every motion of the step by the arms under physics; 'scripted': see shortcuts
     shortcuts: list[str] = field(default_factory=list)  # what the simulator did instead of the robot in this step
     peak_contact_force_n: float | None = None  # largest contact force on the part from parts / jig (not the fingers)
+    # the physics insertion path (ExecParams.insertion 'skill'): the compliant skill's outcome (arcell.cell.skills:
+    # 'seated', 'jammed', 'not_found', ...), the depth it measured below the planned entry, the parts the inserted
+    # one touched while it failed (the contact query: what blocked it), and its mates it rests on after release
+    insertion: str | None = None
+    seated_depth_mm: float | None = None
+    blocked_by: list[str] = field(default_factory=list)
+    touching: list[str] = field(default_factory=list)
 
 
 @dataclass
