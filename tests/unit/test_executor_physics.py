@@ -79,14 +79,21 @@ def test_grasp_keeps_the_fingertips_above_the_mates_at_the_seat():
     assert depth is None and "no collision-free grasp" in why
 
 
-def _jam(seed: int, tmp_path):
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """The collision pieces, cut once for every seed (cutting case_study_1's block, bolt and plate cold costs
+    more than the run)."""
+    return tmp_path_factory.mktemp("collision")
+
+
+def _jam(seed: int, tmp_path, cache):
     """case_study_1 in-process, physics path: p5 on the jig by the arm, the bolt p1 put in by the scripted
     primitive (the set-up: the part that closes the path), then the plate p3 by the arm and the skill."""
     from sim.cell import Cell
     from sim.params import CellParams
 
     product, meshes = _export("case_study_1", tmp_path / "p")
-    cell = Cell(CellParams(grasp_model="friction", part_collision="pieces", collision_cache=str(tmp_path / "cache"),
+    cell = Cell(CellParams(grasp_model="friction", part_collision="pieces", collision_cache=str(cache),
                            real_time=False, renderer="tiny"))
     try:
         ex = Executor(DirectPort(cell), product, meshes, ExecParams(insertion="skill", seed=seed))
@@ -112,12 +119,12 @@ def _check_jam(base, bolt, plate, left):
     assert not any(k.startswith(("join", "fasten", "in_hand_truth", "grasp_constraint")) for k in plate.shortcuts)
 
 
-def test_wrong_order_jams_on_contact_and_names_the_blocking_part(tmp_path):
-    _check_jam(*_jam(0, tmp_path))
+def test_wrong_order_jams_on_contact_and_names_the_blocking_part(tmp_path, cache):
+    _check_jam(*_jam(0, tmp_path, cache))
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2, 3, 4])
-def test_wrong_order_jams_in_every_seed(seed, tmp_path):
+def test_wrong_order_jams_in_every_seed(seed, tmp_path, cache):
     """With the default-suite seed 0: 5 of 5 seeds (tray presentation yaw and offset change with the seed)."""
-    _check_jam(*_jam(seed, tmp_path))
+    _check_jam(*_jam(seed, tmp_path, cache))
