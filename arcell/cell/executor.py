@@ -725,6 +725,7 @@ class Executor:
         # lift the sub-assembly clear of the jig and hold it there
         now = self.port.part_poses(members)
         self.port.primitive("place_all", poses={m: park @ now[m] for m in members}, grip=self._hold_part())
+        self.state.frame_truth = True  # teleported: where the plan put them is not where they are
         T_wp = asm.mount_pose(self.product, R, [part_id], self.port.jig_top())
         target = asm.part_target(self.product, part_id, T_wp)
         if not self._pick_and_place(part_id, target, rec, join=False):
