@@ -117,7 +117,7 @@ class ExecParams:
     # from the planned grasp and the measured gripper width, insertion by arcell.cell.skills.insert on the wrist
     # wrench, nothing joined or fastened; the cell should collide parts through convex pieces (part_collision)
     insertion: str = "join"
-    seat_tol_mm: float = 2.0  # skill: the hand stopping further short of its planned seat is no seat
+    seat_tol_mm: float = 2.0  # skill: the hand stopping further from its planned seat (short of it or past it) is no seat
     finger_clearance: float = 0.002  # skill: at the seat the fingertips stay this far above the mates beside the part
     min_entry_depth: float = 0.002  # skill: a part that sits on its mates (no bore) meets them this far below the entry
     insert_timeout_s: float = 30.0  # skill: sim seconds for one insertion
@@ -570,8 +570,8 @@ class Executor:
 
     def _insert_by_skill(self, part_id: str, target: np.ndarray, rec: StepRecord) -> bool:
         """The held part into its seat by the compliant skill (arcell.cell.skills.insert) on the wrist wrench:
-        no join, no fastening. Seated when the skill says so and the hand (its forward kinematics) stopped no
-        more than seat_tol_mm short of its planned seat; otherwise the step failed: the record names the parts
+        no join, no fastening. Seated when the skill says so and the hand (its forward kinematics) stopped within
+        seat_tol_mm of its planned seat (past it: the part slipped in the fingers); otherwise the step failed: the record names the parts
         the inserted one touched (what blocked it) and the part is taken back out and set aside."""
         from arcell.cell.skills import InsertParams, insert
 
@@ -591,10 +591,11 @@ class Executor:
         short = float(self.port.ee_pose(arm)[2, 3] - Th[2, 3])  # m the hand stopped above its seat
         rec.insertion, rec.seated_depth_mm = res.outcome, round(res.depth * 1000, 2)
         rec.note = (rec.note + "; " if rec.note else "") + f"insertion {res.outcome}: {res.reason}"
-        if not res.success or short > self.p.seat_tol_mm / 1000:
+        if not res.success or abs(short) > self.p.seat_tol_mm / 1000:
             members = set(self.state.members)
             rec.blocked_by = sorted(watch.touched & members)
-            rec.note += f"; the hand stopped {short * 1000:.1f} mm above its seat"
+            rec.note += (f"; the hand stopped {short * 1000:.1f} mm above its seat" if short >= 0 else
+                         f"; the hand went {-short * 1000:.1f} mm past its seat: the part slipped in the fingers")
             if rec.blocked_by:
                 rec.note += f"; blocked by {', '.join(rec.blocked_by)} (touched)"
             # back out with the part and set it aside: it is not in the assembly
