@@ -592,8 +592,8 @@ class Executor:
         rec.insertion, rec.seated_depth_mm = res.outcome, round(res.depth * 1000, 2)
         rec.note = (rec.note + "; " if rec.note else "") + f"insertion {res.outcome}: {res.reason}"
         if not res.success or abs(short) > self.p.seat_tol_mm / 1000:
-            members = set(self.state.members)
-            rec.blocked_by = sorted(watch.touched & members)
+            if short >= 0:  # it stopped short of its seat: what it touched blocked it (past it: a slip)
+                rec.blocked_by = sorted(watch.touched & set(self.state.members))
             rec.note += (f"; the hand stopped {short * 1000:.1f} mm above its seat" if short >= 0 else
                          f"; the hand went {-short * 1000:.1f} mm past its seat: the part slipped in the fingers")
             if rec.blocked_by:
