@@ -2,8 +2,8 @@
 
 `arcell bench faults [--nodes a,b] [--trials 5] [--json FILE] [--standby]`
 The graph of params/supervisor.yaml comes up under the supervisor (as `arcell up` runs it). For each
-node, ``--trials`` times (each timed as a first fault: the restart backoff does not grow from
-trial to trial): SIGKILL, then seconds until the new instance serves: it answers
+node, ``--trials`` times (each timed as the first fault after a healthy run, which the supervisor
+restarts without delay): SIGKILL, then seconds until the new instance serves: it answers
 ``/<node>/list_parameters`` (its executor serves requests) and every topic it alone publishes
 delivers a message to a fresh subscription (measured here, from the kill, with our own rclpy
 participant; not the supervisor's readiness). The median is reported.
@@ -36,6 +36,7 @@ TICK_TOPIC = "/bench_faults/tick"
 TICK_HZ = 50.0
 PING_RESEND_S = 0.2  # a request sent before the new server matched is lost: ask again
 TOPIC_SEEN_S = 3.0  # how long a node's topics are watched, before the kills, to find the ones it publishes
+STABLE_S = 0.25  # a node up this long counts as healthy here: less than the pause after each recovery
 IGNORED_TOPICS = {"/rosout", "/parameter_events", "/diagnostics", TICK_TOPIC}
 
 
@@ -275,9 +276,11 @@ def main(argv: list[str]) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="arcell_bench_faults_"))
     bag = tmp / "bag"
     specs = with_recorder_state(specs_from_config(cfg, only or None), tmp / "run")
-    # every kill is timed as a first fault: a restart budget for all trials and no backoff growth
-    # (back-to-back kills would otherwise wait 0.5, 1, 2, 4, 8 s; stable_after_s restores it in a real run)
-    specs = [replace(s, restart=dataclasses.replace(s.restart, max_restarts=args.trials + 1, backoff_factor=1.0),
+    # every kill is timed as the first fault after a healthy run (which the supervisor restarts at once):
+    # the trials are seconds apart, not stable_after_s (30 s), so that is shortened to STABLE_S here, with
+    # a restart budget for all trials and no backoff growth should a kill still come early
+    specs = [replace(s, restart=dataclasses.replace(s.restart, max_restarts=args.trials + 1, backoff_factor=1.0,
+                                                    stable_after_s=STABLE_S),
                      **({"params_file": str(_recorder_params(tmp, bag, args.standby))} if s.name == "recorder" else {}))
              for s in specs]
     names = [s.name for s in specs]  # a standby recorder is killed as the recorder, when it writes

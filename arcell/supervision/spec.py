@@ -30,7 +30,8 @@ DEFAULT_CONFIG = PARAMS_DIR / "supervisor.yaml"
 
 @dataclass(frozen=True)
 class RestartPolicy:
-    """Bounded restarts with exponential backoff; a node up ``stable_after_s`` gets its budget back."""
+    """Bounded restarts with exponential backoff; a node up ``stable_after_s`` gets its budget back,
+    and its next restart has no delay (``delay`` applies after a short run: a crash loop)."""
 
     max_restarts: int = 3
     backoff_initial_s: float = 0.5
@@ -141,10 +142,12 @@ class SupervisorParams:
     ready_timeout_s: float = doc("seconds a starting node may take to become ready", default=60.0)
     grace_s: float = doc("seconds after SIGINT before SIGTERM (then SIGKILL) at shutdown", default=5.0)
     max_restarts: int = doc("restarts of a crashed node before the supervisor gives up", default=3)
-    backoff_initial_s: float = doc("delay before the first restart", default=0.5)
+    backoff_initial_s: float = doc("delay before the first restart after a short run (a node up "
+                                   "stable_after_s restarts at once)", default=0.5)
     backoff_factor: float = doc("delay multiplier per further restart", default=2.0)
     backoff_max_s: float = doc("upper bound of the restart delay", default=10.0)
-    stable_after_s: float = doc("a node up this long gets its restart budget back", default=30.0)
+    stable_after_s: float = doc("a node up this long gets its restart budget back and restarts "
+                                "without delay", default=30.0)
     start_retries: int = doc("retries of a node that fails its very first start", default=0)
     ping: bool = doc("ready only once the node answers ~/list_parameters", default=True)
     liveness_timeout_s: float = doc("restart a ready node that answers no ping this long (0: off; "

@@ -1,5 +1,8 @@
 """Run node processes: start in order until each is ready, watch, restart with backoff, stop in reverse.
 
+A node that fails after running ready for ``stable_after_s`` is restarted at once; backoff (growing
+per restart) applies to the restarts that follow a short run, i.e. to a crash loop.
+
 ROS-free: readiness conditions that need the ROS graph are delegated to a ``GraphProbe`` (the rclpy
 one lives in ``arcell_nodes.supervisor``). One monitor thread drives every node's state machine::
 
@@ -68,6 +71,7 @@ class _Node:
     proc: subprocess.Popen | None = None
     starts: int = 0
     restarts: int = 0  # in the current budget window
+    immediate: bool = False  # the window's first restart had no delay (it followed a healthy run)
     total_restarts: int = 0
     start_failures: int = 0
     spawned_mono: float = 0.0
@@ -485,6 +489,11 @@ class Supervisor:
                 log.info("%s could not start: %s", name, full)  # the StartError carries it to the user
                 self._set(n, FAILED)
             return
+        # a node that ran healthy for stable_after_s comes back at once: backoff is for crash loops
+        healthy = n.state == READY and now - n.ready_mono >= policy.stable_after_s
+        if healthy:
+            n.restarts = 0
+        n.immediate = healthy or (n.immediate and n.restarts > 0)  # this budget window began at once
         self.events.add(ev.CRASH, name, returncode=rc, reason=reason)
         log.warning("%s %s", name, reason)
         if not n.recovering:
@@ -500,7 +509,7 @@ class Supervisor:
             return
         n.restarts += 1
         n.total_restarts += 1
-        delay = policy.delay(n.restarts)
+        delay = 0.0 if healthy else policy.delay(n.restarts - (1 if n.immediate else 0))
         self.events.add(ev.RESTART, name, delay_s=delay, restart=n.restarts, reason=reason)
         self._launch(n, delay, BACKOFF)
 

@@ -126,6 +126,20 @@ def test_restart_budget_returns_after_a_stable_run(tmp_path):
     assert len(sup.events.of(ev.RECOVERED)) >= 2
 
 
+def test_a_node_killed_after_a_healthy_run_restarts_at_once_and_a_crash_loop_still_backs_off(tmp_path):
+    out = tmp_path / "stopped.txt"
+    policy = RestartPolicy(max_restarts=3, backoff_initial_s=0.2, backoff_factor=2.0, backoff_max_s=1.0,
+                           stable_after_s=0.3)
+    with Supervisor([spec("a", SERVE, ("a", str(out)), restart=policy)], tmp_path / "run") as sup:
+        time.sleep(0.5)  # ready longer than stable_after_s: healthy
+        sup.kill("a", signal.SIGKILL, cause="test")
+        assert sup.wait_ready("a", 15)
+        sup.kill("a", signal.SIGKILL, cause="test")  # at once: a short run
+        assert sup.wait_ready("a", 15)
+    delays = [e.detail["delay_s"] for e in sup.events.of(ev.RESTART)]
+    assert delays == [0.0, 0.2]  # the second fault came right after the first recovery: the loop backs off
+
+
 def test_node_exiting_at_start_is_named_and_the_started_ones_are_stopped(tmp_path):
     out = tmp_path / "stopped.txt"
     bad = "import sys; print(\"ValueError: parameter 'rate_hz' must be a number, got 'fast'\"); sys.exit(1)"
