@@ -10,11 +10,16 @@ before it is accepted (a missing, corrupt or other-classes checkpoint is rejecte
 last good model stays); a newer file at the same path is reloaded the same way. Frames with a wrong
 encoding or size, or before any model is loaded, are skipped with a warning and counted. The detection
 rate and counts go to /diagnostics once a second.
+
+The node serves at once: torch and the start-up checkpoint load in a background thread (frames that come
+meanwhile are skipped and counted as ``loading``), so a restarted detector answers within its process
+start rather than after torch's import.
 """
 
 from __future__ import annotations
 
 import sys
+import threading
 import time
 from collections import Counter, deque
 from pathlib import Path
@@ -29,7 +34,7 @@ from std_msgs.msg import String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from arcell.learning.checkpoint import CheckpointError
-from arcell.learning.infer import Detector, DetectorParams, detections_payload, load_detector
+from arcell.learning.serving import DetectorParams, detections_payload
 from arcell_msgs_py import detections, names
 from arcell_msgs_py.diagnostics import ERROR, OK, WARN, Status, diagnostics_to_msg
 from arcell_msgs_py.images import COLOUR_ENCODINGS, rgb_from_msg
@@ -43,6 +48,13 @@ ACCEPTED_ENCODINGS = COLOUR_ENCODINGS
 _QOS_IMAGES = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE)
 
 
+def load_detector(path: str, device: str, expected_classes: list[str] | None):
+    """arcell.learning.infer.load_detector, imported on first use (it brings torch, ~2 s)."""
+    from arcell.learning.infer import load_detector as load
+
+    return load(path, device=device, expected_classes=expected_classes)
+
+
 def _mtime(path: str) -> float | None:
     try:
         return Path(path).stat().st_mtime
@@ -53,24 +65,27 @@ def _mtime(path: str) -> float | None:
 class DetectorNode(Node):
     def __init__(self):
         super().__init__(names.DETECTOR)
-        self._pending: tuple[str, Detector] | None = None
+        self._pending: tuple[str, object] | None = None  # (path, model) accepted, to install
         self.add_on_set_parameters_callback(self._check_checkpoint)
         self.binding = ParamBinding(self, DetectorParams, on_change=self._on_params)
         p = self.binding.params
-        if p.threads > 0:
-            import torch
-
-            torch.set_num_threads(p.threads)
         self.counts: Counter[str] = Counter()
         self._stamps: deque[float] = deque(maxlen=200)
         self._ms: deque[float] = deque(maxlen=100)
         self._last_detect = 0.0
-        self.detector: Detector | None = None
+        self.detector = None  # arcell.learning.infer.Detector or a TrayDetector, once loaded
         self._loaded_path = ""
         self._loaded_mtime: float | None = None
         self._model_error = ""
         self._failed: tuple[str, float | None] | None = None
-        self._load(p.checkpoint)
+        self._loader: threading.Thread | None = None
+        self._threads_set = False
+        if p.checkpoint and _mtime(p.checkpoint) is not None:
+            self._model_error = f"loading {p.checkpoint}"
+            self._loader = threading.Thread(target=self._load_at_start, args=(p.checkpoint,),
+                                            name="detector-load", daemon=True)
+        else:
+            self._load(p.checkpoint)  # no file: says so at once, no torch needed
         self._det_pub = self.create_publisher(String, names.DETECTIONS, names.QOS_SENSOR)
         self._marker_pub = self.create_publisher(MarkerArray, names.DETECTION_MARKERS, 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, names.SIM_DIAGNOSTICS, 10)
@@ -78,34 +93,52 @@ class DetectorNode(Node):
         self._sub = self.create_subscription(Image, names.image_topic(p.camera), self._on_image, _QOS_IMAGES)
         self.create_timer(1.0, self._publish_diagnostics)
         self._watch = self.create_timer(p.watch_period_s, self._watch_file)
+        if self._loader is not None:
+            self._loader.start()
         self.get_logger().info(f"detecting on {names.image_topic(p.camera)} with "
-                               f"{self._loaded_path or 'no model yet'}")
+                               f"{self._loaded_path or self._model_error or 'no model yet'}")
 
     # --- model loading ---
-    def _try_load(self, path: str) -> Detector:
-        p = self.binding.params
-        return load_detector(path, device=p.device, expected_classes=p.classes)
+    @property
+    def loading(self) -> bool:
+        """The start-up model is still being loaded in the background."""
+        return self._loader is not None and self._loader.is_alive()
 
-    def _load(self, path: str) -> bool:
+    def _load_at_start(self, path: str) -> None:
+        self._load(path, current_only=True)
+
+    def _try_load(self, path: str, classes: list[str] | None):
+        p = self.binding.params
+        if p.threads > 0 and not self._threads_set:
+            import torch
+
+            torch.set_num_threads(p.threads)
+            self._threads_set = True
+        return load_detector(path, device=p.device, expected_classes=classes)
+
+    def _load(self, path: str, current_only: bool = False) -> bool:
+        """Load and install ``path``; ``current_only``: not if the parameter was set to another one meanwhile."""
         if not path:
             self._model_error = "no checkpoint configured"
             return False
         try:
-            det = self._try_load(path)
+            det = self._try_load(path, self.binding.params.classes)
         except (CheckpointError, OSError, RuntimeError) as exc:
             self._model_error = str(exc)
             self._failed = (path, _mtime(path))  # not retried until the file changes
             kept = f"; keeping {self._loaded_path}" if self.detector is not None else ""
             self.get_logger().error(f"checkpoint rejected: {exc}{kept}")
             return False
+        if current_only and self.binding.params.checkpoint != path:
+            return False
         self._install(path, det)
         return True
 
-    def _install(self, path: str, det: Detector) -> None:
-        self.detector = det
+    def _install(self, path: str, det) -> None:
         self._loaded_path = path
         self._loaded_mtime = _mtime(path)
         self._model_error = ""
+        self.detector = det  # last: the image callback (another thread at start-up) sees a whole model
         self.get_logger().info(f"loaded {path}: classes {det.classes}")
 
     def _check_checkpoint(self, parameters) -> SetParametersResult:
@@ -122,7 +155,7 @@ class DetectorNode(Node):
         expected = str(new.get("expected_classes", self.binding.params.expected_classes) or "")
         classes = [c.strip() for c in expected.split(",") if c.strip()] or None
         try:
-            det = load_detector(path, device=self.binding.params.device, expected_classes=classes)
+            det = self._try_load(path, classes)
         except (CheckpointError, OSError, RuntimeError) as exc:
             self.counts["rejected_checkpoints"] += 1
             self._model_error = f"rejected {path}: {exc}"
@@ -143,6 +176,8 @@ class DetectorNode(Node):
 
     def _watch_file(self) -> None:
         """Reload when the checkpoint file appears or is rewritten (e.g. by a training run)."""
+        if self.loading:
+            return
         path = self.binding.params.checkpoint
         m = _mtime(path)
         if m is None or (path == self._loaded_path and m == self._loaded_mtime) or self._failed == (path, m):
@@ -166,6 +201,10 @@ class DetectorNode(Node):
         except ValueError as exc:
             self.counts["wrong_encoding" if "encoding" in str(exc) else "bad_images"] += 1
             self.get_logger().warning(f"skipping image: {exc}", throttle_duration_sec=5.0)
+            return
+        if self.detector is None and self.loading:
+            self.counts["loading"] += 1
+            self.get_logger().warning(f"skipping image: {self._model_error}", throttle_duration_sec=5.0)
             return
         if self.detector is None:
             self.counts["no_model"] += 1
@@ -230,7 +269,9 @@ class DetectorNode(Node):
         recent = [t for t in self._stamps if now - t <= 5.0]
         rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) >= 2 and recent[-1] > recent[0] else 0.0
         skipped = c["wrong_encoding"] + c["bad_images"] + c["no_model"] + c["errors"]
-        if self.detector is None:
+        if self.detector is None and self.loading:
+            level, message = WARN, self._model_error
+        elif self.detector is None:
             level, message = ERROR, f"no model: {self._model_error}"
         else:
             level = WARN if skipped or self._model_error else OK

@@ -8,8 +8,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import torch
-
 FORMAT = "arcell.detector/1"
 
 
@@ -19,6 +17,8 @@ class CheckpointError(ValueError):
 
 def save_checkpoint(path: str | Path, payload: dict) -> Path:
     """Write atomically (temp file + rename) so a reader never sees half a checkpoint."""
+    import torch  # here, not at import: the detector node imports CheckpointError before it loads torch
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
@@ -32,6 +32,8 @@ def load_checkpoint(path: str | Path, expected_classes: list[str] | None = None)
     path = Path(path)
     if not str(path) or not path.is_file():
         raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
+    import torch
+
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many kinds for a truncated or foreign file
