@@ -3,6 +3,8 @@
 Every new assembly plan on names.ASSEMBLY_PLAN is planned at once (Algorithm 1, arcell.fixing).
 Bad input (unknown parts, empty sequence, a plan for another product, a payload that does not
 parse) is logged; the node keeps its last good fixing plan on names.FIXING_PLAN and keeps serving.
+Each fixing plan is kept on disk (``plan_cache_dir``) under its assembly plan: a restarted node that
+gets the same (latched) assembly plan again publishes the kept plan at once instead of planning.
 """
 
 from __future__ import annotations
@@ -14,9 +16,15 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from arcell.fixing.planner import FixingError, FixingPlan
-from arcell.fixing.service import JigPlanner, JigPlannerParams, request_from_assembly_plan
+from arcell.fixing.service import (
+    JigPlanner,
+    JigPlannerParams,
+    load_fixing,
+    request_from_assembly_plan,
+    save_fixing,
+)
 from arcell_msgs_py import names, schemas
-from arcell_msgs_py.fixing import plan_to_msg
+from arcell_msgs_py.fixing import FIXING_PLAN, plan_to_data
 from arcell_msgs_py.params import ParamBinding
 from arcell_nodes._main import run_node
 
@@ -63,12 +71,27 @@ class JigPlannerNode(Node):
         try:
             req = request_from_assembly_plan(self.assembly)
             plan = self.core.plan_request(req)
-            msg = plan_to_msg(plan, source={"assembly_plan": {"product": req.product, "order": list(req.sequence)}})
+            data = plan_to_data(plan, source={"assembly_plan": {"product": req.product, "order": list(req.sequence)}})
         except (FixingError, schemas.SchemaError) as exc:
             return False, f"cannot plan fixing: {exc}{kept}"
         except Exception as exc:  # a bug must not take the node down; say so loudly
             self.get_logger().error(f"jig planner failed: {type(exc).__name__}: {exc}")
             return False, f"jig planner failed: {type(exc).__name__}: {exc}{kept}"
+        self._pub.publish(schemas.to_msg(FIXING_PLAN, data))
+        self.fixing = plan
+        save_fixing(self.core.params, self.assembly, data)
+        return True, summary(plan)
+
+    def serve_cached(self) -> tuple[bool, str]:
+        """Publish the kept fixing plan of the last assembly plan, if there is one. (served, message)."""
+        data = load_fixing(self.core.params, self.assembly) if self.assembly is not None else None
+        if data is None:
+            return False, "no kept fixing plan"
+        try:
+            plan = FixingPlan.from_dict(data)
+            msg = schemas.to_msg(FIXING_PLAN, data)
+        except (schemas.SchemaError, FixingError, KeyError, TypeError, ValueError) as exc:
+            return False, f"kept fixing plan unusable ({type(exc).__name__}: {exc})"
         self._pub.publish(msg)
         self.fixing = plan
         return True, summary(plan)
@@ -78,6 +101,11 @@ class JigPlannerNode(Node):
             self.assembly, self.assembly_error = assembly_plan_data(msg), ""
         except schemas.SchemaError as exc:
             self.assembly, self.assembly_error = None, f"bad assembly plan message: {exc}"
+        if self.assembly is not None:  # planned before (by this node or the one before a restart)?
+            ok, text = self.serve_cached()
+            if ok:
+                self.get_logger().info(f"kept fixing plan published: {text}")
+                return
         ok, text = self.replan()
         if ok:
             self.get_logger().info(f"fixing plan published: {text}")

@@ -6,12 +6,15 @@ sequence planner's extraction (arcell.planning); they are computed once per prod
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from arcell.cache import key_of, read_json, write_json
 from arcell.fixing.planner import (
     FixingError,
     FixingPlan,
@@ -36,6 +39,8 @@ class JigPlannerParams:
     natural_up: str = doc("product axis that is up as the product is modelled (Table 4.2 keeps it up); 'none': CoG picks both signs", default="+z")
     follow_plan_directions: bool = doc("serve the assembly direction the sequence planner chose for each step", default=True)
     cog_tolerance: float = doc("m: CoG heights closer than this tie (earlier candidate wins)", default=1e-6)
+    plan_cache_dir: str = doc("folder of the fixing plan of each assembly plan seen: a restarted node serves it "
+                              "at once for the same assembly plan (empty: no cache)", default="runs/plan_cache")
 
     def __post_init__(self) -> None:
         if self.natural_up != "none" and self.natural_up not in DIRECTIONS:
@@ -283,3 +288,31 @@ def rank_by_fixing(product, sequences, planner: JigPlanner | None = None) -> lis
         scored.append((fixing_events(plan)["total"], k, seq))
     scored.sort(key=lambda x: (x[0], x[1]))
     return [(seq, n) for n, _, seq in scored]
+
+
+# ---------------------------------------------------------------------------------------------
+# the fixing plan cache: a restarted jig planner serves the plan of an assembly plan it already planned
+
+
+def cache_file(params: JigPlannerParams, assembly: Mapping) -> Path | None:
+    """Where the fixing plan of ``assembly`` (an arcell.assembly_plan/1 payload) under ``params`` is kept;
+    None without a cache. The key is the whole payload and the planning parameters, so a replanned
+    product (a new payload) or another parameter is planned afresh."""
+    if not params.plan_cache_dir:
+        return None
+    planning = {k: v for k, v in dataclasses.asdict(params).items() if k != "plan_cache_dir"}
+    return Path(params.plan_cache_dir) / f"fixing-{key_of(dict(assembly), planning)}.json"
+
+
+def save_fixing(params: JigPlannerParams, assembly: Mapping, data: dict) -> Path | None:
+    """Keep ``data`` (an arcell.fixing_plan/1 payload) as the fixing plan of ``assembly``."""
+    f = cache_file(params, assembly)
+    return None if f is None else write_json(f, {"fixing_plan": data})
+
+
+def load_fixing(params: JigPlannerParams, assembly: Mapping) -> dict | None:
+    """The cached arcell.fixing_plan/1 payload of ``assembly``, or None."""
+    f = cache_file(params, assembly)
+    doc = read_json(f) if f is not None else None
+    data = (doc or {}).get("fixing_plan")
+    return data if isinstance(data, dict) else None

@@ -28,7 +28,7 @@ def test_jig_planner_node(ros_node, tmp_path):
     from arcell_msgs_py.plan import plan_to_msg
 
     proc = start_node("jig_planner", tmp_path, REPO / "params" / "jig_planner.yaml",
-                      params={"product": "motor_plate_bolts"})
+                      params={"product": "motor_plate_bolts", "plan_cache_dir": str(tmp_path / "cache")})
     try:
         got = []
         ros_node.create_subscription(String, names.FIXING_PLAN, lambda m: got.append(plan_from_msg(m)),
@@ -78,6 +78,33 @@ def test_jig_planner_node(ros_node, tmp_path):
         assert stop(proc) == 0, (tmp_path / "jig_planner.log").read_text()
     finally:
         stop(proc)  # after a failure above: only stop it, so the failure is what the test reports
+
+
+def test_a_restarted_jig_planner_serves_the_kept_fixing_plan_of_the_same_assembly_plan(ros_node, tmp_path):
+    from std_msgs.msg import String
+
+    from arcell_msgs_py import names
+    from arcell_msgs_py.fixing import plan_from_msg
+    from arcell_msgs_py.plan import plan_to_msg
+
+    params = {"product": "motor_plate_bolts", "plan_cache_dir": str(tmp_path / "cache")}
+    got = []
+    ros_node.create_subscription(String, names.FIXING_PLAN, lambda m: got.append(plan_from_msg(m)), names.QOS_LATCHED)
+    pub = ros_node.create_publisher(String, names.ASSEMBLY_PLAN, names.QOS_LATCHED)
+    pub.publish(plan_to_msg(_assembly_plan(["plate", "bolts", "motor"], ["-z", "-z", "+z"])))  # latched
+    logs = []
+    for run in ("first", "restarted"):
+        proc = start_node("jig_planner", tmp_path / run, REPO / "params" / "jig_planner.yaml", params=params)
+        try:
+            n = len(got)
+            assert wait_for(lambda n=n: len(got) > n, 60.0, ros_node), f"{run}: no fixing plan"
+        finally:
+            stop(proc)
+        logs.append((tmp_path / run / "jig_planner.log").read_text())
+    assert got[0].to_dict() == got[-1].to_dict()
+    assert [(s.direction, s.bottom_part) for s in got[-1].steps] == [("+z", "plate"), ("-z", "motor")]
+    assert "kept fixing plan published" not in logs[0] and "fixing plan published" in logs[0]
+    assert "kept fixing plan published" in logs[1], logs[1]
 
 
 def test_jig_planner_rejects_bad_params(tmp_path):
