@@ -16,8 +16,11 @@ Planning runs in a worker thread (arcell.planning.worker) on a multi-threaded ex
 it plans, parameters and services answer; ``~/plan`` or ``~/replan`` during a plan answers
 success=False with "planning ..., N % done"; a new ``product`` cancels the running plan and
 plans the new one. SIGINT/SIGTERM cancel the plan and stop the node at once. The last good plan
-of each product is cached on disk (``plan_cache_dir``): a restarted node publishes it at start
-and replans in the background.
+of each product is cached on disk (``plan_cache_dir``, with its parts' positions for the markers): a
+restarted node publishes it and its markers as it starts, before it has even imported the planner
+(trimesh, pymoo: 1-2 s), which it loads in a background thread; meanwhile ``~/status`` and the
+parameters answer at once ("loading the planner"), and ``~/plan`` / ``~/replan`` wait for the load
+before they plan (their answer comes after a plan anyway). Then it replans in the background.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import sys
 import threading
 import time
 
+import numpy as np
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
@@ -33,8 +37,8 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from arcell.planning.planner import SequencePlanner, SequencePlannerParams, summarise
-from arcell.planning.worker import PlanJob, PlanWorker, load_plan, save_plan
+from arcell.planning.params import SequencePlannerParams
+from arcell.planning.worker import PlanJob, PlanWorker, load_cached, save_plan
 from arcell_msgs_py import names
 from arcell_msgs_py.params import ParamBinding
 from arcell_msgs_py.plan import plan_markers, plan_to_msg
@@ -48,8 +52,11 @@ class SequencePlannerNode(Node):
     def __init__(self):
         super().__init__(names.SEQUENCE_PLANNER)
         self.binding = ParamBinding(self, SequencePlannerParams, on_change=self._on_params)
-        self.core = SequencePlanner(self.binding.params)
-        self.worker = PlanWorker(self.core)
+        self.core = None  # arcell.planning.planner.SequencePlanner, once the loader has built it
+        self.worker: PlanWorker | None = None
+        self._loaded: tuple | BaseException | None = None  # the loader thread's result, installed by _on_tick
+        self._load_error = ""
+        self._started = time.monotonic()
         self._pub = self.create_publisher(String, names.ASSEMBLY_PLAN, names.QOS_LATCHED)
         self._markers = self.create_publisher(MarkerArray, names.PLAN_MARKERS, names.QOS_LATCHED)
         # Reentrant: a service waiting for its plan does not keep the other callbacks waiting.
@@ -60,27 +67,72 @@ class SequencePlannerNode(Node):
         self._finish_lock = threading.Lock()
         self._pending: tuple[bool, str] | None = None  # (warm_start, reason) to start once idle
         self._watch = None
-        self._set_watch(self.binding.params.watch_period_s)
         self.create_timer(0.1, self._on_tick)
-        self._serve_cached()
-        if self.binding.params.plan_on_start:
-            self._pending = (self.core.data is not None, "start")
+        self._cached = self._serve_cached()
+        threading.Thread(target=self._load_planner, args=(self.binding.params, self._cached is not None),
+                         name="planner-load", daemon=True).start()
 
-    def _serve_cached(self) -> None:
+    # --- start-up: the cached plan at once, the planner in the background ---
+    def _serve_cached(self) -> tuple[str, dict, bool] | None:
+        """Publish the cached plan of ``product`` and its markers from disk; (product, plan, markers
+        published) or None."""
         p = self.binding.params
-        data = load_plan(p.plan_cache_dir, p.product)
+        data, positions = load_cached(p.plan_cache_dir, p.product)
         if data is None:
-            return
-        try:
-            from arcell.products import load_product
+            return None
+        if positions is not None:
+            self._publish(data, {k: np.asarray(v, dtype=float) for k, v in positions.items()})
+        else:  # a cache from before positions were kept: the markers follow once the product is loaded
+            self._pub.publish(plan_to_msg(data))
+        self.get_logger().info(f"serving the cached plan of {p.product!r}: {len(data['order'])} parts")
+        return p.product, data, positions is not None
 
-            product = load_product(p.product)
-        except Exception as exc:  # the product is gone or broken: the plan would be served for nothing
-            self.get_logger().warning(f"cached plan of {p.product!r} not served: {exc}")
+    def _load_planner(self, params: SequencePlannerParams, with_product: bool) -> None:
+        """In a thread: import and build the planner (and load the cached plan's product)."""
+        try:
+            from arcell.planning.planner import SequencePlanner
+
+            core = SequencePlanner(params)
+            product = None
+            if with_product:
+                from arcell.products import load_product
+
+                try:
+                    product = load_product(params.product)
+                except Exception as exc:  # the product is gone or broken: the cached plan is not adopted
+                    product = exc
+            self._loaded = (core, product)
+        except BaseException as exc:  # handed to the executor, which logs it
+            self._loaded = exc
+
+    def _install(self, loaded) -> None:
+        """On the executor: take over the loader's planner, adopt the cached plan, plan if asked to."""
+        if isinstance(loaded, BaseException):
+            self._load_error = f"{type(loaded).__name__}: {loaded}"
+            self.get_logger().error(f"the planner could not be loaded: {self._load_error}")
             return
-        self.core.adopt(data, product)
-        self._publish(data)
-        self.get_logger().info(f"serving the cached plan: {summarise(data)}")
+        core, product = loaded
+        if core.params != self.binding.params:  # parameters set while it loaded
+            core.set_params(self.binding.params)
+        if self._cached is not None and self._cached[0] == core.params.product:
+            if isinstance(product, BaseException):
+                self.get_logger().warning(f"cached plan of {core.params.product!r} not kept: {product}")
+            elif product is not None:
+                core.adopt(self._cached[1], product)
+                if not self._cached[2]:  # its markers wanted the product's positions
+                    self._publish(core.data, core.positions())
+                from arcell.planning.planner import summarise
+
+                self.get_logger().info(f"planner loaded, serving the cached plan: {summarise(core.data)}")
+        self.core, self.worker = core, PlanWorker(core)
+        self._set_watch(core.params.watch_period_s)
+        if self._pending is None and core.params.plan_on_start:
+            self._pending = (core.data is not None, "start")
+
+    def _loading(self) -> str:
+        if self._load_error:
+            return f"the planner could not be loaded ({self._load_error})"
+        return f"loading the planner ({time.monotonic() - self._started:.1f} s so far)"
 
     def _set_watch(self, period: float) -> None:
         if self._watch is not None:
@@ -90,6 +142,10 @@ class SequencePlannerNode(Node):
             self._watch = self.create_timer(period, self._on_watch)
 
     def _on_params(self, params: SequencePlannerParams) -> None:
+        if self.core is None:  # the loader's planner takes these when it is installed
+            if self._cached is not None and params.product != self._cached[0]:
+                self._pending = (False, "product changed")
+            return
         old = self.core.params
         self.core.set_params(params)
         if params.watch_period_s != old.watch_period_s:
@@ -100,9 +156,9 @@ class SequencePlannerNode(Node):
             self._pending = (True, "product changed")
 
     # --- plans ---
-    def _publish(self, data: dict) -> None:
+    def _publish(self, data: dict, positions: dict | None = None) -> None:
         self._pub.publish(plan_to_msg(data))
-        self._markers.publish(plan_markers(data, self.core.positions()))
+        self._markers.publish(plan_markers(data, self.core.positions() if positions is None else positions))
 
     def _finish(self, job: PlanJob) -> None:
         """Publish and cache a finished job's plan, once (from whichever callback sees it first)."""
@@ -111,8 +167,9 @@ class SequencePlannerNode(Node):
                 return
             job.published = True
         if job.ok:
-            self._publish(self.core.data)
-            save_plan(self.core.params.plan_cache_dir, job.spec, self.core.data)
+            positions = self.core.positions()
+            self._publish(self.core.data, positions)
+            save_plan(self.core.params.plan_cache_dir, job.spec, self.core.data, positions)
             self.get_logger().info(f"plan published: {job.text}")
         elif job.cancelled:
             self.get_logger().info(job.text)
@@ -126,6 +183,12 @@ class SequencePlannerNode(Node):
         return job
 
     def _on_tick(self) -> None:
+        if self.core is None:
+            loaded = self._loaded  # written once by the loader thread
+            if loaded is not None:
+                self._loaded = None
+                self._install(loaded)
+            return
         last = self.worker.last
         if last is not None and not last.published:
             self._finish(last)
@@ -140,6 +203,12 @@ class SequencePlannerNode(Node):
             self._start(True, "product changed on disk")
 
     def _plan_and_wait(self, warm_start: bool, reason: str) -> tuple[bool, str]:
+        while self.core is None and not self._load_error:  # the executor's other threads install it
+            if not self.context.ok():
+                return False, "shutting down"
+            time.sleep(0.05)
+        if self.core is None:
+            return False, self._loading()
         job = self._start(warm_start, reason)
         if job is None:
             return False, f"busy: {self.worker.status()}; call again when it is done"
@@ -154,18 +223,26 @@ class SequencePlannerNode(Node):
         return response
 
     def _on_replan(self, request, response):
-        response.success, response.message = self._plan_and_wait(self.core.data is not None, "~/replan")
+        warm = self.core is not None and self.core.data is not None
+        response.success, response.message = self._plan_and_wait(warm, "~/replan")
         return response
 
     def _on_status(self, request, response):
         """success: a plan is being served; message: what the worker does and the plan served."""
+        if self.core is None:
+            response.success = self._cached is not None
+            served = f"the cached plan of {self._cached[0]!r}" if self._cached else "no plan yet"
+            response.message = f"{self._loading()}; serving {served}"
+            return response
+        from arcell.planning.planner import summarise
+
         served = summarise(self.core.data) if self.core.data is not None else "no plan yet"
         response.success = self.core.data is not None
         response.message = f"{self.worker.status()}; serving {served}"
         return response
 
     def destroy_node(self):
-        if self.worker.cancel():
+        if self.worker is not None and self.worker.cancel():
             t0 = time.monotonic()
             stopped = self.worker.join(STOP_WAIT_S)
             self.get_logger().info(f"plan cancelled at shutdown ({'stopped' if stopped else 'still in a step'} "

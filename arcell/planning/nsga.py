@@ -30,7 +30,6 @@ from pymoo.optimize import minimize
 from pymoo.util.nds.non_dominated_sorting import NonDominatedSorting
 
 from arcell.frames import DIRECTIONS
-from arcell.params import doc
 from arcell.planning.ga import (
     OPERATOR_RATES,
     SequenceProblem,
@@ -40,53 +39,9 @@ from arcell.planning.ga import (
     initial_population,
     vary,
 )
+from arcell.planning.params import ENGINES, OBJECTIVES, GAParams  # noqa: F401 (re-exported: their old home)
 
 log = logging.getLogger(__name__)
-
-OBJECTIVES = ("nsga2", "A", "B", "C")
-ENGINES = ("fast", "pymoo")
-
-
-@dataclass(frozen=True)
-class GAParams:
-    """Genetic-algorithm parameters (Table 3.1)."""
-
-    generations: int = doc("generation updates per run (Table 3.1: 100)", default=100)
-    iterations: int = doc("independent runs pooled into the result (Table 3.1: 10)", default=10)
-    pop_size: int = doc("chromosomes per generation; 0 = the number of parts (Table 3.1)", default=0)
-    init: str = doc("initialisation: 'rearrange' (§3.5.1) or 'random'", default="rearrange")
-    objective: str = doc("'nsga2' over (A, C), or one of 'A', 'B', 'C' for the single-objective GA",
-                         default="nsga2")
-    crossover_rate: float = doc("share of matings by crossover (§3.5.2: 0.2)", default=0.2)
-    mutation_rate: float = doc("share of matings by mutation (0.1)", default=0.1)
-    cut_and_paste_rate: float = doc("share of matings by cut-and-paste (0.35)", default=0.35)
-    break_and_join_rate: float = doc("share of matings by break-and-join (0.35)", default=0.35)
-    seed: int = doc("random seed: the same seed and product give the same plan", default=0)
-    engine: str = doc("'fast' (lean NSGA-II loop) or 'pymoo' (pymoo's NSGA2 / GA with the same operators)",
-                      default="fast")
-
-    def __post_init__(self):
-        if self.engine not in ENGINES:
-            raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
-        if self.generations < 1 or self.iterations < 1:
-            raise ValueError("generations and iterations must be >= 1")
-        if self.pop_size < 0:
-            raise ValueError("pop_size must be >= 0 (0 = number of parts)")
-        if self.init not in ("rearrange", "random"):
-            raise ValueError(f"init must be 'rearrange' or 'random', got {self.init!r}")
-        if self.objective not in OBJECTIVES:
-            raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
-        rates = self.rates
-        if min(rates.values()) < 0 or sum(rates.values()) <= 0:
-            raise ValueError("operator rates must be >= 0 and not all zero")
-        if self.seed < 0:
-            raise ValueError("seed must be >= 0")
-
-    @property
-    def rates(self) -> dict[str, float]:
-        return {"crossover": self.crossover_rate, "mutation": self.mutation_rate,
-                "cut_and_paste": self.cut_and_paste_rate, "break_and_join": self.break_and_join_rate}
-
 
 assert set(GAParams().rates) == set(OPERATOR_RATES)
 

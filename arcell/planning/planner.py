@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from arcell.params import doc
 from arcell.planning.explain import explain_infeasible
 from arcell.planning.ga import SequenceProblem
 from arcell.planning.nsga import GAParams, PlanResult, Solution, optimise
+from arcell.planning.params import SequencePlannerParams
 from arcell.planning.relations import RelationCache, Relations, Tolerances, extract_relations
 from arcell.products.model import Product
 
@@ -118,64 +118,6 @@ def solutions_from_dict(data: dict) -> list[Solution]:
 
 # ---------------------------------------------------------------------------------------------
 # the sequence planner service core (what the ROS node wraps)
-
-
-@dataclass(frozen=True)
-class SequencePlannerParams:
-    """Parameters of the sequence_planner node."""
-
-    product: str = doc("built-in product name or product folder path to plan", default="belt_drive")
-    generations: int = doc("generation updates per run (Table 3.1: 100)", default=100)
-    iterations: int = doc("independent runs pooled into the result (Table 3.1: 10)", default=10)
-    pop_size: int = doc("chromosomes per generation; 0 = the number of parts", default=0)
-    init: str = doc("initialisation: 'rearrange' (§3.5.1) or 'random'", default="rearrange")
-    objective: str = doc("'nsga2' over (A, C), or 'A', 'B', 'C' for the single-objective GA", default="nsga2")
-    seed: int = doc("random seed: the same seed and product give the same plan", default=0)
-    engine: str = doc("'fast' NSGA-II loop or 'pymoo'", default="fast")
-    replan_generations: int = doc("generations per run of a warm-started replan (the previous Pareto set seeds it)",
-                                  default=20)
-    replan_iterations: int = doc("independent runs of a warm-started replan (each starts from the previous Pareto set)",
-                                 default=3)
-    max_overlap_frac: float = doc("an assembled-pose overlap that is not a fit is refused beyond this share of the "
-                                  "smaller part (below: CAD noise, forgiven)", default=0.05)
-    max_fit_overlap_frac: float = doc("an interference fit (press/thread/snap: a thin shell round an axis) is "
-                                      "accepted up to this share of the smaller part", default=0.35)
-    max_repair_volume_pct: float = doc("mesh repair on load is refused when closing holes would change a part's "
-                                       "volume by more than this (%)", default=1.0)
-    plan_on_start: bool = doc("plan the product once at start-up", default=True)
-    watch_period_s: float = doc("how often a product folder is checked for changes on disk (0 = never)",
-                                default=2.0)
-    plan_cache_dir: str = doc("folder of the last good plan per product: a restarted node serves it at once "
-                              "(empty: no cache)", default="runs/plan_cache")
-
-    def __post_init__(self):
-        if not self.product.strip():
-            raise ValueError("product must name a built-in product or a folder")
-        if self.watch_period_s < 0:
-            raise ValueError("watch_period_s must be >= 0")
-        if self.replan_generations < 1 or self.replan_iterations < 1:
-            raise ValueError("replan_generations and replan_iterations must be >= 1")
-        for name in ("max_overlap_frac", "max_fit_overlap_frac"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        if not self.max_repair_volume_pct >= 0:
-            raise ValueError("max_repair_volume_pct must be >= 0")
-        self.ga()  # validates the GA fields
-
-    def tolerances(self, base: Tolerances | None = None) -> Tolerances:
-        """Relation tolerances with this node's overlap limits."""
-        return dataclasses.replace(base or Tolerances(), max_overlap_frac=self.max_overlap_frac,
-                                   max_fit_overlap_frac=self.max_fit_overlap_frac)
-
-    def repair(self):
-        """Mesh repair tolerances with this node's volume limit."""
-        from arcell.products.repair import RepairParams
-
-        return RepairParams(max_volume_change_pct=self.max_repair_volume_pct)
-
-    def ga(self) -> GAParams:
-        return GAParams(generations=self.generations, iterations=self.iterations, pop_size=self.pop_size,
-                        init=self.init, objective=self.objective, seed=self.seed, engine=self.engine)
 
 
 def folder_stamp(spec: str) -> tuple | None:

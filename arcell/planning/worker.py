@@ -9,15 +9,17 @@ from __future__ import annotations
 
 import ctypes
 import gc
-import hashlib
-import json
 import logging
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from arcell.planning.planner import SequencePlanner
+from arcell.cache import key_of, read_json, write_json
+
+if TYPE_CHECKING:  # not imported here: the node serves the plan cache before it loads the planner
+    from arcell.planning.planner import SequencePlanner
 
 log = logging.getLogger(__name__)
 
@@ -143,36 +145,35 @@ class PlanWorker:
 
 def cache_file(cache_dir: str | Path, spec: str) -> Path:
     """Where the last good plan of product ``spec`` (a built-in name or a folder) is kept."""
-    key = hashlib.sha1(str(spec).encode()).hexdigest()[:16]
     name = "".join(c if c.isalnum() or c in "-_" else "_" for c in Path(str(spec)).name)[:40]
-    return Path(cache_dir) / f"{name}-{key}.json"
+    return Path(cache_dir) / f"{name}-{key_of(str(spec))}.json"
 
 
-def save_plan(cache_dir: str | Path, spec: str, data: dict) -> Path | None:
-    """Write ``data`` (a plan payload) for ``spec``, atomically; None (logged) if it cannot."""
+def save_plan(cache_dir: str | Path, spec: str, data: dict, positions: dict | None = None) -> Path | None:
+    """Write ``data`` (a plan payload) for ``spec``, atomically, with the parts' assembled ``positions``
+    (part id -> (3,) metres, for the plan's markers) if given; None (logged) if it cannot."""
     if not cache_dir:
         return None
-    f = cache_file(cache_dir, spec)
-    try:
-        f.parent.mkdir(parents=True, exist_ok=True)
-        tmp = f.with_name(f.name + ".tmp")
-        tmp.write_text(json.dumps({"spec": spec, "saved": time.time(), "plan": data}))
-        tmp.replace(f)
-        return f
-    except (OSError, TypeError, ValueError) as exc:
-        log.warning("cannot cache the plan of %s in %s: %s", spec, cache_dir, exc)
-        return None
+    doc = {"spec": spec, "plan": data}
+    if positions is not None:
+        doc["positions"] = {str(k): [float(x) for x in v] for k, v in positions.items()}
+    return write_json(cache_file(cache_dir, spec), doc)
+
+
+def load_cached(cache_dir: str | Path, spec: str) -> tuple[dict | None, dict[str, list[float]] | None]:
+    """(the cached plan payload of ``spec``, its parts' positions): (None, None) if missing, unreadable or
+    for another product; positions None if the cache has none."""
+    if not cache_dir:
+        return None, None
+    doc = read_json(cache_file(cache_dir, spec)) or {}
+    plan = doc.get("plan")
+    if doc.get("spec") != spec or not isinstance(plan, dict) or not {"order", "sequence", "pareto"} <= set(plan):
+        return None, None
+    pos = doc.get("positions")
+    ok = isinstance(pos, dict) and all(isinstance(v, list) and len(v) == 3 for v in pos.values())
+    return plan, (pos if ok else None)
 
 
 def load_plan(cache_dir: str | Path, spec: str) -> dict | None:
     """The cached plan payload of ``spec``, or None (missing, unreadable, or for another product)."""
-    if not cache_dir:
-        return None
-    try:
-        doc = json.loads(cache_file(cache_dir, spec).read_text())
-    except (OSError, ValueError):
-        return None
-    plan = doc.get("plan") if isinstance(doc, dict) else None
-    if doc.get("spec") != spec or not isinstance(plan, dict) or not {"order", "sequence", "pareto"} <= set(plan):
-        return None
-    return plan
+    return load_cached(cache_dir, spec)[0]
