@@ -62,14 +62,20 @@ class _Probe:
         self._tick_pub = self.node.create_publisher(String, TICK_TOPIC, names.QOS_RECORD)
         self.node.create_timer(1.0 / TICK_HZ, self._tick)
         self._clients: dict[str, object] = {}
+        self.spin_errors: list[str] = []
         self._thread = threading.Thread(target=self._spin, name="bench-faults", daemon=True)
         self._thread.start()
 
     def _spin(self):
-        try:
-            self._ex.spin()
-        except Exception:  # context shut down at close()
-            pass
+        # spin_once in a loop, not spin(): one error in a callback (a subscription destroyed from the main
+        # thread under the executor's wait, seen at load 20) must not stop every later ping and message
+        while self._rclpy.ok(context=self.ctx):
+            try:
+                self._ex.spin_once(timeout_sec=0.1)
+            except Exception as exc:
+                if not self._rclpy.ok(context=self.ctx):
+                    break  # context shut down at close()
+                self.spin_errors.append(f"{type(exc).__name__}: {exc}")
 
     def _tick(self):
         if self.ticking:
@@ -349,6 +355,8 @@ def main(argv: list[str]) -> int:
             probe.close()
         sup.stop()
 
+    if probe is not None and probe.spin_errors:
+        print(f"probe executor errors (survived): {len(probe.spin_errors)}, first: {probe.spin_errors[0]}")
     print("SIGKILL -> serving again (median):")
     for name, r in nodes.items():
         print(f"  {name:18s} {r['serving_again_s']} s over {r['trials']} trial(s) (probes: list_parameters"
