@@ -33,7 +33,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import String
 from visualization_msgs.msg import Marker, MarkerArray
 
-from arcell.learning.checkpoint import CheckpointError
+from arcell.learning.checkpoint import CheckpointError, require_file
 from arcell.learning.serving import DetectorParams, detections_payload
 from arcell_msgs_py import detections, names
 from arcell_msgs_py.diagnostics import ERROR, OK, WARN, Status, diagnostics_to_msg
@@ -49,7 +49,9 @@ _QOS_IMAGES = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=R
 
 
 def load_detector(path: str, device: str, expected_classes: list[str] | None):
-    """arcell.learning.infer.load_detector, imported on first use (it brings torch, ~2 s)."""
+    """arcell.learning.infer.load_detector, imported on first use (it brings torch, ~2 s): not for a
+    missing file."""
+    require_file(path)
     from arcell.learning.infer import load_detector as load
 
     return load(path, device=device, expected_classes=expected_classes)
@@ -109,12 +111,13 @@ class DetectorNode(Node):
 
     def _try_load(self, path: str, classes: list[str] | None):
         p = self.binding.params
-        if p.threads > 0 and not self._threads_set:
+        det = load_detector(path, device=p.device, expected_classes=classes)  # no torch for a missing file
+        if p.threads > 0 and not self._threads_set:  # before the first inference
             import torch
 
             torch.set_num_threads(p.threads)
             self._threads_set = True
-        return load_detector(path, device=p.device, expected_classes=classes)
+        return det
 
     def _load(self, path: str, current_only: bool = False) -> bool:
         """Load and install ``path``; ``current_only``: not if the parameter was set to another one meanwhile."""

@@ -27,11 +27,17 @@ def save_checkpoint(path: str | Path, payload: dict) -> Path:
     return path
 
 
-def load_checkpoint(path: str | Path, expected_classes: list[str] | None = None) -> dict:
-    """Read and check a checkpoint; raise CheckpointError with the reason."""
+def require_file(path: str | Path) -> Path:
+    """``path`` as a Path; CheckpointError if there is no such file (checked without importing torch)."""
     path = Path(path)
     if not str(path) or not path.is_file():
         raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
+    return path
+
+
+def load_checkpoint(path: str | Path, expected_classes: list[str] | None = None) -> dict:
+    """Read and check a checkpoint; raise CheckpointError with the reason."""
+    path = require_file(path)
     import torch
 
     try:
