@@ -19,7 +19,8 @@ def run_node(factory: Callable[[], object], name: str, args=None,
     against the closing context: that is no error. ``executor`` builds the executor to spin
     (default: rclpy.spin's single-threaded one).
     """
-    rclpy.init(args=args)
+    if not rclpy.ok():  # python -m arcell_nodes NODE has joined the graph before the imports
+        rclpy.init(args=args)
     node = None
     try:
         try:

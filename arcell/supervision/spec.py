@@ -98,7 +98,9 @@ class NodeSpec:
     single-threaded executor (they do not answer while in one).
 
     With an empty ``cmd`` the command is
-    ``python -m <module> --ros-args --params-file <params_file> -r __node:=<name> <ros_args...>``.
+    ``python -m <module> --ros-args --params-file <params_file> -r __node:=<name> <ros_args...>``,
+    and for a module of arcell_nodes ``python -m arcell_nodes <node module> --ros-args ...``, which
+    joins the ROS graph before it imports the node (discovery runs during the imports).
     """
 
     name: str
@@ -127,7 +129,11 @@ class NodeSpec:
     def command(self) -> list[str]:
         if self.cmd:
             return list(self.cmd)
-        out = [sys.executable, "-m", self.module_name, "--ros-args"]
+        package, _, node = self.module_name.partition(".")
+        if package == "arcell_nodes" and node and "." not in node:
+            out = [sys.executable, "-m", "arcell_nodes", node, "--ros-args"]
+        else:
+            out = [sys.executable, "-m", self.module_name, "--ros-args"]
         if self.params_file:
             out += ["--params-file", str(self.params_file)]
         return out + ["-r", f"__node:={self.name}", *self.ros_args]

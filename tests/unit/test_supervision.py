@@ -280,7 +280,7 @@ def test_config_file_loads_and_builds_specs():
     sim = specs_from_config(cfg, ["cell_sim"])[0]
     assert sim.readiness.topics and sim.readiness.services and sim.readiness.ping
     cmd = sim.command()
-    assert cmd[1:4] == ["-m", "arcell_nodes.cell_sim", "--ros-args"]
+    assert cmd[1:5] == ["-m", "arcell_nodes", "cell_sim", "--ros-args"]  # joins the graph before its imports
     assert cmd[cmd.index("--params-file") + 1].endswith("params/cell_sim.yaml")
     assert cmd[-2:] == ["-r", "__node:=cell_sim"]
     # liveness is on for every node, with a per-node timeout
