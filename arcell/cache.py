@@ -17,6 +17,16 @@ def key_of(*parts) -> str:
     return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def folder_stamp(spec: str) -> tuple | None:
+    """A fingerprint of a product folder's files (names, sizes, mtimes); None for built-ins."""
+    path = Path(spec)
+    if not path.exists():
+        return None
+    root = path if path.is_dir() else path.parent
+    files = sorted(p for p in root.rglob("*") if p.is_file())
+    return tuple((str(p.relative_to(root)), p.stat().st_size, p.stat().st_mtime_ns) for p in files)
+
+
 def write_json(path: str | Path, doc: dict) -> Path | None:
     """Write ``doc`` to ``path`` atomically (temp file + rename) with a ``saved`` time; None (logged) if it cannot."""
     path = Path(path)

@@ -3,8 +3,9 @@
 Every new assembly plan on names.ASSEMBLY_PLAN is planned at once (Algorithm 1, arcell.fixing).
 Bad input (unknown parts, empty sequence, a plan for another product, a payload that does not
 parse) is logged; the node keeps its last good fixing plan on names.FIXING_PLAN and keeps serving.
-Each fixing plan is kept on disk (``plan_cache_dir``) under its assembly plan: a restarted node that
-gets the same (latched) assembly plan again publishes the kept plan at once instead of planning.
+Each fixing plan is kept on disk (``plan_cache_dir``) under what it was planned from (product, order,
+directions, parameters, the product folder's files): a restarted node, or a replan that gives the
+same order again, publishes the kept plan at once instead of planning.
 """
 
 from __future__ import annotations
@@ -79,12 +80,15 @@ class JigPlannerNode(Node):
             return False, f"jig planner failed: {type(exc).__name__}: {exc}{kept}"
         self._pub.publish(schemas.to_msg(FIXING_PLAN, data))
         self.fixing = plan
-        save_fixing(self.core.params, self.assembly, data)
+        save_fixing(self.core.params, req, data)
         return True, summary(plan)
 
     def serve_cached(self) -> tuple[bool, str]:
         """Publish the kept fixing plan of the last assembly plan, if there is one. (served, message)."""
-        data = load_fixing(self.core.params, self.assembly) if self.assembly is not None else None
+        try:
+            data = load_fixing(self.core.params, request_from_assembly_plan(self.assembly))
+        except FixingError as exc:  # planning it says why
+            return False, str(exc)
         if data is None:
             return False, "no kept fixing plan"
         try:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from arcell.cache import key_of, read_json, write_json
+from arcell.cache import folder_stamp, key_of, read_json, write_json
 from arcell.fixing.planner import (
     FixingError,
     FixingPlan,
@@ -291,28 +291,29 @@ def rank_by_fixing(product, sequences, planner: JigPlanner | None = None) -> lis
 
 
 # ---------------------------------------------------------------------------------------------
-# the fixing plan cache: a restarted jig planner serves the plan of an assembly plan it already planned
+# the fixing plan cache: a restarted jig planner serves the plan of a request it already planned
 
 
-def cache_file(params: JigPlannerParams, assembly: Mapping) -> Path | None:
-    """Where the fixing plan of ``assembly`` (an arcell.assembly_plan/1 payload) under ``params`` is kept;
-    None without a cache. The key is the whole payload and the planning parameters, so a replanned
-    product (a new payload) or another parameter is planned afresh."""
+def cache_file(params: JigPlannerParams, req: AssemblyRequest) -> Path | None:
+    """Where the fixing plan of ``req`` under ``params`` is kept; None without a cache. The key is what
+    the plan is planned from: the request (product, order, directions), the planning parameters and,
+    for a product folder, its files' names, sizes and times (an edited part is planned afresh)."""
     if not params.plan_cache_dir:
         return None
     planning = {k: v for k, v in dataclasses.asdict(params).items() if k != "plan_cache_dir"}
-    return Path(params.plan_cache_dir) / f"fixing-{key_of(dict(assembly), planning)}.json"
+    key = key_of(dataclasses.asdict(req), planning, folder_stamp(req.product))
+    return Path(params.plan_cache_dir) / f"fixing-{key}.json"
 
 
-def save_fixing(params: JigPlannerParams, assembly: Mapping, data: dict) -> Path | None:
-    """Keep ``data`` (an arcell.fixing_plan/1 payload) as the fixing plan of ``assembly``."""
-    f = cache_file(params, assembly)
+def save_fixing(params: JigPlannerParams, req: AssemblyRequest, data: dict) -> Path | None:
+    """Keep ``data`` (an arcell.fixing_plan/1 payload) as the fixing plan of ``req``."""
+    f = cache_file(params, req)
     return None if f is None else write_json(f, {"fixing_plan": data})
 
 
-def load_fixing(params: JigPlannerParams, assembly: Mapping) -> dict | None:
-    """The cached arcell.fixing_plan/1 payload of ``assembly``, or None."""
-    f = cache_file(params, assembly)
+def load_fixing(params: JigPlannerParams, req: AssemblyRequest) -> dict | None:
+    """The cached arcell.fixing_plan/1 payload of ``req``, or None."""
+    f = cache_file(params, req)
     doc = read_json(f) if f is not None else None
     data = (doc or {}).get("fixing_plan")
     return data if isinstance(data, dict) else None

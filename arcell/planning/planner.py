@@ -6,10 +6,10 @@ import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
+from arcell.cache import folder_stamp
 from arcell.planning.explain import explain_infeasible
 from arcell.planning.ga import SequenceProblem
 from arcell.planning.nsga import GAParams, PlanResult, Solution, optimise
@@ -118,16 +118,6 @@ def solutions_from_dict(data: dict) -> list[Solution]:
 
 # ---------------------------------------------------------------------------------------------
 # the sequence planner service core (what the ROS node wraps)
-
-
-def folder_stamp(spec: str) -> tuple | None:
-    """A fingerprint of a product folder's files (names, sizes, mtimes); None for built-ins."""
-    path = Path(spec)
-    if not path.exists():
-        return None
-    root = path if path.is_dir() else path.parent
-    files = sorted(p for p in root.rglob("*") if p.is_file())
-    return tuple((str(p.relative_to(root)), p.stat().st_size, p.stat().st_mtime_ns) for p in files)
 
 
 def summarise(data: dict, limit: int = 12) -> str:
