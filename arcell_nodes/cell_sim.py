@@ -16,7 +16,7 @@ warning or success=False and the reason; the node keeps its state and keeps serv
 Start-up does not wait for the render workers (each a Python process that imports and builds its own
 mirror of the scene: most of a restart's time): they are spawned first, the node serves as soon as its
 own scene is built, and until a camera's worker is up that camera is rendered in the physics process
-with the same renderer, at most WARMUP_RATE_HZ (so physics keeps its pace).
+with the same renderer, at most WARMUP_RATE_HZ and one camera per tick (so physics keeps its pace).
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ from sim.render_worker import Frame, RenderWorker, View, close_all, render_frame
 
 PARAMS_CLASS = CellParams
 _MAX_CATCHUP_S = 0.1  # real-time mode: never run more than this much sim time in one tick
-WARMUP_RATE_HZ = 2.0  # per camera: inline frames while its render worker starts
+WARMUP_RATE_HZ = 1.0  # per camera: inline frames while its render worker starts (one camera per tick)
 _WORKER_START_S = 60.0  # a render worker not up by then is given up: that camera renders inline
 _RESTART_FIELDS_NOTE = "takes effect when the node restarts"
 _LIVE_FIELDS = {"real_time", "camera_rate_hz", "gt_mask_every", "joint_state_rate_hz", "wrench_rate_hz",
@@ -252,14 +252,19 @@ class CellSimNode(Node):
         with_mask = every > 0 and self._camera_ticks % every == 0
         self._camera_ticks += 1
         now = time.monotonic()
+        warm = None  # warming up: one camera per tick, each at most WARMUP_RATE_HZ, so physics keeps its pace
         for cam in names.CAMERAS:  # no worker (yet, or any more): render here
             if cam in self.workers:
                 continue
-            if cam in self._starting:  # warming up: a few frames, so physics keeps its pace
-                if now - self._last_inline[cam] < 1.0 / WARMUP_RATE_HZ:
-                    continue
-                self._last_inline[cam] = now
+            if cam in self._starting:
+                due = now - self._last_inline[cam] >= 1.0 / WARMUP_RATE_HZ
+                if due and (warm is None or self._last_inline[cam] < self._last_inline[warm]):
+                    warm = cam
+                continue
             self._publish_frame(render_frame(cell, cam, cell.time_s, with_mask, False, self._view(cam)))
+        if warm is not None:
+            self._last_inline[warm] = now
+            self._publish_frame(render_frame(cell, warm, cell.time_s, with_mask, False, self._view(warm)))
         state = specs = None
         for cam, w in self.workers.items():
             if w.busy:
