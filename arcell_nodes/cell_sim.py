@@ -12,15 +12,11 @@ one worker process each (sim/render_worker.py) from a snapshot taken at the came
 its pace: in real-time mode a tick whose worker is still busy is dropped (counted in /diagnostics); with
 real_time=false physics waits for the worker, so every tick is rendered. Bad input is answered with a
 warning or success=False and the reason; the node keeps its state and keeps serving.
-
-Start-up does not wait for the render workers (each a Python process that imports and builds its own
-mirror of the scene: most of a restart's time): they are spawned first, the node serves as soon as its
-own scene is built, and until a camera's worker is up that camera is rendered in the physics process
-with the same renderer, at most WARMUP_RATE_HZ and one camera per tick (so physics keeps its pace).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -50,8 +46,6 @@ from sim.render_worker import Frame, RenderWorker, View, close_all, render_frame
 
 PARAMS_CLASS = CellParams
 _MAX_CATCHUP_S = 0.1  # real-time mode: never run more than this much sim time in one tick
-WARMUP_RATE_HZ = 1.0  # per camera: inline frames while its render worker starts (one camera per tick)
-_WORKER_START_S = 60.0  # a render worker not up by then is given up: that camera renders inline
 _RESTART_FIELDS_NOTE = "takes effect when the node restarts"
 _LIVE_FIELDS = {"real_time", "camera_rate_hz", "gt_mask_every", "joint_state_rate_hz", "wrench_rate_hz",
                 "part_pose_rate_hz", "clock_rate_hz", "view_rate_hz", "view_max_rate_hz", "view_width",
@@ -69,21 +63,21 @@ class CellSimNode(Node):
         super().__init__(names.CELL_SIM)
         self.binding = ParamBinding(self, CellParams, on_change=self._on_params)
         P = self.binding.params
+        # with render workers the physics process renders only as a fallback: skip the EGL plugin there
+        self.cell = Cell(dataclasses.replace(P, renderer="tiny") if P.render_workers else P)
+        self.commands = CommandServer(self.cell)
+        self._applied_params = P
         log = self.get_logger()
-        self.workers: dict[str, RenderWorker] = {}  # the cameras whose worker is up
-        self._starting: dict[str, RenderWorker] = {}  # spawned first, adopted by _adopt_workers once up
+        self.workers: dict[str, RenderWorker] = {}
         if P.render_workers:
             try:
-                for cam in names.CAMERAS:
-                    self._starting[cam] = RenderWorker(P, [cam], wait=False)
+                for cam in names.CAMERAS:  # start them in parallel, then wait
+                    self.workers[cam] = RenderWorker(P, [cam], wait=False)
+                for w in self.workers.values():
+                    w.wait_ready()
             except Exception as exc:  # e.g. no /dev/shm: render inline instead
                 log.warning(f"render workers unavailable ({exc}); rendering in the physics process")
                 self._close_workers()
-        self._workers_since = time.monotonic()
-        # the physics process renders with the workers' renderer while they start (and if they fail)
-        self.cell = Cell(P)
-        self.commands = CommandServer(self.cell)
-        self._applied_params = P
         self._specs_version = 0
         self._camera_ticks = 0
         self.dropped = {cam: 0 for cam in names.CAMERAS}
@@ -91,7 +85,6 @@ class CellSimNode(Node):
         self.viewed = {cam: 0 for cam in names.CAMERAS}  # viewer-stream frames, view-only renders among them
         self.view_only = {cam: 0 for cam in names.CAMERAS}
         self._last_view = {cam: 0.0 for cam in names.CAMERAS}  # monotonic time of the last viewer frame
-        self._last_inline = {cam: 0.0 for cam in names.CAMERAS}  # of the last warm-up frame
         self._topup = {cam: False for cam in names.CAMERAS}  # the worker's job in flight is view-only
         self._intr = {cam: Intrinsics(*self.cell.intrinsics(cam)) for cam in names.CAMERAS}
 
@@ -130,7 +123,7 @@ class CellSimNode(Node):
         self._diag_wall = (self._wall0, self.cell.time_s)
         self._rtf = 0.0
         self.create_timer(0.005, self._tick)
-        mode = f"{len(self._starting)} render worker(s) starting" if self._starting else "inline rendering"
+        mode = f"{len(self.workers)} render worker(s)" if self.workers else "inline rendering"
         log.info(f"cell simulator up: {P.physics_hz} Hz physics, cameras at {P.camera_rate_hz} Hz "
                  f"({P.renderer}, {mode}), real_time={P.real_time}")
 
@@ -161,8 +154,6 @@ class CellSimNode(Node):
                 n = cap
         else:
             n = max(1, P.physics_hz // 20)
-        if self._starting:
-            self._adopt_workers()
         for _ in range(max(0, n)):
             self._step_once()
         self._collect_frames(wait=False)
@@ -172,22 +163,6 @@ class CellSimNode(Node):
             self._rtf = (cell.time_s - self._diag_wall[1]) / (now - self._diag_wall[0])
             self._diag_wall = (now, cell.time_s)
             self._publish_diagnostics()
-
-    def _adopt_workers(self) -> None:
-        """Move the render workers that are up from _starting to workers (their cameras leave inline)."""
-        late = time.monotonic() - self._workers_since > _WORKER_START_S
-        for cam, w in list(self._starting.items()):
-            try:
-                up = w.started()
-                if not up and late:
-                    raise RuntimeError(f"not up after {_WORKER_START_S:g} s")
-            except (RuntimeError, EOFError, OSError) as exc:
-                self.get_logger().error(f"render worker {cam} failed to start ({exc}); rendering it inline")
-                close_all([self._starting.pop(cam)])
-                continue
-            if up:
-                self.workers[cam] = self._starting.pop(cam)
-                self.get_logger().info(f"render worker {cam} up after {time.monotonic() - self._workers_since:.1f} s")
 
     def _step_once(self) -> None:
         P, cell = self.params, self.cell
@@ -251,20 +226,10 @@ class CellSimNode(Node):
         every = self.params.gt_mask_every
         with_mask = every > 0 and self._camera_ticks % every == 0
         self._camera_ticks += 1
-        now = time.monotonic()
-        warm = None  # warming up: one camera per tick, each at most WARMUP_RATE_HZ, so physics keeps its pace
-        for cam in names.CAMERAS:  # no worker (yet, or any more): render here
-            if cam in self.workers:
-                continue
-            if cam in self._starting:
-                due = now - self._last_inline[cam] >= 1.0 / WARMUP_RATE_HZ
-                if due and (warm is None or self._last_inline[cam] < self._last_inline[warm]):
-                    warm = cam
-                continue
-            self._publish_frame(render_frame(cell, cam, cell.time_s, with_mask, False, self._view(cam)))
-        if warm is not None:
-            self._last_inline[warm] = now
-            self._publish_frame(render_frame(cell, warm, cell.time_s, with_mask, False, self._view(warm)))
+        if not self.workers:
+            for cam in names.CAMERAS:
+                self._publish_frame(render_frame(cell, cam, cell.time_s, with_mask, False, self._view(cam)))
+            return
         state = specs = None
         for cam, w in self.workers.items():
             if w.busy:
@@ -448,8 +413,8 @@ class CellSimNode(Node):
 
     # ------------------------------------------------------------------ shutdown
     def _close_workers(self) -> None:
-        close_all([*self.workers.values(), *self._starting.values()])
-        self.workers, self._starting = {}, {}
+        close_all(self.workers.values())
+        self.workers = {}
 
     def destroy_node(self):
         self._close_workers()

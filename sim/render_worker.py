@@ -122,12 +122,6 @@ class RenderWorker:
         if wait:
             self.wait_ready()
 
-    def started(self) -> bool:
-        """Whether the worker has built its mirror, without waiting; RuntimeError if it died or failed."""
-        if not self._ready and self._conn.poll(0):
-            self.wait_ready(0.0)
-        return self._ready
-
     def wait_ready(self, timeout: float = 60.0) -> None:
         """Block until the worker has built its mirror; RuntimeError if it does not come up."""
         if self._ready:
