@@ -186,7 +186,8 @@ class DashboardNode(Node):
         """Subscribe the cameras only while a page is open: no viewer, no cost to the cell.
 
         Raw (serialized) subscriptions: only the frames that are shown are deserialized, not every
-        frame the camera streams.
+        frame the camera streams. A camera's ``camera_info`` (its full width, to scale the detections'
+        boxes onto the view) is taken once per page session, not at the camera's rate.
         """
         if on and not self._image_subs:
             for cam in self.binding.params.cameras:
@@ -194,15 +195,18 @@ class DashboardNode(Node):
                     CompressedImage, names.view_topic(cam), lambda m, c=cam: self._on_image(c, m), _QOS_FRAMES,
                     raw=True)
                 self._image_subs[f"{cam}/info"] = self.create_subscription(
-                    CameraInfo, names.camera_info_topic(cam), self._on_info, names.QOS_SENSOR)
+                    CameraInfo, names.camera_info_topic(cam), lambda m, c=cam: self._on_info(c, m), names.QOS_SENSOR)
         elif not on and self._image_subs:
             for sub in self._image_subs.values():
                 self.destroy_subscription(sub)
             self._image_subs.clear()
 
-    def _on_info(self, msg: CameraInfo) -> None:
+    def _on_info(self, cam: str, msg: CameraInfo) -> None:
         if msg.width > 0:
             self._widths[msg.header.frame_id] = int(msg.width)
+            sub = self._image_subs.pop(f"{cam}/info", None)
+            if sub is not None:  # one is enough: a camera keeps its resolution while the page is open
+                self.destroy_subscription(sub)
 
     def _on_image(self, cam: str, raw: bytes) -> None:
         self._latest[cam] = raw
@@ -224,12 +228,14 @@ class DashboardNode(Node):
                 if dets is not None and abs(_seconds(dets) - stamp) > p.detection_max_age_s:
                     dets = None
                 data = bytes(msg.data)
-                size = None if dets else views.jpeg_size(data)
-                if size is not None and size[0] <= p.image_width:  # nothing to draw or scale: pass it on
+                size = views.jpeg_size(data)
+                if size is not None and size[0] <= p.image_width:  # small enough: the camera's JPEG as it came
                     jpeg, (w, h) = data, size
                 else:
-                    jpeg, w, h = views.frame_jpeg(views.decode_jpeg(data), p.image_width, p.jpeg_quality,
-                                                  dets, self._widths.get(frame_id))
+                    jpeg, w, h = views.frame_jpeg(views.decode_jpeg(data), p.image_width, p.jpeg_quality)
+                # the detections are in the camera's full-image pixels (camera_info's width), the view smaller
+                src = self._widths.get(frame_id)
+                boxes = views.overlay(dets, w, src) if src else []
             except (ValueError, KeyError, TypeError, RuntimeError) as exc:  # RuntimeError: undecodable bytes
                 self._bad("image", exc)
                 continue
@@ -237,8 +243,7 @@ class DashboardNode(Node):
             r = self._rates.setdefault(cam, deque(maxlen=20))
             r.append(now)
             rate = (len(r) - 1) / (r[-1] - r[0]) if len(r) > 1 and r[-1] > r[0] else 0.0
-            n = len(dets["detections"]) if dets else 0
-            self.state.set(f"camera/{cam}", views.camera_view(cam, jpeg, w, h, seq, stamp, rate, n))
+            self.state.set(f"camera/{cam}", (views.camera_view(cam, w, h, seq, stamp, rate, boxes), jpeg))
             self.counts["frames_sent"] += 1
 
     # ------------------------------------------------------------------ controls (asked from the web thread)

@@ -23,9 +23,17 @@ from arcell.dashboard.state import DashboardState
 
 log = logging.getLogger(__name__)
 STATIC = Path(__file__).resolve().parent / "static"
-_CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; connect-src 'self'; "
+_CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob:; connect-src 'self'; "
         "base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 _MAX_CONTROL_BYTES = 4096
+
+
+def camera_message(view: dict, jpeg: bytes) -> bytes:
+    """One camera frame as a binary websocket message: a 4-byte big-endian header length, the header
+    (JSON, :func:`arcell.dashboard.views.camera_view`), then the JPEG as the camera sent it (no base64,
+    no JSON string for the page to parse)."""
+    head = json.dumps(view).encode()
+    return len(head).to_bytes(4, "big") + head + bytes(jpeg)
 
 
 def token_ok(expected: str, given: str | None) -> bool:
@@ -154,7 +162,8 @@ class DashboardServer:
         if not same_origin(request.headers.get("Origin"), request.headers.get("Host")):
             self.served["refused_origin"] += 1
             return web.Response(status=403, text="forbidden: cross-origin websocket\n")
-        ws = web.WebSocketResponse(heartbeat=20.0, max_msg_size=_MAX_CONTROL_BYTES)
+        # no per-message deflate: the frames are JPEG already, and inflating them cost the page's CPU
+        ws = web.WebSocketResponse(heartbeat=20.0, max_msg_size=_MAX_CONTROL_BYTES, compress=False)
         await ws.prepare(request)
         loop = asyncio.get_running_loop()
         wake = asyncio.Event()
@@ -183,9 +192,13 @@ class DashboardServer:
             while not ws.closed:
                 wake.clear()
                 changed = self.state.changed_since(seen)
-                if changed:
+                frames = [changed.pop(k) for k in [k for k in changed if k.startswith("camera/")]]
+                if changed or frames:
                     async with lock:
-                        await ws.send_str(json.dumps({"type": "update", "sections": changed}))
+                        if changed:
+                            await ws.send_str(json.dumps({"type": "update", "sections": changed}))
+                        for view, jpeg in frames:  # camera sections are (header, JPEG bytes)
+                            await ws.send_bytes(camera_message(view, jpeg))
                     self.served["updates"] += 1
                 await wake.wait()
         except (ConnectionError, RuntimeError, asyncio.CancelledError):

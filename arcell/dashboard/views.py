@@ -7,7 +7,6 @@ never as markup.
 
 from __future__ import annotations
 
-import base64
 import math
 import time
 from dataclasses import dataclass, field
@@ -207,12 +206,11 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
-def frame_jpeg(rgb: np.ndarray, width: int, quality: int, detections: dict | None = None,
-               source_width: int | None = None) -> tuple[bytes, int, int]:
-    """A frame scaled down to ``width`` px with the detections' boxes drawn, as JPEG; (bytes, w, h).
+def frame_jpeg(rgb: np.ndarray, width: int, quality: int) -> tuple[bytes, int, int]:
+    """A frame scaled down to ``width`` px, as JPEG; (bytes, w, h). rgb : (h, w, 3) uint8.
 
-    rgb : (h, w, 3) uint8; detections : an arcell.detections/1 payload in the pixels of the camera's
-    image, ``source_width`` px across (default: rgb's width, i.e. rgb is the camera's full image)
+    The detections are not drawn into it: the page draws them over the frame (:func:`overlay`), so a
+    frame that needs no scaling goes to the page as the camera's own JPEG, never decoded here.
     """
     import cv2
 
@@ -222,22 +220,28 @@ def frame_jpeg(rgb: np.ndarray, width: int, quality: int, detections: dict | Non
     h0, w0 = rgb.shape[:2]
     s = min(1.0, width / w0)
     w, h = max(1, int(round(w0 * s))), max(1, int(round(h0 * s)))
-    img = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA) if s < 1.0 else rgb.copy()
-    bgr = np.ascontiguousarray(img[:, :, ::-1])
-    sb = w / float(source_width or w0)  # detection pixels -> output pixels
-    for x, y, bw, bh, label in _boxes(detections):
-        p0, p1 = (int(x * sb), int(y * sb)), (int((x + bw) * sb), int((y + bh) * sb))
-        cv2.rectangle(bgr, p0, p1, (40, 220, 40), 1)
-        cv2.putText(bgr, label, (p0[0], max(8, p0[1] - 3)), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (40, 220, 40), 1,
-                    cv2.LINE_AA)
-    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    img = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA) if s < 1.0 else rgb
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
         raise ValueError("JPEG encoding failed")
     return buf.tobytes(), w, h
 
 
-def camera_view(name: str, jpeg: bytes, w: int, h: int, seq: int, stamp_s: float, rate_hz: float,
-                n_detections: int) -> dict:
+def overlay(detections: dict | None, view_width: int, source_width: int | None = None) -> list[list]:
+    """The detections' boxes in the pixels of a frame ``view_width`` px across: [[x, y, w, h, label], ...].
+
+    detections : an arcell.detections/1 payload in the pixels of the camera's image, ``source_width``
+    px across (None: the frame is the camera's full image). The page draws them over the frame (as
+    canvas text, never as markup).
+    """
+    s = view_width / float(source_width or view_width)
+    return [[round(x * s, 1), round(y * s, 1), round(bw * s, 1), round(bh * s, 1), label[:64]]
+            for x, y, bw, bh, label in _boxes(detections)]
+
+
+def camera_view(name: str, w: int, h: int, seq: int, stamp_s: float, rate_hz: float,
+                boxes: list[list]) -> dict:
+    """A camera frame's header for the page; its JPEG travels beside it (see ``server.camera_message``)."""
     return {"camera": name, "seq": int(seq), "stamp_s": round(float(stamp_s), 3), "w": int(w), "h": int(h),
-            "rate_hz": round(float(rate_hz), 2), "detections": int(n_detections), "t": round(time.time(), 3),
-            "jpeg": base64.b64encode(jpeg).decode("ascii")}
+            "rate_hz": round(float(rate_hz), 2), "detections": len(boxes), "boxes": boxes,
+            "t": round(time.time(), 3)}

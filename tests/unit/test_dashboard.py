@@ -137,37 +137,44 @@ def test_node_health_counts_faults_and_recoveries():
     assert h.view(10.0)["nodes"][1]["level"] == "stale"
 
 
-def test_frame_jpeg_scales_and_draws_detections():
+def test_frame_jpeg_scales_and_overlay_maps_boxes():
     import cv2
 
+    from arcell.dashboard.server import camera_message
+
     rgb = np.full((480, 640, 3), 30, np.uint8)
+    rgb[200:280, 300:340] = 200
     det = {"header": {"stamp": {"sec": 0, "nanosec": 0}, "frame_id": "overhead_optical"},
            "detections": [{"id": "0", "bbox": {"center": {"position": {"x": 320, "y": 240}, "theta": 0},
                                                "size_x": 200, "size_y": 100},
-                           "results": [{"hypothesis": {"class_id": "part", "score": 0.9}}]},
+                           "results": [{"hypothesis": {"class_id": "<b>part</b>", "score": 0.9}}]},
                           {"id": "bad", "bbox": {}, "results": []}]}
-    jpeg, w, h = views.frame_jpeg(rgb, 320, 80, det)
+    jpeg, w, h = views.frame_jpeg(rgb, 320, 80)
     img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
     assert (w, h) == (320, 240) and img.shape == (240, 320, 3)
-    assert img[120, 110, 1] > 150 and img[60, 30, 1] < 60  # the box's left edge is green, the corner not
+    assert img[120, 160, 1] > 150 and img[20, 20, 1] < 60  # scaled, not cropped: the bright patch is at the centre
     with pytest.raises(ValueError):
         views.frame_jpeg(np.zeros((4, 4), np.uint8), 320, 80)
-    # the same detections on a frame already scaled to half the camera's width land on the same place
-    half = cv2.resize(rgb, (320, 240))
-    jpeg2, w2, h2 = views.frame_jpeg(half, 320, 80, det, source_width=640)
-    img2 = views.decode_jpeg(jpeg2)
-    assert (w2, h2) == (320, 240) and img2[120, 110, 1] > 150 and img2[60, 30, 1] < 60
+    # boxes in the camera's 640 px pixels land at half scale on a 320 px view; the malformed one is skipped;
+    # the label is data for canvas text, kept as it came (the page never renders it as markup)
+    assert views.overlay(det, 320, 640) == [[110.0, 95.0, 100.0, 50.0, "<b>part</b> 0.90"]]
+    assert views.overlay(det, 640) == [[220.0, 190.0, 200.0, 100.0, "<b>part</b> 0.90"]]
+    assert views.overlay(None, 320, 640) == []
     with pytest.raises(ValueError, match="undecodable"):
         views.decode_jpeg(b"not a jpeg")
-    # a frame with nothing to draw is passed on as it came: its size read from the JPEG header
+    # a frame that needs no scaling is passed on as it came: its size read from the JPEG header
     for quality, shape in ((80, (240, 320)), (30, (7, 13)), (95, (481, 641))):
         ok, buf = cv2.imencode(".jpg", np.zeros((*shape, 3), np.uint8), [cv2.IMWRITE_JPEG_QUALITY, quality])
         assert views.jpeg_size(buf.tobytes()) == (shape[1], shape[0])
     ok, png = cv2.imencode(".png", np.zeros((4, 4, 3), np.uint8))
     assert views.jpeg_size(png.tobytes()) is None and views.jpeg_size(b"\xff\xd8\xff") is None
     assert views.jpeg_size(jpeg[:20]) is None  # cut off before its frame header
-    cam = views.camera_view("overhead", jpeg, w, h, 3, 1.5, 4.0, 1)
-    assert cam["seq"] == 3 and json.dumps(cam)
+    cam = views.camera_view("overhead", w, h, 3, 1.5, 4.0, views.overlay(det, w, 640))
+    assert cam["seq"] == 3 and cam["detections"] == 1 and json.dumps(cam)
+    # the page's binary message: header length, header JSON, the JPEG bytes untouched
+    msg = camera_message(cam, jpeg)
+    n = int.from_bytes(msg[:4], "big")
+    assert json.loads(msg[4:4 + n]) == cam and msg[4 + n:] == jpeg
 
 
 # ---------------------------------------------------------------- controls
@@ -239,18 +246,27 @@ def test_server_pushes_sections_and_answers_controls():
             async with aiohttp.ClientSession() as http:
                 async with http.get(srv.url) as r:
                     assert r.status == 200 and "default-src 'none'" in r.headers["Content-Security-Policy"]
+                    assert "img-src 'self' blob:;" in r.headers["Content-Security-Policy"]  # the frames' blob: URLs
                     assert "arcell cell" in await r.text()
                 async with http.get(srv.url + "app.js") as r:
                     assert r.status == 200 and r.headers["Content-Type"].startswith("text/javascript")
                 bad = {"Origin": "http://evil.example"}
                 async with http.get(srv.url + "ws", headers=bad) as r:
                     assert r.status == 403
-                async with http.ws_connect(srv.url + "ws") as ws:
+                async with http.ws_connect(srv.url + "ws", compress=15) as ws:  # asks for deflate, as browsers do
                     first = json.loads((await ws.receive(timeout=5)).data)
                     assert first["type"] == "update" and first["sections"]["plan"]["count"] == 1
                     state.set("plan", views.plan_view(_plan(), 2.0, 2))
                     nxt = json.loads((await ws.receive(timeout=5)).data)
                     assert set(nxt["sections"]) == {"plan"} and nxt["sections"]["plan"]["count"] == 2
+                    # a camera frame comes as one binary message, its JPEG bytes untouched (no deflate asked)
+                    assert ws.compress == 0  # the server declined per-message deflate
+                    cam = views.camera_view("overhead", 320, 240, 5, 1.0, 4.0, [])
+                    state.set("camera/overhead", (cam, b"\xff\xd8jpeg"))
+                    frame = await ws.receive(timeout=5)
+                    assert frame.type == aiohttp.WSMsgType.BINARY
+                    n = int.from_bytes(frame.data[:4], "big")
+                    assert json.loads(frame.data[4:4 + n])["seq"] == 5 and frame.data[4 + n:] == b"\xff\xd8jpeg"
                     await ws.send_str(json.dumps({"op": "replan", "id": 7}))
                     await ws.send_str("not json")
                     while True:
