@@ -9,6 +9,7 @@ Origin must be this server), so a page elsewhere in the user's browser cannot pr
 from __future__ import annotations
 
 import asyncio
+import base64
 import hmac
 import json
 import logging
@@ -23,17 +24,15 @@ from arcell.dashboard.state import DashboardState
 
 log = logging.getLogger(__name__)
 STATIC = Path(__file__).resolve().parent / "static"
-_CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob:; connect-src 'self'; "
+_CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; connect-src 'self'; "
         "base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 _MAX_CONTROL_BYTES = 4096
 
 
-def camera_message(view: dict, jpeg: bytes) -> bytes:
-    """One camera frame as a binary websocket message: a 4-byte big-endian header length, the header
-    (JSON, :func:`arcell.dashboard.views.camera_view`), then the JPEG as the camera sent it (no base64,
-    no JSON string for the page to parse)."""
-    head = json.dumps(view).encode()
-    return len(head).to_bytes(4, "big") + head + bytes(jpeg)
+def camera_section(view: dict, jpeg: bytes) -> dict:
+    """A camera section as the page gets it: the frame's header (:func:`arcell.dashboard.views.camera_view`)
+    and its JPEG, base64 (the page shows it as a data: URL, the cheapest way for chromium; README)."""
+    return {**view, "jpeg": base64.b64encode(jpeg).decode("ascii")}
 
 
 def token_ok(expected: str, given: str | None) -> bool:
@@ -192,13 +191,11 @@ class DashboardServer:
             while not ws.closed:
                 wake.clear()
                 changed = self.state.changed_since(seen)
-                frames = [changed.pop(k) for k in [k for k in changed if k.startswith("camera/")]]
-                if changed or frames:
+                for k in [k for k in changed if k.startswith("camera/")]:  # (header, JPEG bytes)
+                    changed[k] = camera_section(*changed[k])
+                if changed:
                     async with lock:
-                        if changed:
-                            await ws.send_str(json.dumps({"type": "update", "sections": changed}))
-                        for view, jpeg in frames:  # camera sections are (header, JPEG bytes)
-                            await ws.send_bytes(camera_message(view, jpeg))
+                        await ws.send_str(json.dumps({"type": "update", "sections": changed}))
                     self.served["updates"] += 1
                 await wake.wait()
         except (ConnectionError, RuntimeError, asyncio.CancelledError):

@@ -1,8 +1,8 @@
 """What the page shows, as versioned JSON sections; written by the node's callbacks, read by the web server.
 
 Each section (``plan``, ``fixing``, ``steps``, ``collection``, ``nodes``, ``control``, ``camera/<name>``)
-is a JSON-able value with a version (a ``camera/<name>`` section is a (header dict, JPEG bytes) pair, sent
-to the page as one binary message). A page client keeps the versions it has seen and is sent only
+is a JSON-able value with a version (a ``camera/<name>`` section is a (header dict, JPEG bytes) pair; the
+server puts the JPEG in base64 for the page). A page client keeps the versions it has seen and is sent only
 the sections that changed since, so a slow page skips intermediate frames instead of queueing them
 (the node never waits for a page, nor a page for the node).
 """

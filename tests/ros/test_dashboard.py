@@ -153,7 +153,7 @@ def test_dashboard_in_a_real_browser(cell, ros_node, tmp_path):
             seq0 = int(page.get_attribute("#cam-overhead", "data-seq"))
             page.wait_for_function(f"+document.getElementById('cam-overhead').dataset.seq > {seq0}", timeout=30_000)
             assert page.evaluate("document.getElementById('cam-overhead').naturalWidth") == 320
-            # the same frames under the page's own CSP (no bypass): its img-src lets the blob: JPEGs load
+            # the same frames under the page's own CSP (no bypass): its img-src lets the data: JPEGs load
             strict = browser.new_page()
             strict.goto(url)
             strict.wait_for_selector("#cam-overhead:not([data-seq='0'])", state="attached", timeout=30_000)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import base64
 import concurrent.futures
 import json
 from pathlib import Path
@@ -140,7 +141,7 @@ def test_node_health_counts_faults_and_recoveries():
 def test_frame_jpeg_scales_and_overlay_maps_boxes():
     import cv2
 
-    from arcell.dashboard.server import camera_message
+    from arcell.dashboard.server import camera_section
 
     rgb = np.full((480, 640, 3), 30, np.uint8)
     rgb[200:280, 300:340] = 200
@@ -171,10 +172,9 @@ def test_frame_jpeg_scales_and_overlay_maps_boxes():
     assert views.jpeg_size(jpeg[:20]) is None  # cut off before its frame header
     cam = views.camera_view("overhead", w, h, 3, 1.5, 4.0, views.overlay(det, w, 640))
     assert cam["seq"] == 3 and cam["detections"] == 1 and json.dumps(cam)
-    # the page's binary message: header length, header JSON, the JPEG bytes untouched
-    msg = camera_message(cam, jpeg)
-    n = int.from_bytes(msg[:4], "big")
-    assert json.loads(msg[4:4 + n]) == cam and msg[4 + n:] == jpeg
+    # the page's section: the header and the JPEG, base64, bytes untouched
+    sec = camera_section(cam, jpeg)
+    assert {k: v for k, v in sec.items() if k != "jpeg"} == cam and base64.b64decode(sec["jpeg"]) == jpeg
 
 
 # ---------------------------------------------------------------- controls
@@ -246,7 +246,7 @@ def test_server_pushes_sections_and_answers_controls():
             async with aiohttp.ClientSession() as http:
                 async with http.get(srv.url) as r:
                     assert r.status == 200 and "default-src 'none'" in r.headers["Content-Security-Policy"]
-                    assert "img-src 'self' blob:;" in r.headers["Content-Security-Policy"]  # the frames' blob: URLs
+                    assert "img-src 'self' data:;" in r.headers["Content-Security-Policy"]  # the frames' data: URLs
                     assert "arcell cell" in await r.text()
                 async with http.get(srv.url + "app.js") as r:
                     assert r.status == 200 and r.headers["Content-Type"].startswith("text/javascript")
@@ -259,14 +259,12 @@ def test_server_pushes_sections_and_answers_controls():
                     state.set("plan", views.plan_view(_plan(), 2.0, 2))
                     nxt = json.loads((await ws.receive(timeout=5)).data)
                     assert set(nxt["sections"]) == {"plan"} and nxt["sections"]["plan"]["count"] == 2
-                    # a camera frame comes as one binary message, its JPEG bytes untouched (no deflate asked)
-                    assert ws.compress == 0  # the server declined per-message deflate
+                    # no per-message deflate (the frames are JPEG already); a frame's JPEG comes base64, untouched
+                    assert ws.compress == 0  # the server declined the deflate the client asked for
                     cam = views.camera_view("overhead", 320, 240, 5, 1.0, 4.0, [])
                     state.set("camera/overhead", (cam, b"\xff\xd8jpeg"))
-                    frame = await ws.receive(timeout=5)
-                    assert frame.type == aiohttp.WSMsgType.BINARY
-                    n = int.from_bytes(frame.data[:4], "big")
-                    assert json.loads(frame.data[4:4 + n])["seq"] == 5 and frame.data[4 + n:] == b"\xff\xd8jpeg"
+                    got = json.loads((await ws.receive(timeout=5)).data)["sections"]["camera/overhead"]
+                    assert got["seq"] == 5 and base64.b64decode(got["jpeg"]) == b"\xff\xd8jpeg"
                     await ws.send_str(json.dumps({"op": "replan", "id": 7}))
                     await ws.send_str("not json")
                     while True:

@@ -38,32 +38,14 @@ function fmt(v, nd) {
 }
 
 // ---------------------------------------------------------------- cameras
-// A frame comes as one binary message: 4-byte big-endian header length, the header (JSON), the JPEG.
-// The JPEG is shown through a blob: URL (no base64); the detections are drawn on a canvas over it.
-const camUrls = {}, camPending = {};
-
-function onFrame(buf) {
-  const view = new DataView(buf);
-  if (buf.byteLength < 4) return;
-  const n = view.getUint32(0);
-  if (4 + n > buf.byteLength) return;
-  let c;
-  try { c = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 4, n))); } catch (e) { return; }
+// A frame's JPEG comes base64 in its section and is shown as a data: URL: in chromium that costs half
+// the CPU of a binary message shown through a blob: URL or createImageBitmap (measured, README). The
+// detections are drawn on a canvas over it.
+function showCamera(c) {
   const img = $("cam-" + c.camera);
   if (!img) return;
-  const cam = c.camera;
-  const url = URL.createObjectURL(new Blob([new Uint8Array(buf, 4 + n)], { type: "image/jpeg" }));
-  if (camPending[cam]) URL.revokeObjectURL(camPending[cam]);  // a frame still loading is replaced
-  camPending[cam] = url;
-  img.onload = () => {
-    if (camPending[cam] === url) camPending[cam] = null;
-    if (camUrls[cam] && camUrls[cam] !== url) URL.revokeObjectURL(camUrls[cam]);
-    camUrls[cam] = url;
-    img.dataset.seq = String(c.seq);
-    drawBoxes(c);
-  };
-  img.onerror = () => { if (camPending[cam] === url) { URL.revokeObjectURL(url); camPending[cam] = null; } };
-  img.src = url;
+  img.onload = () => { img.dataset.seq = String(c.seq); drawBoxes(c); };
+  img.src = "data:image/jpeg;base64," + c.jpeg;
   $("cap-" + c.camera).textContent =
     `${c.camera}: frame ${c.seq}, sim ${fmt(c.stamp_s, 2)} s, ${fmt(c.rate_hz, 1)} Hz, ${c.detections} detection(s)`;
 }
@@ -71,14 +53,16 @@ function onFrame(buf) {
 function drawBoxes(c) {
   const cv = $("boxes-" + c.camera);
   if (!cv) return;
+  const boxes = Array.isArray(c.boxes) ? c.boxes : [];
+  if (!boxes.length && cv.dataset.drawn !== "1") return;  // nothing on it, nothing to draw: leave it be
   if (cv.width !== c.w || cv.height !== c.h) { cv.width = c.w; cv.height = c.h; }
   const g = cv.getContext("2d");
   g.clearRect(0, 0, cv.width, cv.height);
-  if (!Array.isArray(c.boxes) || !c.boxes.length) return;
+  cv.dataset.drawn = boxes.length ? "1" : "0";
   g.strokeStyle = g.fillStyle = "rgb(40, 220, 40)";
   g.lineWidth = 1;
   g.font = "9px sans-serif";
-  for (const b of c.boxes) {
+  for (const b of boxes) {
     const [x, y, w, h, label] = b;
     g.strokeRect(x + 0.5, y + 0.5, w, h);
     g.fillText(String(label), x, Math.max(8, y - 3));  // canvas text: never markup
@@ -238,7 +222,8 @@ function send(op, extra) {
 // ---------------------------------------------------------------- wiring
 function apply(sections) {
   for (const [k, v] of Object.entries(sections)) {
-    if (k === "collection") showCollection(v);
+    if (k.startsWith("camera/")) showCamera(v);
+    else if (k === "collection") showCollection(v);
     else if (k === "plan") { state.plan = v; showPlan(); }
     else if (k === "steps") { state.steps = v; showPlan(); }
     else if (k === "fixing") { state.fixing = v; showPlan(); }
@@ -251,14 +236,12 @@ function connect() {
   const url = (location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws" +
     (token ? "?token=" + encodeURIComponent(token) : "");
   ws = new WebSocket(url);
-  ws.binaryType = "arraybuffer";
   ws.onopen = () => { $("conn").textContent = "live"; $("conn").className = "badge ok"; };
   ws.onclose = () => {
     $("conn").textContent = "disconnected: retrying"; $("conn").className = "badge error";
     setTimeout(connect, 1000);
   };
   ws.onmessage = (ev) => {
-    if (ev.data instanceof ArrayBuffer) { onFrame(ev.data); return; }
     let m;
     try { m = JSON.parse(ev.data); } catch (e) { return; }
     if (m.type === "update") apply(m.sections);
