@@ -78,6 +78,7 @@ class DashboardNode(Node):
         self._rates: dict[str, deque] = {}
         self._dets: dict[str, dict] = {}  # optical frame id -> latest detections payload
         self._image_subs: dict[str, object] = {}
+        self._sent_at: dict[str, float] = {}  # camera -> monotonic time its last frame went to the page
         self._widths: dict[str, int] = {}  # optical frame id -> the camera's image width (camera_info)
         self.create_subscription(String, names.ASSEMBLY_PLAN, self._on_plan, names.QOS_LATCHED)
         self.create_subscription(String, names.FIXING_PLAN, self._on_fixing, names.QOS_LATCHED)
@@ -209,42 +210,50 @@ class DashboardNode(Node):
                 self.destroy_subscription(sub)
 
     def _on_image(self, cam: str, raw: bytes) -> None:
+        """A frame is forwarded when it comes, at most ``image_rate_hz`` per camera; one that comes sooner
+        waits for the timer (a timer alone beating against the stream's own rate would drop frames)."""
         self._latest[cam] = raw
         self._seq[cam] += 1
+        if time.monotonic() - self._sent_at.get(cam, 0.0) >= 0.9 / self.binding.params.image_rate_hz:
+            self._forward(cam)
 
     def _on_image_timer(self) -> None:
         self._watch_cameras(self.server.clients > 0)
+        for cam in list(self._latest):
+            self._forward(cam)
+
+    def _forward(self, cam: str) -> None:
         p = self.binding.params
-        for cam, raw in list(self._latest.items()):
-            seq = self._seq[cam]
-            if self._encoded_seq.get(cam) == seq:
-                continue
-            self._encoded_seq[cam] = seq
-            try:
-                msg = deserialize_message(raw, CompressedImage)
-                stamp = time_from_msg(msg.header.stamp) * 1e-9
-                frame_id = msg.header.frame_id
-                dets = self._dets.get(frame_id)
-                if dets is not None and abs(_seconds(dets) - stamp) > p.detection_max_age_s:
-                    dets = None
-                data = bytes(msg.data)
-                size = views.jpeg_size(data)
-                if size is not None and size[0] <= p.image_width:  # small enough: the camera's JPEG as it came
-                    jpeg, (w, h) = data, size
-                else:
-                    jpeg, w, h = views.frame_jpeg(views.decode_jpeg(data), p.image_width, p.jpeg_quality)
-                # the detections are in the camera's full-image pixels (camera_info's width), the view smaller
-                src = self._widths.get(frame_id)
-                boxes = views.overlay(dets, w, src) if src else []
-            except (ValueError, KeyError, TypeError, RuntimeError) as exc:  # RuntimeError: undecodable bytes
-                self._bad("image", exc)
-                continue
-            now = time.monotonic()
-            r = self._rates.setdefault(cam, deque(maxlen=20))
-            r.append(now)
-            rate = (len(r) - 1) / (r[-1] - r[0]) if len(r) > 1 and r[-1] > r[0] else 0.0
-            self.state.set(f"camera/{cam}", (views.camera_view(cam, w, h, seq, stamp, rate, boxes), jpeg))
-            self.counts["frames_sent"] += 1
+        raw, seq = self._latest.get(cam), self._seq[cam]
+        if raw is None or self._encoded_seq.get(cam) == seq:
+            return
+        self._encoded_seq[cam] = seq
+        self._sent_at[cam] = time.monotonic()
+        try:
+            msg = deserialize_message(raw, CompressedImage)
+            stamp = time_from_msg(msg.header.stamp) * 1e-9
+            frame_id = msg.header.frame_id
+            dets = self._dets.get(frame_id)
+            if dets is not None and abs(_seconds(dets) - stamp) > p.detection_max_age_s:
+                dets = None
+            data = bytes(msg.data)
+            size = views.jpeg_size(data)
+            if size is not None and size[0] <= p.image_width:  # small enough: the camera's JPEG as it came
+                jpeg, (w, h) = data, size
+            else:
+                jpeg, w, h = views.frame_jpeg(views.decode_jpeg(data), p.image_width, p.jpeg_quality)
+            # the detections are in the camera's full-image pixels (camera_info's width), the view smaller
+            src = self._widths.get(frame_id)
+            boxes = views.overlay(dets, w, src) if src else []
+        except (ValueError, KeyError, TypeError, RuntimeError) as exc:  # RuntimeError: undecodable bytes
+            self._bad("image", exc)
+            return
+        now = time.monotonic()
+        r = self._rates.setdefault(cam, deque(maxlen=20))
+        r.append(now)
+        rate = (len(r) - 1) / (r[-1] - r[0]) if len(r) > 1 and r[-1] > r[0] else 0.0
+        self.state.set(f"camera/{cam}", (views.camera_view(cam, w, h, seq, stamp, rate, boxes), jpeg))
+        self.counts["frames_sent"] += 1
 
     # ------------------------------------------------------------------ controls (asked from the web thread)
     def _submit(self, op: str, args: dict) -> concurrent.futures.Future:
