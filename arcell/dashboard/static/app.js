@@ -255,6 +255,6 @@ document.addEventListener("DOMContentLoaded", () => {
     setMsg(`swap to ${$("product").value}: asking …`, false);
     send("product", { product: $("product").value });
   });
-  setInterval(() => { $("clock").textContent = hms(Date.now() / 1000); }, 500);
+  setInterval(() => { $("clock").textContent = hms(Date.now() / 1000).slice(0, 8); }, 1000);  // hh:mm:ss
   connect();
 });
