@@ -281,6 +281,12 @@ def main(argv: list[str]) -> int:
         fig[f"rtf_{mode}_range"] = [min(w["rtf"] for w in ws), max(w["rtf"] for w in ws)]
         for k in ("dashboard", "browser"):
             fig[f"cpu_{k}_{mode}"] = round(float(np.mean([w["cpu_per_wall_s"][k] for w in ws])), 3)
+    # per frame shown (both cameras): steadier than the RTF windows on a loaded machine, and it scales with the rate
+    frames_s = float(np.mean([sum(w["page_hz"].values()) for w in fig["windows"] if w["page_hz"]]))
+    if frames_s > 0:
+        fig["page_frames_per_s"] = round(frames_s, 2)
+        fig["ms_cpu_per_frame"] = {k: round(1000 * (fig[f"cpu_{k}_page"] - fig[f"cpu_{k}_node"]) / frames_s, 2)
+                                   for k in ("dashboard", "browser")}
     for mode in ("node", "page"):
         fig[f"rtf_cost_{mode}_pct"] = round(100 * (1 - fig[f"rtf_{mode}_mean"] / fig["rtf_off_mean"]), 1)
     print(f"RTF without the dashboard {fig['rtf_off_mean']:.3f} (range {fig['rtf_off_range']}), node up "
@@ -288,6 +294,9 @@ def main(argv: list[str]) -> int:
           f"({fig['rtf_page_range']}): cost {fig['rtf_cost_node_pct']:.1f} % / {fig['rtf_cost_page_pct']:.1f} %")
     print(f"dashboard node CPU: {fig['cpu_dashboard_node']:.3f} s/s without a page, {fig['cpu_dashboard_page']:.3f} "
           f"s/s with one; the browser {fig['cpu_browser_page']:.3f} s/s")
+    if "ms_cpu_per_frame" in fig:
+        print(f"per frame on the page ({fig['page_frames_per_s']:.1f} frames/s, both cameras): node "
+              f"{fig['ms_cpu_per_frame']['dashboard']:.1f} ms CPU, browser {fig['ms_cpu_per_frame']['browser']:.1f} ms CPU")
     if "first_view_s" in fig:
         fv = fig["first_view_s"]
         print(f"first view: median {fv['median']:.2f} s, max {fv['max']:.2f} s over {fv['n']} loads")
