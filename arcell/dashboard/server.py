@@ -9,6 +9,7 @@ Origin must be this server), so a page elsewhere in the user's browser cannot pr
 from __future__ import annotations
 
 import asyncio
+import base64
 import hmac
 import json
 import logging
@@ -26,6 +27,12 @@ STATIC = Path(__file__).resolve().parent / "static"
 _CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; connect-src 'self'; "
         "base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 _MAX_CONTROL_BYTES = 4096
+
+
+def camera_section(view: dict, jpeg: bytes) -> dict:
+    """A camera section as the page gets it: the frame's header (:func:`arcell.dashboard.views.camera_view`)
+    and its JPEG, base64 (the page shows it as a data: URL, the cheapest way for chromium; README)."""
+    return {**view, "jpeg": base64.b64encode(jpeg).decode("ascii")}
 
 
 def token_ok(expected: str, given: str | None) -> bool:
@@ -154,7 +161,8 @@ class DashboardServer:
         if not same_origin(request.headers.get("Origin"), request.headers.get("Host")):
             self.served["refused_origin"] += 1
             return web.Response(status=403, text="forbidden: cross-origin websocket\n")
-        ws = web.WebSocketResponse(heartbeat=20.0, max_msg_size=_MAX_CONTROL_BYTES)
+        # no per-message deflate: the frames are JPEG already, and inflating them cost the page's CPU
+        ws = web.WebSocketResponse(heartbeat=20.0, max_msg_size=_MAX_CONTROL_BYTES, compress=False)
         await ws.prepare(request)
         loop = asyncio.get_running_loop()
         wake = asyncio.Event()
@@ -183,6 +191,8 @@ class DashboardServer:
             while not ws.closed:
                 wake.clear()
                 changed = self.state.changed_since(seen)
+                for k in [k for k in changed if k.startswith("camera/")]:  # (header, JPEG bytes)
+                    changed[k] = camera_section(*changed[k])
                 if changed:
                     async with lock:
                         await ws.send_str(json.dumps({"type": "update", "sections": changed}))
