@@ -107,6 +107,48 @@ def test_a_restarted_jig_planner_serves_the_kept_fixing_plan_of_the_same_assembl
     assert "kept fixing plan published" in logs[1], logs[1]
 
 
+def test_the_jig_planner_answers_while_it_plans(ros_node, tmp_path):
+    """belt_drive's fixing plan takes seconds (10-20 s on 2 cores): the worker plans it while ~/status and
+    the parameter services answer, and ~/plan, asked meanwhile, answers when its plan is done."""
+    from rcl_interfaces.srv import GetParameters
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+
+    from arcell.fixing import service
+    from arcell.planning.nsga import GAParams
+    from arcell.products import load_product
+    from arcell_msgs_py import names
+    from arcell_msgs_py.fixing import plan_from_msg
+    from arcell_msgs_py.plan import plan_to_msg
+
+    seq, removal = service.planned_sequence(load_product("belt_drive"), GAParams(generations=5, iterations=1, seed=0))
+    proc = start_node("jig_planner", tmp_path, REPO / "params" / "jig_planner.yaml",
+                      params={"product": "belt_drive", "plan_cache_dir": str(tmp_path / "cache")})
+    try:
+        got = []
+        ros_node.create_subscription(String, names.FIXING_PLAN, lambda m: got.append(plan_from_msg(m)),
+                                     names.QOS_LATCHED)
+        status = ros_node.create_client(Trigger, names.private_service(names.JIG_PLANNER, "status"))
+        params = ros_node.create_client(GetParameters, f"/{names.JIG_PLANNER}/get_parameters")
+        plan = ros_node.create_client(Trigger, names.private_service(names.JIG_PLANNER, "plan"))
+        r = call(ros_node, status, Trigger.Request(), timeout=60.0)
+        assert not r.success and r.message.startswith("idle; no fixing plan"), r.message
+        pub = ros_node.create_publisher(String, names.ASSEMBLY_PLAN, names.QOS_LATCHED)
+        pub.publish(plan_to_msg(_assembly_plan(seq, removal, product="belt_drive")))
+        assert wait_for(lambda: "planning the fixing of belt_drive" in call(ros_node, status, Trigger.Request()).message
+                        or got, 60.0, ros_node)
+        assert not got, "planned before it could be asked: the test needs a slower plan"
+        answer = call(ros_node, params, GetParameters.Request(names=["product"]))  # answered mid-plan
+        assert answer.values[0].string_value == "belt_drive"
+        r = call(ros_node, plan, Trigger.Request(), timeout=300.0)  # waits for its own plan, then answers
+        assert r.success and r.message.startswith("belt_drive:"), r.message
+        assert wait_for(lambda: len(got) >= 2, 30.0, ros_node)
+        assert len(got[-1].steps) == len(seq) - 1
+        assert call(ros_node, status, Trigger.Request()).message.startswith("idle; serving the fixing plan of belt_drive")
+    finally:
+        stop(proc)
+
+
 def test_jig_planner_rejects_bad_params(tmp_path):
     proc = start_node("jig_planner", tmp_path, REPO / "params" / "jig_planner.yaml",
                       params={"natural_up": "up"})
