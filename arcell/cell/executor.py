@@ -122,7 +122,11 @@ class Locate(Protocol):
     """Where the presented part lies: (part_id, tray slot, T_tray (4, 4) as presented, look 0 or 1) ->
     (xy (2,) of the part frame in the world | None, info). ``look`` 1 is the second look, from another
     view. A locator takes from T_tray the part's height and azimuth (the shortcut ``tray_yaw_truth``) and
-    searches near it; the position it returns comes from the detections (T_tray's is for scoring)."""
+    searches near it; the position it returns comes from the detections (T_tray's is for scoring).
+
+    A locator may also have ``presentation_yaw(part_id, R_world (3, 3), slot_pose (4, 4)) -> rad``: the turn
+    about the vertical the tray holder gives the part so its camera sees it (arcell.learning.tray.facing_yaw);
+    the executor adds it to the presentation's jitter."""
 
     def __call__(self, part_id: str, slot: int, T_tray: np.ndarray, look: int = 0
                  ) -> tuple[np.ndarray | None, dict]: ...
@@ -211,9 +215,15 @@ class Executor:
     def _present(self, part_id: str, R_world: np.ndarray) -> tuple[int, np.ndarray]:
         slot = self.state.slot % self.port.tray_slots()
         self.state.slot += 1
+        slot_pose = self.port.tray_slot(slot)
         yaw = float(self.rng.uniform(-self.p.tray_yaw_jitter, self.p.tray_yaw_jitter))
         off = self.rng.uniform(-self.p.tray_xy_jitter, self.p.tray_xy_jitter, 2)
-        T = asm.tray_presentation(self.product, part_id, R_world, self.port.tray_slot(slot), lift=self.p.lift,
+        # the holder turns a part the camera would see edge-on (a washer stood on edge) to face it (the locator
+        # knows where its camera is); the part keeps its assembly orientation otherwise
+        face = getattr(self.locate, "presentation_yaw", None)
+        if face is not None:
+            yaw += float(face(part_id, R_world, slot_pose))
+        T = asm.tray_presentation(self.product, part_id, R_world, slot_pose, lift=self.p.lift,
                                   yaw=yaw, offset_xy=off)
         self.port.spawn(part_id, self.mesh_files[part_id], T, hold=True)
         self.port.watch_contacts(part_id)

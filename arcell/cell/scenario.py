@@ -593,6 +593,24 @@ class _NodeLocator:
         self.held_s = 0.0  # the longest a look waited for the node's detections
         link.watch_detections()
 
+    def _camera(self):
+        if self.cam is None:
+            c = self.link.cmd("camera", camera="overhead")
+            fx, fy, cx, cy = c["K"]
+            self.cam = (np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), np.asarray(c["pose"]))
+        return self.cam
+
+    def presentation_yaw(self, part_id: str, R_world, slot_pose) -> float:
+        """The holder's turn that shows the overhead camera the part's face (arcell.learning.tray.facing_yaw):
+        a thin part assembled along a horizontal axis is edge-on to the camera as assembled."""
+        from arcell.learning import tray
+
+        if not self.ex:
+            return 0.0
+        _K, T_cam = self._camera()
+        return tray.facing_yaw(self.ex[0].product.part(part_id).mesh.vertices, R_world,
+                               np.asarray(slot_pose)[:3, 3], T_cam[:3, 3])
+
     def __call__(self, part_id: str, slot: int, T_tray, look: int = 0):
         from arcell.learning import tray
 
@@ -601,10 +619,7 @@ class _NodeLocator:
         if self.ckpt_fn() is None or not self.ex:  # no detector: nothing is seen (no nominal pose either)
             rec["error"] = "no tray detector"
             return None, rec
-        if self.cam is None:
-            c = self.link.cmd("camera", camera="overhead")
-            fx, fy, cx, cy = c["K"]
-            self.cam = (np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), np.asarray(c["pose"]))
+        self._camera()
         t0 = time.monotonic()
         if look > 0:  # a new frame: one camera period on (the first look's frame was the one after presenting)
             self.link.wait_sim(1.0 / max(self.P.camera_rate_hz, 1e-3))

@@ -149,6 +149,47 @@ def pose_at_located(T_nominal: np.ndarray, vertices_local: np.ndarray, xy_world)
     return T
 
 
+def _rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def seen_area(vertices_local: np.ndarray, R_world: np.ndarray, at_xyz, eye_xyz) -> float:
+    """Area (m², convex hull) of a part's silhouette seen from a camera at ``eye_xyz`` (3,), the part's
+    vertices (n, 3) turned by R_world (3, 3) and centred at ``at_xyz`` (3,): the part projected along the
+    line of sight onto the plane across it (orthographic about the part: it is small against its range)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    d = np.asarray(eye_xyz, np.float64) - np.asarray(at_xyz, np.float64)
+    d /= np.linalg.norm(d)
+    e1 = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    v = np.asarray(vertices_local, np.float64) @ np.asarray(R_world, np.float64).T
+    uv = np.stack([v @ e1, v @ e2], axis=1)
+    try:
+        return float(ConvexHull(uv).volume)  # a 2-D hull's "volume" is its area
+    except (QhullError, ValueError):  # a degenerate silhouette (a line): nothing to see
+        return 0.0
+
+
+def facing_yaw(vertices_local: np.ndarray, R_world: np.ndarray, at_xyz, eye_xyz, *, keep: float = 0.8,
+               steps: int = 72) -> float:
+    """The turn about the vertical (rad, in [-pi, pi)) that a tray holder gives a part presented in
+    orientation R_world (3, 3) at ``at_xyz`` so the camera at ``eye_xyz`` sees enough of it: 0 when the
+    part as oriented shows at least ``keep`` of the largest silhouette any turn gives (:func:`seen_area`),
+    else the smallest turn that shows (within 3 %) the largest. A thin part stood on edge (a washer assembled along a horizontal
+    axis) is invisible edge-on from above; turned to face the camera it shows its face."""
+    R = np.asarray(R_world, np.float64)
+    yaws = np.linspace(-math.pi, math.pi, steps, endpoint=False)
+    yaws = yaws[np.argsort(np.abs(yaws), kind="stable")]  # 0 first, then the smallest turns
+    areas = np.array([seen_area(vertices_local, _rot_z(a) @ R, at_xyz, eye_xyz) for a in yaws])
+    best = float(areas.max())
+    if best <= 0.0 or areas[0] >= keep * best:
+        return 0.0
+    return float(yaws[int(np.argmax(areas >= 0.97 * best))])  # turned: as far as it shows (nearly) all it can
+
+
 def project(K: np.ndarray, T_world_cam: np.ndarray, points: np.ndarray) -> np.ndarray:
     """points (n, 3) world -> (n, 2) px with K (3, 3) and world_T_optical (4, 4)."""
     T = np.linalg.inv(T_world_cam)

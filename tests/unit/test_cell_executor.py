@@ -167,3 +167,52 @@ def test_an_unseen_part_is_looked_at_again_and_never_picked_at_a_nominal_pose(tm
     assert r.detected is True and r.looks == 2 and r.success, r.note
     assert r.detection_error_mm == pytest.approx(1.0, abs=1e-6)
     assert "tray_yaw_truth" in {k.split(":")[0] for k in r.shortcuts}
+
+
+def test_the_tray_holder_turns_a_part_by_the_locators_presentation_yaw():
+    """A locator that knows its camera (presentation_yaw) has the holder turn the part about the vertical; the
+    presented pose is the part's assembly orientation turned by that yaw plus the jitter, with its footprint
+    centred on the slot as before. Without it, only the jitter."""
+    from arcell.cell import assembly as asm
+    from arcell.products.registry import builtin_product
+
+    product = builtin_product("belt_drive")
+
+    class Port:  # the few CellPort calls a presentation makes
+        def __init__(self):
+            self.spawned = []
+
+        def tray_slots(self):
+            return 6
+
+        def tray_slot(self, i):
+            return asm.translation([0.35, 0.31 + 0.09 * i, 0.02])
+
+        def spawn(self, part_id, mesh_file, pose, hold=False, join=False):
+            self.spawned.append(np.asarray(pose))
+
+        def watch_contacts(self, part_id):
+            pass
+
+    class Locator:
+        turns = []
+
+        def __call__(self, part_id, slot, T_tray, look=0):
+            return None, {}
+
+        def presentation_yaw(self, part_id, R_world, slot_pose):
+            self.turns.append((part_id, np.asarray(slot_pose)[:3, 3].copy()))
+            return 1.0
+
+    R = np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]])
+    for locate, turn in ((Locator(), 1.0), (lambda *a, **k: (None, {}), 0.0)):
+        port = Port()
+        ex = Executor(port, product, {p.id: "" for p in product.parts}, locate=locate)
+        slot, T = ex._present("motor_washer_1", R)
+        rng = np.random.default_rng(ex.p.seed)  # the executor's jitter draws, repeated
+        yaw = rng.uniform(-ex.p.tray_yaw_jitter, ex.p.tray_yaw_jitter)
+        off = rng.uniform(-ex.p.tray_xy_jitter, ex.p.tray_xy_jitter, 2)
+        want = asm.tray_presentation(product, "motor_washer_1", R, port.tray_slot(slot), lift=ex.p.lift,
+                                     yaw=yaw + turn, offset_xy=off)
+        assert np.allclose(T, want, atol=1e-12) and np.allclose(port.spawned[-1], T)
+    assert Locator.turns and np.allclose(Locator.turns[0][1], [0.35, 0.31, 0.02])

@@ -53,6 +53,39 @@ def test_pose_at_located_moves_the_footprint_centre(product):
     assert moved[2, 3] == T[2, 3] and np.allclose(moved[:3, :3], T[:3, :3])
 
 
+def _washer(od: float = 0.007, t: float = 0.0008, n: int = 32) -> np.ndarray:
+    """Vertices (2n, 3) of a washer's outer cylinder, its axis along local z."""
+    a = np.linspace(0, 2 * math.pi, n, endpoint=False)
+    ring = np.stack([od / 2 * np.cos(a), od / 2 * np.sin(a)], axis=1)
+    return np.concatenate([np.c_[ring, np.full(n, -t / 2)], np.c_[ring, np.full(n, t / 2)]])
+
+
+def test_a_washer_on_edge_is_turned_to_face_the_camera_and_others_are_not():
+    """The overhead camera sees a washer stood on edge (axis along world x) edge-on: the holder turns it about
+    the vertical until its face's normal points (horizontally) at the camera, and the silhouette it then shows
+    is (nearly) the largest any turn gives. A washer lying flat, or one already facing the camera, is not
+    turned."""
+    eye, at = np.array([0.5, 0.0, 1.3]), np.array([0.352, 0.31, 0.039])
+    v = _washer()
+    R_edge = np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]])  # local z (the axis) -> world x
+    turn = tray.facing_yaw(v, R_edge, at, eye)
+    normal = tray._rot_z(turn) @ R_edge @ [0, 0, 1.0]
+    to_eye = (eye - at)[:2] / np.linalg.norm((eye - at)[:2])
+    # the face's normal within 20 deg of the camera's bearing (either side of the washer faces it); the 5-deg
+    # grid and the 3 % window about the largest silhouette (cos 14 deg = 0.97) bound it
+    assert math.degrees(math.acos(abs(float(normal[:2] @ to_eye)))) <= 20.0, math.degrees(turn)
+    areas = [tray.seen_area(v, tray._rot_z(math.radians(a)) @ R_edge, at, eye) for a in range(-180, 180)]
+    shown = tray.seen_area(v, tray._rot_z(turn) @ R_edge, at, eye)
+    # areas[180]: not turned. The silhouette is ~ OD x (OD |n.d| + t): |n.d| = 0.113 edge-on here, 0.26 facing
+    # (the camera is 17 deg off this slot's vertical), so facing shows (7*0.26+0.8)/(7*0.113+0.8) = 1.6 x as much
+    assert shown >= 0.97 * max(areas) - 1e-12 and shown >= 1.5 * areas[180]
+    assert tray.facing_yaw(v, np.eye(3), at, eye) == 0.0  # lying flat: its face is up
+    R_facing = tray._rot_z(math.atan2(to_eye[1], to_eye[0])) @ R_edge  # on edge, already facing the camera
+    assert tray.facing_yaw(v, R_facing, at, eye) == 0.0
+    cube = np.array(list(np.ndindex(2, 2, 2)), float) * 0.02
+    assert tray.facing_yaw(cube, np.eye(3), at, eye) == 0.0
+
+
 def test_classes_and_content_hash():
     p = builtin_product("belt_drive")
     classes, mapping = tray.part_classes(p, "part")
