@@ -209,6 +209,36 @@ def pixel_to_plane(K: np.ndarray, T_world_cam: np.ndarray, uv, z: float) -> np.n
     return o + t * d if t > 0 else None
 
 
+def silhouette_box_centre(K: np.ndarray, T_world_cam: np.ndarray, vertices_local: np.ndarray,
+                          T_world_part: np.ndarray) -> np.ndarray:
+    """(2,) px centre of the image box of a part's projected vertices at pose T (its silhouette's box)."""
+    v = np.asarray(vertices_local, np.float64) @ T_world_part[:3, :3].T + T_world_part[:3, 3]
+    uv = project(K, T_world_cam, v)
+    return (uv.min(0) + uv.max(0)) / 2
+
+
+def box_centre_to_plane(K: np.ndarray, T_world_cam: np.ndarray, uv, vertices_local: np.ndarray,
+                        T_nominal: np.ndarray, iterations: int = 3) -> np.ndarray | None:
+    """The footprint centre (3,) world (at the part's centre height) of a part in orientation T_nominal
+    (4, 4) whose silhouette box is centred at pixel ``uv`` (2,). Eq 2.4 back-projects a pixel onto a plane;
+    a part's silhouette box centre is not the image of its centre (its near side and top lean outward, the
+    tray being ~0.4 m off the camera axis: 2.5 px on a 94 mm plate here), so the offset between the two is
+    taken from the part's mesh at the estimate and the pixel corrected by it, ``iterations`` times (the
+    offset changes little over the few mm the estimate moves). None: the ray misses the plane."""
+    T_nominal = np.asarray(T_nominal, np.float64)
+    z = float(centre_of(vertices_local, T_nominal)[2])
+    uv = np.asarray(uv, np.float64)
+    p = pixel_to_plane(K, T_world_cam, uv, z)
+    for _ in range(iterations):
+        if p is None:
+            return None
+        T = pose_at_located(T_nominal, vertices_local, p[:2])
+        off = silhouette_box_centre(K, T_world_cam, vertices_local, T) - project(
+            K, T_world_cam, centre_of(vertices_local, T)[None])[0]
+        p = pixel_to_plane(K, T_world_cam, uv - off, z)
+    return p
+
+
 def roi_of(K: np.ndarray, T_world_cam: np.ndarray, region: dict, image_wh: tuple[int, int]) -> tuple[int, int, int]:
     """Square ROI (x0, y0, side) px covering the tray region (world box, see ``tray_region``)."""
     x0, x1, y0, y1 = region["xy"]
@@ -758,6 +788,61 @@ def locate(ckpt: str | Path | TrayModel, image_rgb: np.ndarray, camera_K, camera
     return dets
 
 
+def chromaticity(rgb: np.ndarray) -> np.ndarray:
+    """(h, w, 2) r and g of the intensity-normalised colour (r + g + b = 1): a shade or a shadow on a
+    surface leaves it (about) as it is, another surface's paint does not."""
+    f = np.asarray(rgb, np.float32)
+    return f[..., :2] / np.maximum(f.sum(axis=-1, keepdims=True), 1.0)
+
+
+def tray_top_mask(K, T_world_cam, region: dict, image_wh: tuple[int, int]) -> np.ndarray:
+    """(h, w) bool: the tray's top surface (``region``'s xy box at its z) in the image."""
+    x0, x1, y0, y1 = region["xy"]
+    pts = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], np.float64)
+    uv = project(K, T_world_cam, np.c_[pts, np.full(4, region["z"])])
+    m = np.zeros((image_wh[1], image_wh[0]), np.uint8)
+    cv2.fillPoly(m, [np.round(uv).astype(np.int32)], 1)
+    return m.astype(bool)
+
+
+def refine_box(rgb: np.ndarray, box, tray_rg, *, within: np.ndarray | None = None, grow: float = 0.3,
+               min_side_px: float = 10.0, threshold: float = 0.06) -> list[float] | None:
+    """The silhouette box [x0, y0, x1, y1] px of the part under a detection's ``box``: the connected region of
+    pixels whose chromaticity differs from the tray's (``tray_rg`` (2,), :func:`chromaticity`) by more than
+    ``threshold``, that holds the box centre or is nearest to it, inside the box grown by ``grow`` of its
+    size and inside ``within`` ((h, w) bool, e.g. :func:`tray_top_mask`: the table beside the tray is not
+    the tray's colour either; a tall part leaning over the tray's edge loses its pixels beyond it). None (keep the detector's box) for a box under ``min_side_px`` (a binary silhouette's box is
+    whole pixels, no better than the net's keypoint there) or a region cut by the window's edge (it runs
+    into an arm or off the tray)."""
+    b = np.asarray(box, np.float64)
+    w, h = b[2] - b[0], b[3] - b[1]
+    if max(w, h) < min_side_px:
+        return None
+    H, W = rgb.shape[:2]
+    gx, gy = grow * w + 3, grow * h + 3
+    x0, y0 = int(max(math.floor(b[0] - gx), 0)), int(max(math.floor(b[1] - gy), 0))
+    x1, y1 = int(min(math.ceil(b[2] + gx), W)), int(min(math.ceil(b[3] + gy), H))
+    if x1 - x0 < 3 or y1 - y0 < 3:
+        return None
+    d = np.linalg.norm(chromaticity(rgb[y0:y1, x0:x1]) - np.asarray(tray_rg, np.float32), axis=-1)
+    fg = d > threshold
+    if within is not None:
+        fg &= within[y0:y1, x0:x1]
+    n, lab, stats, cents = cv2.connectedComponentsWithStats(fg.astype(np.uint8), connectivity=8)
+    if n < 2:
+        return None
+    c = np.array([(b[0] + b[2]) / 2 - x0, (b[1] + b[3]) / 2 - y0])
+    cu, cv_ = int(np.clip(c[0], 0, x1 - x0 - 1)), int(np.clip(c[1], 0, y1 - y0 - 1))
+    k = int(lab[cv_, cu])
+    if k == 0:  # the centre fell between pixels of the part: the largest region nearest to it
+        dist = np.linalg.norm(cents[1:] - c, axis=1) - np.sqrt(stats[1:, cv2.CC_STAT_AREA])
+        k = 1 + int(np.argmin(dist))
+    sx, sy, sw, sh, area = (int(v) for v in stats[k])
+    if area < 4 or sx == 0 or sy == 0 or sx + sw == x1 - x0 or sy + sh == y1 - y0:
+        return None
+    return [float(x0 + sx), float(y0 + sy), float(x0 + sx + sw), float(y0 + sy + sh)]
+
+
 def nearest(dets: list[dict], xy, max_dist: float = 0.045) -> dict | None:
     """The detection whose xy_world is closest to ``xy`` (e.g. the slot the part was presented in)."""
     best, bd = None, max_dist
@@ -777,7 +862,8 @@ def locate_presented(dets: list[dict], K, T_world_cam, vertices_local: np.ndarra
     dets : [{keypoint [u, v] px, score, label}] (:func:`locate`'s or :func:`keypoints_from_payload`'s);
     K (3, 3), T_world_cam (4, 4) world_T_optical of the frame; vertices_local (n, 3) the part's mesh;
     T_tray (4, 4) where the part was presented (its nominal pose: only its centre height and the slot
-    are used). Each keypoint is projected onto the plane at the part's centre height; the detection
+    are used). Each keypoint, the centre of the part's silhouette box, is taken back onto the plane at the
+    part's centre height (:func:`box_centre_to_plane`: Eq 2.4 with the part's own parallax); the detection
     nearest the nominal footprint centre (within ``max_dist`` m, scoring at least ``score_threshold``)
     gives the footprint centre, turned back into the part frame's xy (what the pick puts into
     T_guess[:2, 3]).
@@ -789,7 +875,7 @@ def locate_presented(dets: list[dict], K, T_world_cam, vertices_local: np.ndarra
     for d in dets:
         if d["score"] < score_threshold:
             continue
-        p = pixel_to_plane(K, T, d["keypoint"], float(c[2]))
+        p = box_centre_to_plane(K, T, d["keypoint"], vertices_local, T_tray)
         cands.append({**d, "xy_world": None if p is None else [float(p[0]), float(p[1])]})
     info = {"detections": len(dets), "candidates": len(cands)}
     best = nearest(cands, c[:2], max_dist)
@@ -840,9 +926,12 @@ class TrayDetector:
 
     The frames must come from the camera it was trained for: the checkpoint carries that camera's
     calibration (``train_K``, ``train_camera_pose``, the tray region), which is part of its cache key.
-    Each detection's box is centred on the keypoint (the projection of the part's world box centre), and
-    ``position_mm`` is that keypoint on the plane at the class's typical centre height above the tray
-    (a consumer that knows which part it presented re-projects the keypoint at that part's height).
+    Each detection's box is the part's silhouette box where it can be cut out against the tray's colour
+    (:func:`refine_box`: parts 10 px and larger), else the net's box, centred on its keypoint (which the
+    collection-trained net learned at the centre of the part's box too; a simulator-trained one at the
+    image of the part's world box centre, within a pixel of it for parts that small). ``position_mm`` is the
+    net's keypoint on the plane at the class's typical centre height above the tray (a consumer that knows
+    which part it presented takes the box centre back at that part's height: :func:`box_centre_to_plane`).
     There is no orientation head: ``azimuth_deg`` is None.
     """
 
@@ -857,6 +946,7 @@ class TrayDetector:
         self.T_cam = np.asarray(meta["train_camera_pose"], np.float64)
         self.image_wh = tuple(int(v) for v in meta["train_image_wh"])
         self.table_z = float(meta["region"]["z"])
+        self.tray_mask = tray_top_mask(self.K, self.T_cam, meta["region"], self.image_wh)
 
     @classmethod
     def load(cls, path: str | Path, expected_classes: list[str] | None = None) -> TrayDetector:
@@ -872,6 +962,10 @@ class TrayDetector:
             raise ValueError(f"the tray detector was trained on {self.image_wh[0]}x{self.image_wh[1]} frames of its "
                              f"camera, got {tuple(getattr(rgb, 'shape', ()))}")
         dets = locate(self.model, rgb, self.K, self.T_cam, self.table_z, score_threshold=score_threshold)
+        if dets and self.tray_mask.any():
+            tray_rg = np.median(chromaticity(rgb)[self.tray_mask], axis=0)
+            for d in dets:
+                d["box"] = refine_box(rgb, d["box"], tray_rg, within=self.tray_mask) or d["box"]
         return [{"label": d["label"], "class_index": self.classes.index(d["label"]), "score": d["score"],
                  "bbox": d["box"], "azimuth_bin": -1, "azimuth_deg": None, "azimuth_score": 0.0,
                  "position_mm": None if d["xy_world"] is None else [1000 * d["xy_world"][0], 1000 * d["xy_world"][1]],

@@ -159,9 +159,11 @@ def test_tiny_training_locate_and_cache(product, tiny, monkeypatch):
     c3 = tray.centre_of(part.mesh.vertices, T_tray)
     assert math.dist(c3[:2], cell_slot[:2]) == pytest.approx(math.hypot(0.02, 0.01))
     c = c3[:2]
-    # the callback projects onto the plane of the part's centre height, so the same here
+    # the callback takes each keypoint (a box centre) back onto the plane of the part's centre height with the
+    # part's parallax (box_centre_to_plane), so the same here
     at_c = tray.locate(path, rgb, K, T, z, score_threshold=0.0, centre_z=float(c3[2]))
-    dists = [math.dist(d["xy_world"], c) for d in at_c if d["xy_world"] is not None]
+    back = [tray.box_centre_to_plane(K, T, d["keypoint"], part.mesh.vertices, T_tray) for d in at_c]
+    dists = [math.dist(p[:2], c) for p in back if p is not None]
     nearest_m = min(dists)
     loc = tray.executor_locate(path, lambda: (rgb, K, T), z, off_product, score_threshold=0.0, max_dist=1.0)
     xy, info = loc(part.id, 1, T_tray)  # 1 m: larger than the ROI (about 0.4 m), so some detection is taken
@@ -224,8 +226,10 @@ def test_bad_checkpoints(tmp_path, product, tiny):
 
 
 def test_locate_presented_projects_at_the_part_height_and_takes_the_nearest(product):
-    """Keypoints made by projecting known world points come back exactly (1e-9 m: round-off) as the part
-    frame's xy; a detection below the score or beyond max_dist is not taken."""
+    """Keypoints made as the centres of the part's silhouette boxes (its projected mesh) at known poses come
+    back as the part frame's xy (to 1 um: the fixed point contracts by about the part's size over its range,
+    ~0.1, per iteration); a detection below the score or beyond max_dist is not taken. Taken back as the image
+    of the part's centre (plain Eq 2.4), the same keypoint is off by the part's parallax."""
     from sim.cameras import look_at
 
     K = np.array([[554.0, 0, 320], [0, 554.0, 240], [0, 0, 1]])
@@ -236,17 +240,42 @@ def test_locate_presented_projects_at_the_part_height_and_takes_the_nearest(prod
     c = tray.centre_of(verts, T_tray)
     true_c = c + [0.006, -0.004, 0.0]  # where the part's footprint centre really is
     far = c + [0.06, 0.0, 0.0]  # beyond the 45 mm search radius
-    uv = tray.project(K, T_cam, np.array([true_c, far, c + [0.001, 0.0, 0.0]]))
+    uv = np.array([tray.silhouette_box_centre(K, T_cam, verts, tray.pose_at_located(T_tray, verts, q[:2]))
+                   for q in (true_c, far, c + [0.001, 0.0, 0.0])])
     dets = [{"keypoint": list(uv[0]), "score": 0.6, "label": "part"},
             {"keypoint": list(uv[1]), "score": 0.9, "label": "part"},
             {"keypoint": list(uv[2]), "score": 0.2, "label": "part"}]  # nearer, but below the score
     xy, info = tray.locate_presented(dets, K, T_cam, verts, T_tray, score_threshold=0.3)
     assert info["detections"] == 3 and info["candidates"] == 2 and info["score"] == 0.6
-    assert np.allclose(xy, T_tray[:2, 3] + [0.006, -0.004], rtol=0, atol=1e-9)
+    assert np.allclose(xy, T_tray[:2, 3] + [0.006, -0.004], rtol=0, atol=1e-6)
+    plain = tray.pixel_to_plane(K, T_cam, uv[0], float(c[2]))[:2]
+    assert np.linalg.norm(plain - true_c[:2]) > 0.5e-3  # the parallax the box model takes out
     xy2, info2 = tray.locate_presented(dets, K, T_cam, verts, T_tray, score_threshold=0.1)
-    assert info2["score"] == 0.2 and np.allclose(xy2, T_tray[:2, 3] + [0.001, 0.0], rtol=0, atol=1e-9)
+    assert info2["score"] == 0.2 and np.allclose(xy2, T_tray[:2, 3] + [0.001, 0.0], rtol=0, atol=1e-6)
     assert tray.locate_presented(dets[1:2], K, T_cam, verts, T_tray)[0] is None
     assert tray.locate_presented([], K, T_cam, verts, T_tray) == (None, {"detections": 0, "candidates": 0})
+
+
+def test_refine_box_cuts_the_part_out_against_the_tray_colour():
+    """A detection's box becomes the part's silhouette box: the region unlike the tray's colour (a shaded tray
+    is still the tray) holding the box centre; not for small boxes, a region that runs into the window's edge
+    (an arm beside the part), or pixels outside ``within`` (the table beside the tray)."""
+    img = np.zeros((120, 160, 3), np.uint8)
+    img[:] = (30, 60, 140)  # the tray's blue
+    img[:, :40] = (15, 30, 70)  # a shaded strip of the tray: the same chromaticity
+    img[40:71, 50:91] = (210, 120, 40)  # an orange part: x 50..91, y 40..71 (box [50, 40, 91, 71])
+    rg = np.median(tray.chromaticity(img).reshape(-1, 2), axis=0)
+    assert tray.refine_box(img, [47.0, 44.0, 86.0, 73.0], rg) == [50.0, 40.0, 91.0, 71.0]
+    assert tray.refine_box(img, [60.0, 50.0, 68.0, 58.0], rg) is None  # under 10 px: the net's box stays
+    arm = img.copy()
+    arm[30:80, 91:150] = (200, 200, 200)  # a white arm touching the part
+    assert tray.refine_box(arm, [47.0, 44.0, 86.0, 73.0], rg) is None
+    edge = img.copy()
+    edge[:, :50] = (190, 180, 160)  # the beige table up to the part's left side
+    assert tray.refine_box(edge, [47.0, 44.0, 86.0, 73.0], rg) is None
+    within = np.zeros(img.shape[:2], bool)
+    within[:, 50:] = True  # the tray's top starts where the table ends
+    assert tray.refine_box(edge, [47.0, 44.0, 86.0, 73.0], rg, within=within) == [50.0, 40.0, 91.0, 71.0]
 
 
 def test_the_detector_node_core_serves_a_tray_checkpoint(product, tiny, tmp_path):
