@@ -5,7 +5,7 @@ Field names mirror vision_msgs/Detection2DArray (header, detections[{header, res
 size_y}, id}]) so a later switch to vision_msgs is mechanical. Extras per detection:
 ``pose`` (object in the camera optical frame, 4x4 row-major), ``table_pose`` (4x4 or null),
 ``azimuth_deg``, ``azimuth_bin`` (0..7, 45° bins centred on 0°), ``table_position_mm`` ([x, y] or
-null), and what made it (``marker_ids``, ``reprojection_px``, ``method``). Top level extras:
+null), ``silhouette_axis_deg`` (optional: the tray detector's cut-out's principal axis in the image, 0..180), and what made it (``marker_ids``, ``reprojection_px``, ``method``). Top level extras:
 ``source`` ('annotator' or 'detector') and ``counts`` (what the frame skipped).
 Bounding boxes are in pixels of the image named by the header.
 """
@@ -75,6 +75,7 @@ _DETECTION = {
         "pose": {"oneOf": [_MAT4, {"type": "null"}]},
         "table_pose": {"oneOf": [_MAT4, {"type": "null"}]},
         "azimuth_deg": {"oneOf": [{"type": "number", "minimum": 0, "maximum": 360}, {"type": "null"}]},
+        "silhouette_axis_deg": {"type": "number", "minimum": 0, "maximum": 180},
         "azimuth_bin": {"oneOf": [{"type": "integer", "minimum": 0, "maximum": 7}, {"type": "null"}]},
         "table_position_mm": {"oneOf": [{"type": "array", "minItems": 2, "maxItems": 2, "items": _NUM},
                                         {"type": "null"}]},

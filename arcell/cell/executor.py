@@ -78,7 +78,7 @@ SHORTCUTS: dict[str, str] = {
     "arm_hold": "a fixed constraint stood in for the second arm holding the assembly",
     "rebase": "the sub-assembly was put onto the new base by a teleport",
     "tray_truth": "the pick took the part's presented tray pose, not a detection (no detector)",
-    "tray_yaw_truth": "the pick took the part's presented azimuth (the detector gives its position only)",
+    "tray_yaw_truth": "the pick took the part's presented azimuth (the locator gave its position only)",
 }
 
 
@@ -121,8 +121,10 @@ class ExecState:
 class Locate(Protocol):
     """Where the presented part lies: (part_id, tray slot, T_tray (4, 4) as presented, look 0 or 1) ->
     (xy (2,) of the part frame in the world | None, info). ``look`` 1 is the second look, from another
-    view. A locator takes from T_tray the part's height and azimuth (the shortcut ``tray_yaw_truth``) and
-    searches near it; the position it returns comes from the detections (T_tray's is for scoring).
+    view. A locator takes from T_tray the part's height and searches near it; the position it returns comes
+    from the detections (T_tray's is for scoring). Its info may hold ``R`` (3, 3), the part's believed
+    orientation, and ``azimuth`` (how it was found); without ``R`` the pick takes T_tray's azimuth (the
+    shortcut ``tray_yaw_truth``).
 
     A locator may also have ``presentation_yaw(part_id, R_world (3, 3), slot_pose (4, 4)) -> rad``: the turn
     about the vertical the tray holder gives the part so its camera sees it (arcell.learning.tray.facing_yaw);
@@ -317,17 +319,25 @@ class Executor:
         T = np.array(self.port.home_pose(arm), dtype=float)  # from home: wherever the last step left the arm
         T[1, 3] += (1.0 if T[1, 3] >= 0 else -1.0) * self.p.look_aside
         self.port.move(arm, T, linear=False, speed=self.p.free_speed)
-        xy, _info = self.locate(part_id, slot, T_tray, look=0)
+        xy, info = self.locate(part_id, slot, T_tray, look=0)
         rec.looks = 1
         if xy is None:  # a second look: a new frame, judged with the locator's second-look threshold
-            xy, _info = self.locate(part_id, slot, T_tray, look=1)
+            xy, info = self.locate(part_id, slot, T_tray, look=1)
             rec.looks = 2
         rec.detected = xy is not None
         if xy is None:
             return None
         rec.detection_error_mm = float(np.linalg.norm(np.asarray(xy) - T_tray[:2, 3]) * 1000)  # scoring only
-        self._shortcut(rec, "tray_yaw_truth")
         T = T_tray.copy()
+        R = info.get("R") if isinstance(info, dict) else None
+        if R is None:
+            self._shortcut(rec, "tray_yaw_truth")
+        else:  # the locator's azimuth (vision, or the holder's nominal one where it cannot matter or be seen)
+            T[:3, :3] = np.asarray(R, dtype=float)
+            rec.azimuth = str(info.get("azimuth"))
+            if rec.azimuth != "irrelevant":  # scoring only: the turn about the vertical from the presented pose
+                E = T[:3, :3] @ T_tray[:3, :3].T
+                rec.azimuth_error_deg = float(np.degrees(np.arctan2(E[1, 0], E[0, 0])))
         T[:2, 3] = xy
         return T
 

@@ -17,7 +17,8 @@ REPORT_VERSION = 1
 # give no more digits than that (the raw figures stay in the records while the run goes on).
 MM_DIGITS, DEG_DIGITS, S_DIGITS = 2, 2, 1
 _STEP_DIGITS = {"position_error_mm": MM_DIGITS, "angle_error_deg": DEG_DIGITS, "step_position_error_mm": MM_DIGITS,
-                "step_angle_error_deg": DEG_DIGITS, "detection_error_mm": MM_DIGITS, "duration_s": S_DIGITS,
+                "step_angle_error_deg": DEG_DIGITS, "detection_error_mm": MM_DIGITS, "azimuth_error_deg": DEG_DIGITS,
+                "duration_s": S_DIGITS,
                 "peak_contact_force_n": 2}
 
 
@@ -44,6 +45,8 @@ class StepRecord:
     detected: bool | None = None
     detection_error_mm: float | None = None  # detected vs presented position (scoring only)
     looks: int | None = None  # detector looks at the presentation (2: the first one missed it)
+    azimuth: str | None = None  # where the pick's azimuth came from: vision / nominal / irrelevant (see scenario)
+    azimuth_error_deg: float | None = None  # believed vs presented azimuth (scoring only; None: irrelevant)
     plan: str = "initial"
     jig_lost: bool = False
     arm_hold: bool = False  # the second arm held the assembly (the jig could not in this posture)

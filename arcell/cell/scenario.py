@@ -591,6 +591,7 @@ class _NodeLocator:
         self.cam = None
         self.looks: list[dict] = []  # per look: part, look, found, wait_s, detections
         self.held_s = 0.0  # the longest a look waited for the node's detections
+        self.nominal: dict[str, np.ndarray] = {}  # part -> the orientation the holder presents it in (no jitter)
         link.watch_detections()
 
     def _camera(self):
@@ -608,8 +609,10 @@ class _NodeLocator:
         if not self.ex:
             return 0.0
         _K, T_cam = self._camera()
-        return tray.facing_yaw(self.ex[0].product.part(part_id).mesh.vertices, R_world,
+        turn = tray.facing_yaw(self.ex[0].product.part(part_id).mesh.vertices, R_world,
                                np.asarray(slot_pose)[:3, 3], T_cam[:3, 3])
+        self.nominal[part_id] = tray._rot_z(turn) @ np.asarray(R_world, float)  # what the holder was told
+        return turn
 
     def __call__(self, part_id: str, slot: int, T_tray, look: int = 0):
         from arcell.learning import tray
@@ -636,10 +639,48 @@ class _NodeLocator:
             return None, rec
         K, T_cam = self.cam
         score = self.P.detect_score if look == 0 else self.P.second_look_score
-        xy, info = tray.locate_presented(tray.keypoints_from_payload(data), K, T_cam,
-                                         self.ex[0].product.part(part_id).mesh.vertices, T_tray, score_threshold=score)
-        rec.update(found=xy is not None, detections=info["candidates"], score=info.get("score"))
-        return xy, rec
+        xy, info = locate_with_azimuth(tray.keypoints_from_payload(data), K, T_cam,
+                                       self.ex[0].product.part(part_id).mesh, T_tray, self.nominal.get(part_id),
+                                       score_threshold=score)
+        rec.update(found=xy is not None, detections=info["candidates"], score=info.get("score"),
+                   azimuth=info.get("azimuth"))
+        if info.get("turn_deg") is not None:
+            rec["turn_deg"] = round(info["turn_deg"], 2)
+        return xy, ({**rec, "R": info["R"]} if xy is not None and info.get("R") is not None else rec)
+
+
+def locate_with_azimuth(dets: list[dict], K, T_cam, mesh, T_tray, R_nominal, score_threshold: float):
+    """The presented part's position and azimuth from a frame's detections: (xy | None, info with ``R`` (3, 3),
+    the believed orientation, and ``azimuth``). ``R_nominal`` is the orientation the holder was told to present
+    the part in (None: unknown, then T_tray's is used and info has no ``R``: the tray_yaw_truth shortcut).
+    The azimuth is 'irrelevant' for a part radially symmetric about the vertical (a turn does not change it:
+    the holder's orientation is taken), 'vision' where the detection's silhouette axis gives the turn
+    (arcell.learning.tray.azimuth_from_axis), else 'nominal' (no clear axis: a hex nut, a tiny part)."""
+    from arcell.cell.assembly import radial_symmetry
+    from arcell.learning import tray
+
+    verts = mesh.vertices
+    if R_nominal is None:
+        return tray.locate_presented(dets, K, T_cam, verts, T_tray, score_threshold=score_threshold)
+    T_nom = np.array(T_tray, dtype=float, copy=True)
+    T_nom[:3, :3] = R_nominal
+    xy, info = tray.locate_presented(dets, K, T_cam, verts, T_nom, score_threshold=score_threshold)
+    if xy is None:
+        return xy, info
+    sym = radial_symmetry(mesh)
+    if sym is not None and abs(float((np.asarray(R_nominal) @ sym[0])[2])) > 0.99:
+        return xy, {**info, "R": np.asarray(R_nominal, float), "azimuth": "irrelevant"}
+    turn = None
+    if info.get("axis") is not None:
+        turn = tray.azimuth_from_axis(info["axis"], K, T_cam, verts, tray.pose_at_located(T_nom, verts,
+                                                                                          info["centre_xy"]))
+    if turn is None:
+        return xy, {**info, "R": np.asarray(R_nominal, float), "azimuth": "nominal"}
+    T_nom[:3, :3] = tray._rot_z(turn) @ R_nominal
+    xy2, info2 = tray.locate_presented(dets, K, T_cam, verts, T_nom, score_threshold=score_threshold)
+    if xy2 is None:  # cannot happen (the same detections, a turned part): keep the first answer
+        return xy, {**info, "R": np.asarray(R_nominal, float), "azimuth": "nominal"}
+    return xy2, {**info2, "R": T_nom[:3, :3].copy(), "azimuth": "vision", "turn_deg": float(np.degrees(turn))}
 
 
 def _detection_figures(steps, locator, ckpt) -> dict:
@@ -657,9 +698,7 @@ def _detection_figures(steps, locator, ckpt) -> dict:
         "location_error_mm": None if not errs.size else {
             "mean": round(float(errs.mean()), 2), "median": round(float(np.median(errs)), 2),
             "max": round(float(errs.max()), 2)},
-        "azimuth_error_deg": None,
-        "azimuth": "not estimated: the tray detector has no orientation head; the pick takes the presented "
-                   "azimuth (shortcut tray_yaw_truth)",
+        "azimuth": _azimuth_figures(looked),
         **_training_figures(ckpt),
         "via": "detector node (/perception/detections)" if locator is not None else "none (use_detector: false)",
     }
@@ -668,6 +707,28 @@ def _detection_figures(steps, locator, ckpt) -> dict:
     if locator is not None:
         out["longest_hold_s"] = locator.held_s
         out["looks"] = locator.looks
+    return out
+
+
+AZIMUTH_TOLERANCE_DEG = 2.0  # the cell's angle tolerance (ExecParams.tolerance_deg): a pick within it needs no turn
+
+
+def _azimuth_figures(looked) -> dict:
+    """report.json's azimuth figures: how each detected presentation's azimuth was found (vision: the
+    silhouette's axis; nominal: the holder's, no clear axis; irrelevant: radially symmetric about the
+    vertical; truth: the tray_yaw_truth shortcut), its error against the presented pose (scoring only) and the
+    share within the cell's angle tolerance."""
+    det = [s for s in looked if s.detected]
+    by = {k: sum(1 for s in det if (s.azimuth or "truth") == k) for k in ("vision", "nominal", "irrelevant", "truth")}
+    errs = np.abs([s.azimuth_error_deg for s in det if s.azimuth_error_deg is not None])
+    out = {"presentations": len(det), **by, "tolerance_deg": AZIMUTH_TOLERANCE_DEG, "error_deg": None}
+    if errs.size:
+        out["error_deg"] = {"mean": round(float(errs.mean()), 2), "max": round(float(errs.max()), 2)}
+        out["within_tolerance"] = round(float(np.mean(errs <= AZIMUTH_TOLERANCE_DEG)), 3)
+        out["within_5_deg"] = round(float(np.mean(errs <= 5.0)), 3)
+        vis = np.abs([s.azimuth_error_deg for s in det if s.azimuth == "vision"])
+        if vis.size:
+            out["vision_error_deg"] = {"mean": round(float(vis.mean()), 2), "max": round(float(vis.max()), 2)}
     return out
 
 

@@ -234,6 +234,8 @@ def detections_payload(dets: list[dict], stamp_ns: int, frame_id: str, counts: d
             "table_position_mm": list(d["position_mm"]) if d.get("position_mm") is not None else None,
             "method": d.get("method", "centernet"),
         })
+        if d.get("silhouette_axis_deg") is not None:  # the tray detector's cut-out: its principal axis (image)
+            out[-1]["silhouette_axis_deg"] = float(d["silhouette_axis_deg"]) % 180.0
     data = {"header": hdr, "detections": out, "source": "detector"}
     if counts:
         data["counts"] = {k: int(v) for k, v in counts.items()}

@@ -805,19 +805,47 @@ def tray_top_mask(K, T_world_cam, region: dict, image_wh: tuple[int, int]) -> np
     return m.astype(bool)
 
 
-def refine_box(rgb: np.ndarray, box, tray_rg, *, within: np.ndarray | None = None, grow: float = 0.3,
-               min_side_px: float = 10.0, threshold: float = 0.06) -> list[float] | None:
-    """The silhouette box [x0, y0, x1, y1] px of the part under a detection's ``box``: the connected region of
+def refine_box(rgb: np.ndarray, box, tray_rg, **kw) -> list[float] | None:
+    """:func:`cut_out`'s silhouette box [x0, y0, x1, y1] px, or None."""
+    cut = cut_out(rgb, box, tray_rg, **kw)
+    return None if cut is None else cut["box"]
+
+
+def axis_of(points_or_mask, binary: bool = False) -> tuple[float, float]:
+    """(principal axis angle in the image, rad in [0, pi), elongation sqrt(l_max / l_min) >= 1) of a region:
+    a polygon (n, 2) float32 px (its area's moments, exact) or, ``binary``, a mask (h, w) uint8."""
+    m = cv2.moments(points_or_mask, binaryImage=binary)
+    if m["m00"] <= 0:
+        return 0.0, 1.0
+    a, b, c = m["mu20"] / m["m00"], m["mu11"] / m["m00"], m["mu02"] / m["m00"]
+    root = math.sqrt(max((a - c) ** 2 / 4 + b * b, 0.0))
+    lo, hi = (a + c) / 2 - root, (a + c) / 2 + root
+    return float((0.5 * math.atan2(2 * b, a - c)) % math.pi), float(math.sqrt(hi / max(lo, 1e-12)))
+
+
+def cut_out(rgb: np.ndarray, box, tray_rg, *, within: np.ndarray | None = None, grow: float = 0.3,
+            min_side_px: float = 10.0, threshold: float = 0.06) -> dict | None:
+    """The part under a detection's ``box``: {box: its silhouette box [x0, y0, x1, y1] px, axis: the
+    silhouette's principal axis (rad in [0, pi), image), elongation} (:func:`axis_of`). The silhouette is the connected region of
     pixels whose chromaticity differs from the tray's (``tray_rg`` (2,), :func:`chromaticity`) by more than
     ``threshold``, that holds the box centre or is nearest to it, inside the box grown by ``grow`` of its
-    size and inside ``within`` ((h, w) bool, e.g. :func:`tray_top_mask`: the table beside the tray is not
-    the tray's colour either; a tall part leaning over the tray's edge loses its pixels beyond it). None (keep the detector's box) for a box under ``min_side_px`` (a binary silhouette's box is
+    size (once more in a window grown by twice that when the region met the window's edge) and inside
+    ``within`` ((h, w) bool, e.g. :func:`tray_top_mask`: the table beside the tray is not the tray's colour
+    either; a tall part leaning over the tray's edge loses its pixels beyond it). None (keep the detector's box) for a box under ``min_side_px`` (a binary silhouette's box is
     whole pixels, no better than the net's keypoint there) or a region cut by the window's edge (it runs
     into an arm or off the tray)."""
     b = np.asarray(box, np.float64)
     w, h = b[2] - b[0], b[3] - b[1]
     if max(w, h) < min_side_px:
         return None
+    cut = _cut_once(rgb, b, tray_rg, within, grow, threshold)
+    if cut is None and grow < 1.0:  # the net's box off the part (a large part): once more in a window twice as big
+        cut = _cut_once(rgb, b, tray_rg, within, 2 * grow + 0.2, threshold)
+    return cut
+
+
+def _cut_once(rgb, b, tray_rg, within, grow: float, threshold: float) -> dict | None:
+    w, h = b[2] - b[0], b[3] - b[1]
     H, W = rgb.shape[:2]
     gx, gy = grow * w + 3, grow * h + 3
     x0, y0 = int(max(math.floor(b[0] - gx), 0)), int(max(math.floor(b[1] - gy), 0))
@@ -840,7 +868,50 @@ def refine_box(rgb: np.ndarray, box, tray_rg, *, within: np.ndarray | None = Non
     sx, sy, sw, sh, area = (int(v) for v in stats[k])
     if area < 4 or sx == 0 or sy == 0 or sx + sw == x1 - x0 or sy + sh == y1 - y0:
         return None
-    return [float(x0 + sx), float(y0 + sy), float(x0 + sx + sw), float(y0 + sy + sh)]
+    axis, elong = axis_of((lab == k).astype(np.uint8), binary=True)
+    return {"box": [float(x0 + sx), float(y0 + sy), float(x0 + sx + sw), float(y0 + sy + sh)], "axis": axis,
+            "elongation": elong}
+
+
+def predicted_axis(K: np.ndarray, T_world_cam: np.ndarray, vertices_local: np.ndarray,
+                   T_world_part: np.ndarray) -> tuple[float, float]:
+    """:func:`axis_of` the convex hull of a part's projected vertices at pose T (its silhouette, near enough
+    for the parts' outlines here)."""
+    v = np.asarray(vertices_local, np.float64) @ T_world_part[:3, :3].T + T_world_part[:3, 3]
+    hull = cv2.convexHull(project(K, T_world_cam, v).astype(np.float32))
+    return axis_of(hull)
+
+
+def azimuth_from_axis(axis: float, K: np.ndarray, T_world_cam: np.ndarray, vertices_local: np.ndarray,
+                      T_nominal: np.ndarray, *, search: float = math.radians(25.0), step: float = math.radians(0.5),
+                      min_elongation: float = 1.2) -> float | None:
+    """The turn about the vertical (rad, within +-``search``) of a part presented at nominal pose T_nominal
+    (4, 4; its footprint centre where it was found) whose silhouette's principal axis in the image is ``axis``
+    (rad, :func:`cut_out`): the turn whose predicted silhouette (:func:`predicted_axis`) has its axis
+    at it (mod pi, interpolated). None where the silhouette has no clear axis (elongation under
+    ``min_elongation`` for every turn searched: a round part seen down its axis, a hex nut), where its axis
+    does not turn with the part (a tall part's parallax sets it), or where no turn searched gives it."""
+    T_nominal = np.asarray(T_nominal, np.float64)
+    c = centre_of(vertices_local, T_nominal)
+    turns = np.arange(-search, search + step / 2, step)
+    pred = []
+    for d in turns:
+        T = np.array(T_nominal, copy=True)
+        T[:3, :3] = _rot_z(float(d)) @ T_nominal[:3, :3]
+        T[:2, 3] += c[:2] - centre_of(vertices_local, T)[:2]
+        pred.append(predicted_axis(K, T_world_cam, vertices_local, T))
+    a = np.unwrap(np.array([p[0] for p in pred]) * 2) / 2  # continuous over the search (the axis is mod pi)
+    if max(p[1] for p in pred) < min_elongation:
+        return None
+    # the axis must turn with the part (not a tall part's parallax, a square's diagonal): at least half as fast
+    if abs(a[-1] - a[0]) < 0.5 * (turns[-1] - turns[0]) or np.any(np.diff(a) * np.sign(a[-1] - a[0]) < -1e-9):
+        return None
+    m = a[0] + ((axis - a[0] + math.pi / 2) % math.pi - math.pi / 2)  # the measurement next to the first
+    lo, hi = min(a[0], a[-1]), max(a[0], a[-1])
+    for shift in (0.0, math.pi, -math.pi):
+        if lo <= m + shift <= hi:
+            return float(np.interp(m + shift, a if a[-1] > a[0] else a[::-1], turns if a[-1] > a[0] else turns[::-1]))
+    return None  # the silhouette's axis is no turn within the search: something else is in the cut-out
 
 
 def nearest(dets: list[dict], xy, max_dist: float = 0.045) -> dict | None:
@@ -883,7 +954,7 @@ def locate_presented(dets: list[dict], K, T_world_cam, vertices_local: np.ndarra
         return None, info
     xy = pose_at_located(T_tray, vertices_local, best["xy_world"])[:2, 3]
     return xy, {**info, "score": best["score"], "label": best["label"], "centre_xy": best["xy_world"],
-                "keypoint": list(best["keypoint"])}
+                "keypoint": list(best["keypoint"]), "axis": best.get("axis")}
 
 
 def keypoints_from_payload(data: dict) -> list[dict]:
@@ -893,8 +964,9 @@ def keypoints_from_payload(data: dict) -> list[dict]:
     for d in data.get("detections", ()):
         hyp = d["results"][0]["hypothesis"]
         pos = d["bbox"]["center"]["position"]
+        ax = d.get("silhouette_axis_deg")
         out.append({"keypoint": [float(pos["x"]), float(pos["y"])], "score": float(hyp["score"]),
-                    "label": str(hyp["class_id"])})
+                    "label": str(hyp["class_id"]), "axis": None if ax is None else math.radians(float(ax))})
     return out
 
 
@@ -965,11 +1037,14 @@ class TrayDetector:
         if dets and self.tray_mask.any():
             tray_rg = np.median(chromaticity(rgb)[self.tray_mask], axis=0)
             for d in dets:
-                d["box"] = refine_box(rgb, d["box"], tray_rg, within=self.tray_mask) or d["box"]
+                cut = cut_out(rgb, d["box"], tray_rg, within=self.tray_mask)
+                if cut is not None:
+                    d["box"] = cut["box"]
+                    d["silhouette_axis_deg"] = math.degrees(cut["axis"]) if cut["elongation"] >= 1.2 else None
         return [{"label": d["label"], "class_index": self.classes.index(d["label"]), "score": d["score"],
                  "bbox": d["box"], "azimuth_bin": -1, "azimuth_deg": None, "azimuth_score": 0.0,
                  "position_mm": None if d["xy_world"] is None else [1000 * d["xy_world"][0], 1000 * d["xy_world"][1]],
-                 "method": self.method}
+                 "method": self.method, "silhouette_axis_deg": d.get("silhouette_axis_deg")}
                 for d in dets]
 
 

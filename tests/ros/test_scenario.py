@@ -143,6 +143,11 @@ def test_picks_come_from_the_detector_node(run):
     assert det["detected_first_look"] + det["detected_second_look"] + det["undetected"] == det["presentations"]
     assert det["fallbacks"] == 0 and det["undetected"] == 0  # every step passed: nothing was picked unseen
     assert all(s["detected"] and s["detection_error_mm"] is not None for s in picked)
-    assert all(any(k.startswith("tray_yaw_truth:") for k in s["shortcuts"]) for s in picked)
+    # the azimuth is the locator's (vision / the holder's nominal one / irrelevant), never the presented one
+    assert all(s["azimuth"] in ("vision", "nominal", "irrelevant") for s in picked), [s["azimuth"] for s in picked]
+    assert not any(k.startswith("tray_yaw_truth:") for s in picked for k in s["shortcuts"])
+    az = det["azimuth"]
+    assert az["presentations"] == len(picked) and az["truth"] == 0
+    assert az["vision"] + az["nominal"] + az["irrelevant"] == len(picked)
     assert det["location_error_mm"]["max"] < 45.0  # within the search radius (tray.locate_presented)
     assert len(det["looks"]) == det["presentations"] + det["detected_second_look"]

@@ -216,3 +216,39 @@ def test_the_tray_holder_turns_a_part_by_the_locators_presentation_yaw():
                                      yaw=yaw + turn, offset_xy=off)
         assert np.allclose(T, want, atol=1e-12) and np.allclose(port.spawned[-1], T)
     assert Locator.turns and np.allclose(Locator.turns[0][1], [0.35, 0.31, 0.02])
+
+
+def test_the_locator_takes_the_azimuth_from_vision_or_says_why_not():
+    """scenario.locate_with_azimuth: a plate's turn from its silhouette's axis ('vision', within the 0.5-deg
+    search step), a cylinder standing on its axis needs none ('irrelevant': the holder's orientation), and without
+    the holder's orientation no R (the pick then takes the presented one: the tray_yaw_truth shortcut)."""
+    import math
+
+    import trimesh
+
+    from arcell.cell.scenario import locate_with_azimuth
+    from arcell.learning import tray
+    from sim.cameras import look_at
+
+    K = np.array([[554.0, 0, 320], [0, 554.0, 240], [0, 0, 1]])
+    T_cam = look_at([0.5, 0.0, 1.3], [0.5, 0.0, 0.0], [1.0, 0, 0])
+    plate = trimesh.creation.box([0.07, 0.035, 0.006])
+    rod = trimesh.creation.cylinder(radius=0.006, height=0.03, sections=32)
+    R_nom = np.eye(3)
+    for mesh, turn, want in ((plate, 0.1, "vision"), (rod, 0.1, "irrelevant")):
+        T = np.eye(4)
+        T[:3, :3] = tray._rot_z(turn) @ R_nom
+        T[:3, 3] = [0.40, 0.35, 0.04]
+        kp = tray.silhouette_box_centre(K, T_cam, mesh.vertices, T)
+        axis, _ = tray.predicted_axis(K, T_cam, mesh.vertices, T)
+        dets = [{"keypoint": list(kp), "score": 0.9, "label": "part", "axis": axis}]
+        xy, info = locate_with_azimuth(dets, K, T_cam, mesh, T, R_nom, score_threshold=0.3)
+        assert info["azimuth"] == want and np.linalg.norm(xy - T[:2, 3]) < 1e-4, (want, info)
+        E = info["R"] @ T[:3, :3].T
+        err = math.degrees(math.atan2(E[1, 0], E[0, 0]))
+        if want == "vision":
+            assert abs(err) < 0.5
+        else:
+            assert np.allclose(info["R"], R_nom)  # the holder's: a turn about its own axis changes nothing
+        xy0, info0 = locate_with_azimuth(dets, K, T_cam, mesh, T, None, score_threshold=0.3)
+        assert xy0 is not None and "R" not in info0

@@ -278,6 +278,37 @@ def test_refine_box_cuts_the_part_out_against_the_tray_colour():
     assert tray.refine_box(edge, [47.0, 44.0, 86.0, 73.0], rg, within=within) == [50.0, 40.0, 91.0, 71.0]
 
 
+def test_the_azimuth_comes_from_the_silhouettes_axis():
+    """axis_of gives a polygon's principal axis; azimuth_from_axis recovers the turn of a plate from the axis its
+    silhouette shows (to the 0.5-deg search step: interpolated, the hull's axis is smooth in the turn), and
+    gives None where the axis cannot say: a cylinder seen down its axis, an axis no turn in the search gives."""
+    from sim.cameras import look_at
+
+    t = np.linspace(0, 2 * math.pi, 64, endpoint=False)
+    for deg in (10.0, 95.0, 170.0):
+        a = math.radians(deg)
+        pts = np.c_[30 * np.cos(t), 10 * np.sin(t)] @ np.array([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]])
+        ang, el = tray.axis_of((pts + 100).astype(np.float32))
+        assert abs(math.degrees(ang) - deg) < 0.01 and el == pytest.approx(3.0, rel=0.01)
+    K = np.array([[554.0, 0, 320], [0, 554.0, 240], [0, 0, 1]])
+    T_cam = look_at([0.5, 0.0, 1.3], [0.5, 0.0, 0.0], [1.0, 0, 0])
+    plate = np.array(list(np.ndindex(2, 2, 2)), float) * [0.07, 0.035, 0.006]
+    T_nom = np.eye(4)
+    T_nom[:3, 3] = [0.40, 0.35, 0.02]
+    for turn in (-0.12, 0.0, 0.07):
+        T = np.array(T_nom)
+        T[:3, :3] = tray._rot_z(turn)
+        T[:2, 3] += tray.centre_of(plate, T_nom)[:2] - tray.centre_of(plate, T)[:2]
+        axis, _ = tray.predicted_axis(K, T_cam, plate, T)
+        got = tray.azimuth_from_axis(axis, K, T_cam, plate, T_nom)
+        assert got is not None and abs(got - turn) < math.radians(0.5), (turn, got)
+    assert tray.azimuth_from_axis(axis + math.pi / 2, K, T_cam, plate, T_nom) is None  # 90 deg off: no turn gives it
+    a = np.linspace(0, 2 * math.pi, 24, endpoint=False)
+    disc = np.concatenate([np.c_[0.01 * np.cos(a), 0.01 * np.sin(a), np.zeros(24)],
+                           np.c_[0.01 * np.cos(a), 0.01 * np.sin(a), np.full(24, 0.003)]])
+    assert tray.azimuth_from_axis(0.3, K, T_cam, disc, T_nom) is None  # a disc lying flat: no axis to see
+
+
 def test_the_detector_node_core_serves_a_tray_checkpoint(product, tiny, tmp_path):
     """load_detector tells a tray checkpoint from a plain one; TrayDetector.detect gives locate()'s detections
     in the node's format, and its payload's box centres are the keypoints (what the scenario projects)."""
