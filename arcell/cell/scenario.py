@@ -592,6 +592,7 @@ class _NodeLocator:
         self.looks: list[dict] = []  # per look: part, look, found, wait_s, detections
         self.held_s = 0.0  # the longest a look waited for the node's detections
         self.nominal: dict[str, np.ndarray] = {}  # part -> the orientation the holder presents it in (no jitter)
+        self.slot_xy: dict[str, np.ndarray] = {}  # part -> the centre of the slot it was presented in
         link.watch_detections()
 
     def _camera(self):
@@ -612,6 +613,7 @@ class _NodeLocator:
         turn = tray.facing_yaw(self.ex[0].product.part(part_id).mesh.vertices, R_world,
                                np.asarray(slot_pose)[:3, 3], T_cam[:3, 3])
         self.nominal[part_id] = tray._rot_z(turn) @ np.asarray(R_world, float)  # what the holder was told
+        self.slot_xy[part_id] = np.asarray(slot_pose, float)[:2, 3].copy()  # where: the search starts there
         return turn
 
     def __call__(self, part_id: str, slot: int, T_tray, look: int = 0):
@@ -641,7 +643,7 @@ class _NodeLocator:
         score = self.P.detect_score if look == 0 else self.P.second_look_score
         xy, info = locate_with_azimuth(tray.keypoints_from_payload(data), K, T_cam,
                                        self.ex[0].product.part(part_id).mesh, T_tray, self.nominal.get(part_id),
-                                       score_threshold=score)
+                                       score_threshold=score, search_xy=self.slot_xy.get(part_id))
         rec.update(found=xy is not None, detections=info["candidates"], score=info.get("score"),
                    azimuth=info.get("azimuth"))
         if info.get("turn_deg") is not None:
@@ -649,10 +651,13 @@ class _NodeLocator:
         return xy, ({**rec, "R": info["R"]} if xy is not None and info.get("R") is not None else rec)
 
 
-def locate_with_azimuth(dets: list[dict], K, T_cam, mesh, T_tray, R_nominal, score_threshold: float):
+def locate_with_azimuth(dets: list[dict], K, T_cam, mesh, T_tray, R_nominal, score_threshold: float,
+                        search_xy=None):
     """The presented part's position and azimuth from a frame's detections: (xy | None, info with ``R`` (3, 3),
     the believed orientation, and ``azimuth``). ``R_nominal`` is the orientation the holder was told to present
-    the part in (None: unknown, then T_tray's is used and info has no ``R``: the tray_yaw_truth shortcut).
+    the part in (None: unknown, then T_tray's is used and info has no ``R``: the tray_yaw_truth shortcut);
+    ``search_xy`` (2,) the slot's centre, where the search for the part's footprint centre starts (None:
+    T_tray's, the presented one). Only T_tray's height is used otherwise (the holder's post: known).
     The azimuth is 'irrelevant' for a part radially symmetric about the vertical (a turn does not change it:
     the holder's orientation is taken), 'vision' where the detection's silhouette axis gives the turn
     (arcell.learning.tray.azimuth_from_axis), else 'nominal' (no clear axis: a hex nut, a tiny part)."""
@@ -664,6 +669,8 @@ def locate_with_azimuth(dets: list[dict], K, T_cam, mesh, T_tray, R_nominal, sco
         return tray.locate_presented(dets, K, T_cam, verts, T_tray, score_threshold=score_threshold)
     T_nom = np.array(T_tray, dtype=float, copy=True)
     T_nom[:3, :3] = R_nominal
+    if search_xy is not None:
+        T_nom = tray.pose_at_located(T_nom, verts, search_xy)
     xy, info = tray.locate_presented(dets, K, T_cam, verts, T_nom, score_threshold=score_threshold)
     if xy is None:
         return xy, info

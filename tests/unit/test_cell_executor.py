@@ -252,3 +252,9 @@ def test_the_locator_takes_the_azimuth_from_vision_or_says_why_not():
             assert np.allclose(info["R"], R_nom)  # the holder's: a turn about its own axis changes nothing
         xy0, info0 = locate_with_azimuth(dets, K, T_cam, mesh, T, None, score_threshold=0.3)
         assert xy0 is not None and "R" not in info0
+        # searched from the slot's centre (30 mm off: within the 45 mm radius), not the presented position
+        slot = tray.centre_of(mesh.vertices, T)[:2] + [0.03, 0.0]
+        xy1, info1 = locate_with_azimuth(dets, K, T_cam, mesh, T, R_nom, score_threshold=0.3, search_xy=slot)
+        assert np.linalg.norm(xy1 - xy) < 1e-9 and info1["azimuth"] == want
+        far = slot + [0.03, 0.0]  # 60 mm off: beyond the search radius, nothing is taken
+        assert locate_with_azimuth(dets, K, T_cam, mesh, T, R_nom, score_threshold=0.3, search_xy=far)[0] is None
