@@ -104,6 +104,8 @@ class ExecParams:
     tray_xy_jitter: float = 0.004
     look_aside: float = 0.2  # m: before a look the assembly arm's hand moves this far outward (at home it is on
     # the overhead camera's line of sight to two tray slots)
+    second_look_turn: float = 1.5707963267948966  # rad: before the second look the holder turns the part this
+    # much about the vertical (another side of it to the camera), when the locator can follow (``turned``)
     seed: int = 0
 
 
@@ -308,7 +310,8 @@ class Executor:
 
     def _believed_pose(self, part_id: str, slot: int, T_tray: np.ndarray, rec: StepRecord) -> np.ndarray | None:
         """The pose the pick aims at: the detected position (first look, with the assembly arm's hand moved
-        ``look_aside`` outward, off the overhead camera's line of sight; else a second look at a new frame),
+        ``look_aside`` outward, off the overhead camera's line of sight; else a second look at a new frame,
+        the part turned in its holder first where the locator follows it: :meth:`_turn_in_holder`),
         None when neither look found the part. Without a locator, the presented pose itself (a shortcut)."""
         if self.locate is None:
             self._shortcut(rec, "tray_truth")
@@ -321,7 +324,8 @@ class Executor:
         self.port.move(arm, T, linear=False, speed=self.p.free_speed)
         xy, info = self.locate(part_id, slot, T_tray, look=0)
         rec.looks = 1
-        if xy is None:  # a second look: a new frame, judged with the locator's second-look threshold
+        if xy is None:  # a second look: the part turned in its holder, a new frame, the second-look threshold
+            T_tray = self._turn_in_holder(part_id, T_tray)
             xy, info = self.locate(part_id, slot, T_tray, look=1)
             rec.looks = 2
         rec.detected = xy is not None
@@ -339,6 +343,29 @@ class Executor:
                 E = T[:3, :3] @ T_tray[:3, :3].T
                 rec.azimuth_error_deg = float(np.degrees(np.arctan2(E[1, 0], E[0, 0])))
         T[:2, 3] = xy
+        return T
+
+    def _turn_in_holder(self, part_id: str, T_tray: np.ndarray) -> np.ndarray:
+        """The part presented again turned by ``second_look_turn`` about the vertical through its footprint
+        centre (the holder turns it: another side of it faces the camera), when the locator follows the turn
+        (its ``turned(part_id, rad)``); else T_tray as it is. Returns the part's pose now."""
+        turned = getattr(self.locate, "turned", None)
+        if turned is None or not self.p.second_look_turn:
+            return T_tray
+        verts = self.product.part(part_id).mesh.vertices
+
+        def footprint(T):
+            v = verts @ T[:3, :3].T + T[:3, 3]
+            return (v.min(axis=0) + v.max(axis=0))[:2] / 2
+
+        T = T_tray.copy()
+        T[:3, :3] = asm.rot_z(self.p.second_look_turn)[:3, :3] @ T_tray[:3, :3]
+        T[:2, 3] += footprint(T_tray) - footprint(T)
+        self.port.primitive("forget", part=part_id)
+        self.port.remove(part_id)
+        self.port.spawn(part_id, self.mesh_files[part_id], T, hold=True)
+        self.port.watch_contacts(part_id)
+        turned(part_id, self.p.second_look_turn)
         return T
 
     def _insert(self, part_id: str, target: np.ndarray, rec: StepRecord, join: bool) -> bool | str:

@@ -616,6 +616,13 @@ class _NodeLocator:
         self.slot_xy[part_id] = np.asarray(slot_pose, float)[:2, 3].copy()  # where: the search starts there
         return turn
 
+    def turned(self, part_id: str, angle: float) -> None:
+        """The holder turned the part by ``angle`` rad about the vertical (the executor's second look)."""
+        from arcell.learning import tray
+
+        if part_id in self.nominal:
+            self.nominal[part_id] = tray._rot_z(angle) @ self.nominal[part_id]
+
     def __call__(self, part_id: str, slot: int, T_tray, look: int = 0):
         from arcell.learning import tray
 

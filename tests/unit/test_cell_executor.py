@@ -130,13 +130,18 @@ def test_an_unseen_part_is_looked_at_again_and_never_picked_at_a_nominal_pose(tm
     second, unseen = order[1], order[2]
     calls, hand_y = [], []
 
+    turns = []
+
     def locate(part_id, slot, T_tray, look=0):  # a stand-in detector: sees `second` on its second look only
         calls.append((part_id, look))
         hand_y.append(float(cell.ee_pose("left")[1, 3]))
+        if look == 1:  # the holder turned the part before the second look: the cell has it at that pose
+            assert np.allclose(cell.part_pose(part_id), T_tray, atol=1e-4)
         if part_id in (unseen, order[0]) or (part_id == second and look == 0):
             return None, {}
         return T_tray[:2, 3] + [0.001, 0.0], {}  # 1 mm off the presented position
 
+    locate.turned = lambda pid, a: turns.append(pid)  # it follows the holder's turn before a second look
     cell = Cell()
     try:
         ex = Executor(DirectPort(cell), product, meshes, locate=locate)
@@ -157,6 +162,7 @@ def test_an_unseen_part_is_looked_at_again_and_never_picked_at_a_nominal_pose(tm
     assert base.looks == 2 and base.detected is False and not base.success, base
     assert "not detected on either look" in base.note and "the jig did not take" not in base.note
     assert calls.count((unseen, 0)) == calls.count((unseen, 1)) == 1  # two looks, one presentation
+    assert turns.count(unseen) == 1 and turns.count(second) == calls.count((second, 1))
     assert calls.count((second, 0)) == calls.count((second, 1)) >= 1
     r = by[unseen]
     assert r.detected is False and r.looks == 2 and r.detection_error_mm is None and not r.success
@@ -258,3 +264,77 @@ def test_the_locator_takes_the_azimuth_from_vision_or_says_why_not():
         assert np.linalg.norm(xy1 - xy) < 1e-9 and info1["azimuth"] == want
         far = slot + [0.03, 0.0]  # 60 mm off: beyond the search radius, nothing is taken
         assert locate_with_azimuth(dets, K, T_cam, mesh, T, R_nom, score_threshold=0.3, search_xy=far)[0] is None
+
+
+def test_a_miss_is_looked_at_again_with_the_part_turned_in_its_holder():
+    """After a first-look miss the holder turns the part a quarter turn about the vertical through its footprint
+    centre (another side to the camera), tells the locator (``turned``), and the second look is of that pose;
+    a locator that cannot follow a turn (no ``turned``) gets the part as it was."""
+    from arcell.cell import assembly as asm
+    from arcell.cell.report import StepRecord
+    from arcell.products.registry import builtin_product
+
+    product = builtin_product("belt_drive")
+    verts = product.part("motor_plate").mesh.vertices
+
+    def footprint(T):
+        v = verts @ T[:3, :3].T + T[:3, 3]
+        return (v.min(axis=0) + v.max(axis=0))[:2] / 2
+
+    class Port:
+        def __init__(self):
+            self.calls = []
+
+        def tray_slots(self):
+            return 6
+
+        def tray_slot(self, i):
+            return asm.translation([0.35, 0.31 + 0.09 * i, 0.02])
+
+        def home_pose(self, arm):
+            return asm.translation([0.3, 0.3, 0.4])
+
+        def move(self, arm, T, linear=False, speed=0.1):
+            return True
+
+        def spawn(self, part_id, mesh_file, pose, hold=False, join=False):
+            self.calls.append(("spawn", np.asarray(pose), hold))
+
+        def primitive(self, op, **kw):
+            self.calls.append((op, kw.get("part")))
+
+        def remove(self, part_id):
+            self.calls.append(("remove", part_id))
+
+        def watch_contacts(self, part_id):
+            pass
+
+    class Locator:
+        def __init__(self, follows: bool):
+            self.seen, self.turns = [], []
+            if follows:
+                self.turned = lambda pid, a: self.turns.append((pid, a))
+
+        def __call__(self, part_id, slot, T_tray, look=0):
+            self.seen.append(np.asarray(T_tray).copy())
+            return (None, {}) if look == 0 else (T_tray[:2, 3] + [0.001, 0.0], {})
+
+    for follows in (True, False):
+        port, loc = Port(), Locator(follows)
+        ex = Executor(port, product, {p.id: "" for p in product.parts}, locate=loc)
+        slot, T0 = ex._present("motor_plate", np.eye(3))
+        rec = StepRecord(0, "motor_plate", "-z", "left")
+        T = ex._believed_pose("motor_plate", slot, T0, rec)
+        assert rec.looks == 2 and rec.detected and len(loc.seen) == 2 and np.allclose(loc.seen[0], T0)
+        if follows:
+            turn = ex.p.second_look_turn
+            assert loc.turns == [("motor_plate", turn)]
+            assert np.allclose(loc.seen[1][:3, :3], asm.rot_z(turn)[:3, :3] @ T0[:3, :3], atol=1e-12)
+            assert np.allclose(footprint(loc.seen[1]), footprint(T0), atol=1e-12)  # turned in place
+            spawned = [c for c in port.calls if c[0] == "spawn"]
+            assert len(spawned) == 2 and np.allclose(spawned[-1][1], loc.seen[1]) and spawned[-1][2]
+            assert ("remove", "motor_plate") in port.calls
+        else:
+            assert np.allclose(loc.seen[1], T0) and sum(c[0] == "spawn" for c in port.calls) == 1
+        assert rec.detection_error_mm == pytest.approx(1.0, abs=1e-6)  # against the pose it was seen in
+        assert np.allclose(T[:2, 3], loc.seen[1][:2, 3] + [0.001, 0.0])
