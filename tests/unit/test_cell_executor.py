@@ -175,6 +175,41 @@ def test_an_unseen_part_is_looked_at_again_and_never_picked_at_a_nominal_pose(tm
     assert "tray_yaw_truth" in {k.split(":")[0] for k in r.shortcuts}
 
 
+class _TrayPort:
+    """The few CellPort calls a presentation and a look make (six tray slots 90 mm apart), recorded."""
+
+    def __init__(self):
+        self.calls = []
+
+    def tray_slots(self):
+        return 6
+
+    def tray_slot(self, i):
+        from arcell.cell import assembly as asm
+
+        return asm.translation([0.35, 0.31 + 0.09 * i, 0.02])
+
+    def home_pose(self, arm):
+        from arcell.cell import assembly as asm
+
+        return asm.translation([0.3, 0.3, 0.4])
+
+    def move(self, arm, T, linear=False, speed=0.1):
+        return True
+
+    def spawn(self, part_id, mesh_file, pose, hold=False, join=False):
+        self.calls.append(("spawn", np.asarray(pose), hold))
+
+    def primitive(self, op, **kw):
+        self.calls.append((op, kw.get("part")))
+
+    def remove(self, part_id):
+        self.calls.append(("remove", part_id))
+
+    def watch_contacts(self, part_id):
+        pass
+
+
 def test_the_tray_holder_turns_a_part_by_the_locators_presentation_yaw():
     """A locator that knows its camera (presentation_yaw) has the holder turn the part about the vertical; the
     presented pose is the part's assembly orientation turned by that yaw plus the jitter, with its footprint
@@ -184,22 +219,7 @@ def test_the_tray_holder_turns_a_part_by_the_locators_presentation_yaw():
 
     product = builtin_product("belt_drive")
 
-    class Port:  # the few CellPort calls a presentation makes
-        def __init__(self):
-            self.spawned = []
-
-        def tray_slots(self):
-            return 6
-
-        def tray_slot(self, i):
-            return asm.translation([0.35, 0.31 + 0.09 * i, 0.02])
-
-        def spawn(self, part_id, mesh_file, pose, hold=False, join=False):
-            self.spawned.append(np.asarray(pose))
-
-        def watch_contacts(self, part_id):
-            pass
-
+    Port = _TrayPort
     class Locator:
         turns = []
 
@@ -220,7 +240,7 @@ def test_the_tray_holder_turns_a_part_by_the_locators_presentation_yaw():
         off = rng.uniform(-ex.p.tray_xy_jitter, ex.p.tray_xy_jitter, 2)
         want = asm.tray_presentation(product, "motor_washer_1", R, port.tray_slot(slot), lift=ex.p.lift,
                                      yaw=yaw + turn, offset_xy=off)
-        assert np.allclose(T, want, atol=1e-12) and np.allclose(port.spawned[-1], T)
+        assert np.allclose(T, want, atol=1e-12) and np.allclose(port.calls[-1][1], T)
     assert Locator.turns and np.allclose(Locator.turns[0][1], [0.35, 0.31, 0.02])
 
 
@@ -281,34 +301,7 @@ def test_a_miss_is_looked_at_again_with_the_part_turned_in_its_holder():
         v = verts @ T[:3, :3].T + T[:3, 3]
         return (v.min(axis=0) + v.max(axis=0))[:2] / 2
 
-    class Port:
-        def __init__(self):
-            self.calls = []
-
-        def tray_slots(self):
-            return 6
-
-        def tray_slot(self, i):
-            return asm.translation([0.35, 0.31 + 0.09 * i, 0.02])
-
-        def home_pose(self, arm):
-            return asm.translation([0.3, 0.3, 0.4])
-
-        def move(self, arm, T, linear=False, speed=0.1):
-            return True
-
-        def spawn(self, part_id, mesh_file, pose, hold=False, join=False):
-            self.calls.append(("spawn", np.asarray(pose), hold))
-
-        def primitive(self, op, **kw):
-            self.calls.append((op, kw.get("part")))
-
-        def remove(self, part_id):
-            self.calls.append(("remove", part_id))
-
-        def watch_contacts(self, part_id):
-            pass
-
+    Port = _TrayPort
     class Locator:
         def __init__(self, follows: bool):
             self.seen, self.turns = [], []
