@@ -78,7 +78,7 @@ SHORTCUTS: dict[str, str] = {
     "arm_hold": "a fixed constraint stood in for the second arm holding the assembly",
     "rebase": "the sub-assembly was put onto the new base by a teleport",
     "tray_truth": "the pick took the part's presented tray pose, not a detection (no detector)",
-    "tray_yaw_truth": "the pick took the part's presented azimuth (the detector gives its position only)",
+    "tray_yaw_truth": "the pick took the part's presented azimuth (the locator gave its position only)",
 }
 
 
@@ -104,6 +104,8 @@ class ExecParams:
     tray_xy_jitter: float = 0.004
     look_aside: float = 0.2  # m: before a look the assembly arm's hand moves this far outward (at home it is on
     # the overhead camera's line of sight to two tray slots)
+    second_look_turn: float = 1.5707963267948966  # rad: before the second look the holder turns the part this
+    # much about the vertical (another side of it to the camera), when the locator can follow (``turned``)
     seed: int = 0
 
 
@@ -121,8 +123,14 @@ class ExecState:
 class Locate(Protocol):
     """Where the presented part lies: (part_id, tray slot, T_tray (4, 4) as presented, look 0 or 1) ->
     (xy (2,) of the part frame in the world | None, info). ``look`` 1 is the second look, from another
-    view. A locator takes from T_tray the part's height and azimuth (the shortcut ``tray_yaw_truth``) and
-    searches near it; the position it returns comes from the detections (T_tray's is for scoring)."""
+    view. A locator takes from T_tray the part's height and searches near it; the position it returns comes
+    from the detections (T_tray's is for scoring). Its info may hold ``R`` (3, 3), the part's believed
+    orientation, and ``azimuth`` (how it was found); without ``R`` the pick takes T_tray's azimuth (the
+    shortcut ``tray_yaw_truth``).
+
+    A locator may also have ``presentation_yaw(part_id, R_world (3, 3), slot_pose (4, 4)) -> rad``: the turn
+    about the vertical the tray holder gives the part so its camera sees it (arcell.learning.tray.facing_yaw);
+    the executor adds it to the presentation's jitter."""
 
     def __call__(self, part_id: str, slot: int, T_tray: np.ndarray, look: int = 0
                  ) -> tuple[np.ndarray | None, dict]: ...
@@ -211,9 +219,15 @@ class Executor:
     def _present(self, part_id: str, R_world: np.ndarray) -> tuple[int, np.ndarray]:
         slot = self.state.slot % self.port.tray_slots()
         self.state.slot += 1
+        slot_pose = self.port.tray_slot(slot)
         yaw = float(self.rng.uniform(-self.p.tray_yaw_jitter, self.p.tray_yaw_jitter))
         off = self.rng.uniform(-self.p.tray_xy_jitter, self.p.tray_xy_jitter, 2)
-        T = asm.tray_presentation(self.product, part_id, R_world, self.port.tray_slot(slot), lift=self.p.lift,
+        # the holder turns a part the camera would see edge-on (a washer stood on edge) to face it (the locator
+        # knows where its camera is); the part keeps its assembly orientation otherwise
+        face = getattr(self.locate, "presentation_yaw", None)
+        if face is not None:
+            yaw += float(face(part_id, R_world, slot_pose))
+        T = asm.tray_presentation(self.product, part_id, R_world, slot_pose, lift=self.p.lift,
                                   yaw=yaw, offset_xy=off)
         self.port.spawn(part_id, self.mesh_files[part_id], T, hold=True)
         self.port.watch_contacts(part_id)
@@ -296,7 +310,8 @@ class Executor:
 
     def _believed_pose(self, part_id: str, slot: int, T_tray: np.ndarray, rec: StepRecord) -> np.ndarray | None:
         """The pose the pick aims at: the detected position (first look, with the assembly arm's hand moved
-        ``look_aside`` outward, off the overhead camera's line of sight; else a second look at a new frame),
+        ``look_aside`` outward, off the overhead camera's line of sight; else a second look at a new frame,
+        the part turned in its holder first where the locator follows it: :meth:`_turn_in_holder`),
         None when neither look found the part. Without a locator, the presented pose itself (a shortcut)."""
         if self.locate is None:
             self._shortcut(rec, "tray_truth")
@@ -307,18 +322,50 @@ class Executor:
         T = np.array(self.port.home_pose(arm), dtype=float)  # from home: wherever the last step left the arm
         T[1, 3] += (1.0 if T[1, 3] >= 0 else -1.0) * self.p.look_aside
         self.port.move(arm, T, linear=False, speed=self.p.free_speed)
-        xy, _info = self.locate(part_id, slot, T_tray, look=0)
+        xy, info = self.locate(part_id, slot, T_tray, look=0)
         rec.looks = 1
-        if xy is None:  # a second look: a new frame, judged with the locator's second-look threshold
-            xy, _info = self.locate(part_id, slot, T_tray, look=1)
+        if xy is None:  # a second look: the part turned in its holder, a new frame, the second-look threshold
+            T_tray = self._turn_in_holder(part_id, T_tray)
+            xy, info = self.locate(part_id, slot, T_tray, look=1)
             rec.looks = 2
         rec.detected = xy is not None
         if xy is None:
             return None
         rec.detection_error_mm = float(np.linalg.norm(np.asarray(xy) - T_tray[:2, 3]) * 1000)  # scoring only
-        self._shortcut(rec, "tray_yaw_truth")
         T = T_tray.copy()
+        R = info.get("R") if isinstance(info, dict) else None
+        if R is None:
+            self._shortcut(rec, "tray_yaw_truth")
+        else:  # the locator's azimuth (vision, or the holder's nominal one where it cannot matter or be seen)
+            T[:3, :3] = np.asarray(R, dtype=float)
+            rec.azimuth = str(info.get("azimuth"))
+            if rec.azimuth != "irrelevant":  # scoring only: the turn about the vertical from the presented pose
+                E = T[:3, :3] @ T_tray[:3, :3].T
+                rec.azimuth_error_deg = float(np.degrees(np.arctan2(E[1, 0], E[0, 0])))
         T[:2, 3] = xy
+        return T
+
+    def _turn_in_holder(self, part_id: str, T_tray: np.ndarray) -> np.ndarray:
+        """The part presented again turned by ``second_look_turn`` about the vertical through its footprint
+        centre (the holder turns it: another side of it faces the camera), when the locator follows the turn
+        (its ``turned(part_id, rad)``); else T_tray as it is. Returns the part's pose now."""
+        turned = getattr(self.locate, "turned", None)
+        if turned is None or not self.p.second_look_turn:
+            return T_tray
+        verts = self.product.part(part_id).mesh.vertices
+
+        def footprint(T):
+            v = verts @ T[:3, :3].T + T[:3, 3]
+            return (v.min(axis=0) + v.max(axis=0))[:2] / 2
+
+        T = T_tray.copy()
+        T[:3, :3] = asm.rot_z(self.p.second_look_turn)[:3, :3] @ T_tray[:3, :3]
+        T[:2, 3] += footprint(T_tray) - footprint(T)
+        self.port.primitive("forget", part=part_id)
+        self.port.remove(part_id)
+        self.port.spawn(part_id, self.mesh_files[part_id], T, hold=True)
+        self.port.watch_contacts(part_id)
+        turned(part_id, self.p.second_look_turn)
         return T
 
     def _insert(self, part_id: str, target: np.ndarray, rec: StepRecord, join: bool) -> bool | str:

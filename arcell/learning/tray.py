@@ -149,6 +149,47 @@ def pose_at_located(T_nominal: np.ndarray, vertices_local: np.ndarray, xy_world)
     return T
 
 
+def _rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def seen_area(vertices_local: np.ndarray, R_world: np.ndarray, at_xyz, eye_xyz) -> float:
+    """Area (m², convex hull) of a part's silhouette seen from a camera at ``eye_xyz`` (3,), the part's
+    vertices (n, 3) turned by R_world (3, 3) and centred at ``at_xyz`` (3,): the part projected along the
+    line of sight onto the plane across it (orthographic about the part: it is small against its range)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    d = np.asarray(eye_xyz, np.float64) - np.asarray(at_xyz, np.float64)
+    d /= np.linalg.norm(d)
+    e1 = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    v = np.asarray(vertices_local, np.float64) @ np.asarray(R_world, np.float64).T
+    uv = np.stack([v @ e1, v @ e2], axis=1)
+    try:
+        return float(ConvexHull(uv).volume)  # a 2-D hull's "volume" is its area
+    except (QhullError, ValueError):  # a degenerate silhouette (a line): nothing to see
+        return 0.0
+
+
+def facing_yaw(vertices_local: np.ndarray, R_world: np.ndarray, at_xyz, eye_xyz, *, keep: float = 0.8,
+               steps: int = 72) -> float:
+    """The turn about the vertical (rad, in [-pi, pi)) that a tray holder gives a part presented in
+    orientation R_world (3, 3) at ``at_xyz`` so the camera at ``eye_xyz`` sees enough of it: 0 when the
+    part as oriented shows at least ``keep`` of the largest silhouette any turn gives (:func:`seen_area`),
+    else the smallest turn that shows (within 3 %) the largest. A thin part stood on edge (a washer assembled along a horizontal
+    axis) is invisible edge-on from above; turned to face the camera it shows its face."""
+    R = np.asarray(R_world, np.float64)
+    yaws = np.linspace(-math.pi, math.pi, steps, endpoint=False)
+    yaws = yaws[np.argsort(np.abs(yaws), kind="stable")]  # 0 first, then the smallest turns
+    areas = np.array([seen_area(vertices_local, _rot_z(a) @ R, at_xyz, eye_xyz) for a in yaws])
+    best = float(areas.max())
+    if best <= 0.0 or areas[0] >= keep * best:
+        return 0.0
+    return float(yaws[int(np.argmax(areas >= 0.97 * best))])  # turned: as far as it shows (nearly) all it can
+
+
 def project(K: np.ndarray, T_world_cam: np.ndarray, points: np.ndarray) -> np.ndarray:
     """points (n, 3) world -> (n, 2) px with K (3, 3) and world_T_optical (4, 4)."""
     T = np.linalg.inv(T_world_cam)
@@ -166,6 +207,36 @@ def pixel_to_plane(K: np.ndarray, T_world_cam: np.ndarray, uv, z: float) -> np.n
         return None
     t = (z - o[2]) / d[2]
     return o + t * d if t > 0 else None
+
+
+def silhouette_box_centre(K: np.ndarray, T_world_cam: np.ndarray, vertices_local: np.ndarray,
+                          T_world_part: np.ndarray) -> np.ndarray:
+    """(2,) px centre of the image box of a part's projected vertices at pose T (its silhouette's box)."""
+    v = np.asarray(vertices_local, np.float64) @ T_world_part[:3, :3].T + T_world_part[:3, 3]
+    uv = project(K, T_world_cam, v)
+    return (uv.min(0) + uv.max(0)) / 2
+
+
+def box_centre_to_plane(K: np.ndarray, T_world_cam: np.ndarray, uv, vertices_local: np.ndarray,
+                        T_nominal: np.ndarray, iterations: int = 3) -> np.ndarray | None:
+    """The footprint centre (3,) world (at the part's centre height) of a part in orientation T_nominal
+    (4, 4) whose silhouette box is centred at pixel ``uv`` (2,). Eq 2.4 back-projects a pixel onto a plane;
+    a part's silhouette box centre is not the image of its centre (its near side and top lean outward, the
+    tray being ~0.4 m off the camera axis: 2.5 px on a 94 mm plate here), so the offset between the two is
+    taken from the part's mesh at the estimate and the pixel corrected by it, ``iterations`` times (the
+    offset changes little over the few mm the estimate moves). None: the ray misses the plane."""
+    T_nominal = np.asarray(T_nominal, np.float64)
+    z = float(centre_of(vertices_local, T_nominal)[2])
+    uv = np.asarray(uv, np.float64)
+    p = pixel_to_plane(K, T_world_cam, uv, z)
+    for _ in range(iterations):
+        if p is None:
+            return None
+        T = pose_at_located(T_nominal, vertices_local, p[:2])
+        off = silhouette_box_centre(K, T_world_cam, vertices_local, T) - project(
+            K, T_world_cam, centre_of(vertices_local, T)[None])[0]
+        p = pixel_to_plane(K, T_world_cam, uv - off, z)
+    return p
 
 
 def roi_of(K: np.ndarray, T_world_cam: np.ndarray, region: dict, image_wh: tuple[int, int]) -> tuple[int, int, int]:
@@ -717,6 +788,132 @@ def locate(ckpt: str | Path | TrayModel, image_rgb: np.ndarray, camera_K, camera
     return dets
 
 
+def chromaticity(rgb: np.ndarray) -> np.ndarray:
+    """(h, w, 2) r and g of the intensity-normalised colour (r + g + b = 1): a shade or a shadow on a
+    surface leaves it (about) as it is, another surface's paint does not."""
+    f = np.asarray(rgb, np.float32)
+    return f[..., :2] / np.maximum(f.sum(axis=-1, keepdims=True), 1.0)
+
+
+def tray_top_mask(K, T_world_cam, region: dict, image_wh: tuple[int, int]) -> np.ndarray:
+    """(h, w) bool: the tray's top surface (``region``'s xy box at its z) in the image."""
+    x0, x1, y0, y1 = region["xy"]
+    pts = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], np.float64)
+    uv = project(K, T_world_cam, np.c_[pts, np.full(4, region["z"])])
+    m = np.zeros((image_wh[1], image_wh[0]), np.uint8)
+    cv2.fillPoly(m, [np.round(uv).astype(np.int32)], 1)
+    return m.astype(bool)
+
+
+def refine_box(rgb: np.ndarray, box, tray_rg, **kw) -> list[float] | None:
+    """:func:`cut_out`'s silhouette box [x0, y0, x1, y1] px, or None."""
+    cut = cut_out(rgb, box, tray_rg, **kw)
+    return None if cut is None else cut["box"]
+
+
+def axis_of(points_or_mask, binary: bool = False) -> tuple[float, float]:
+    """(principal axis angle in the image, rad in [0, pi), elongation sqrt(l_max / l_min) >= 1) of a region:
+    a polygon (n, 2) float32 px (its area's moments, exact) or, ``binary``, a mask (h, w) uint8."""
+    m = cv2.moments(points_or_mask, binaryImage=binary)
+    if m["m00"] <= 0:
+        return 0.0, 1.0
+    a, b, c = m["mu20"] / m["m00"], m["mu11"] / m["m00"], m["mu02"] / m["m00"]
+    root = math.sqrt(max((a - c) ** 2 / 4 + b * b, 0.0))
+    lo, hi = (a + c) / 2 - root, (a + c) / 2 + root
+    return float((0.5 * math.atan2(2 * b, a - c)) % math.pi), float(math.sqrt(hi / max(lo, 1e-12)))
+
+
+def cut_out(rgb: np.ndarray, box, tray_rg, *, within: np.ndarray | None = None, grow: float = 0.3,
+            min_side_px: float = 10.0, threshold: float = 0.06) -> dict | None:
+    """The part under a detection's ``box``: {box: its silhouette box [x0, y0, x1, y1] px, axis: the
+    silhouette's principal axis (rad in [0, pi), image), elongation} (:func:`axis_of`). The silhouette is the connected region of
+    pixels whose chromaticity differs from the tray's (``tray_rg`` (2,), :func:`chromaticity`) by more than
+    ``threshold``, that holds the box centre or is nearest to it, inside the box grown by ``grow`` of its
+    size (once more in a window grown by twice that when the region met the window's edge) and inside
+    ``within`` ((h, w) bool, e.g. :func:`tray_top_mask`: the table beside the tray is not the tray's colour
+    either; a tall part leaning over the tray's edge loses its pixels beyond it). None (keep the detector's box) for a box under ``min_side_px`` (a binary silhouette's box is
+    whole pixels, no better than the net's keypoint there) or a region cut by the window's edge (it runs
+    into an arm or off the tray)."""
+    b = np.asarray(box, np.float64)
+    w, h = b[2] - b[0], b[3] - b[1]
+    if max(w, h) < min_side_px:
+        return None
+    cut = _cut_once(rgb, b, tray_rg, within, grow, threshold)
+    if cut is None and grow < 1.0:  # the net's box off the part (a large part): once more in a window twice as big
+        cut = _cut_once(rgb, b, tray_rg, within, 2 * grow + 0.2, threshold)
+    return cut
+
+
+def _cut_once(rgb, b, tray_rg, within, grow: float, threshold: float) -> dict | None:
+    w, h = b[2] - b[0], b[3] - b[1]
+    H, W = rgb.shape[:2]
+    gx, gy = grow * w + 3, grow * h + 3
+    x0, y0 = int(max(math.floor(b[0] - gx), 0)), int(max(math.floor(b[1] - gy), 0))
+    x1, y1 = int(min(math.ceil(b[2] + gx), W)), int(min(math.ceil(b[3] + gy), H))
+    if x1 - x0 < 3 or y1 - y0 < 3:
+        return None
+    d = np.linalg.norm(chromaticity(rgb[y0:y1, x0:x1]) - np.asarray(tray_rg, np.float32), axis=-1)
+    fg = d > threshold
+    if within is not None:
+        fg &= within[y0:y1, x0:x1]
+    n, lab, stats, cents = cv2.connectedComponentsWithStats(fg.astype(np.uint8), connectivity=8)
+    if n < 2:
+        return None
+    c = np.array([(b[0] + b[2]) / 2 - x0, (b[1] + b[3]) / 2 - y0])
+    cu, cv_ = int(np.clip(c[0], 0, x1 - x0 - 1)), int(np.clip(c[1], 0, y1 - y0 - 1))
+    k = int(lab[cv_, cu])
+    if k == 0:  # the centre fell between pixels of the part: the largest region nearest to it
+        dist = np.linalg.norm(cents[1:] - c, axis=1) - np.sqrt(stats[1:, cv2.CC_STAT_AREA])
+        k = 1 + int(np.argmin(dist))
+    sx, sy, sw, sh, area = (int(v) for v in stats[k])
+    if area < 4 or sx == 0 or sy == 0 or sx + sw == x1 - x0 or sy + sh == y1 - y0:
+        return None
+    axis, elong = axis_of((lab == k).astype(np.uint8), binary=True)
+    return {"box": [float(x0 + sx), float(y0 + sy), float(x0 + sx + sw), float(y0 + sy + sh)], "axis": axis,
+            "elongation": elong}
+
+
+def predicted_axis(K: np.ndarray, T_world_cam: np.ndarray, vertices_local: np.ndarray,
+                   T_world_part: np.ndarray) -> tuple[float, float]:
+    """:func:`axis_of` the convex hull of a part's projected vertices at pose T (its silhouette, near enough
+    for the parts' outlines here)."""
+    v = np.asarray(vertices_local, np.float64) @ T_world_part[:3, :3].T + T_world_part[:3, 3]
+    hull = cv2.convexHull(project(K, T_world_cam, v).astype(np.float32))
+    return axis_of(hull)
+
+
+def azimuth_from_axis(axis: float, K: np.ndarray, T_world_cam: np.ndarray, vertices_local: np.ndarray,
+                      T_nominal: np.ndarray, *, search: float = math.radians(25.0), step: float = math.radians(0.5),
+                      min_elongation: float = 1.2) -> float | None:
+    """The turn about the vertical (rad, within +-``search``) of a part presented at nominal pose T_nominal
+    (4, 4; its footprint centre where it was found) whose silhouette's principal axis in the image is ``axis``
+    (rad, :func:`cut_out`): the turn whose predicted silhouette (:func:`predicted_axis`) has its axis
+    at it (mod pi, interpolated). None where the silhouette has no clear axis (elongation under
+    ``min_elongation`` for every turn searched: a round part seen down its axis, a hex nut), where its axis
+    does not turn with the part (a tall part's parallax sets it), or where no turn searched gives it."""
+    T_nominal = np.asarray(T_nominal, np.float64)
+    c = centre_of(vertices_local, T_nominal)
+    turns = np.arange(-search, search + step / 2, step)
+    pred = []
+    for d in turns:
+        T = np.array(T_nominal, copy=True)
+        T[:3, :3] = _rot_z(float(d)) @ T_nominal[:3, :3]
+        T[:2, 3] += c[:2] - centre_of(vertices_local, T)[:2]
+        pred.append(predicted_axis(K, T_world_cam, vertices_local, T))
+    a = np.unwrap(np.array([p[0] for p in pred]) * 2) / 2  # continuous over the search (the axis is mod pi)
+    if max(p[1] for p in pred) < min_elongation:
+        return None
+    # the axis must turn with the part (not a tall part's parallax, a square's diagonal): at least half as fast
+    if abs(a[-1] - a[0]) < 0.5 * (turns[-1] - turns[0]) or np.any(np.diff(a) * np.sign(a[-1] - a[0]) < -1e-9):
+        return None
+    m = a[0] + ((axis - a[0] + math.pi / 2) % math.pi - math.pi / 2)  # the measurement next to the first
+    lo, hi = min(a[0], a[-1]), max(a[0], a[-1])
+    for shift in (0.0, math.pi, -math.pi):
+        if lo <= m + shift <= hi:
+            return float(np.interp(m + shift, a if a[-1] > a[0] else a[::-1], turns if a[-1] > a[0] else turns[::-1]))
+    return None  # the silhouette's axis is no turn within the search: something else is in the cut-out
+
+
 def nearest(dets: list[dict], xy, max_dist: float = 0.045) -> dict | None:
     """The detection whose xy_world is closest to ``xy`` (e.g. the slot the part was presented in)."""
     best, bd = None, max_dist
@@ -736,7 +933,8 @@ def locate_presented(dets: list[dict], K, T_world_cam, vertices_local: np.ndarra
     dets : [{keypoint [u, v] px, score, label}] (:func:`locate`'s or :func:`keypoints_from_payload`'s);
     K (3, 3), T_world_cam (4, 4) world_T_optical of the frame; vertices_local (n, 3) the part's mesh;
     T_tray (4, 4) where the part was presented (its nominal pose: only its centre height and the slot
-    are used). Each keypoint is projected onto the plane at the part's centre height; the detection
+    are used). Each keypoint, the centre of the part's silhouette box, is taken back onto the plane at the
+    part's centre height (:func:`box_centre_to_plane`: Eq 2.4 with the part's own parallax); the detection
     nearest the nominal footprint centre (within ``max_dist`` m, scoring at least ``score_threshold``)
     gives the footprint centre, turned back into the part frame's xy (what the pick puts into
     T_guess[:2, 3]).
@@ -748,7 +946,7 @@ def locate_presented(dets: list[dict], K, T_world_cam, vertices_local: np.ndarra
     for d in dets:
         if d["score"] < score_threshold:
             continue
-        p = pixel_to_plane(K, T, d["keypoint"], float(c[2]))
+        p = box_centre_to_plane(K, T, d["keypoint"], vertices_local, T_tray)
         cands.append({**d, "xy_world": None if p is None else [float(p[0]), float(p[1])]})
     info = {"detections": len(dets), "candidates": len(cands)}
     best = nearest(cands, c[:2], max_dist)
@@ -756,7 +954,7 @@ def locate_presented(dets: list[dict], K, T_world_cam, vertices_local: np.ndarra
         return None, info
     xy = pose_at_located(T_tray, vertices_local, best["xy_world"])[:2, 3]
     return xy, {**info, "score": best["score"], "label": best["label"], "centre_xy": best["xy_world"],
-                "keypoint": list(best["keypoint"])}
+                "keypoint": list(best["keypoint"]), "axis": best.get("axis")}
 
 
 def keypoints_from_payload(data: dict) -> list[dict]:
@@ -766,8 +964,9 @@ def keypoints_from_payload(data: dict) -> list[dict]:
     for d in data.get("detections", ()):
         hyp = d["results"][0]["hypothesis"]
         pos = d["bbox"]["center"]["position"]
+        ax = d.get("silhouette_axis_deg")
         out.append({"keypoint": [float(pos["x"]), float(pos["y"])], "score": float(hyp["score"]),
-                    "label": str(hyp["class_id"])})
+                    "label": str(hyp["class_id"]), "axis": None if ax is None else math.radians(float(ax))})
     return out
 
 
@@ -799,9 +998,12 @@ class TrayDetector:
 
     The frames must come from the camera it was trained for: the checkpoint carries that camera's
     calibration (``train_K``, ``train_camera_pose``, the tray region), which is part of its cache key.
-    Each detection's box is centred on the keypoint (the projection of the part's world box centre), and
-    ``position_mm`` is that keypoint on the plane at the class's typical centre height above the tray
-    (a consumer that knows which part it presented re-projects the keypoint at that part's height).
+    Each detection's box is the part's silhouette box where it can be cut out against the tray's colour
+    (:func:`refine_box`: parts 10 px and larger), else the net's box, centred on its keypoint (which the
+    collection-trained net learned at the centre of the part's box too; a simulator-trained one at the
+    image of the part's world box centre, within a pixel of it for parts that small). ``position_mm`` is the
+    net's keypoint on the plane at the class's typical centre height above the tray (a consumer that knows
+    which part it presented takes the box centre back at that part's height: :func:`box_centre_to_plane`).
     There is no orientation head: ``azimuth_deg`` is None.
     """
 
@@ -816,6 +1018,7 @@ class TrayDetector:
         self.T_cam = np.asarray(meta["train_camera_pose"], np.float64)
         self.image_wh = tuple(int(v) for v in meta["train_image_wh"])
         self.table_z = float(meta["region"]["z"])
+        self.tray_mask = tray_top_mask(self.K, self.T_cam, meta["region"], self.image_wh)
 
     @classmethod
     def load(cls, path: str | Path, expected_classes: list[str] | None = None) -> TrayDetector:
@@ -831,10 +1034,17 @@ class TrayDetector:
             raise ValueError(f"the tray detector was trained on {self.image_wh[0]}x{self.image_wh[1]} frames of its "
                              f"camera, got {tuple(getattr(rgb, 'shape', ()))}")
         dets = locate(self.model, rgb, self.K, self.T_cam, self.table_z, score_threshold=score_threshold)
+        if dets and self.tray_mask.any():
+            tray_rg = np.median(chromaticity(rgb)[self.tray_mask], axis=0)
+            for d in dets:
+                cut = cut_out(rgb, d["box"], tray_rg, within=self.tray_mask)
+                if cut is not None:
+                    d["box"] = cut["box"]
+                    d["silhouette_axis_deg"] = math.degrees(cut["axis"]) if cut["elongation"] >= 1.2 else None
         return [{"label": d["label"], "class_index": self.classes.index(d["label"]), "score": d["score"],
                  "bbox": d["box"], "azimuth_bin": -1, "azimuth_deg": None, "azimuth_score": 0.0,
                  "position_mm": None if d["xy_world"] is None else [1000 * d["xy_world"][0], 1000 * d["xy_world"][1]],
-                 "method": self.method}
+                 "method": self.method, "silhouette_axis_deg": d.get("silhouette_axis_deg")}
                 for d in dets]
 
 
