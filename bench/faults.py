@@ -2,8 +2,8 @@
 
 `arcell bench faults [--nodes a,b] [--trials 5] [--json FILE] [--standby]`
 The graph of params/supervisor.yaml comes up under the supervisor (as `arcell up` runs it). For each
-node, ``--trials`` times (each timed as a first fault: the restart backoff does not grow from
-trial to trial): SIGKILL, then seconds until the new instance serves: it answers
+node, ``--trials`` times (each timed as the first fault after a healthy run, which the supervisor
+restarts without delay): SIGKILL, then seconds until the new instance serves: it answers
 ``/<node>/list_parameters`` (its executor serves requests) and every topic it alone publishes
 delivers a message to a fresh subscription (measured here, from the kill, with our own rclpy
 participant; not the supervisor's readiness). The median is reported.
@@ -36,6 +36,7 @@ TICK_TOPIC = "/bench_faults/tick"
 TICK_HZ = 50.0
 PING_RESEND_S = 0.2  # a request sent before the new server matched is lost: ask again
 TOPIC_SEEN_S = 3.0  # how long a node's topics are watched, before the kills, to find the ones it publishes
+STABLE_S = 0.25  # a node up this long counts as healthy here: less than the pause after each recovery
 IGNORED_TOPICS = {"/rosout", "/parameter_events", "/diagnostics", TICK_TOPIC}
 
 
@@ -61,14 +62,20 @@ class _Probe:
         self._tick_pub = self.node.create_publisher(String, TICK_TOPIC, names.QOS_RECORD)
         self.node.create_timer(1.0 / TICK_HZ, self._tick)
         self._clients: dict[str, object] = {}
+        self.spin_errors: list[str] = []
         self._thread = threading.Thread(target=self._spin, name="bench-faults", daemon=True)
         self._thread.start()
 
     def _spin(self):
-        try:
-            self._ex.spin()
-        except Exception:  # context shut down at close()
-            pass
+        # spin_once in a loop, not spin(): one error in a callback (a subscription destroyed from the main
+        # thread under the executor's wait, seen at load 20) must not stop every later ping and message
+        while self._rclpy.ok(context=self.ctx):
+            try:
+                self._ex.spin_once(timeout_sec=0.1)
+            except Exception as exc:
+                if not self._rclpy.ok(context=self.ctx):
+                    break  # context shut down at close()
+                self.spin_errors.append(f"{type(exc).__name__}: {exc}")
 
     def _tick(self):
         if self.ticking:
@@ -275,9 +282,11 @@ def main(argv: list[str]) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="arcell_bench_faults_"))
     bag = tmp / "bag"
     specs = with_recorder_state(specs_from_config(cfg, only or None), tmp / "run")
-    # every kill is timed as a first fault: a restart budget for all trials and no backoff growth
-    # (back-to-back kills would otherwise wait 0.5, 1, 2, 4, 8 s; stable_after_s restores it in a real run)
-    specs = [replace(s, restart=dataclasses.replace(s.restart, max_restarts=args.trials + 1, backoff_factor=1.0),
+    # every kill is timed as the first fault after a healthy run (which the supervisor restarts at once):
+    # the trials are seconds apart, not stable_after_s (30 s), so that is shortened to STABLE_S here, with
+    # a restart budget for all trials and no backoff growth should a kill still come early
+    specs = [replace(s, restart=dataclasses.replace(s.restart, max_restarts=args.trials + 1, backoff_factor=1.0,
+                                                    stable_after_s=STABLE_S),
                      **({"params_file": str(_recorder_params(tmp, bag, args.standby))} if s.name == "recorder" else {}))
              for s in specs]
     names = [s.name for s in specs]  # a standby recorder is killed as the recorder, when it writes
@@ -346,6 +355,8 @@ def main(argv: list[str]) -> int:
             probe.close()
         sup.stop()
 
+    if probe is not None and probe.spin_errors:
+        print(f"probe executor errors (survived): {len(probe.spin_errors)}, first: {probe.spin_errors[0]}")
     print("SIGKILL -> serving again (median):")
     for name, r in nodes.items():
         print(f"  {name:18s} {r['serving_again_s']} s over {r['trials']} trial(s) (probes: list_parameters"

@@ -38,13 +38,35 @@ function fmt(v, nd) {
 }
 
 // ---------------------------------------------------------------- cameras
+// A frame's JPEG comes base64 in its section and is shown as a data: URL: in chromium that costs half
+// the CPU of a binary message shown through a blob: URL or createImageBitmap (measured, README). The
+// detections are drawn on a canvas over it.
 function showCamera(c) {
   const img = $("cam-" + c.camera);
   if (!img) return;
+  img.onload = () => { img.dataset.seq = String(c.seq); drawBoxes(c); };
   img.src = "data:image/jpeg;base64," + c.jpeg;
-  img.dataset.seq = String(c.seq);
   $("cap-" + c.camera).textContent =
     `${c.camera}: frame ${c.seq}, sim ${fmt(c.stamp_s, 2)} s, ${fmt(c.rate_hz, 1)} Hz, ${c.detections} detection(s)`;
+}
+
+function drawBoxes(c) {
+  const cv = $("boxes-" + c.camera);
+  if (!cv) return;
+  const boxes = Array.isArray(c.boxes) ? c.boxes : [];
+  if (!boxes.length && cv.dataset.drawn !== "1") return;  // nothing on it, nothing to draw: leave it be
+  if (cv.width !== c.w || cv.height !== c.h) { cv.width = c.w; cv.height = c.h; }
+  const g = cv.getContext("2d");
+  g.clearRect(0, 0, cv.width, cv.height);
+  cv.dataset.drawn = boxes.length ? "1" : "0";
+  g.strokeStyle = g.fillStyle = "rgb(40, 220, 40)";
+  g.lineWidth = 1;
+  g.font = "9px sans-serif";
+  for (const b of boxes) {
+    const [x, y, w, h, label] = b;
+    g.strokeRect(x + 0.5, y + 0.5, w, h);
+    g.fillText(String(label), x, Math.max(8, y - 3));  // canvas text: never markup
+  }
 }
 
 // ---------------------------------------------------------------- collection radar
@@ -233,6 +255,6 @@ document.addEventListener("DOMContentLoaded", () => {
     setMsg(`swap to ${$("product").value}: asking …`, false);
     send("product", { product: $("product").value });
   });
-  setInterval(() => { $("clock").textContent = hms(Date.now() / 1000); }, 500);
+  setInterval(() => { $("clock").textContent = hms(Date.now() / 1000).slice(0, 8); }, 1000);  // hh:mm:ss
   connect();
 });
