@@ -31,6 +31,11 @@ def add_arguments(p) -> None:
                    help="frames the azimuth crops may come from per step (default: TrainConfig's)")
     p.add_argument("--orientation-updates", type=int, default=None,
                    help="azimuth-classifier optimiser steps per training step (default: TrainConfig's)")
+    p.add_argument("--small-weight", type=float, default=None,
+                   help="max weight of a small object's positive heatmap loss (1: off; default: TrainConfig's)")
+    p.add_argument("--calibration-frames", type=int, default=None,
+                   help="unseen training frames the per-class score thresholds are learned on (0: none; "
+                        "default: TrainConfig's)")
     p.add_argument("--no-adapt", action="store_true",
                    help="with --minutes: keep threads, renderer and batch fixed even on a contended CPU")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto (CUDA when present)")
@@ -82,7 +87,9 @@ def run(args) -> int:
                           **{k: v for k, v in (("orientation_batch", args.orientation_batch),
                                                ("orientation_crop", args.orientation_crop),
                                                ("orientation_frames", args.orientation_frames),
-                                               ("orientation_updates", args.orientation_updates)) if v is not None})
+                                               ("orientation_updates", args.orientation_updates),
+                                               ("small_weight", args.small_weight),
+                                               ("calibration_frames", args.calibration_frames)) if v is not None})
     except ValueError as exc:
         print(f"arcell train: {exc}", file=sys.stderr)
         return 2

@@ -348,6 +348,24 @@ class SimSource:
         with self._allowance.get_lock():
             self._allowance.value = min(self._allowance.value + n, 2 * max(n, 1))
 
+    def take(self, n: int, timeout: float = 300.0) -> list[dict]:
+        """The next ``n`` frames the workers render, outside the replay buffer (so never trained on);
+        lifts a throttle. Fewer when ``timeout`` s pass first."""
+        import time
+
+        self.throttle(None)
+        out: list[dict] = []
+        t0 = time.monotonic()
+        while len(out) < n and time.monotonic() - t0 < timeout:
+            try:
+                rgb, anns = self._inbox.get(timeout=0.5)
+            except queue.Empty:
+                if not any(p.is_alive() for p in self._procs):
+                    break
+                continue
+            out.append(sim_sample(rgb, anns, self.classes))
+        return out
+
     def _read(self) -> None:
         while not self._stop.is_set():
             try:

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import torch
 
+from arcell.learning import calibrate
 from arcell.learning.checkpoint import CheckpointError, load_checkpoint
 from arcell.learning.models import (
     CROP_SIZE,
@@ -67,11 +68,16 @@ def autocast(device: torch.device, precision: str = "auto"):
 
 
 class Detector:
-    """Detector + orientation classifier + Eq 2.4 position regressor, as restored from one checkpoint."""
+    """Detector + orientation classifier + Eq 2.4 position regressor, as restored from one checkpoint.
+
+    ``score_thresholds`` (one raw score per class, :mod:`arcell.learning.calibrate`) calibrate the
+    scores: a detection's ``score`` is then the calibrated one (its class's threshold maps to 0.5) and
+    ``raw_score`` the heatmap peak. None: the raw scores as they are."""
 
     def __init__(self, classes: list[str], detector: CenterNet, orientation: OrientationNet | None,
                  position: PositionRegressor, position_image_size: tuple[int, int] | None = None,
-                 device: torch.device | str = "cpu", source: str = ""):
+                 device: torch.device | str = "cpu", source: str = "",
+                 score_thresholds: list[float] | None = None):
         self.classes = list(classes)
         self.device = torch.device(device)
         self.net = detector.to(self.device).eval()
@@ -79,6 +85,7 @@ class Detector:
         self.position = position
         self.position_image_size = position_image_size  # (w, h) of the images the regressor was fitted on
         self.source = source
+        self.score_thresholds = calibrate.check_thresholds(score_thresholds, len(self.classes))
 
     @classmethod
     def load(cls, path: str | Path, device: str | None = "cpu",
@@ -97,11 +104,12 @@ class Detector:
                                      fine_bins=int(ck.get("orientation_fine_bins", N_AZIMUTH)),
                                      crop_size=int(ck.get("orientation_crop", CROP_SIZE)))
                 ori.load_state_dict(ck["orientation"])
+            thresholds = calibrate.check_thresholds(ck.get("score_thresholds"), len(classes))
         except (RuntimeError, TypeError, KeyError, ValueError) as exc:
             raise CheckpointError(f"checkpoint {path}: weights do not fit the model: {exc}") from None
         size = ck.get("position_image_size")
         return cls(classes, net, ori, PositionRegressor.from_dict(ck.get("position")),
-                   tuple(size) if size else None, pick_device(device), str(path))
+                   tuple(size) if size else None, pick_device(device), str(path), thresholds)
 
     @torch.no_grad()
     def detect_batch(self, images: list[np.ndarray], score_threshold: float = 0.5,
@@ -122,18 +130,25 @@ class Detector:
             batch.append(cv2.resize(img, (INPUT_SIZE, INPUT_SIZE), interpolation=interp))
         out = self.net(to_tensor(np.stack(batch)).to(self.device))
         out = {k: v.float().cpu() for k, v in out.items()}
-        decoded = decode(out, score_threshold=min(score_threshold, 1.0))
+        thr = min(score_threshold, 1.0)
+        decoded = decode(out, score_threshold=calibrate.raw_threshold(thr, self.score_thresholds))
         results = []
         for img, d in zip(images, decoded):
             h, w = img.shape[:2]
-            boxes = d["boxes"] * np.array([w, h, w, h]) / INPUT_SIZE
-            results.append(self._describe(img, boxes, d["scores"], d["classes"], orientation_min_score))
+            raw = d["scores"]
+            scores = calibrate.apply(raw, d["classes"], self.score_thresholds)
+            keep = np.flatnonzero(scores >= thr) if self.score_thresholds is not None else np.arange(len(raw))
+            keep = keep[np.argsort(-scores[keep], kind="stable")]
+            boxes = d["boxes"][keep] * np.array([w, h, w, h]) / INPUT_SIZE
+            results.append(self._describe(img, boxes, scores[keep], d["classes"][keep], orientation_min_score,
+                                          raw[keep]))
         return results
 
     def detect(self, rgb: np.ndarray, score_threshold: float = 0.5, orientation_min_score: float = 0.0) -> list[dict]:
         return self.detect_batch([rgb], score_threshold, orientation_min_score)[0]
 
-    def _describe(self, img, boxes, scores, classes, orientation_min_score: float = 0.0) -> list[dict]:
+    def _describe(self, img, boxes, scores, classes, orientation_min_score: float = 0.0,
+                  raw_scores=None) -> list[dict]:
         labels = [self.classes[int(c)] for c in classes]
         n = len(labels)
         az_bin = np.full(n, -1, np.int64)
@@ -157,6 +172,7 @@ class Detector:
         for i in range(n):
             dets.append({
                 "label": labels[i], "class_index": int(classes[i]), "score": float(scores[i]),
+                "raw_score": float(raw_scores[i] if raw_scores is not None else scores[i]),
                 "bbox": [float(v) for v in boxes[i]],
                 "azimuth_bin": int(az_bin[i]),
                 "azimuth_deg": float(az_bin[i] * 360.0 / N_AZIMUTH) if az_bin[i] >= 0 else None,

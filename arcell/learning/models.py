@@ -122,12 +122,17 @@ class CenterNet(nn.Module):
         return {"hm": self.hm(h), "wh": self.wh(h), "off": self.off(h)}
 
 
+SMALL_SIDE = 12.0  # heatmap cells (48 input px): objects whose sqrt(w h) is under this count as small
+
+
 def gaussian_targets(boxes: list[np.ndarray], labels: list[np.ndarray], num_classes: int,
-                     size: int = INPUT_SIZE) -> dict[str, torch.Tensor]:
+                     size: int = INPUT_SIZE, small_weight: float = 1.0) -> dict[str, torch.Tensor]:
     """CenterNet training targets for a batch.
 
     boxes[i] : (n, 4) x0, y0, x1, y1 in input px; labels[i] : (n,) class index.
-    Returns hm (b, C, R, R), wh and off (b, 2, R, R), mask (b, 1, R, R) with R = size / STRIDE.
+    Returns hm (b, C, R, R), wh and off (b, 2, R, R), mask (b, 1, R, R) with R = size / STRIDE, and
+    pos_weight (b, 1, R, R): at each centre the weight of that object's positive heatmap loss,
+    ``SMALL_SIDE / sqrt(w h)`` clipped to [1, small_weight] (1 everywhere with small_weight 1).
     """
     r = int(np.ceil(size / STRIDE))
     b = len(boxes)
@@ -135,6 +140,7 @@ def gaussian_targets(boxes: list[np.ndarray], labels: list[np.ndarray], num_clas
     wh = np.zeros((b, 2, r, r), np.float32)
     off = np.zeros((b, 2, r, r), np.float32)
     mask = np.zeros((b, 1, r, r), np.float32)
+    pw = np.ones((b, 1, r, r), np.float32)
     ys, xs = np.mgrid[0:r, 0:r].astype(np.float32)
     for i, (bx, lb) in enumerate(zip(boxes, labels)):
         bx = np.asarray(bx, np.float32).reshape(-1, 4) / STRIDE
@@ -156,18 +162,24 @@ def gaussian_targets(boxes: list[np.ndarray], labels: list[np.ndarray], num_clas
             wh[i, :, iy, ix] = (w, h)
             off[i, :, iy, ix] = (cx - ix, cy - iy)
             mask[i, 0, iy, ix] = 1.0
-    return {k: torch.from_numpy(v) for k, v in (("hm", hm), ("wh", wh), ("off", off), ("mask", mask))}
+            pw[i, 0, iy, ix] = min(max(SMALL_SIDE / float(np.sqrt(w * h)), 1.0), max(small_weight, 1.0))
+    return {k: torch.from_numpy(v) for k, v in (("hm", hm), ("wh", wh), ("off", off), ("mask", mask),
+                                                ("pos_weight", pw))}
 
 
 def centernet_loss(out: dict[str, torch.Tensor], tgt: dict[str, torch.Tensor],
                    wh_weight: float = 0.1) -> tuple[torch.Tensor, dict[str, float]]:
-    """Penalty-reduced focal loss on the heatmap + L1 size/offset at object centres (CenterNet)."""
+    """Penalty-reduced focal loss on the heatmap + L1 size/offset at object centres (CenterNet).
+
+    Each object's positive term is weighted by ``tgt['pos_weight']`` where given (still normalised
+    by the object count, so a weight above 1 adds to that object's share)."""
     logits = out["hm"]
     gt = tgt["hm"]
     p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
     pos = gt.eq(1).float()
+    wpos = pos * tgt["pos_weight"] if "pos_weight" in tgt else pos
     neg = 1.0 - pos
-    pos_loss = (torch.log(p) * (1 - p) ** 2 * pos).sum()
+    pos_loss = (torch.log(p) * (1 - p) ** 2 * wpos).sum()
     neg_loss = (torch.log(1 - p) * p ** 2 * (1 - gt) ** 4 * neg).sum()
     n = pos.sum().clamp(min=1.0)
     l_hm = -(pos_loss + neg_loss) / n

@@ -13,9 +13,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from arcell.learning import calibrate
 from arcell.learning.checkpoint import save_checkpoint
 from arcell.learning.data import CocoDataset, SimSource, orientation_crops, to_input
-from arcell.learning.infer import autocast, pick_device
+from arcell.learning.infer import Detector, autocast, pick_device
 from arcell.learning.models import (
     CenterNet,
     DetectorConfig,
@@ -48,6 +49,9 @@ class TrainConfig:
     orientation_updates: int = 4  # orientation optimiser steps per training step
     orientation_frames: int = 0  # > 0: draw crops from up to this many frames (the batch's, then more
     #                              buffered ones) to fill orientation_batch; 0: the batch's frames only
+    small_weight: float = 1.0  # max weight of a small object's positive heatmap loss (models.gaussian_targets)
+    calibration_frames: int = 200  # per-class score thresholds learned on this many unseen training
+    #                                frames after the last step (arcell.learning.calibrate); 0: none
     sim_fresh: bool = False
     sim_workers: int = 1
     sim_fraction: float = 0.7  # share of a batch drawn from the simulator when a dataset is given too
@@ -67,6 +71,8 @@ class TrainConfig:
                              "orientation_frames >= 0")
         if self.orientation_crop < 32 or self.orientation_crop % 16:
             raise ValueError(f"orientation_crop must be a multiple of 16 and >= 32, not {self.orientation_crop}")
+        if self.small_weight < 1.0 or self.calibration_frames < 0:
+            raise ValueError("small_weight must be >= 1 and calibration_frames >= 0")
         if not 0.0 <= self.sim_fraction <= 1.0:
             raise ValueError("sim_fraction must be in [0, 1]")
         if self.precision not in ("auto", "fp32", "bf16"):
@@ -172,6 +178,8 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
         first = ds.coco.loadImgs([ds.image_ids[0]])[0]
         image_size = (int(first.get("width", 0)), int(first.get("height", 0)))
     seen_fresh = 0
+    thresholds: list[float] | None = None
+    calibration: dict = {}
     ema = None
     batch = config.batch
     # A --steps run is a fixed computation (the same frames and batches on any machine): only a time
@@ -200,6 +208,7 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
             "sim_frames": seen_fresh,
             "pace": pace.actions if pace is not None else [],
             "dataset": str(ds.json_path) if ds is not None else None,
+            **({"score_thresholds": thresholds, "calibration": calibration} if thresholds is not None else {}),
         }
 
     def draw():
@@ -225,7 +234,8 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
         # --- detector step
         imgs, boxes, labels = zip(*(to_input(s, rng) for s in samples))
         x = to_tensor(np.stack(imgs)).to(device, memory_format=fmt)
-        tgt = {k: v.to(device) for k, v in gaussian_targets(list(boxes), list(labels), len(classes)).items()}
+        tgt = {k: v.to(device) for k, v in gaussian_targets(list(boxes), list(labels), len(classes),
+                                                             small_weight=config.small_weight).items()}
         net.train()
         with amp:
             pred = net(x)
@@ -281,12 +291,38 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
         if time.monotonic() - last_save >= config.checkpoint_every_s:
             save_checkpoint(out, payload(final=False))
             last_save = time.monotonic()
+    if config.calibration_frames:
+        t_cal = time.monotonic()
+        thresholds, calibration = _calibrate(net, classes, device, ds, sim, rng, config.calibration_frames)
+        calibration["seconds"] = round(time.monotonic() - t_cal, 1)
+        log.info("score thresholds %s (%s frames, %.0f s)", dict(zip(classes, thresholds)), calibration["frames"],
+                 calibration["seconds"])
     save_checkpoint(out, payload(final=True))
     wall = time.monotonic() - t0
     log.info("trained %d steps in %.0f s (%d fresh sim frames) -> %s", step, wall, seen_fresh, out)
     return {"checkpoint": str(out), "steps": step, "seconds": wall, "sim_frames": seen_fresh,
             "final_loss": ema, "classes": list(classes), "device": str(device), "bf16": bf16,
-            "pace": pace.actions if pace is not None else []}
+            "pace": pace.actions if pace is not None else [],
+            "score_thresholds": dict(zip(classes, thresholds)) if thresholds is not None else None,
+            "calibration_s": calibration.get("seconds")}
+
+
+def _calibrate(net, classes, device, ds, sim, rng, n: int) -> tuple[list[float], dict]:
+    """Per-class score thresholds (arcell.learning.calibrate) on ``n`` frames as training sees them
+    (the trainer's crop/zoom and colour jitter): fresh simulator frames never trained on, or, with a
+    dataset only, its own (trained-on) images."""
+    if sim is not None:
+        frames, source = sim.take(n), "fresh sim frames"
+    else:
+        frames, source = [ds[int(i)] for i in rng.choice(len(ds), size=min(n, len(ds)), replace=False)], "dataset"
+    samples = []
+    for f in frames:
+        img, b, lab = to_input(f, rng)
+        samples.append({"rgb": img, "boxes": b, "labels": lab})
+    det = Detector(classes, net, None, PositionRegressor(), device=device)
+    thresholds, report = calibrate.fit(det, samples)
+    return thresholds, {"frames": len(samples), "source": source, "jittered": True,
+                        "per_class": dict(zip(classes, report))}
 
 
 def save_untrained(path: str | Path, classes: list[str], width: int = 8, orientation_width: int = 8,
