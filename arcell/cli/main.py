@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "adapt": ("arcell.cli.adapt", "domain-adapt a COCO dataset to a work scene"),
     "train": ("arcell.cli.train", "train the detector, orientation classifier and position regressor"),
     "eval": ("arcell.cli.eval", "evaluate a checkpoint on a COCO dataset"),
+    "calibrate": ("arcell.cli.calibrate", "learn a checkpoint's per-class score thresholds on training frames"),
     "bench": ("arcell.cli.bench", "run a benchmark from bench/ (sim, plan, jig, annotate, record, ...)"),
 }
 

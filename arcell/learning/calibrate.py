@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from arcell.learning.data import to_input
 from arcell.learning.eval import match
 
 GRID = tuple(round(0.10 + 0.01 * i, 2) for i in range(81))  # raw thresholds tried: 0.10 .. 0.90
@@ -102,6 +103,16 @@ def check_thresholds(thresholds, num_classes: int) -> list[float] | None:
     if len(t) != num_classes or not all(0.0 < v < 1.0 for v in t):
         raise ValueError(f"score_thresholds must be {num_classes} values in (0, 1), got {t}")
     return t
+
+
+def jittered(frames: list[dict], rng: np.random.Generator) -> list[dict]:
+    """Frames as the trainer sees them (its random crop / zoom and colour jitter, ``data.to_input``):
+    the thresholds are learned on the training distribution, not only on its clean frames."""
+    out = []
+    for f in frames:
+        img, b, lab = to_input(f, rng)
+        out.append({"rgb": img, "boxes": b, "labels": lab})
+    return out
 
 
 def fit(detector, samples, iou_threshold: float = 0.5, min_instances: int = 20) -> tuple[list[float], list[dict]]:

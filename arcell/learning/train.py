@@ -315,10 +315,7 @@ def _calibrate(net, classes, device, ds, sim, rng, n: int) -> tuple[list[float],
         frames, source = sim.take(n), "fresh sim frames"
     else:
         frames, source = [ds[int(i)] for i in rng.choice(len(ds), size=min(n, len(ds)), replace=False)], "dataset"
-    samples = []
-    for f in frames:
-        img, b, lab = to_input(f, rng)
-        samples.append({"rgb": img, "boxes": b, "labels": lab})
+    samples = calibrate.jittered(frames, rng)
     det = Detector(classes, net, None, PositionRegressor(), device=device)
     thresholds, report = calibrate.fit(det, samples)
     return thresholds, {"frames": len(samples), "source": source, "jittered": True,

@@ -136,3 +136,19 @@ def test_small_objects_weigh_more_in_the_heatmap_loss():
     # the losses are fp32 sums of ~11000 negative cells: their difference carries a few ulps of the total
     ulps = 8 * float(np.finfo(np.float32).eps) * float(l_plain)
     assert float(l_w - l_plain) == pytest.approx(pos_term * (12.0 / 7.0 - 1.0), abs=ulps)
+
+
+def test_cli_calibrate_writes_thresholds_and_refuses_bad_input(tmp_path, monkeypatch, capsys):
+    from arcell.cli.main import main
+
+    monkeypatch.chdir(tmp_path)  # the training-light scenes are cached under ./runs/sim_sets
+    ck = save_untrained(tmp_path / "u.pt", ["PB-A", "C-B"], width=4, orientation_width=4)
+    assert main(["calibrate", str(tmp_path / "none.pt")]) == 1
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["calibrate", str(ck), "--frames", "0"]) == 2
+    assert main(["calibrate", str(ck), "--frames", "4", "-o", str(tmp_path / "c.pt")]) == 0
+    out = load_checkpoint(tmp_path / "c.pt")
+    # 4 scenes hold fewer than min_instances of each class: both keep the default
+    assert out["score_thresholds"] == [0.5, 0.5] and out["calibration"]["frames"] == 4
+    assert Detector.load(tmp_path / "c.pt").score_thresholds == [0.5, 0.5]
+    assert "score_thresholds" not in load_checkpoint(ck)  # -o leaves the original as it was
