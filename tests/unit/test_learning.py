@@ -216,6 +216,11 @@ def test_tiny_training_run_is_deterministic_and_loads(fixture_set, tiny_ckpt, tm
     assert det.classes == CLASSES and det.orientation is not None
     assert det.orientation.crop_size == TrainConfig().orientation_crop  # the crop size travels in the checkpoint
     assert det.position.coef  # Eq 2.4 fitted on the fixture's table positions
+    # per-class score thresholds learned after the last step (a dataset only: on its own 8 images, too few
+    # instances per class to move any class off the default)
+    ck = load_checkpoint(path)
+    assert ck["calibration"]["frames"] == 8 and ck["calibration"]["source"] == "dataset"
+    assert det.score_thresholds == [0.5] * 3 and summary["score_thresholds"] == dict.fromkeys(CLASSES, 0.5)
     dets = det.detect(np.zeros((120, 160, 3), np.uint8), score_threshold=0.0)
     for d in dets:
         assert 0.0 <= d["score"] <= 1.0 and d["label"] in CLASSES and len(d["position_mm"]) == 2
@@ -281,6 +286,12 @@ def test_sim_source_hands_over_frames_while_the_trainer_is_busy():
         assert len(src.buffer) == min(64, n0 + got) and src.fresh == n0 + got
         s = src.sample(np.random.default_rng(0))
         assert s["rgb"].shape == (240, 320, 3) and s["boxes"].shape[1] == 4
+        # frames for the score calibration come from outside the replay buffer: never trained on
+        n_buf, ids = len(src.buffer), {id(b) for b in src.buffer}
+        src.throttle(0)  # take() lifts a throttle
+        fresh = src.take(3, timeout=60.0)
+        assert len(fresh) == 3 and len(src.buffer) == n_buf and not ids & {id(f) for f in fresh}
+        assert src.per_step is None and fresh[0]["rgb"].shape == (240, 320, 3)
 
 
 def test_train_config_validation():
