@@ -85,6 +85,7 @@ class CellSimNode(Node):
         self.viewed = {cam: 0 for cam in names.CAMERAS}  # viewer-stream frames, view-only renders among them
         self.view_only = {cam: 0 for cam in names.CAMERAS}
         self._last_view = {cam: 0.0 for cam in names.CAMERAS}  # monotonic time of the last viewer frame
+        self._view_due = {cam: 0.0 for cam in names.CAMERAS}  # monotonic time the next camera frame's view is due
         self._topup = {cam: False for cam in names.CAMERAS}  # the worker's job in flight is view-only
         self._intr = {cam: Intrinsics(*self.cell.intrinsics(cam)) for cam in names.CAMERAS}
 
@@ -191,8 +192,12 @@ class CellSimNode(Node):
         P = self.params
         if self.pub_view[cam].get_subscription_count() == 0:
             return None
-        if not only and time.monotonic() - self._last_view[cam] < 1.0 / P.view_max_rate_hz:
+        now, period = time.monotonic(), 1.0 / P.view_max_rate_hz
+        if not only and now < self._view_due[cam]:
             return None
+        # the next one is due a period after this one was due, not after it was published: the stream
+        # keeps view_max_rate_hz on average whatever the render latency and the camera's own cadence
+        self._view_due[cam] = max(self._view_due[cam] + period, now - 0.5 * period)
         return View(P.view_width, P.view_jpeg_quality, only)
 
     def _view_tick(self) -> None:

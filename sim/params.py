@@ -35,7 +35,7 @@ class CellParams:
                               "own frames only", default=2.0)
     view_max_rate_hz: float = doc("node: most viewer-stream frames per second and camera (wall clock): a camera "
                                   "frame gets its viewer JPEG only when one is due, so a fast cell does not encode "
-                                  "every frame for a page that shows a few", default=3.0)
+                                  "every frame for a page that shows a few", default=2.5)
     view_width: int = doc("node: width of the viewer stream's JPEG frames px (height to scale)", default=320)
     view_jpeg_quality: int = doc("node: JPEG quality of the viewer stream (1-100)", default=80)
     render_workers: bool = doc("node: render each camera in its own process mirroring the scene", default=True)
