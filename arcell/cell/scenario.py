@@ -56,6 +56,7 @@ from arcell.cell.graph import GraphLink, LinkError
 from arcell.cell.progress import PROGRESS_FILE, Progress, eta, fmt_duration
 from arcell.cell.sequence import executable_order
 from arcell.cell.steps import steps_payload
+from arcell.frames import rot_z
 from arcell.params import PARAMS_DIR, doc, load
 from arcell.supervision.spec import default_run_dir
 
@@ -612,16 +613,14 @@ class _NodeLocator:
         _K, T_cam = self._camera()
         turn = tray.facing_yaw(self.ex[0].product.part(part_id).mesh.vertices, R_world,
                                np.asarray(slot_pose)[:3, 3], T_cam[:3, 3])
-        self.nominal[part_id] = tray._rot_z(turn) @ np.asarray(R_world, float)  # what the holder was told
+        self.nominal[part_id] = rot_z(turn)[:3, :3] @ np.asarray(R_world, float)  # what the holder was told
         self.slot_xy[part_id] = np.asarray(slot_pose, float)[:2, 3].copy()  # where: the search starts there
         return turn
 
     def turned(self, part_id: str, angle: float) -> None:
         """The holder turned the part by ``angle`` rad about the vertical (the executor's second look)."""
-        from arcell.learning import tray
-
         if part_id in self.nominal:
-            self.nominal[part_id] = tray._rot_z(angle) @ self.nominal[part_id]
+            self.nominal[part_id] = rot_z(angle)[:3, :3] @ self.nominal[part_id]
 
     def __call__(self, part_id: str, slot: int, T_tray, look: int = 0):
         from arcell.learning import tray
@@ -690,7 +689,7 @@ def locate_with_azimuth(dets: list[dict], K, T_cam, mesh, T_tray, R_nominal, sco
                                                                                           info["centre_xy"]))
     if turn is None:
         return xy, {**info, "R": np.asarray(R_nominal, float), "azimuth": "nominal"}
-    T_nom[:3, :3] = tray._rot_z(turn) @ R_nominal
+    T_nom[:3, :3] = rot_z(turn)[:3, :3] @ R_nominal
     xy2, info2 = tray.locate_presented(dets, K, T_cam, verts, T_nom, score_threshold=score_threshold)
     if xy2 is None:  # cannot happen (the same detections, a turned part): keep the first answer
         return xy, {**info, "R": np.asarray(R_nominal, float), "azimuth": "nominal"}

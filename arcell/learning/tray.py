@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 import torch
 
+from arcell.frames import rot_z
 from arcell.learning.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from arcell.learning.data import color_jitter
 from arcell.learning.infer import autocast
@@ -149,11 +150,6 @@ def pose_at_located(T_nominal: np.ndarray, vertices_local: np.ndarray, xy_world)
     return T
 
 
-def _rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def seen_area(vertices_local: np.ndarray, R_world: np.ndarray, at_xyz, eye_xyz) -> float:
     """Area (m², convex hull) of a part's silhouette seen from a camera at ``eye_xyz`` (3,), the part's
     vertices (n, 3) turned by R_world (3, 3) and centred at ``at_xyz`` (3,): the part projected along the
@@ -183,7 +179,7 @@ def facing_yaw(vertices_local: np.ndarray, R_world: np.ndarray, at_xyz, eye_xyz,
     R = np.asarray(R_world, np.float64)
     yaws = np.linspace(-math.pi, math.pi, steps, endpoint=False)
     yaws = yaws[np.argsort(np.abs(yaws), kind="stable")]  # 0 first, then the smallest turns
-    areas = np.array([seen_area(vertices_local, _rot_z(a) @ R, at_xyz, eye_xyz) for a in yaws])
+    areas = np.array([seen_area(vertices_local, rot_z(a)[:3, :3] @ R, at_xyz, eye_xyz) for a in yaws])
     best = float(areas.max())
     if best <= 0.0 or areas[0] >= keep * best:
         return 0.0
@@ -897,7 +893,7 @@ def azimuth_from_axis(axis: float, K: np.ndarray, T_world_cam: np.ndarray, verti
     pred = []
     for d in turns:
         T = np.array(T_nominal, copy=True)
-        T[:3, :3] = _rot_z(float(d)) @ T_nominal[:3, :3]
+        T[:3, :3] = rot_z(float(d))[:3, :3] @ T_nominal[:3, :3]
         T[:2, 3] += c[:2] - centre_of(vertices_local, T)[:2]
         pred.append(predicted_axis(K, T_world_cam, vertices_local, T))
     a = np.unwrap(np.array([p[0] for p in pred]) * 2) / 2  # continuous over the search (the axis is mod pi)

@@ -8,7 +8,7 @@ import pytest
 from arcell.cell.executor import DirectPort, Executor
 from arcell.cell.scenario import _execution_plan, _export
 from arcell.cell.sequence import executable_order
-from arcell.frames import DIRECTIONS
+from arcell.frames import DIRECTIONS, rot_z
 from arcell.planning.relations import extract_relations
 from arcell.products import load_product
 
@@ -263,7 +263,7 @@ def test_the_locator_takes_the_azimuth_from_vision_or_says_why_not():
     R_nom = np.eye(3)
     for mesh, turn, want in ((plate, 0.1, "vision"), (rod, 0.1, "irrelevant")):
         T = np.eye(4)
-        T[:3, :3] = tray._rot_z(turn) @ R_nom
+        T[:3, :3] = rot_z(turn)[:3, :3] @ R_nom
         T[:3, 3] = [0.40, 0.35, 0.04]
         kp = tray.silhouette_box_centre(K, T_cam, mesh.vertices, T)
         axis, _ = tray.predicted_axis(K, T_cam, mesh.vertices, T)

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from arcell.frames import rot_z
 from arcell.learning import tray
 from arcell.learning.checkpoint import CheckpointError
 from arcell.products.registry import builtin_product, copy_product
@@ -69,18 +70,18 @@ def test_a_washer_on_edge_is_turned_to_face_the_camera_and_others_are_not():
     v = _washer()
     R_edge = np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]])  # local z (the axis) -> world x
     turn = tray.facing_yaw(v, R_edge, at, eye)
-    normal = tray._rot_z(turn) @ R_edge @ [0, 0, 1.0]
+    normal = rot_z(turn)[:3, :3] @ R_edge @ [0, 0, 1.0]
     to_eye = (eye - at)[:2] / np.linalg.norm((eye - at)[:2])
     # the face's normal within 20 deg of the camera's bearing (either side of the washer faces it); the 5-deg
     # grid and the 3 % window about the largest silhouette (cos 14 deg = 0.97) bound it
     assert math.degrees(math.acos(abs(float(normal[:2] @ to_eye)))) <= 20.0, math.degrees(turn)
-    areas = [tray.seen_area(v, tray._rot_z(math.radians(a)) @ R_edge, at, eye) for a in range(-180, 180)]
-    shown = tray.seen_area(v, tray._rot_z(turn) @ R_edge, at, eye)
+    areas = [tray.seen_area(v, rot_z(math.radians(a))[:3, :3] @ R_edge, at, eye) for a in range(-180, 180)]
+    shown = tray.seen_area(v, rot_z(turn)[:3, :3] @ R_edge, at, eye)
     # areas[180]: not turned. The silhouette is ~ OD x (OD |n.d| + t): |n.d| = 0.113 edge-on here, 0.26 facing
     # (the camera is 17 deg off this slot's vertical), so facing shows (7*0.26+0.8)/(7*0.113+0.8) = 1.6 x as much
     assert shown >= 0.97 * max(areas) - 1e-12 and shown >= 1.5 * areas[180]
     assert tray.facing_yaw(v, np.eye(3), at, eye) == 0.0  # lying flat: its face is up
-    R_facing = tray._rot_z(math.atan2(to_eye[1], to_eye[0])) @ R_edge  # on edge, already facing the camera
+    R_facing = rot_z(math.atan2(to_eye[1], to_eye[0]))[:3, :3] @ R_edge  # on edge, already facing the camera
     assert tray.facing_yaw(v, R_facing, at, eye) == 0.0
     cube = np.array(list(np.ndindex(2, 2, 2)), float) * 0.02
     assert tray.facing_yaw(cube, np.eye(3), at, eye) == 0.0
@@ -297,7 +298,7 @@ def test_the_azimuth_comes_from_the_silhouettes_axis():
     T_nom[:3, 3] = [0.40, 0.35, 0.02]
     for turn in (-0.12, 0.0, 0.07):
         T = np.array(T_nom)
-        T[:3, :3] = tray._rot_z(turn)
+        T[:3, :3] = rot_z(turn)[:3, :3]
         T[:2, 3] += tray.centre_of(plate, T_nom)[:2] - tray.centre_of(plate, T)[:2]
         axis, _ = tray.predicted_axis(K, T_cam, plate, T)
         got = tray.azimuth_from_axis(axis, K, T_cam, plate, T_nom)
