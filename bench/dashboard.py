@@ -141,10 +141,6 @@ def _tree(pid: int) -> list[int]:
     return out
 
 
-def _children(pid: int) -> list[int]:
-    return _tree(pid)
-
-
 def _wait_http(url: str, timeout: float) -> bool:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -212,7 +208,7 @@ def main(argv: list[str]) -> int:
             return 1
         time.sleep(3.0)  # past the start-up transient
         with sync_playwright() as pw:
-            before = set(_children(os.getpid()))
+            before = set(_tree(os.getpid()))
             browser = pw.chromium.launch(executable_path=exe, headless=True, args=["--no-sandbox"])
 
             def browser_procs() -> list[int]:
