@@ -36,6 +36,9 @@ def add_arguments(p) -> None:
     p.add_argument("--calibration-frames", type=int, default=None,
                    help="unseen training frames the per-class score thresholds are learned on (0: none; "
                         "default: TrainConfig's)")
+    p.add_argument("--position-fit", choices=("detections", "truth"), default=None,
+                   help="fit Eq 2.4's position regressor on the detector's own boxes on the calibration frames "
+                        "(detections) or on the true boxes (truth; default: TrainConfig's)")
     p.add_argument("--no-adapt", action="store_true",
                    help="with --minutes: keep threads, renderer and batch fixed even on a contended CPU")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto (CUDA when present)")
@@ -89,7 +92,8 @@ def run(args) -> int:
                                                ("orientation_frames", args.orientation_frames),
                                                ("orientation_updates", args.orientation_updates),
                                                ("small_weight", args.small_weight),
-                                               ("calibration_frames", args.calibration_frames)) if v is not None})
+                                               ("calibration_frames", args.calibration_frames),
+                                               ("position_fit", args.position_fit)) if v is not None})
     except ValueError as exc:
         print(f"arcell train: {exc}", file=sys.stderr)
         return 2

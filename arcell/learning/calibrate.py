@@ -126,3 +126,46 @@ def fit(detector, samples, iou_threshold: float = 0.5, min_instances: int = 20) 
         detector.score_thresholds = saved
     gts = [{"boxes": s["boxes"], "labels": s["labels"]} for s in samples]
     return learn_thresholds(preds, gts, len(detector.classes), iou_threshold, min_instances=min_instances)
+
+
+def fit_position(detector, frames: list[dict], iou_threshold: float = 0.5, score_threshold: float = 0.5,
+                 min_rows: int = 60):
+    """Eq 2.4's regressor refitted on the detector's own boxes (arcell.learning.models.PositionRegressor).
+
+    Fitted on ground-truth boxes, the regressor meets at inference boxes with a few pixels of error in
+    their size and centre that it never saw, and on a 580-step fp32 model that cost 3 mm (4.8 mm mean on
+    the held-out scenes' true boxes, 8.2 mm on its own). Fitted on the boxes the detector gives (matched
+    to the truth by IoU, the truth's table position as the target), least squares weighs the size terms
+    by how far they can be trusted. ``frames`` : clean frames (rgb, boxes, labels in the detector's class
+    indices, position (n, 2) mm; NaN rows unused), never the held-out scenes. Returns (regressor or None
+    when fewer than ``min_rows`` boxes matched, report dict).
+    """
+    from arcell.learning.models import PositionRegressor
+
+    boxes, labels, target = [], [], []
+    for f in frames:
+        dets = [d for d in detector.detect(f["rgb"], score_threshold=score_threshold, orientation_min_score=2.0)]
+        if not dets:
+            continue
+        pb = np.array([d["bbox"] for d in dets], np.float64).reshape(-1, 4)
+        if detector.position_image_size is not None:  # the regressor's pixels, as Detector._describe scales them
+            pw, ph = detector.position_image_size
+            h, w = f["rgb"].shape[:2]
+            pb = pb * np.array([pw / w, ph / h, pw / w, ph / h])
+        m = match(pb, np.array([d["score"] for d in dets]), np.array([d["class_index"] for d in dets]),
+                  f["boxes"], np.asarray(f["labels"], np.int64).reshape(-1), iou_threshold)
+        pos = np.asarray(f.get("position", np.full((len(f["boxes"]), 2), np.nan)), np.float64).reshape(-1, 2)
+        for i, j in enumerate(m):
+            if j >= 0 and np.all(np.isfinite(pos[j])):
+                boxes.append(pb[i])
+                labels.append(detector.classes[dets[i]["class_index"]])
+                target.append(pos[j])
+    report = {"source": "detections", "frames": len(frames), "rows": len(boxes)}
+    if len(boxes) < min_rows:
+        report["source"] = "truth"
+        report["why"] = f"only {len(boxes)} detections matched (< {min_rows}): kept the fit on true boxes"
+        return None, report
+    B, Y = np.asarray(boxes), np.asarray(target)
+    reg = PositionRegressor().fit(B, labels, Y)
+    report["residual_mm_mean"] = round(float(np.hypot(*(reg.predict(B, labels) - Y).T).mean()), 2)
+    return reg, report

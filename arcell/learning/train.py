@@ -52,6 +52,8 @@ class TrainConfig:
     small_weight: float = 1.0  # max weight of a small object's positive heatmap loss (models.gaussian_targets)
     calibration_frames: int = 200  # per-class score thresholds learned on this many unseen training
     #                                frames after the last step (arcell.learning.calibrate); 0: none
+    position_fit: str = "detections"  # Eq 2.4 fitted on the detector's own boxes on the calibration
+    #                                   frames ("detections"), or on the true boxes of every frame ("truth")
     sim_fresh: bool = False
     sim_workers: int = 1
     sim_fraction: float = 0.7  # share of a batch drawn from the simulator when a dataset is given too
@@ -75,6 +77,8 @@ class TrainConfig:
             raise ValueError("small_weight must be >= 1 and calibration_frames >= 0")
         if not 0.0 <= self.sim_fraction <= 1.0:
             raise ValueError("sim_fraction must be in [0, 1]")
+        if self.position_fit not in ("detections", "truth"):
+            raise ValueError(f"position_fit must be detections or truth, not {self.position_fit!r}")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"precision must be auto, fp32 or bf16, not {self.precision!r}")
 
@@ -180,6 +184,7 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
     seen_fresh = 0
     thresholds: list[float] | None = None
     calibration: dict = {}
+    position_fit: tuple[PositionRegressor, dict] | None = None  # (regressor on the detector's boxes, report)
     ema = None
     batch = config.batch
     # A --steps run is a fixed computation (the same frames and batches on any machine): only a time
@@ -200,7 +205,9 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
             "orientation_width": config.orientation_width,
             "orientation_fine_bins": ori.fine_bins,
             "orientation_crop": ori.crop_size,
-            "position": _fit_position(records).to_dict(),
+            "position": (position_fit[0] if position_fit is not None and position_fit[0] is not None
+                         else _fit_position(records)).to_dict(),
+            **({"position_fit": position_fit[1]} if position_fit is not None else {}),
             "position_image_size": list(size) if size else None,
             "train_config": config.to_dict(),
             "history": history[-200:] if not final else history,
@@ -293,10 +300,16 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
             last_save = time.monotonic()
     if config.calibration_frames:
         t_cal = time.monotonic()
-        thresholds, calibration = _calibrate(net, classes, device, ds, sim, rng, config.calibration_frames)
+        thresholds, calibration, frames = _calibrate(net, classes, device, ds, sim, rng, config.calibration_frames)
         calibration["seconds"] = round(time.monotonic() - t_cal, 1)
         log.info("score thresholds %s (%s frames, %.0f s)", dict(zip(classes, thresholds)), calibration["frames"],
                  calibration["seconds"])
+        if config.position_fit == "detections":
+            size = image_size if ds is not None else sim.image_size
+            det = Detector(classes, net, None, PositionRegressor(), position_image_size=size, device=device,
+                           score_thresholds=thresholds)
+            position_fit = calibrate.fit_position(det, frames)
+            log.info("position regressor: %s", position_fit[1])
     save_checkpoint(out, payload(final=True))
     wall = time.monotonic() - t0
     log.info("trained %d steps in %.0f s (%d fresh sim frames) -> %s", step, wall, seen_fresh, out)
@@ -304,13 +317,14 @@ def _train_loop(ds, sim, classes, out, config, rng, device, progress) -> dict:
             "final_loss": ema, "classes": list(classes), "device": str(device), "bf16": bf16,
             "pace": pace.actions if pace is not None else [],
             "score_thresholds": dict(zip(classes, thresholds)) if thresholds is not None else None,
-            "calibration_s": calibration.get("seconds")}
+            "calibration_s": calibration.get("seconds"),
+            "position_fit": position_fit[1] if position_fit is not None else {"source": "truth"}}
 
 
 def _calibrate(net, classes, device, ds, sim, rng, n: int) -> tuple[list[float], dict]:
     """Per-class score thresholds (arcell.learning.calibrate) on ``n`` frames as training sees them
     (the trainer's crop/zoom and colour jitter): fresh simulator frames never trained on, or, with a
-    dataset only, its own (trained-on) images."""
+    dataset only, its own (trained-on) images. Also returns the frames, unjittered."""
     if sim is not None:
         frames, source = sim.take(n), "fresh sim frames"
     else:
@@ -319,7 +333,7 @@ def _calibrate(net, classes, device, ds, sim, rng, n: int) -> tuple[list[float],
     det = Detector(classes, net, None, PositionRegressor(), device=device)
     thresholds, report = calibrate.fit(det, samples)
     return thresholds, {"frames": len(samples), "source": source, "jittered": True,
-                        "per_class": dict(zip(classes, report))}
+                        "per_class": dict(zip(classes, report))}, frames
 
 
 def save_untrained(path: str | Path, classes: list[str], width: int = 8, orientation_width: int = 8,

@@ -152,3 +152,56 @@ def test_cli_calibrate_writes_thresholds_and_refuses_bad_input(tmp_path, monkeyp
     assert out["score_thresholds"] == [0.5, 0.5] and out["calibration"]["frames"] == 4
     assert Detector.load(tmp_path / "c.pt").score_thresholds == [0.5, 0.5]
     assert "score_thresholds" not in load_checkpoint(ck)  # -o leaves the original as it was
+    # an untrained detector matches no box: the position regressor stays the checkpoint's, and says so
+    assert out["position_fit"]["source"] == "truth" and "matched" in out["position_fit"]["why"]
+
+
+class _BiasedDetector:
+    """Finds every object, with its box's right edge 4 px short and its bottom 2 px long (a box bias a
+    short training leaves), the class index kept."""
+
+    classes = ["PB-A", "C-B"]
+    position_image_size = None
+
+    def __init__(self, frames):
+        self.truth = {id(f["rgb"]): f for f in frames}
+
+    def detect(self, rgb, score_threshold=0.5, orientation_min_score=0.0):
+        f = self.truth[id(rgb)]
+        return [{"class_index": int(c), "score": 0.9, "bbox": [b[0], b[1], b[2] - 4.0, b[3] + 2.0]}
+                for b, c in zip(f["boxes"], f["labels"])]
+
+
+def _position(boxes):
+    """A table position that is an exact second-order function of the true box (Eq 2.4's order-2 form)."""
+    cx, cy = (boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2
+    return np.stack([2.0 * cx - 300.0 + 0.002 * cx * cy, -1.5 * cy + 200.0 + 0.001 * cx ** 2], 1)
+
+
+def test_position_refit_on_the_detectors_boxes_removes_their_bias():
+    rng = np.random.default_rng(3)
+    frames = []
+    for _ in range(40):
+        n = 3
+        xy = rng.uniform(20, 260, (n, 2))
+        wh = rng.uniform(20, 60, (n, 2))
+        boxes = np.concatenate([xy, xy + wh], 1)
+        frames.append({"rgb": np.zeros((240, 320, 3), np.uint8), "boxes": boxes,
+                       "labels": np.array([0, 1, 0]), "position": _position(boxes)})
+    frames[0]["position"][0] = np.nan  # an unannotated position is not a target
+    det = _BiasedDetector(frames)
+    truth_fit = M.PositionRegressor().fit(np.concatenate([f["boxes"] for f in frames[1:]]),
+                                          ["PB-A", "C-B", "PB-A"] * 39,
+                                          np.concatenate([f["position"] for f in frames[1:]]))
+    reg, rep = calibrate.fit_position(det, frames)
+    assert rep["source"] == "detections" and rep["rows"] == 119 and rep["residual_mm_mean"] < 1e-6
+    pred = np.concatenate([np.array([d["bbox"] for d in det.detect(f["rgb"])]) for f in frames])
+    labels = ["PB-A", "C-B", "PB-A"] * 40
+    want = np.concatenate([_position(f["boxes"]) for f in frames])
+    # the fit on true boxes carries the box bias into the position: the centre is 2 px left, 1 px low,
+    # so about 4 mm in x; the refit on the detector's boxes maps them exactly (an affine change of box)
+    assert np.hypot(*(truth_fit.predict(pred, labels) - want).T).mean() > 3.0
+    assert np.hypot(*(reg.predict(pred, labels) - want).T).max() < 1e-6
+    # too few matches: no refit, and the reason
+    reg2, rep2 = calibrate.fit_position(det, frames[:5])
+    assert reg2 is None and rep2["source"] == "truth" and "only 14 detections matched" in rep2["why"]  # 15 boxes, one without a position
