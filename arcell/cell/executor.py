@@ -144,6 +144,10 @@ FINGER_SLACK = 0.005  # m: a closed hand reads up to this much wider than the pa
 # the collision margin of the part's pieces: 42.2 mm on case_study_1's 40 mm plate)
 
 
+REBASE_SEAT_FORCE = 5.0  # N: the sub-assembly pushed onto its new base (12 N pressed a plate's pieces 1 mm into
+# motor_plate_bolts' motor: it sprang back when let go and the jig lost the motor, 'tip')
+
+
 @dataclass
 class ExecState:
     members: list[str] = field(default_factory=list)  # parts in the assembly, base first
@@ -759,12 +763,18 @@ class Executor:
             self.port.primitive("release_from_tray", part=self.state.arm_hold_part)
         self.state.arm_hold, self.state.arm_hold_part = False, None
 
-    def _new_base(self, part_id: str, fixing_step: dict, rec: StepRecord) -> None:
-        """The new part lies on the jig and the sub-assembly is lowered onto it (Table 4.2, Case 2).
+    def _new_base(self, part_id: str, fixing_step: dict, rec: StepRecord) -> bool:
+        """The new part lies on the jig and the sub-assembly is lowered onto it (Table 4.2, Case 2). False when
+        the step failed.
 
-        The arm puts the new part on the jig; the sub-assembly is parked, turned and lowered by a
-        scripted primitive (a single top-down gripper cannot turn it over).
+        On the physics path (``insertion='skill'``) the arms do it where they can (:meth:`_new_base_by_arms`);
+        otherwise the arm puts the new part on the jig and the sub-assembly is parked, turned and lowered by a
+        scripted primitive (labelled ``rebase``).
         """
+        if self._skill:
+            done = self._new_base_by_arms(part_id, fixing_step, rec)
+            if done is not None:
+                return done
         R = np.asarray(fixing_step["rotation"], dtype=float)
         members = list(self.state.members)
         self._unhold()
@@ -802,6 +812,170 @@ class Executor:
         self._refresh_product_frame()
         rec.note = (rec.note + "; " if rec.note else "") + "sub-assembly lowered onto the new base by a scripted primitive"
         self._shortcut(rec, "rebase", "pose_truth")
+        return True
+
+    def _note(self, rec: StepRecord, text: str) -> None:
+        rec.note = (rec.note + "; " if rec.note else "") + text
+
+    def _new_base_by_arms(self, part_id: str, fixing_step: dict, rec: StepRecord) -> bool | None:
+        """Rebase by the arms (physics path): vent; the camera arm grasps the part that carries the others (the
+        sub-assembly's base: the rest sit on it, placed from above) with a planned grasp, lifts it and holds it
+        aside; the assembly arm puts the new base on the jig bed, vacuum on; the camera arm lowers the
+        sub-assembly onto it with the compliant skill along the vertical (force-limited), opens and retreats.
+        The believed poses come from the planned grasp and the fixing plan, never from the simulator.
+
+        None (nothing moved yet, the note says why) when the hands cannot do it: the posture change tilts the
+        sub-assembly (one hand grasping from above turns it about the vertical only), or no grasp of the
+        carrying part keeps the fingers off the others. Else True when the sub-assembly was seated on the new
+        base (by the skill's verdict and the hand's forward kinematics), False when the step failed."""
+        from arcell.cell import regrasp
+
+        members = list(self.state.members)
+        carry, others = members[0], members[1:]
+        R = np.asarray(fixing_step["rotation"], dtype=float)
+        jig_top = self.port.jig_top()
+        T_wp = asm.mount_pose(self.product, R, [part_id], jig_top)
+        turn = regrasp.turn_about_vertical(self.state.T_world_product[:3, :3], T_wp[:3, :3])
+        if turn is None:
+            tilt = regrasp.tilt_deg(self.state.T_world_product[:3, :3], T_wp[:3, :3])
+            self._note(rec, f"rebase scripted: the sub-assembly must tilt {tilt:.0f} deg onto the new base; a hand "
+                            "grasping from above turns it about the vertical only (a regrasp through the other arm "
+                            "is not done yet)")
+            return None
+        believed = self._member_poses()
+        if self.state.frame_truth:
+            self._shortcut(rec, "pose_truth")
+        g, why = self._carry_grasp(carry, others, believed, seat=(part_id, T_wp))
+        if g is None:
+            self._note(rec, f"rebase scripted: no grasp of {carry} that carries the sub-assembly ({why})")
+            return None
+        arm = self.p.camera_arm
+        holder = regrasp.Holder(self.port, arm, regrasp.HoldParams(approach=self.p.approach,
+                                                                   free_speed=self.p.free_speed,
+                                                                   slow_speed=self.p.insert_speed,
+                                                                   settle_s=self.p.settle_s))
+        T_grasp = regrasp.facing(g.T_world_ee, self.port.home_pose(arm))
+        self.port.home(self.p.assembly_arm)  # out of the way: the last step may have left it over the jig
+        self._unhold()
+        self.port.vacuum(False)
+        self.port.wait(self.p.settle_s)
+        why = holder.grasp(carry, T_grasp, g.width, believed)
+        if why:
+            self._note(rec, f"rebase failed: {why}")
+            self.port.home(arm)
+            return False
+        self._note(rec, f"the {arm} arm holds the sub-assembly by {carry}" + (
+            f" ({', '.join(others)} resting on it, nothing fastened)" if others else ""))
+        away = float(self.port.home_pose(arm)[1, 3] - jig_top[1, 3])
+        holder.lift_aside(away)
+        if not holder.held():
+            self._note(rec, "rebase failed: the sub-assembly slipped out of the hand when lifted")
+            holder.release()
+            self.port.home(arm)
+            return False
+        # the assembly arm puts the new base on the bed (the sub-assembly is not on the jig now)
+        target = asm.part_target(self.product, part_id, T_wp)
+        self.state.members = []
+        try:
+            if not self._pick_and_place(part_id, target, rec, join=False):
+                self.port.spawn(part_id, self.mesh_files[part_id], asm.translation([0, 0, 0.003]) @ target)
+                self._note(rec, "scripted base loading (not graspable)")
+                self._shortcut(rec, "placed")
+        finally:
+            self.state.members = members
+        self.port.home(self.p.assembly_arm)
+        self.port.wait(0.5)
+        if part_id not in self.port.vacuum(True):
+            self._note(rec, "the jig did not take the new base")
+        ok = self._lower_onto(holder, part_id, T_wp, members, rec)
+        self.port.home(arm)
+        self.state.members = [part_id, *members]
+        self.state.T_world_product, self.state.frame_truth = T_wp, False
+        self.state.rotation = R
+        self.state.fixed = tuple(fixing_step["fixed_parts"])
+        if abs(turn) > 1e-3:
+            self._note(rec, f"turned {np.degrees(turn):.0f} deg about the vertical in the hand")
+        return ok
+
+    def _carry_grasp(self, carry: str, others: list[str], believed: dict[str, np.ndarray],
+                     seat: tuple[str, np.ndarray] | None = None) -> tuple[asm.Grasp | None, str]:
+        """A top-down grasp of ``carry`` where it is believed to be, planned as the seat grasps are
+        (:meth:`_grasp_depth_on`): the fingers clear of the ``others`` (the mates beside them) now and, with
+        ``seat`` = (new base, its product frame (4, 4)), of the new base where the hand puts the part down.
+        None and why when no closing axis does both."""
+        v = self.product.part(carry).mesh.vertices @ believed[carry][:3, :3].T + believed[carry][:3, 3]
+        saved = self.state.members, self.state.T_world_product, self.state.frame_truth
+        why = ""
+        try:
+            for axis in (0, 1):
+                self.state.members, self.state.T_world_product, self.state.frame_truth = list(others), *saved[1:]
+                depth, why = self._grasp_depth_on(carry, believed[carry], axis)
+                if depth is None:
+                    continue
+                g = self._top_grasp(v, depth, axis)
+                if seat is None:
+                    return g, ""
+                base, T_wp = seat
+                T_seat = T_wp @ self.product.part(carry).pose
+                y_seat = (T_seat @ np.linalg.inv(believed[carry]) @ g.T_world_ee)[:3, 1]  # the fingers' axis there
+                self.state.members, self.state.T_world_product, self.state.frame_truth = [base], T_wp, False
+                v_seat = self.product.part(carry).mesh.vertices @ T_seat[:3, :3].T + T_seat[:3, 3]
+                for axis_seat in (0, 1):
+                    if abs(float(self._top_grasp(v_seat, depth, axis_seat).T_world_ee[:3, 1] @ y_seat)) < 0.99:
+                        continue  # another pair of sides: not the grasp the hand holds
+                    d_seat, why = self._grasp_depth_on(carry, T_seat, axis_seat)
+                    if d_seat is not None:
+                        return self._top_grasp(v, min(depth, d_seat), axis), ""
+                why = why or "the fingers' sides at the seat are not the grasp's"
+        finally:
+            self.state.members, self.state.T_world_product, self.state.frame_truth = saved
+        return None, why
+
+    def _lower_onto(self, holder, base: str, T_wp: np.ndarray, members: list[str], rec: StepRecord) -> bool:
+        """The held sub-assembly ``members`` down onto ``base`` (on the jig, product frame ``T_wp``) by the
+        compliant skill along world -z, the planned entry where the sub-assembly's lowest point meets the highest
+        point of the base under its footprint (as :meth:`_entry` plans a part's). Seated when the skill says so
+        and the hand stopped within seat_tol_mm of its planned seat; then the hand opens and backs off."""
+        from scipy.spatial import ConvexHull
+
+        from arcell.cell.skills import InsertParams, insert
+
+        carry = members[0]
+        arm = holder.arm
+        Th = holder.hand_for(carry, T_wp @ self.product.part(carry).pose)
+        v = np.vstack([self.product.part(m).mesh.vertices @ (T_wp @ self.product.part(m).pose)[:3, :3].T
+                       + (T_wp @ self.product.part(m).pose)[:3, 3] for m in members])
+        low = float(v[:, 2].min())
+        eq = ConvexHull(v[:, :2]).equations
+        saved = self.state.members, self.state.T_world_product, self.state.frame_truth
+        self.state.members, self.state.T_world_product, self.state.frame_truth = [base], T_wp, False
+        try:
+            top = self._mates_top(eq[:, :2], eq[:, 2] - 0.001)
+        finally:
+            self.state.members, self.state.T_world_product, self.state.frame_truth = saved
+        clear = max((top if top is not None else low) - low, self.p.min_entry_depth)
+        holder.over(Th, self.p.approach + clear)
+        holder.down_to(Th, clear + 0.005)
+        watch = PortArm(self.port, arm, carry)
+        res = insert(watch, np.array([Th[0, 3], Th[1, 3], low + clear]), np.array([0.0, 0.0, -1.0]),
+                     float(Th[2, 3] - low), InsertParams(depth=clear, timeout=self.p.insert_timeout_s, seat_force=REBASE_SEAT_FORCE))
+        short = float(self.port.ee_pose(arm)[2, 3] - Th[2, 3])
+        rec.insertion, rec.seated_depth_mm = res.outcome, round(res.depth * 1000, 2)
+        self._note(rec, f"sub-assembly onto {base} by the {arm} arm: insertion {res.outcome}: {res.reason}")
+        ok = res.success and abs(short) <= self.p.seat_tol_mm / 1000
+        if not ok:
+            if short >= 0:
+                rec.blocked_by = sorted(watch.touched & {base})
+            self._note(rec, f"the hand stopped {short * 1000:.1f} mm above its seat" if short >= 0 else
+                       f"the hand went {-short * 1000:.1f} mm past its seat: the sub-assembly slipped in the fingers")
+        holder.release()
+        self.port.wait(self.p.settle_s)
+        if ok:  # scoring (contact query): the sub-assembly rests on the new base
+            rec.touching = sorted({base} & {t for m in members for t in self.port.touching(m)})
+            ok = bool(rec.touching)
+            if not ok:
+                self._note(rec, "after release the sub-assembly touches not the new base")
+        return ok
 
     def step(self, index: int, part_id: str, direction: str, fixing_step: dict | None, plan: str = "initial"
              ) -> StepRecord:
@@ -813,9 +987,9 @@ class Executor:
         if fixing_step is not None:
             rec.fixed_part, rec.posture = fixing_step.get("fixed_part"), fixing_step.get("posture")
             if part_id in fixing_step.get("fixed_parts", ()):
-                self._new_base(part_id, fixing_step, rec)
+                ok = self._new_base(part_id, fixing_step, rec)
                 placed = True
-                rec.success = part_id in self._known_parts() and not self._pick_failed
+                rec.success = ok and part_id in self._known_parts() and not self._pick_failed
             else:
                 R = np.asarray(fixing_step["rotation"], dtype=float)
                 if self.state.rotation is None or not np.allclose(R, self.state.rotation, atol=1e-6):
@@ -852,7 +1026,10 @@ class Executor:
         if part_id in self._known_parts():
             # the arm goes home first: hovering over a tall assembly its wrist links can lean on it
             self.port.home(self.p.assembly_arm)
-            rec.position_error_mm, rec.angle_error_deg = self._error_at_rest(part_id)
+            # a new base: the error of the sub-assembly put onto it (its first part), not of the base itself
+            judged = self.state.members[1] if placed and len(self.state.members) > 1 and \
+                self.state.members[0] == part_id else part_id
+            rec.position_error_mm, rec.angle_error_deg = self._error_at_rest(judged)
             if rec.success and (rec.position_error_mm > self.p.tolerance_mm or rec.angle_error_deg > self.p.tolerance_deg):
                 rec.success = False
                 rec.note = (rec.note + "; " if rec.note else "") + "outside 2 mm / 2 deg"
