@@ -123,6 +123,8 @@ class ExecParams:
     finger_clearance: float = 0.002  # skill: at the seat the fingertips stay this far above the mates beside the part
     min_entry_depth: float = 0.002  # skill: a part that sits on its mates (no bore) meets them this far below the entry
     insert_timeout_s: float = 30.0  # skill: sim seconds for one insertion
+    refix_tilt: bool = False  # skill: a re-fix that tilts the sub-assembly a quarter turn is done by one hand (the
+    # hand turns onto its side); off: measured, the part turns and slides in the friction grasp on the way
 
     def __post_init__(self):
         if self.insertion not in ("join", "skill"):
@@ -146,6 +148,10 @@ FINGER_SLACK = 0.005  # m: a closed hand reads up to this much wider than the pa
 
 REBASE_SEAT_FORCE = 5.0  # N: the sub-assembly pushed onto its new base (12 N pressed a plate's pieces 1 mm into
 # motor_plate_bolts' motor: it sprang back when let go and the jig lost the motor, 'tip')
+
+
+MAX_HAND_TURN = np.radians(100.0)  # the most a re-fix turns the parts about the vertical in one grasp (the
+# wrist's last joint: a 172 deg turn in one grasp swung peg_cap's cap out of the hand)
 
 
 @dataclass
@@ -674,8 +680,13 @@ class Executor:
         self._shortcut(rec, "placed")
         rec.success = success
 
-    def _refix(self, fixing_step: dict, rec: StepRecord) -> None:
-        """Turn the sub-assembly to the step's posture on the jig (scripted primitive)."""
+    def _refix(self, fixing_step: dict, rec: StepRecord) -> bool:
+        """Turn the sub-assembly to the step's posture on the jig: by the arms on the physics path where they can
+        (:meth:`_refix_by_arms`), else by a scripted primitive (labelled ``refix``). False when the re-fix failed."""
+        if self._skill and not rec.jig_lost:
+            done = self._refix_by_arms(fixing_step, rec)
+            if done is not None:
+                return done
         R = np.asarray(fixing_step["rotation"], dtype=float)
         members = self.state.members
         T_new = asm.mount_pose(self.product, R, [m for m in fixing_step["fixed_parts"] if m in members] or members,
@@ -692,6 +703,123 @@ class Executor:
         self._refresh_product_frame()
         rec.note = (rec.note + "; " if rec.note else "") + f"scripted re-fix to posture up={fixing_step.get('up')}"
         self._shortcut(rec, "refix")
+        return True
+
+    def _refix_by_arms(self, fixing_step: dict, rec: StepRecord) -> bool | None:
+        """Re-fix by the arms (physics path): vent; the camera arm grasps the part that carries the others, lifts
+        it, turns it to the new posture and sets it on the bed; vacuum on, held or not by the jig's state. One hand
+        does a turn about the vertical, and a quarter tilt about the horizontal axis a (regrasp.tilt_axis): the
+        pads close along a at the height of the sub-assembly's centre of mass (gravity then has no lever about
+        the pads' line, about which a friction grasp would let it swing), the hand turns onto its side and sets
+        it down, its fingers clear of the bed. None (nothing moved, the note says why) for other tilts, a part
+        wider than the stroke along a, or one too thin across it for the fingers to stay off the bed."""
+        from arcell.cell import regrasp
+
+        R = np.asarray(fixing_step["rotation"], dtype=float)
+        members = list(self.state.members)
+        carry, others = members[0], members[1:]
+        fixed = [m for m in fixing_step["fixed_parts"] if m in members] or members
+        # set down on the bed's surface, not pressed into it: let go pressed, a part springs back (2 mm) and shifts
+        T_new = asm.mount_pose(self.product, R, fixed, self.port.jig_top(), sink=0.0)
+        R_cur = self.state.T_world_product[:3, :3]
+        quarter = None
+        turn = regrasp.turn_about_vertical(R_cur, T_new[:3, :3])
+        if turn is not None and abs(turn) > MAX_HAND_TURN:
+            # farther than the wrist turns with the parts in hand: set them down half way and grasp again
+            J = self.port.jig_top()[:3, :3]
+            half = {**fixing_step, "rotation": (J.T @ asm.rot_z(turn / 2)[:3, :3] @ R_cur).tolist()}
+            first = self._refix_by_arms(half, rec)
+            if not first:
+                return first
+            self._note(rec, f"set down half way ({np.degrees(turn / 2):.0f} deg) and grasped again")
+            return self._refix_by_arms(fixing_step, rec)
+        if turn is None:
+            quarter = regrasp.tilt_axis(R_cur, T_new[:3, :3])
+            if quarter is None:
+                self._note(rec, f"re-fix scripted: a tilt of {regrasp.tilt_deg(R_cur, T_new[:3, :3]):.0f} deg needs a "
+                                "regrasp (not done yet); one hand tilts a quarter turn at most")
+                return None
+            if not self.p.refix_tilt:
+                self._note(rec, "re-fix scripted: the quarter tilt by one hand is off (ExecParams.refix_tilt): the part "
+                                "turns and slides in the friction grasp on the way (peg_cap's cap: 6-13 deg, 8-15 mm)")
+                return None
+        believed = self._member_poses()
+        if self.state.frame_truth:
+            self._shortcut(rec, "pose_truth")
+        if quarter is None:
+            g, why = self._carry_grasp(carry, others, believed)
+            if g is None:
+                self._note(rec, f"re-fix scripted: no grasp of {carry} that carries the sub-assembly ({why})")
+                return None
+            T_grasp, width = g.T_world_ee, g.width
+        else:
+            T_grasp, width, why = self._tilt_grasp(carry, members, believed, quarter[0])
+            if T_grasp is None:
+                self._note(rec, f"re-fix scripted: {why}")
+                return None
+        arm = self.p.camera_arm
+        holder = regrasp.Holder(self.port, arm, regrasp.HoldParams(
+            approach=self.p.approach, aside=0.0, free_speed=self.p.free_speed, slow_speed=self.p.insert_speed,
+            settle_s=self.p.settle_s))
+        self.port.home(self.p.assembly_arm)
+        self._unhold()
+        self.port.vacuum(False)
+        self.port.wait(self.p.settle_s)
+        why = holder.grasp(carry, T_grasp, width, believed)
+        if why:
+            self._note(rec, f"re-fix failed: {why}")
+            self.port.home(arm)
+            return False
+        holder.lift_aside(0.0)
+        T_hand = holder.hand_for(carry, T_new @ self.product.part(carry).pose)
+        placed = holder.place(T_hand, self.p.approach)
+        holder.release()
+        self.port.home(arm)
+        self.state.rotation, self.state.fixed = R, tuple(fixing_step["fixed_parts"])
+        self.state.T_world_product, self.state.frame_truth = T_new, False
+        how = "tilted a quarter turn" if quarter is not None else "turned about the vertical"
+        self._note(rec, f"re-fixed by the {arm} arm ({how}, held by {carry}"
+                        + (f"; {', '.join(others)} held on it by their fits only" if others else "") + ")")
+        if not placed:
+            self._note(rec, "the hand did not reach its placing pose")
+        held = self.port.vacuum(True)
+        self.port.wait(self.p.settle_s)
+        held = self.port.vacuum(True)
+        if carry not in held:
+            self._note(rec, f"re-fix failed: the jig does not hold {carry} after the re-fix")
+            return False
+        return True
+
+    def _tilt_grasp(self, carry: str, members: list[str], believed: dict[str, np.ndarray], axis: np.ndarray
+                    ) -> tuple[np.ndarray | None, float, str]:
+        """The top-down grasp for a quarter tilt about the horizontal ``axis`` (3,): pads closing along it on
+        ``carry``, centred on the footprint, at the height of the sub-assembly's centre of mass (within the
+        carrying part, MIN_GRASP_DEPTH below its top at the highest). (grasp (4, 4), width m, '') or (None, 0,
+        why)."""
+        vc = self.product.part(carry).mesh.vertices @ believed[carry][:3, :3].T + believed[carry][:3, 3]
+        v = np.vstack([self.product.part(m).mesh.vertices @ believed[m][:3, :3].T + believed[m][:3, 3]
+                       for m in members])
+        y = np.asarray(axis, dtype=float)
+        u = np.cross([0.0, 0.0, 1.0], y)  # across the pads, horizontal: after the tilt it points up
+        width = float(np.ptp(vc @ y))
+        if width > asm.GRIPPER_MAX_OPENING:
+            return None, 0.0, f"{carry} is {width * 1000:.0f} mm wide along the tilt axis (the stroke: " \
+                              f"{asm.GRIPPER_MAX_OPENING * 1000:.0f} mm)"
+        half_u = float(np.ptp(v @ u)) / 2
+        if half_u < FINGER_HALF_WIDTH + self.p.finger_clearance:
+            return None, 0.0, (f"the sub-assembly is {2 * half_u * 1000:.0f} mm across the pads' width: after the tilt "
+                               "the fingers would reach the bed")
+        masses = [self.product.part(m).resolved_mass for m in members]
+        coms = [believed[m][:3, :3] @ self.product.part(m).mesh.center_mass + believed[m][:3, 3] for m in members]
+        com = np.average(np.asarray(coms), axis=0, weights=masses)
+        z = float(np.clip(com[2], vc[:, 2].min() + MIN_GRASP_DEPTH, vc[:, 2].max() - MIN_GRASP_DEPTH))
+        c = (vc @ y).min() + width / 2, (vc @ u).min() + float(np.ptp(vc @ u)) / 2
+        T = np.eye(4)
+        T[:3, 1], T[:3, 2] = y, [0.0, 0.0, -1.0]
+        T[:3, 0] = np.cross(T[:3, 1], T[:3, 2])
+        T[:3, 3] = c[0] * y + c[1] * u
+        T[2, 3] = z
+        return T @ asm.rot_z(np.pi), width, ""
 
     def _secure(self, rec: StepRecord, gripped: bool = False) -> None:
         """Evacuate the jig under the assembly just placed on it; if the jig cannot hold it in this
@@ -993,7 +1121,9 @@ class Executor:
             else:
                 R = np.asarray(fixing_step["rotation"], dtype=float)
                 if self.state.rotation is None or not np.allclose(R, self.state.rotation, atol=1e-6):
-                    self._refix(fixing_step, rec)
+                    if not self._refix(fixing_step, rec):
+                        placed = True  # the sub-assembly is not where the step needs it: no insertion
+                        rec.success = False
         if not placed:
             if not self._skill or self.state.frame_truth:
                 self._refresh_product_frame()

@@ -37,9 +37,10 @@ class HoldParams:
     settle_s: float = 0.25
     min_gap: float = 0.001  # the fingers closer than this hold nothing
     slack: float = 0.005  # a closed hand reads up to this much wider than the grasped part
+    turn_step: float = 0.05  # rad: the most the hand turns the held parts in one joint move
 
     def __post_init__(self):
-        for name in ("approach", "lift", "free_speed", "slow_speed", "settle_s", "min_gap", "slack"):
+        for name in ("approach", "lift", "free_speed", "slow_speed", "settle_s", "min_gap", "slack", "turn_step"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v}")
@@ -60,6 +61,27 @@ def tilt_deg(R_from: np.ndarray, R_to: np.ndarray) -> float:
     """How far (deg) the change of posture tilts the world vertical."""
     E = np.asarray(R_to, dtype=float) @ np.asarray(R_from, dtype=float).T
     return float(np.degrees(math.atan2(math.hypot(E[0, 2], E[1, 2]), E[2, 2])))
+
+
+def tilt_axis(R_from: np.ndarray, R_to: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """A quarter tilt split as E = Rz(beta) @ Rot(a, 90 deg): (a (3,), beta rad), a the horizontal world axis the
+    sub-assembly tips over about, beta the turn about the vertical after it; None unless E tilts the vertical by
+    90 deg. The direction u = E^T z (what will point up) lies horizontal and a = u x z."""
+    E = np.asarray(R_to, dtype=float) @ np.asarray(R_from, dtype=float).T
+    u = E.T @ np.array([0.0, 0.0, 1.0])
+    if abs(u[2]) > 1e-6:
+        return None
+    a = np.cross(u, [0.0, 0.0, 1.0])
+    a /= np.linalg.norm(a)
+    Z = E @ rotation_about(a, math.pi / 2).T
+    return a, float(math.atan2(Z[1, 0], Z[0, 0]))
+
+
+def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle`` rad about the unit ``axis`` (3,) (Rodrigues)."""
+    a = np.asarray(axis, dtype=float)
+    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * K @ K
 
 
 def facing(T_grasp: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
@@ -152,11 +174,42 @@ class Holder:
                                    speed=self.p.slow_speed))
 
     def release(self, retreat: float | None = None) -> None:
-        """Open the hand and back straight up by ``retreat`` (default: the approach distance)."""
+        """Open the hand and back off by ``retreat`` (default: the approach distance) along its approach axis
+        (straight up for a hand pointing down, out sideways for one lying on its side), then up."""
         port, arm = self.port, self.arm
         port.gripper(arm, False)
         T = port.ee_pose(arm)
-        port.move(arm, translation([0.0, 0.0, self.p.approach if retreat is None else retreat]) @ T, linear=True,
-                  speed=self.p.free_speed / 2)
+        d = self.p.approach if retreat is None else retreat
+        back = T.copy()
+        back[:3, 3] -= T[:3, 2] * d
+        port.move(arm, back, linear=True, speed=self.p.free_speed / 2)
+        if T[2, 2] > -0.9:  # on its side: clear of the parts, then up
+            port.move(arm, translation([0.0, 0.0, d]) @ back, linear=True, speed=self.p.free_speed / 2)
         self.T_ee_part, self.part = {}, None
+
+    def turn_to(self, T_goal: np.ndarray) -> bool:
+        """To the hand pose ``T_goal`` (4, 4) by short joint moves, the orientation turned at most ``turn_step`` rad
+        per move (slerp) and the position moved in step: one fast joint move swings the held parts out of a
+        friction grasp (case in point: peg_cap's cap, dropped from a quarter tilt in one move)."""
+        from scipy.spatial.transform import Rotation, Slerp
+
+        T0 = self.port.ee_pose(self.arm)
+        T_goal = np.asarray(T_goal, dtype=float)
+        angle = float(Rotation.from_matrix(T0[:3, :3].T @ T_goal[:3, :3]).magnitude())
+        n = max(1, int(math.ceil(angle / self.p.turn_step)))
+        slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T0[:3, :3], T_goal[:3, :3]])))
+        ok = True
+        for s in np.linspace(0.0, 1.0, n + 1)[1:]:
+            T = np.eye(4)
+            T[:3, :3] = slerp([s]).as_matrix()[0]
+            T[:3, 3] = (1 - s) * T0[:3, 3] + s * T_goal[:3, 3]
+            ok = bool(self.port.move(self.arm, T, linear=False, speed=self.p.slow_speed))
+        self.port.wait(self.p.settle_s)
+        return ok
+
+    def place(self, T_hand: np.ndarray, above: float) -> bool:
+        """The held parts onto the bed: to ``above`` m over ``T_hand`` (4, 4), the wrist turning on the way
+        (:meth:`turn_to`), then straight down onto it."""
+        ok = self.turn_to(translation([0.0, 0.0, above]) @ np.asarray(T_hand, dtype=float))
+        return bool(self.port.move(self.arm, T_hand, linear=True, speed=self.p.slow_speed) and ok)
 
