@@ -106,3 +106,60 @@ def test_rebase_by_the_arms_lowers_the_cap_onto_the_new_base(tmp_path, cache):
     assert ex.state.members == ["base", "cap"] and not ex.state.frame_truth
     assert err[0] <= ex.p.tolerance_mm and err[1] <= ex.p.tolerance_deg, err
     assert rec.position_error_mm == pytest.approx(err[0], abs=0.2)  # the record judges the cap on its new base
+
+
+class _JigOnly:
+    """A port that only says where the jig is: the executor decides before it moves anything."""
+
+    def jig_top(self):
+        return translation([0.55, 0.0, 0.06])
+
+
+def test_moves_one_hand_cannot_do_stay_scripted_and_say_why():
+    from arcell.cell.assembly import mount_pose
+    from arcell.cell.executor import ExecParams, ExecState, Executor
+    from arcell.cell.report import StepRecord
+
+    product = peg_cap()
+    ex = Executor(_JigOnly(), product, {}, ExecParams(insertion="skill"))
+    T = mount_pose(product, np.eye(3), ["cap"], _JigOnly().jig_top())
+    quarter = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    flip = np.diag([1.0, -1.0, -1.0])
+    for R, words in ((quarter, "refix_tilt"), (flip, "tilt of 180 deg needs a regrasp")):
+        ex.state = ExecState(members=["cap"], T_world_product=T, rotation=np.eye(3), fixed=("cap",))
+        rec = StepRecord(index=1, part="base", direction="+z", arm="left")
+        assert ex._refix_by_arms({"rotation": R.tolist(), "fixed_parts": ["cap"]}, rec) is None
+        assert words in rec.note and rec.method == "arm" and not rec.shortcuts  # nothing done yet: no label
+    rec = StepRecord(index=1, part="base", direction="+z", arm="left")
+    assert ex._new_base_by_arms("base", {"rotation": flip.tolist(), "fixed_parts": ["base"]}, rec) is None
+    assert "must tilt 180 deg onto the new base" in rec.note
+
+
+def test_refix_by_the_arms_turns_the_cap_a_quarter_about_the_vertical(tmp_path, cache):
+    """The re-fix on the physics path: vent, the camera arm grasps the cap, lifts it, turns it 90 deg about the
+    vertical in short moves, sets it on the bed, vacuum on. No refix shortcut; by the truth (scoring only) the cap
+    lies in its new posture within the step's tolerance, held by the jig."""
+    from arcell.cell.assembly import mount_pose, pose_error
+    from arcell.cell.executor import DirectPort, ExecParams, Executor
+    from arcell.cell.report import StepRecord
+
+    product = peg_cap()
+    R = rot_z(np.pi / 2)[:3, :3]
+    cell = _cell(cache)
+    try:
+        ex = Executor(DirectPort(cell), product, _meshes(product, tmp_path / "p"), ExecParams(insertion="skill"))
+        assert ex.start("cap", {"rotation": UP, "fixed_parts": ["cap"]}).success
+        rec = StepRecord(index=1, part="base", direction="+z", arm="left")
+        ok = ex._refix({"rotation": R.tolist(), "fixed_parts": ["cap"], "up": "+z"}, rec)
+        planned = ex.state.T_world_product @ product.part("cap").pose
+        err = pose_error(cell.part_pose("cap"), planned)
+        held = cell.held_parts()
+        jig = cell.jig_top_pose()
+    finally:
+        cell.close()
+    assert ok, rec.note
+    assert not rec.shortcuts and "re-fixed by the right arm (turned about the vertical" in rec.note
+    assert held == ["cap"] and np.allclose(ex.state.rotation, R)
+    # the belief is the fixing plan's posture set on the bed's surface, not a simulator read
+    assert np.allclose(planned, mount_pose(product, R, ["cap"], jig, sink=0.0) @ product.part("cap").pose)
+    assert err[0] <= ex.p.tolerance_mm and err[1] <= ex.p.tolerance_deg, err
