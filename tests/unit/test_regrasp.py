@@ -1,7 +1,7 @@
 """The fixing plan's moves done by the arms (issue 13 point 5; arcell.cell.regrasp and the executor's skill path).
 
-The in-process tests run a small product of their own, peg_cap: a 30 x 24 x 15 mm base with a 10 mm peg (its top
-6 mm a cone, a lead-in) and a 40 x 34 x 20 mm cap with a blind 11 mm bore, 0.5 mm radial clearance. Both
+The in-process tests run a small product of their own, peg_cap: a 30 x 24 x 15 mm base with a 10 mm peg 12 mm
+tall and a 40 x 34 x 20 mm cap with a blind 11 mm bore 14 mm deep, 0.5 mm radial clearance. Both
 footprints are rectangles, not squares: the grasp closes across a footprint's principal axis, which a square's
 footprint does not define (a diagonal grasp on corners let the base go 5-8 mm from where the hand put it)."""
 
@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 
-import manifold3d as mf
 import numpy as np
 import pytest
 
@@ -23,8 +22,7 @@ UP = np.eye(3).tolist()
 
 
 def peg_cap(clearance: float = 0.5) -> Product:
-    cone = mf.Manifold.cylinder(6.0, 5.0, 1.5, 48).translate([0.0, 0.0, 6.0])
-    base = union(box(-15, 15, -12, 12, -15, 0), cyl(5.0, -1.0, 6.0), cone)
+    base = union(box(-15, 15, -12, 12, -15, 0), cyl(5.0, -1.0, 12.0))
     cap = box(-20, 20, -17, 17, 0, 20) - cyl(5.0 + clearance, -1.0, 14.0)
     parts = [make_part("base", "peg base", translation((0, 0, -7.5)), world=base),
              make_part("cap", "cap with a bore", translation((0, 0, 10)), world=cap)]
