@@ -20,7 +20,9 @@ running ``cell_sim`` node over its topics and services. Per step:
 Scripted primitives, reported as such: loading a part that the gripper cannot hold (wider
 than its opening, e.g. a base plate) straight onto its place, laying a deformable ring (belt)
 around its pulleys, and re-fixing the sub-assembly in a new posture when the fixing plan
-changes the part on the jig or the up axis.
+changes the part on the jig or the up axis. On the physics path (``ExecParams.insertion='skill'``) the
+arms do the rebase and the re-fix where one hand grasping from above can (the posture turns about the
+vertical only): :meth:`Executor._new_base_by_arms`, :meth:`Executor._refix_by_arms`, arcell.cell.regrasp.
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 
 A :class:`Holder` drives one arm through a :class:`arcell.cell.executor.CellPort` (imported by type only):
 it grasps a part of the sub-assembly top-down with the planned grasp, lifts it off the vented jig, carries
-it, turns it about the vertical, and lowers it back onto the jig or onto a new base with the compliant skill
-(:func:`arcell.cell.skills.insert`). It knows what a real cell measures: the hand's pose from forward
+it, turns it (short joint moves), and sets it back on the bed (:meth:`Holder.place`); the executor lowers it
+onto a new base with the compliant skill (:func:`arcell.cell.skills.insert`) on this arm. It knows what a real cell measures: the hand's pose from forward
 kinematics, the finger opening, the wrist wrench. Where the sub-assembly is believed to be comes from the
 planned grasp (the hand pose at the grasp times the grasp's in-hand pose), never from the simulator's part
 poses.
