@@ -24,11 +24,12 @@ import subprocess
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Protocol
 
+from arcell.supervision import dds
 from arcell.supervision import events as ev
 from arcell.supervision.spec import REPO, NodeSpec, missing_modules
 
@@ -86,6 +87,8 @@ class _Node:
     launch: bool = False  # the monitor should spawn it at next_start_mono
     last_rc: int | None = None
     reason: str = ""
+    dds_id: int | None = None  # the Fast DDS participant id this start was given (None: Fast DDS chose)
+    shm_ports: list = field(default_factory=list)  # its shared-memory port lock files, noted when ready
 
 
 def describe_returncode(rc: int | None) -> str:
@@ -108,7 +111,8 @@ class Supervisor:
     """
 
     def __init__(self, specs: Sequence[NodeSpec], run_dir: str | Path, graph_probe: GraphProbe | None = None,
-                 env: dict[str, str] | None = None, cwd: str | Path = REPO, poll_period_s: float = 0.05):
+                 env: dict[str, str] | None = None, cwd: str | Path = REPO, poll_period_s: float = 0.05,
+                 dds_profiles: bool = True):
         names = [s.name for s in specs]
         if not names:
             raise ValueError("no nodes to supervise")
@@ -128,6 +132,9 @@ class Supervisor:
         base.setdefault("PYTHONUNBUFFERED", "1")
         base.setdefault("RCUTILS_COLORIZED_OUTPUT", "0")
         self._env = base
+        # a fresh Fast DDS participant id per start and fast announcements (arcell.supervision.dds)
+        self._dds_ids = dds.ParticipantIds(dds.domain_of(base)) if dds_profiles and dds.applies(base) else None
+        self._port_locks = dds.PortLocks() if self._dds_ids is not None else None
         self._nodes = {s.name: _Node(s) for s in specs}
         self._order = names
         self._lock = threading.RLock()
@@ -281,6 +288,8 @@ class Supervisor:
             self._monitor.join(5.0)
         with self._lock:
             self._stopped = True
+            if self._port_locks is not None:
+                self._port_locks.close()
         self._write_summary()
         return {name: self._nodes[name].last_rc for name in self._order}
 
@@ -363,6 +372,16 @@ class Supervisor:
             n.log_offset = f.tell()  # this start's output begins after the header
             env = dict(self._env)
             env.update(spec.env)
+            n.dds_id = None
+            if self._port_locks is not None and n.shm_ports:  # the last instance is gone: guard its ports
+                self._port_locks.hold(n.shm_ports, time.monotonic())
+            n.shm_ports = []
+            if self._dds_ids is not None and dds.applies(env):
+                live = {m.dds_id for m in self._nodes.values()
+                        if m is not n and m.dds_id is not None and m.proc is not None and m.proc.poll() is None}
+                n.dds_id = self._dds_ids.take(time.monotonic(), live)
+                env[dds.PROFILE_VARS[0]] = str(dds.write_profile(
+                    self.run_dir / "dds", f"{spec.name}.{n.starts}", n.dds_id))
             try:
                 n.proc = subprocess.Popen(spec.command(), stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                           env=env, cwd=self.cwd, start_new_session=True,
@@ -375,7 +394,8 @@ class Supervisor:
         n.log_matched = False
         if self.probe is not None and (spec.readiness.needs_graph or spec.liveness_timeout_s > 0):
             self.probe.begin(spec)
-        self.events.add(ev.SPAWN, spec.name, pid=n.proc.pid, start=n.starts)
+        self.events.add(ev.SPAWN, spec.name, pid=n.proc.pid, start=n.starts,
+                        **({} if n.dds_id is None else {"dds_participant_id": n.dds_id}))
         log.info("started %s (pid %d, start #%d)", spec.name, n.proc.pid, n.starts)
         self._set(n, STARTING)
 
@@ -383,6 +403,8 @@ class Supervisor:
         while not self._halt.is_set():
             with self._lock:
                 now = time.monotonic()
+                if self._port_locks is not None:
+                    self._port_locks.release_due(now)
                 for name in self._order:
                     try:
                         self._step(self._nodes[name], now)
@@ -400,6 +422,8 @@ class Supervisor:
             if not unmet:
                 n.ready_mono = now
                 n.initial = False
+                if self._port_locks is not None:
+                    n.shm_ports = dds.listening_port_locks(n.proc.pid)
                 self.events.add(ev.READY, n.spec.name, startup_s=round(now - n.spawned_mono, 4))
                 log.info("%s ready after %.2f s", n.spec.name, now - n.spawned_mono)
                 if n.recovering:

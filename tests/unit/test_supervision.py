@@ -340,3 +340,46 @@ time.sleep(60)
         assert not _alive(child)
     finally:
         proc.kill()
+
+
+# A child that logs READY with the Fast DDS profile file it was given (or '-').
+PROFILED = r"""
+import os, time
+path = os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE", "-")
+print("READY", path, flush=True)
+while True:
+    time.sleep(0.02)
+"""
+
+
+def _profiles(log: str) -> list[str]:
+    return [line.split()[1] for line in log.splitlines() if line.startswith("READY ")]
+
+
+def test_each_start_gets_a_fresh_fast_dds_participant_id_and_fast_announcements(tmp_path, monkeypatch):
+    from arcell.supervision import dds
+
+    for var in dds.PROFILE_VARS + ("RMW_IMPLEMENTATION",):
+        monkeypatch.delenv(var, raising=False)
+    with Supervisor([spec("p", PROFILED), spec("q", PROFILED)], tmp_path / "run") as sup:
+        for _ in range(2):
+            sup.kill("p", signal.SIGKILL, cause="test")
+            assert sup.wait_ready("p", 15)
+    paths = _profiles(sup.log_path("p").read_text())
+    assert len(paths) == 3 and all(Path(p).parent == tmp_path / "run" / "dds" for p in paths)
+    texts = [Path(p).read_text() for p in paths]
+    ids = [int(t.split("<participantID>")[1].split("<")[0]) for t in texts]
+    q_id = int(Path(_profiles(sup.log_path("q").read_text())[0]).read_text().split("<participantID>")[1].split("<")[0])
+    assert len(set(ids + [q_id])) == 4  # no id twice: not the live q's, not a killed p's
+    assert all("<nanosec>500000000</nanosec>" in t for t in texts)
+    spawns = [e.detail.get("dds_participant_id") for e in sup.events.of(ev.SPAWN) if e.node == "p"]
+    assert spawns == ids
+
+
+def test_a_users_fast_dds_profile_is_passed_through_untouched(tmp_path, monkeypatch):
+    mine = tmp_path / "mine.xml"
+    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", str(mine))
+    with Supervisor([spec("p", PROFILED)], tmp_path / "run") as sup:
+        pass
+    assert _profiles(sup.log_path("p").read_text()) == [str(mine)]
+    assert not (tmp_path / "run" / "dds").exists()
