@@ -11,6 +11,11 @@ a fault; coming back, a recovery). Serves the page from arcell.dashboard.server 
 call /sequence_planner/replan (std_srvs/Trigger) and set the planner's ``product`` (SetParameters) then
 replan; refused with the reason while the cell assembles or another control runs. Bad messages are
 counted and skipped; a taken port is retried and reported on /diagnostics, never a crash.
+
+Serve first, load after: the node answers the graph (parameters, subscriptions) as soon as it is
+built; the web server (aiohttp, about 1 s to import on the loaded 2-core machine) and the product
+list (arcell.products, 1-2 s) load in a thread behind it, so a restarted dashboard is back in the
+graph without waiting for them (its page comes when they are done; /diagnostics says "starting").
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from __future__ import annotations
 import concurrent.futures
 import queue
 import sys
+import threading
 import time
 from collections import Counter, deque
 
@@ -34,7 +40,6 @@ from std_srvs.srv import Trigger
 from arcell.dashboard import views
 from arcell.dashboard.controls import ControlDesk
 from arcell.dashboard.params import DashboardParams
-from arcell.dashboard.server import DashboardServer
 from arcell.dashboard.state import DashboardState
 from arcell_msgs_py import detections, names, schemas
 from arcell_msgs_py.diagnostics import ERROR, OK, WARN, Status, diagnostics_from_msg, diagnostics_to_msg
@@ -60,15 +65,30 @@ def _products(p: DashboardParams) -> list[str]:
     return sorted(list_products())
 
 
+class _Starting:
+    """Stands in for the web server while it loads (see the module doc)."""
+
+    def __init__(self, p: DashboardParams):
+        self.host, self.port, self.token = p.host, p.port, p.token
+        self.url = None
+        self.error = ""
+        self.clients = 0
+        self.served: dict[str, int] = {}
+
+    def stop(self, timeout: float = 5.0) -> None:
+        pass
+
+
 class DashboardNode(Node):
     def __init__(self):
         super().__init__(names.DASHBOARD)
+        self._server_lock = threading.Lock()
         self.binding = ParamBinding(self, DashboardParams, on_change=self._on_params)
         p = self.binding.params
         self.counts: Counter[str] = Counter()
         self.state = DashboardState()
         self.health = views.NodeHealth(p.nodes, p.diagnostics_stale_s)
-        self.desk = ControlDesk(self.state, self._submit, _products(p))
+        self.desk = ControlDesk(self.state, self._submit, [])  # the product list comes with the loader
         self._controls: queue.Queue = queue.Queue()
         self._pending: list[tuple[float, concurrent.futures.Future]] = []
         self._plans = 0
@@ -91,14 +111,32 @@ class DashboardNode(Node):
         self._set_params = self.create_client(
             SetParameters, names.private_service(names.SEQUENCE_PLANNER, "set_parameters"))
         self._diag_pub = self.create_publisher(DiagnosticArray, names.SIM_DIAGNOSTICS, 10)
-        self.server = self._start_server(p)
+        self.server = _Starting(p)
+        self._closing = False
+        self._loader = threading.Thread(target=self._load, name="dashboard-load", daemon=True)
+        self._loader.start()
         self._image_timer = self.create_timer(1.0 / p.image_rate_hz, self._on_image_timer)
         self.create_timer(0.1, self._drain_controls)
         self.create_timer(1.0, self._on_health)
         self._on_health()
 
     # ------------------------------------------------------------------ server
-    def _start_server(self, p: DashboardParams) -> DashboardServer:
+    def _load(self) -> None:
+        """The loader thread: the product list, then the web server (with the parameters of that moment)."""
+        try:
+            self.desk.set_products(_products(self.binding.params))
+        except Exception as exc:  # a broken products folder must not keep the page away
+            self.get_logger().error(f"cannot list the products: {exc}")
+        srv = self._start_server(self.binding.params)
+        with self._server_lock:
+            if self._closing:
+                srv.stop()
+                return
+            self.server = srv
+
+    def _start_server(self, p: DashboardParams):
+        from arcell.dashboard.server import DashboardServer
+
         srv = DashboardServer(self.state, self.desk, p.host, p.port, p.token, retry_bind_s=p.retry_bind_s,
                               control_timeout_s=p.service_timeout_s + 5.0).start()
         if srv.url:
@@ -108,16 +146,21 @@ class DashboardNode(Node):
         return srv
 
     def _on_params(self, p: DashboardParams) -> None:
-        srv = self.server
-        if (p.host, p.port, p.token) != (srv.host, srv.port, srv.token):
-            srv.stop()
-            self.server = self._start_server(p)
+        with self._server_lock:
+            srv = self.server
+            if not isinstance(srv, _Starting) and (p.host, p.port, p.token) != (srv.host, srv.port, srv.token):
+                srv.stop()
+                self.server = self._start_server(p)
+            # still loading: the loader starts the server with the parameters it finds then
         self.destroy_timer(self._image_timer)
         self._image_timer = self.create_timer(1.0 / p.image_rate_hz, self._on_image_timer)
         self.health.stale_s = p.diagnostics_stale_s
 
     def destroy_node(self):
-        self.server.stop()
+        with self._server_lock:
+            self._closing = True
+            srv = self.server
+        srv.stop()
         return super().destroy_node()
 
     def _bad(self, what: str, exc: Exception) -> None:
@@ -169,7 +212,8 @@ class DashboardNode(Node):
         self.desk.refresh()
         srv = self.server
         level = ERROR if srv.error else (WARN if sum(v for k, v in self.counts.items() if k.startswith("bad_")) else OK)
-        message = srv.error or f"serving {srv.url}, {srv.clients} page(s) open"
+        starting = isinstance(srv, _Starting)
+        message = srv.error or ("starting the web server" if starting else f"serving {srv.url}, {srv.clients} page(s) open")
         values = {"url": srv.url or "", "pages_open": str(srv.clients), **{k: str(v) for k, v in srv.served.items()},
                   **{k: str(v) for k, v in sorted(self.counts.items())}}
         st = Status(names.DASHBOARD, level, message, hardware_id=names.DASHBOARD, values=values)

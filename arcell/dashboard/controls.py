@@ -37,6 +37,12 @@ class ControlDesk:
         self._last: dict | None = None
         self.refresh()
 
+    def set_products(self, products: list[str]) -> None:
+        """The products the page may pick (the node lists them after it is up)."""
+        with self._lock:
+            self.products = list(products)
+        self.refresh()
+
     def refusal(self, op: str, args: dict) -> str | None:
         """Why ``op`` cannot run now (None: it can)."""
         if op not in OPS:
@@ -52,6 +58,8 @@ class ControlDesk:
             return f"the sequence planner is {planner['state']}"
         if op == "product":
             name = args.get("product")
+            if not self.products:
+                return "the product list is still loading"
             if not isinstance(name, str) or name not in self.products:
                 return f"unknown product {name!r}"
         return None

@@ -333,3 +333,17 @@ def test_served_url_follows_params_file_and_overrides(tmp_path):
     f = tmp_path / "dashboard.yaml"
     f.write_text("dashboard:\n  ros__parameters:\n    host: 0.0.0.0\n    token: abc\n")
     assert served_url(str(f)) == "http://0.0.0.0:8765/?token=abc"
+
+
+def test_the_product_list_may_come_after_the_desk_and_is_published_when_it_does():
+    s = DashboardState()
+    done: concurrent.futures.Future = concurrent.futures.Future()
+    done.set_result((True, "ok"))
+    desk = ControlDesk(s, lambda op, args: done, [])  # the node lists the products behind its start
+    s.set("nodes", _nodes())
+    assert desk.request("product", {"product": "belt_drive"}).result() == (
+        False, "refused: the product list is still loading")
+    assert s.get("control")["products"] == []
+    desk.set_products(["belt_drive", "case_study_1"])
+    assert s.get("control")["products"] == ["belt_drive", "case_study_1"]
+    assert desk.request("product", {"product": "belt_drive"}).result() == (True, "ok")
