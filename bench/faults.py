@@ -1,6 +1,6 @@
 """`arcell bench faults`: SIGKILL each node of the graph, the supervisor restarts it, seconds until it serves again.
 
-`arcell bench faults [--nodes a,b] [--trials 5] [--json FILE] [--standby]`
+`arcell bench faults [--nodes a,b] [--trials 5] [--json FILE] [--standby | --no-standby]`
 The graph of params/supervisor.yaml comes up under the supervisor (as `arcell up` runs it). For each
 node, ``--trials`` times (each timed as the first fault after a healthy run, which the supervisor
 restarts without delay): SIGKILL, then seconds until the new instance serves: it answers
@@ -11,9 +11,10 @@ participant; not the supervisor's readiness). The median is reported.
 While the nodes are killed the recorder records a 50 Hz tick topic this bench publishes into one
 bag; its own kills (the recorder's trials) measure the seconds of ticks lost per kill (target
 <= 1 s), and after every kill of any node the bag is opened with the rosbags reader and each
-MCAP file with the mcap reader (``readable``). ``--standby`` runs the recorder with a hot standby
-(``standby: true``): each recorder kill then SIGKILLs whichever recorder holds the bag's writer lock. Runs on its own ROS_DOMAIN_ID with localhost
-discovery unless ROS_DOMAIN_ID is set.
+MCAP file with the mcap reader (``readable``). The recorder runs with a hot standby where
+params/recorder.yaml says ``standby: true`` (the default) or with ``--standby``, alone with
+``--no-standby``: with a standby each recorder kill SIGKILLs whichever recorder holds the bag's
+writer lock. Runs on its own ROS_DOMAIN_ID with localhost discovery unless ROS_DOMAIN_ID is set.
 """
 
 from __future__ import annotations
@@ -236,16 +237,17 @@ def lost_per_kill(ticks: list[float], recorded: set[int], kills: list[float], en
     return out
 
 
-def _recorder_params(tmp: Path, bag: Path, standby: bool = False) -> Path:
-    """params/recorder.yaml with the tick as its only topic, ``output`` set to ``bag`` (and ``standby``)."""
+def _recorder_params(tmp: Path, bag: Path, standby: bool | None = None) -> Path:
+    """params/recorder.yaml with the tick as its only topic, ``output`` set to ``bag`` (and ``standby``
+    where not None)."""
     import yaml
 
     from arcell.params import PARAMS_DIR
 
     doc = yaml.safe_load((PARAMS_DIR / "recorder.yaml").read_text())
     doc["recorder"]["ros__parameters"].update(topics=[TICK_TOPIC], output=str(bag))
-    if standby:
-        doc["recorder"]["ros__parameters"]["standby"] = True
+    if standby is not None:
+        doc["recorder"]["ros__parameters"]["standby"] = bool(standby)
     pf = tmp / "recorder.yaml"
     pf.write_text(yaml.safe_dump(doc))
     return pf
@@ -258,8 +260,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--trials", type=int, default=5, help="SIGKILLs per node (default 5); the median is reported")
     ap.add_argument("--timeout", type=float, default=180.0, help="seconds a killed node may take to serve again")
     ap.add_argument("--json", type=Path, help="write the figures here")
-    ap.add_argument("--standby", action="store_true",
-                    help="hot-standby recorder (standby: true): each recorder trial kills the one writing the bag")
+    sb = ap.add_mutually_exclusive_group()
+    sb.add_argument("--standby", action="store_const", const=True, dest="standby",
+                    help="hot-standby recorder (standby: true, the default of params/recorder.yaml): each "
+                         "recorder trial kills the one writing the bag")
+    sb.add_argument("--no-standby", action="store_const", const=False, dest="standby",
+                    help="the recorder alone (standby: false)")
     args = ap.parse_args(argv)
     if args.trials < 1:
         ap.error("--trials must be >= 1")
@@ -349,7 +355,7 @@ def main(argv: list[str]) -> int:
                 if kills_of_recorder else []
             recorder_kill = {"lost_s": max(lost) if lost else None, "lost_each_s": lost,
                              "readable": all(c["readable"] for c in checks), "checks": checks,
-                             "stop": answer.message}
+                             "stop": answer.message, "standby": "recorder_standby" in [s.name for s in specs]}
     finally:
         if probe is not None:
             probe.close()

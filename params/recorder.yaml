@@ -19,7 +19,7 @@ recorder:
     resume: true
     state_file: ""
     flush_period_s: 1.0
-    standby: false
+    standby: true  # a hot standby recorder beside the writer (README: costs a process)
     standby_buffer_s: 3.0
     standby_buffer_mb: 64.0
     autostart: false

@@ -94,7 +94,7 @@ def test_takeover_records_the_uncovered_gap(tmp_path):
     assert t.written == 1 and t.gap_s == 0.5 and bag_info(bag).gaps[-1]["gap_s"] == 0.5
 
 
-def test_supervisor_adds_a_standby_twin_only_when_asked(tmp_path):
+def test_supervisor_adds_a_standby_twin_only_when_asked_as_params_recorder_yaml_does(tmp_path):
     import pytest
     import yaml
 
@@ -102,13 +102,18 @@ def test_supervisor_adds_a_standby_twin_only_when_asked(tmp_path):
     from arcell.supervision import load_config, specs_from_config, with_recorder_standby
 
     specs = specs_from_config(load_config(), ["recorder"])
-    assert [s.name for s in with_recorder_standby(specs, tmp_path)] == ["recorder"]  # standby: false
+    # params/recorder.yaml asks for it (standby: true, the default since a recorder kill lost 1.2-4.3 s)
+    assert [s.name for s in with_recorder_standby(specs, tmp_path / "default")] == ["recorder", "recorder_standby"]
     doc = yaml.safe_load(open(specs[0].params_file))
+    doc["recorder"]["ros__parameters"]["standby"] = False
+    off = tmp_path / "off.yaml"
+    off.write_text(yaml.safe_dump(doc))
+    from arcell.supervision.spec import replace
+
+    assert [s.name for s in with_recorder_standby([replace(specs[0], params_file=str(off))], tmp_path)] == ["recorder"]
     doc["recorder"]["ros__parameters"]["standby"] = True
     pf = tmp_path / "recorder.yaml"
     pf.write_text(yaml.safe_dump(doc))
-    from arcell.supervision.spec import replace
-
     rec = replace(specs[0], params_file=str(pf), ros_args=("-p", "output:=/x"))
     out = with_recorder_standby([rec], tmp_path / "run")
     assert [s.name for s in out] == ["recorder", "recorder_standby"]
