@@ -21,8 +21,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from arcell.frames import quat_from_matrix
 from arcell.params import doc
 from arcell.perception.markers import dictionary
 from arcell.perception.objects import ObjectDB, ObjectModel, load_db
@@ -123,7 +123,9 @@ class ObjectAnnotation:
         """One detection in schema arcell.detections/1 (vision_msgs/Detection2D field names plus extras)."""
         x0, y0, x1, y1 = self.bbox
         T = self.pose_camera
-        q = Rotation.from_matrix(T[:3, :3]).as_quat()  # x, y, z, w
+        # x, y, z, w; arcell.frames, not scipy's Rotation: importing scipy.spatial.transform cost the
+        # restarted annotator node 1.7 s (load 13) before it could answer anything
+        q = quat_from_matrix(T[:3, :3])
         d = {
             "results": [{
                 "hypothesis": {"class_id": self.label, "score": 1.0},

@@ -185,3 +185,19 @@ def test_payload_follows_the_detections_schema(db):
 
 def test_azimuth_bins_are_centred_on_multiples_of_45():
     assert [azimuth_bin(a) for a in (0, 22.4, 22.6, 45, 180, 337.4, 337.6, 359.9, -10)] == [0, 0, 1, 1, 4, 7, 0, 0, 0]
+
+
+@pytest.mark.parametrize("angle", [0.3, 2.9, -3.1])
+def test_detection_orientation_is_the_pose_rotation(angle):
+    from arcell.frames import matrix_from_quat
+    from arcell.perception.annotator import ObjectAnnotation
+
+    c, s = np.cos(angle), np.sin(angle)
+    T = np.eye(4)
+    T[:3, :3] = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]) @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    T[:3, 3] = [0.1, -0.2, 0.5]
+    ann = ObjectAnnotation("PB-A", [3], T, None, (0, 0, 10, 10), 0.0, 0, None, 0.5, "multi")
+    o = ann.to_dict()["results"][0]["pose"]["pose"]["orientation"]
+    q = np.array([o["x"], o["y"], o["z"], o["w"]])
+    assert abs(np.linalg.norm(q) - 1.0) < 1e-12
+    np.testing.assert_allclose(matrix_from_quat(q), T[:3, :3], atol=1e-12)
