@@ -36,25 +36,14 @@ SERVICE = "/respawn_probe/ping"
 
 
 def owned_shm_files(pid: int) -> list[Path]:
-    """The Fast DDS files under /dev/shm of the live process ``pid``: those whose ``_el`` lock it holds.
+    """The Fast DDS files under /dev/shm the live process ``pid`` owns: its data segment and listening
+    ports (the files whose ``_el`` lock it holds), their locks and the ports' mutexes."""
+    from arcell.supervision import dds
 
-    Fast DDS keeps an open ``<name>_el`` lock file beside its own data segment ``fastrtps_<id>`` and
-    beside each port it listens on ``fastrtps_port<N>``; the ports it only sends to are mapped, not
-    locked, and belong to others. Returns the base files, their locks and the ports' mutexes.
-    """
-    shm, found = Path("/dev/shm"), set()
-    try:
-        fds = os.listdir(f"/proc/{pid}/fd")
-    except OSError:
-        return []
-    for fd in fds:
-        try:
-            target = Path(os.readlink(f"/proc/{pid}/fd/{fd}"))
-        except OSError:
-            continue
-        if target.parent == shm and target.name.startswith("fastrtps_") and target.name.endswith("_el"):
-            base = target.name.removesuffix("_el")
-            found.update({target, shm / base, shm / f"sem.{base}_mutex"})
+    found = set()
+    for lock in dds.shm_lock_files(pid):
+        base = lock.name.removesuffix("_el")
+        found.update({lock, lock.parent / base, lock.parent / f"sem.{base}_mutex"})
     return sorted(found)
 
 

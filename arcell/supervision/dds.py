@@ -142,8 +142,9 @@ class ParticipantIds:
 SHM = Path("/dev/shm")
 
 
-def listening_port_locks(pid: int) -> list[Path]:
-    """The ``fastrtps_port<N>_el`` lock files the live process ``pid`` holds open: its listening ports."""
+def shm_lock_files(pid: int) -> list[Path]:
+    """The ``/dev/shm/fastrtps_*_el`` lock files the live process ``pid`` holds open: one beside its own
+    data segment (``fastrtps_<id>``) and one beside each port it listens on (``fastrtps_port<N>``)."""
     try:
         fds = os.listdir(f"/proc/{pid}/fd")
     except OSError:
@@ -154,9 +155,14 @@ def listening_port_locks(pid: int) -> list[Path]:
             target = Path(os.readlink(f"/proc/{pid}/fd/{fd}"))
         except OSError:
             continue
-        if target.parent == SHM and target.name.startswith("fastrtps_port") and target.name.endswith("_el"):
+        if target.parent == SHM and target.name.startswith("fastrtps_") and target.name.endswith("_el"):
             found.add(target)
     return sorted(found)
+
+
+def listening_port_locks(pid: int) -> list[Path]:
+    """The ``fastrtps_port<N>_el`` lock files the live process ``pid`` holds open: its listening ports."""
+    return [p for p in shm_lock_files(pid) if p.name.startswith("fastrtps_port")]
 
 
 class PortLocks:
