@@ -18,7 +18,11 @@ from rclpy.executors import SingleThreadedExecutor
 from arcell.supervision import NodeSpec, Supervisor, SupervisorParams
 
 PARAMS_CLASS = SupervisorParams
-PING_RESEND_S = 1.0  # a request sent before the new server matched is lost: ask again
+PING_RESEND_S = 1.0  # liveness: one ping a second, answered or not
+# readiness: a request sent before the new server matched is lost: ask again this often (a restarted
+# node was seen ready up to 1 s after it answered with 1.0 here); any answer counts, also a late one
+READY_PING_S = 0.25
+READY_PINGS_KEPT = 40  # outstanding readiness pings kept per node (10 s of them); older ones are cancelled
 DISCOVERY_SETTLE_S = 1.0  # a fresh participant has seen the live graph after about this long on a quiet machine
 DISCOVERY_STABLE_S = 0.5  # ... and the node names it sees must then stay the same this long
 DISCOVERY_MAX_S = 4.0  # on a loaded machine (load 15 on 2 cores) discovery took over 1 s: wait up to this
@@ -59,7 +63,9 @@ class GraphProbe:
             if (spec.readiness.ping or spec.liveness_timeout_s > 0) and spec.name not in self._clients:
                 self._clients[spec.name] = self.node.create_client(
                     ListParameters, f"/{spec.name}/list_parameters")
-            self._pings[spec.name] = {"future": None, "sent": 0.0, "ok": False}
+            for f in self._pings.get(spec.name, {}).get("futures", []):
+                f.cancel()  # asked of the previous instance
+            self._pings[spec.name] = {"futures": [], "sent": 0.0, "ok": False}
             self._beats[spec.name] = {"future": None, "sent": 0.0, "last": None}
 
     def check(self, spec: NodeSpec) -> list[str]:
@@ -84,19 +90,22 @@ class GraphProbe:
 
     def _pinged(self, name: str) -> bool:
         with self._lock:
-            st = self._pings.setdefault(name, {"future": None, "sent": 0.0, "ok": False})
+            st = self._pings.setdefault(name, {"futures": [], "sent": 0.0, "ok": False})
             if st["ok"]:
                 return True
-            fut = st["future"]
-            if fut is not None and fut.done() and fut.exception() is None and fut.result() is not None:
+            if any(f.done() and f.exception() is None and f.result() is not None for f in st["futures"]):
+                for f in st["futures"]:
+                    f.cancel()
+                st["futures"] = []
                 st["ok"] = True
                 return True
             client = self._clients.get(name)
             now = time.monotonic()
-            if client is not None and (fut is None or now - st["sent"] > PING_RESEND_S) and client.service_is_ready():
-                if fut is not None:
-                    fut.cancel()
-                st["future"] = client.call_async(ListParameters.Request(depth=1))
+            if client is not None and now - st["sent"] >= READY_PING_S and client.service_is_ready():
+                st["futures"].append(client.call_async(ListParameters.Request(depth=1)))
+                for f in st["futures"][:-READY_PINGS_KEPT]:
+                    f.cancel()
+                st["futures"] = st["futures"][-READY_PINGS_KEPT:]
                 st["sent"] = now
             return False
 

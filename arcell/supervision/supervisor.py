@@ -422,9 +422,11 @@ class Supervisor:
             if not unmet:
                 n.ready_mono = now
                 n.initial = False
+                extra = {}
                 if self._port_locks is not None:
                     n.shm_ports = dds.listening_port_locks(n.proc.pid)
-                self.events.add(ev.READY, n.spec.name, startup_s=round(now - n.spawned_mono, 4))
+                    extra["shm_ports"] = [p.name.removeprefix("fastrtps_port").removesuffix("_el") for p in n.shm_ports]
+                self.events.add(ev.READY, n.spec.name, startup_s=round(now - n.spawned_mono, 4), **extra)
                 log.info("%s ready after %.2f s", n.spec.name, now - n.spawned_mono)
                 if n.recovering:
                     n.recovering = False
