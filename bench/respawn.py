@@ -113,7 +113,9 @@ def main(argv: list[str]) -> int:
                     help="lock the dead server's shared-memory port files (flock on their _el) until the next kill")
     ap.add_argument("--ids", help="START:STOP[:STEP], the ids --rotate-id hands out (default: the supervisor's)")
     ap.add_argument("--announce", type=float, help="the server's SPDP announcement period, s (Fast DDS: 3)")
-    ap.add_argument("--announce-client", action="store_true", help="--announce for this client too")
+    ap.add_argument("--announce-client", action="store_true", help="--announce for this client (and the bystanders) too")
+    ap.add_argument("--bystanders", type=int, default=0,
+                    help="this many more bare rclpy processes in the graph all along (as the cell's other nodes)")
     ap.add_argument("--server", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
@@ -146,6 +148,12 @@ def main(argv: list[str]) -> int:
     rows = []
     proc = None
     held: list[int] = []
+    idle = ("import rclpy, sys; rclpy.init(); n = rclpy.create_node(sys.argv[1]); "
+            "n.create_publisher(__import__('std_msgs.msg').msg.String, '/respawn_probe/chatter', 10); rclpy.spin(n)")
+    # (os.environ carries the client's profile to them with --announce-client)
+    bystanders = [subprocess.Popen([sys.executable, "-c", idle, f"bystander_{k}"]) for k in range(args.bystanders)]
+    if bystanders:
+        time.sleep(3.0)  # they are in the graph
     try:
         for trial in range(args.trials + 1):
             dead_pid = None
@@ -227,6 +235,9 @@ def main(argv: list[str]) -> int:
             print(json.dumps(row), flush=True)
         report(rows, args, fast)
     finally:
+        for b in bystanders:
+            b.kill()
+            b.wait()
         if proc is not None:
             proc.kill()
             proc.wait()
@@ -240,7 +251,7 @@ def report(rows, args, fast) -> None:
     after = [r["answered_s"] - r["service_s"] for r in rows if not r["cold"] and r["answered_s"] is not None]
     summary = {"delay_s": args.delay, "fresh_client": args.fresh_client, "clean_shm": args.clean_shm,
                "rotate_id": args.rotate_id, "announce_s": args.announce, "announce_client": args.announce_client,
-               "ids": args.ids, "hold_shm": args.hold_shm,
+               "ids": args.ids, "hold_shm": args.hold_shm, "bystanders": args.bystanders,
                "env": fast, "cold_s": rows[0]["answered_s"],
                "respawn_median_s": round(statistics.median(warm), 3) if warm else None,
                "respawn_s": warm,
