@@ -111,6 +111,7 @@ class ExecParams:
     tray_xy_jitter: float = 0.004
     look_aside: float = 0.2  # m: before a look the assembly arm's hand moves this far outward (at home it is on
     # the overhead camera's line of sight to two tray slots)
+    hand_eye_look: bool = True  # refine the azimuth (and position) with the hand-eye camera before the grasp
     second_look_turn: float = 1.5707963267948966  # rad: before the second look the holder turns the part this
     # much about the vertical (another side of it to the camera), when the locator can follow (``turned``)
     seed: int = 0
@@ -166,7 +167,11 @@ class Locate(Protocol):
 
     A locator may also have ``presentation_yaw(part_id, R_world (3, 3), slot_pose (4, 4)) -> rad``: the turn
     about the vertical the tray holder gives the part so its camera sees it (arcell.learning.tray.facing_yaw);
-    the executor adds it to the presentation's jitter."""
+    the executor adds it to the presentation's jitter.
+
+    And ``hand_eye(part_id, T_believed (4, 4), fold, move_camera, toward_xy) -> (T (4, 4) | None, info)``: the
+    look before the grasp (arcell.perception.hand_eye.look), the camera arm moved by the executor's
+    ``move_camera(T_cam_wanted, T_cam_now) -> bool``."""
 
     def __call__(self, part_id: str, slot: int, T_tray: np.ndarray, look: int = 0
                  ) -> tuple[np.ndarray | None, dict]: ...
@@ -400,11 +405,72 @@ class Executor:
         else:  # the locator's azimuth (vision, or the holder's nominal one where it cannot matter or be seen)
             T[:3, :3] = np.asarray(R, dtype=float)
             rec.azimuth = str(info.get("azimuth"))
-            if rec.azimuth != "irrelevant":  # scoring only: the turn about the vertical from the presented pose
-                E = T[:3, :3] @ T_tray[:3, :3].T
-                rec.azimuth_error_deg = float(np.degrees(np.arctan2(E[1, 0], E[0, 0])))
         T[:2, 3] = xy
+        if R is not None:
+            T = self._hand_eye_look(part_id, T, rec)
+            self._score_azimuth(part_id, T, T_tray, rec)
         return T
+
+    def _fold(self, part_id: str, R_world: np.ndarray) -> int:
+        """The part's symmetry about the vertical as presented (arcell.perception.hand_eye.vertical_symmetry):
+        0 needs no azimuth, k >= 1 needs it modulo 360/k degrees."""
+        from arcell.perception.hand_eye import vertical_symmetry
+
+        mesh = self.product.part(part_id).mesh
+        return vertical_symmetry(mesh.vertices, mesh.faces, R_world)
+
+    def _hand_eye_look(self, part_id: str, T: np.ndarray, rec: StepRecord) -> np.ndarray:
+        """The believed pose refined by a hand-eye look before the grasp (the locator's ``hand_eye``,
+        arcell.perception.hand_eye.look): the camera arm hovers over the detected position, looks down at the
+        part, and goes home again. Skipped for a part that needs no azimuth (symmetric about the vertical), when
+        the locator has no hand-eye look, and while the camera arm holds the assembly; then, or when the look
+        does not settle it, the overhead look's pose stands (rec.hand_eye says why)."""
+        fold = self._fold(part_id, T[:3, :3])
+        rec.azimuth_fold = fold
+        if fold == 0:
+            rec.azimuth = "irrelevant"
+            return T
+        look = getattr(self.locate, "hand_eye", None)
+        if look is None or not self.p.hand_eye_look:
+            return T
+        if self.state.arm_hold:
+            rec.hand_eye = {"why": f"not looked: the {self.p.camera_arm} arm (the camera's) holds the assembly"}
+            return T
+        arm = self.p.camera_arm
+
+        def move_camera(T_cam_wanted, T_cam_now) -> bool:  # the hand-eye camera to T_cam_wanted (4, 4)
+            T_ee_cam = np.linalg.inv(self.port.ee_pose(arm)) @ np.asarray(T_cam_now, float)
+            return bool(self.port.move(arm, np.asarray(T_cam_wanted, float) @ np.linalg.inv(T_ee_cam),
+                                       linear=False, speed=self.p.free_speed))
+
+        home = np.asarray(self.port.home_pose(arm), float)
+        try:
+            T2, info = look(part_id, T, fold, move_camera, home[:2, 3])
+        finally:
+            self.port.home(arm)
+        rec.hand_eye = {k: v for k, v in info.items() if k != "R"}
+        if T2 is None:
+            return T
+        rec.azimuth = "hand_eye"
+        return np.asarray(T2, dtype=float)
+
+    def _score_azimuth(self, part_id: str, T: np.ndarray, T_tray: np.ndarray, rec: StepRecord) -> None:
+        """Scoring only: the pick's azimuth error against the presented pose, modulo the part's symmetry about
+        the vertical (None when it needs none), and its position error after the hand-eye look."""
+        from arcell.perception.hand_eye import azimuth_error
+
+        fold = rec.azimuth_fold if rec.azimuth_fold is not None else self._fold(part_id, T_tray[:3, :3])
+        rec.azimuth_fold = fold
+        if fold == 0:
+            rec.azimuth = "irrelevant"
+        rec.azimuth_error_deg = azimuth_error(T[:3, :3] @ T_tray[:3, :3].T, fold)
+        verts = self.product.part(part_id).mesh.vertices
+
+        def centre(P):
+            v = verts @ P[:3, :3].T + P[:3, 3]
+            return (v.min(axis=0) + v.max(axis=0))[:2] / 2
+
+        rec.pick_error_mm = float(np.linalg.norm(centre(T) - centre(T_tray)) * 1000)
 
     def _turn_in_holder(self, part_id: str, T_tray: np.ndarray) -> np.ndarray:
         """The part presented again turned by ``second_look_turn`` about the vertical through its footprint

@@ -18,7 +18,7 @@ REPORT_VERSION = 1
 MM_DIGITS, DEG_DIGITS, S_DIGITS = 2, 2, 1
 _STEP_DIGITS = {"position_error_mm": MM_DIGITS, "angle_error_deg": DEG_DIGITS, "step_position_error_mm": MM_DIGITS,
                 "step_angle_error_deg": DEG_DIGITS, "detection_error_mm": MM_DIGITS, "azimuth_error_deg": DEG_DIGITS,
-                "duration_s": S_DIGITS,
+                "pick_error_mm": MM_DIGITS, "duration_s": S_DIGITS,
                 "peak_contact_force_n": 2, "seated_depth_mm": MM_DIGITS}
 
 
@@ -46,7 +46,11 @@ class StepRecord:
     detection_error_mm: float | None = None  # detected vs presented position (scoring only)
     looks: int | None = None  # detector looks at the presentation (2: the first one missed it)
     azimuth: str | None = None  # where the pick's azimuth came from: vision / nominal / irrelevant (see scenario)
-    azimuth_error_deg: float | None = None  # believed vs presented azimuth (scoring only; None: irrelevant)
+    azimuth_error_deg: float | None = None  # believed vs presented azimuth (scoring only; None: irrelevant),
+    # modulo the part's symmetry about the vertical
+    azimuth_fold: int | None = None  # that symmetry: 0 any turn (needs no azimuth), k: the same every 360/k degrees
+    hand_eye: dict | None = None  # the hand-eye look before the grasp (arcell.perception.hand_eye.refine's info)
+    pick_error_mm: float | None = None  # the pick's believed vs presented position, after the hand-eye look (scoring)
     plan: str = "initial"
     jig_lost: bool = False
     arm_hold: bool = False  # the second arm held the assembly (the jig could not in this posture)

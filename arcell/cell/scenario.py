@@ -591,10 +591,12 @@ class _NodeLocator:
         self.link, self.ckpt_fn, self.ex, self.P, self.progress = link, ckpt_fn, executor_ref, P, progress
         self.cam = None
         self.looks: list[dict] = []  # per look: part, look, found, wait_s, detections
+        self.hand_eye_looks: list[dict] = []  # per hand-eye look before a grasp: part, refined, why / iou, turn_deg
         self.held_s = 0.0  # the longest a look waited for the node's detections
         self.nominal: dict[str, np.ndarray] = {}  # part -> the orientation the holder presents it in (no jitter)
         self.slot_xy: dict[str, np.ndarray] = {}  # part -> the centre of the slot it was presented in
         link.watch_detections()
+        link.watch_image("hand_eye")  # the look before the grasp (hand_eye)
 
     def _camera(self):
         if self.cam is None:
@@ -616,6 +618,27 @@ class _NodeLocator:
         self.nominal[part_id] = rot_z(turn)[:3, :3] @ np.asarray(R_world, float)  # what the holder was told
         self.slot_xy[part_id] = np.asarray(slot_pose, float)[:2, 3].copy()  # where: the search starts there
         return turn
+
+    def hand_eye(self, part_id: str, T_believed, fold: int, move_camera, toward_xy):
+        """The hand-eye look before the grasp (arcell.perception.hand_eye.look): the camera's pose from the cell's
+        kinematics, its first frame stamped after the camera arm came to rest."""
+        from arcell.perception import hand_eye as he
+
+        def camera():
+            c = self.link.cmd("camera", camera="hand_eye")
+            fx, fy, cx, cy = c["K"]
+            return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), np.asarray(c["pose"], float)
+
+        def image():
+            return self.link.image_after("hand_eye", self.link.sim_time() + 1e-3, timeout=30.0)
+
+        if not self.ex:
+            return None, {"why": "no executor"}
+        mesh = self.ex[0].product.part(part_id).mesh
+        T, info = he.look(mesh.vertices, mesh.faces, T_believed, fold, camera, image, move_camera, toward_xy)
+        self.hand_eye_looks.append({"part": part_id, "refined": T is not None,
+                                    **{k: info[k] for k in ("why", "iou", "turn_deg", "view") if k in info}})
+        return T, info
 
     def turned(self, part_id: str, angle: float) -> None:
         """The holder turned the part by ``angle`` rad about the vertical (the executor's second look)."""
@@ -720,28 +743,43 @@ def _detection_figures(steps, locator, ckpt) -> dict:
     if locator is not None:
         out["longest_hold_s"] = locator.held_s
         out["looks"] = locator.looks
+        out["hand_eye_looks"] = locator.hand_eye_looks
     return out
 
 
-AZIMUTH_TOLERANCE_DEG = 2.0  # the cell's angle tolerance (ExecParams.tolerance_deg): a pick within it needs no turn
+AZIMUTH_TOLERANCE_DEG = 2.0  # the cell's angle tolerance (ExecParams.tolerance_deg): the grasp's in-hand pose is
+# the planned one (the skill path), so the pick's azimuth error is the part's at its seat, modulo its symmetry
 
 
 def _azimuth_figures(looked) -> dict:
-    """report.json's azimuth figures: how each detected presentation's azimuth was found (vision: the
-    silhouette's axis; nominal: the holder's, no clear axis; irrelevant: radially symmetric about the
-    vertical; truth: the tray_yaw_truth shortcut), its error against the presented pose (scoring only) and the
-    share within the cell's angle tolerance."""
+    """report.json's azimuth figures: how each detected presentation's azimuth was found (hand_eye: the hand-eye
+    look before the grasp; vision: the overhead silhouette's axis; nominal: the holder's, nothing saw it;
+    irrelevant: symmetric about the vertical, needs none; truth: the tray_yaw_truth shortcut), its error against
+    the presented pose modulo the part's symmetry about the vertical (``azimuth_fold``; scoring only), the share
+    within the tolerance of those that need one, and every such presentation."""
     det = [s for s in looked if s.detected]
-    by = {k: sum(1 for s in det if (s.azimuth or "truth") == k) for k in ("vision", "nominal", "irrelevant", "truth")}
-    errs = np.abs([s.azimuth_error_deg for s in det if s.azimuth_error_deg is not None])
-    out = {"presentations": len(det), **by, "tolerance_deg": AZIMUTH_TOLERANCE_DEG, "error_deg": None}
+    by = {k: sum(1 for s in det if (s.azimuth or "truth") == k)
+          for k in ("hand_eye", "vision", "nominal", "irrelevant", "truth")}
+    need = [s for s in det if s.azimuth_error_deg is not None]
+    errs = np.abs([s.azimuth_error_deg for s in need])
+    out = {"presentations": len(det), **by, "tolerance_deg": AZIMUTH_TOLERANCE_DEG,
+           "tolerance": "the cell's angle tolerance, modulo 360/k for a part the same every 360/k degrees about the "
+                        "vertical; none for a part symmetric about it",
+           "needing_azimuth": len(need), "error_deg": None}
     if errs.size:
         out["error_deg"] = {"mean": round(float(errs.mean()), 2), "max": round(float(errs.max()), 2)}
         out["within_tolerance"] = round(float(np.mean(errs <= AZIMUTH_TOLERANCE_DEG)), 3)
         out["within_5_deg"] = round(float(np.mean(errs <= 5.0)), 3)
-        vis = np.abs([s.azimuth_error_deg for s in det if s.azimuth == "vision"])
-        if vis.size:
-            out["vision_error_deg"] = {"mean": round(float(vis.mean()), 2), "max": round(float(vis.max()), 2)}
+        for k in ("hand_eye", "vision"):
+            e = np.abs([s.azimuth_error_deg for s in need if s.azimuth == k])
+            if e.size:
+                out[f"{k}_error_deg"] = {"mean": round(float(e.mean()), 2), "max": round(float(e.max()), 2)}
+        out["per_presentation"] = [
+            {"part": s.part, "fold": s.azimuth_fold, "azimuth": s.azimuth, "error_deg": round(s.azimuth_error_deg, 2),
+             **({"hand_eye": s.hand_eye.get("why", "refined")} if s.hand_eye else {})} for s in need]
+    picks = np.array([s.pick_error_mm for s in det if s.pick_error_mm is not None])
+    if picks.size:
+        out["pick_position_error_mm"] = {"mean": round(float(picks.mean()), 2), "max": round(float(picks.max()), 2)}
     return out
 
 

@@ -143,11 +143,18 @@ def test_picks_come_from_the_detector_node(run):
     assert det["detected_first_look"] + det["detected_second_look"] + det["undetected"] == det["presentations"]
     assert det["fallbacks"] == 0 and det["undetected"] == 0  # every step passed: nothing was picked unseen
     assert all(s["detected"] and s["detection_error_mm"] is not None for s in picked)
-    # the azimuth is the locator's (vision / the holder's nominal one / irrelevant), never the presented one
-    assert all(s["azimuth"] in ("vision", "nominal", "irrelevant") for s in picked), [s["azimuth"] for s in picked]
+    # the azimuth is the locator's (the hand-eye look / vision / the holder's nominal one / irrelevant), never the
+    # presented one
+    assert all(s["azimuth"] in ("hand_eye", "vision", "nominal", "irrelevant") for s in picked), \
+        [s["azimuth"] for s in picked]
     assert not any(k.startswith("tray_yaw_truth:") for s in picked for k in s["shortcuts"])
     az = det["azimuth"]
     assert az["presentations"] == len(picked) and az["truth"] == 0
-    assert az["vision"] + az["nominal"] + az["irrelevant"] == len(picked)
+    assert az["hand_eye"] + az["vision"] + az["nominal"] + az["irrelevant"] == len(picked)
+    # every part that needs an azimuth was looked at by the hand-eye camera, unless its arm held the assembly
+    need = [s for s in picked if s["azimuth_fold"] != 0]
+    assert all(s["hand_eye"] for s in need), [s["part"] for s in need if not s["hand_eye"]]
+    looked = [s for s in need if not s["hand_eye"].get("why", "").startswith("not looked")]
+    assert len(det["hand_eye_looks"]) == len(looked), det["hand_eye_looks"]
     assert det["location_error_mm"]["max"] < 45.0  # within the search radius (tray.locate_presented)
     assert len(det["looks"]) == det["presentations"] + det["detected_second_look"]

@@ -1,0 +1,205 @@
+"""The hand-eye look before a pick (arcell.perception.hand_eye) and the executor's use of it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from arcell.frames import rot_z
+from arcell.perception import hand_eye as he
+
+
+def _turn(a):
+    return rot_z(a)[:3, :3]
+
+
+def test_symmetry_about_the_vertical_from_the_mesh():
+    """0: any turn (a cylinder standing up), k: the same every 360/k degrees (a box: 2, a square prism: 4,
+    a hexagonal prism: 6), 1: none (an L bracket); a cylinder lying down is 2-fold about the vertical; a
+    vertical a little off the part's axis (the assembly's tilt, under 3 degrees) counts as that axis."""
+    cyl = trimesh.creation.cylinder(radius=0.01, height=0.02, sections=48)
+    box = trimesh.creation.box([0.04, 0.02, 0.01])
+    square = trimesh.creation.box([0.03, 0.03, 0.01])
+    hexa = trimesh.creation.cylinder(radius=0.008, height=0.005, sections=6)
+    bracket = trimesh.util.concatenate([trimesh.creation.box([0.05, 0.02, 0.004]),
+                                        trimesh.creation.box([0.004, 0.02, 0.03]).apply_translation([0.023, 0, 0.015])])
+    lying = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # the cylinder's axis (z) along world y
+    tilt = trimesh.transformations.rotation_matrix(math.radians(1.0), [1, 0, 0])[:3, :3]
+    cases = [(cyl, np.eye(3), 0), (cyl, tilt, 0), (box, np.eye(3), 2), (square, np.eye(3), 4),
+             (hexa, np.eye(3), 6), (bracket, np.eye(3), 1), (cyl, lying, 2)]
+    for mesh, R, want in cases:
+        assert he.vertical_symmetry(mesh.vertices, mesh.faces, R) == want, (mesh.extents, want)
+
+
+def test_azimuth_error_is_taken_modulo_the_symmetry():
+    assert he.azimuth_error(_turn(math.radians(3.0)), 1) == pytest.approx(3.0)
+    assert he.azimuth_error(_turn(math.radians(178.0)), 2) == pytest.approx(-2.0)
+    assert he.azimuth_error(_turn(math.radians(61.0)), 6) == pytest.approx(1.0)
+    assert he.azimuth_error(_turn(math.radians(40.0)), 0) is None
+
+
+def test_silhouette_covers_the_projected_mesh():
+    """The supersampled fill of a box seen straight down covers its projected rectangle: area within a pixel
+    row of the outline (every triangle filled, none cancelling an overlapping one)."""
+    from sim.cameras import look_at
+
+    K = np.array([[600.0, 0, 160], [0, 600.0, 120], [0, 0, 1]])
+    T_cam = look_at([0.0, 0.0, 0.3], [0.0, 0.0, 0.0], (1.0, 0, 0))
+    box = trimesh.creation.box([0.04, 0.02, 0.01])
+    sil = he.silhouette(K, T_cam, box.vertices, box.faces, np.eye(4), (0, 0, 320, 240))
+    w, h = 0.04 * 600 / 0.295, 0.02 * 600 / 0.295  # the top face, 0.295 m from the camera
+    assert abs(float(sil.sum()) - w * h) < 2 * (w + h)
+
+
+@pytest.fixture(scope="module")
+def cell():
+    from sim.cell import Cell
+
+    c = Cell()
+    yield c
+    c.close()
+
+
+def _cell_look(cell, mesh, T_believed, fold):
+    def camera():
+        return cell.camera_model("hand_eye").K, cell.camera_pose("hand_eye")
+
+    def image():
+        return cell.render("hand_eye", mask=False)[0]
+
+    def move_camera(T_cam_wanted, T_cam_now):
+        T_ee_cam = np.linalg.inv(cell.ee_pose("right")) @ T_cam_now
+        return cell.move_arm_to("right", T_cam_wanted @ np.linalg.inv(T_ee_cam))
+
+    base = cell.fk("right", cell.params.arm_home)[:2, 3]
+    return he.look(mesh.vertices, mesh.faces, T_believed, fold, camera, image, move_camera, base)
+
+
+@pytest.mark.parametrize("part_id, slot, turn_deg", [("motor_plate", 2, 7.0), ("shaft_nut", 3, -6.0),
+                                                     ("idler_washer", 5, 5.0)])
+def test_the_hand_eye_look_finds_the_turn_the_holder_gave(cell, tmp_path, part_id, slot, turn_deg):
+    """A part presented in a tray slot turned by an unknown few degrees from where it is believed (and 1 mm off):
+    the camera arm reaches a view of it (slots 2 and 5 are the far ones), and the mesh matched to the hand-eye
+    image gives the turn within 0.5 degrees (a quarter of the cell's 2-degree tolerance) and the position within
+    0.5 mm. motor_plate: an L bracket (no symmetry); shaft_nut: a hex nut (6-fold); idler_washer on edge (2)."""
+    from arcell.cell import assembly as asm
+    from arcell.products.registry import builtin_product
+
+    product = builtin_product("belt_drive")
+    mesh = product.part(part_id).mesh
+    R = np.eye(3) if part_id != "idler_washer" else np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+    fold = he.vertical_symmetry(mesh.vertices, mesh.faces, R)
+    assert fold == {"motor_plate": 1, "shaft_nut": 6, "idler_washer": 2}[part_id]
+    T_true = asm.tray_presentation(product, part_id, R, cell.tray_slot_pose(slot), yaw=math.radians(turn_deg))
+    path = tmp_path / f"{part_id}.obj"
+    mesh.export(path)
+    cell.spawn_part(part_id, str(path), T_true, fixed=True)
+    try:
+        T_believed = asm.tray_presentation(product, part_id, R, cell.tray_slot_pose(slot), offset_xy=(0.001, 0.0))
+        T, info = _cell_look(cell, mesh, T_believed, fold)
+    finally:
+        cell.remove_part(part_id)
+        cell.move_arm_to("right", cell.fk("right", cell.params.arm_home))
+    assert T is not None, info
+    assert abs(he.azimuth_error(T[:3, :3] @ T_true[:3, :3].T, fold)) < 0.5, info
+    c = he.part_centre(mesh.vertices, T) - he.part_centre(mesh.vertices, T_true)
+    assert np.linalg.norm(c[:2]) < 5e-4, info
+
+
+def test_a_silhouette_that_cannot_show_the_turn_is_said_so(cell, tmp_path):
+    """motor_pulley lying flat: round from above but for a set-screw hole in its side (1-fold). Its silhouette
+    is as good at every turn, so the look gives no pose (the pick keeps the overhead one) and says why."""
+    from arcell.cell import assembly as asm
+    from arcell.products.registry import builtin_product
+
+    product = builtin_product("belt_drive")
+    mesh = product.part("motor_pulley").mesh
+    fold = he.vertical_symmetry(mesh.vertices, mesh.faces, np.eye(3))
+    T_true = asm.tray_presentation(product, "motor_pulley", np.eye(3), cell.tray_slot_pose(0), yaw=0.1)
+    path = tmp_path / "mp.obj"
+    mesh.export(path)
+    cell.spawn_part("motor_pulley", str(path), T_true, fixed=True)
+    try:
+        T, info = _cell_look(cell, mesh, asm.tray_presentation(product, "motor_pulley", np.eye(3),
+                                                               cell.tray_slot_pose(0)), fold)
+    finally:
+        cell.remove_part("motor_pulley")
+    assert fold == 1 and T is None and "does not show the turn" in info["why"], info
+
+
+class _Port:
+    """What the executor's hand-eye look asks of the cell: the camera arm's pose, moves, home."""
+
+    def __init__(self):
+        self.moves = []
+
+    def ee_pose(self, arm):
+        return np.eye(4)
+
+    def move(self, arm, T, linear=False, speed=0.1):
+        self.moves.append((arm, np.asarray(T)))
+        return True
+
+    def home_pose(self, arm):
+        T = np.eye(4)
+        T[:3, 3] = [0.3, -0.3, 0.4]
+        return T
+
+    def home(self, arm):
+        self.moves.append((arm, "home"))
+        return True
+
+
+def test_the_executor_refines_with_the_hand_eye_look_and_says_when_it_cannot():
+    """A part that needs an azimuth: the locator's hand_eye look is asked (the camera arm moved by the executor,
+    then home), its pose taken (azimuth 'hand_eye') and scored modulo the part's symmetry; a part symmetric about
+    the vertical is not looked at ('irrelevant'); while the camera arm holds the assembly nothing is looked at
+    and the record says why."""
+    from arcell.cell.executor import Executor
+    from arcell.cell.report import StepRecord
+    from arcell.products.registry import builtin_product
+
+    product = builtin_product("belt_drive")
+    T_true = np.eye(4)
+    T_true[:3, 3] = [0.4, 0.4, 0.04]
+    T_bel = T_true.copy()
+    T_bel[:3, :3] = _turn(math.radians(5.0))
+
+    class Locator:
+        def __init__(self):
+            self.asked = []
+
+        def __call__(self, part_id, slot, T_tray, look=0):
+            return None, {}
+
+        def hand_eye(self, part_id, T_believed, fold, move_camera, toward_xy):
+            self.asked.append((part_id, fold))
+            assert move_camera(np.eye(4), np.eye(4))
+            T = T_believed.copy()
+            T[:3, :3] = _turn(math.radians(180.5))  # motor_plate has no symmetry: 180.5 degrees off is wrong
+            return T, {"iou": 0.9}
+
+    port, loc = _Port(), Locator()
+    ex = Executor(port, product, {p.id: "" for p in product.parts}, locate=loc)
+    rec = StepRecord(0, "motor_plate", "-z", "left")
+    T = ex._hand_eye_look("motor_plate", T_bel, rec)
+    ex._score_azimuth("motor_plate", T, T_true, rec)
+    assert loc.asked == [("motor_plate", 1)] and rec.azimuth == "hand_eye" and rec.azimuth_fold == 1
+    assert rec.azimuth_error_deg == pytest.approx(-179.5) and port.moves[-1] == ("right", "home")
+    rec = StepRecord(0, "shaft_nut", "-z", "left")  # a hex nut: 180.5 degrees off is 0.5 modulo 60
+    ex._score_azimuth("shaft_nut", ex._hand_eye_look("shaft_nut", T_bel, rec), T_true, rec)
+    assert rec.azimuth_fold == 6 and rec.azimuth_error_deg == pytest.approx(0.5)
+    rec = StepRecord(0, "bearing_plate_washer_1", "-z", "left")  # flat washer: symmetric about the vertical
+    T = ex._hand_eye_look("bearing_plate_washer_1", T_bel, rec)
+    ex._score_azimuth("bearing_plate_washer_1", T, T_true, rec)
+    assert rec.azimuth == "irrelevant" and rec.azimuth_error_deg is None and len(loc.asked) == 2
+    ex.state.arm_hold = True
+    rec = StepRecord(0, "motor_plate", "-z", "left")
+    rec.azimuth = "nominal"
+    T = ex._hand_eye_look("motor_plate", T_bel, rec)
+    ex._score_azimuth("motor_plate", T, T_true, rec)
+    assert len(loc.asked) == 2 and rec.azimuth == "nominal" and "holds the assembly" in rec.hand_eye["why"]
+    assert rec.azimuth_error_deg == pytest.approx(5.0)
