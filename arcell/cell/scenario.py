@@ -592,6 +592,7 @@ class _NodeLocator:
         self.cam = None
         self.looks: list[dict] = []  # per look: part, look, found, wait_s, detections
         self.hand_eye_looks: list[dict] = []  # per hand-eye look before a grasp: part, refined, why / iou, turn_deg
+        self.shaded = None  # arcell.perception.hand_eye.ShadedTemplates, made at the first hand-eye look
         self.held_s = 0.0  # the longest a look waited for the node's detections
         self.nominal: dict[str, np.ndarray] = {}  # part -> the orientation the holder presents it in (no jitter)
         self.slot_xy: dict[str, np.ndarray] = {}  # part -> the centre of the slot it was presented in
@@ -635,7 +636,10 @@ class _NodeLocator:
         if not self.ex:
             return None, {"why": "no executor"}
         mesh = self.ex[0].product.part(part_id).mesh
-        T, info = he.look(mesh.vertices, mesh.faces, T_believed, fold, camera, image, move_camera, toward_xy)
+        if self.shaded is None:
+            self.shaded = he.ShadedTemplates()
+        T, info = he.look(mesh.vertices, mesh.faces, T_believed, fold, camera, image, move_camera, toward_xy,
+                          shaded=self.shaded)
         self.hand_eye_looks.append({"part": part_id, "refined": T is not None,
                                     **{k: info[k] for k in ("why", "iou", "turn_deg", "view") if k in info}})
         return T, info

@@ -120,23 +120,55 @@ def part_centre(verts: np.ndarray, T: np.ndarray) -> np.ndarray:
 
 
 def view_poses(centre: np.ndarray, size: float, toward_xy, f_px: float, image_px: int,
-               elevations=(70.0, 55.0, 40.0), fill: float = 0.55, near: float = 0.16, far: float = 0.36
-               ) -> list[np.ndarray]:
+               elevations=(70.0, 55.0, 40.0), fill: float = 0.55, near: float = 0.16, far: float = 0.36,
+               sides=(0.0,)) -> list[np.ndarray]:
     """Candidate hand-eye camera poses (4, 4 world_T_optical) looking at ``centre`` (3,), from the side of
     ``toward_xy`` (2,) (the camera arm's base: what it can reach), steepest first. The distance makes the
     part's ``size`` (m) fill ``fill`` of the image's ``image_px`` (its smaller side) at focal ``f_px``,
-    within [near, far] m; each elevation at that distance and at ``far``."""
+    within [near, far] m; each elevation at that distance and at ``far``; ``sides``: the directions, degrees
+    about the vertical from the one towards ``toward_xy``, each in turn."""
     c = np.asarray(centre, float)
-    hor = np.array([toward_xy[0] - c[0], toward_xy[1] - c[1], 0.0])
-    hor = hor / max(np.linalg.norm(hor), 1e-9)
+    hor0 = np.array([toward_xy[0] - c[0], toward_xy[1] - c[1], 0.0])
+    hor0 = hor0 / max(np.linalg.norm(hor0), 1e-9)
     d = float(np.clip(size * f_px / (fill * image_px), near, far))
     out = []
-    for dist in dict.fromkeys((d, far)):
-        for e in elevations:
-            e = math.radians(e)
-            eye = c + dist * (math.cos(e) * hor + np.array([0.0, 0.0, math.sin(e)]))
-            out.append(look_at(eye, c, up=(-hor[0], -hor[1], 0.0)))
+    for side in sides:
+        hor = _rot_about(np.array([0.0, 0.0, 1.0]), math.radians(side)) @ hor0
+        for dist in dict.fromkeys((d, far)):
+            for e in elevations:
+                e = math.radians(e)
+                eye = c + dist * (math.cos(e) * hor + np.array([0.0, 0.0, math.sin(e)]))
+                out.append(look_at(eye, c, up=(-hor[0], -hor[1], 0.0)))
     return out
+
+
+def _roi(K: np.ndarray, T_cam: np.ndarray, verts: np.ndarray, T: np.ndarray, image_wh) -> tuple | None:
+    """The window (u0, v0, u1, v1) around the part at T in the image, with room for the search; None when the
+    part is not wholly in the image."""
+    uv = _project(K, T_cam, np.asarray(verts, float) @ T[:3, :3].T + T[:3, 3])
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    w_img, h_img = image_wh
+    if lo[0] < 0 or lo[1] < 0 or hi[0] > w_img or hi[1] > h_img:
+        return None
+    pad = int(math.ceil(0.35 * float(np.max(hi - lo)) + 16))
+    return (int(max(lo[0] - pad, 0)), int(max(lo[1] - pad, 0)), int(min(hi[0] + pad, w_img)),
+            int(min(hi[1] + pad, h_img)))
+
+
+def distinguishability(shaded: ShadedTemplates, K, T_cam, verts, faces, T: np.ndarray, turn_deg: float = 2.0
+                       ) -> float:
+    """How much a turn of ±turn_deg changes the part's shaded render from this camera: 1 - the gradient
+    correlation of the two renders over both masks (0: the view cannot tell them apart)."""
+    import cv2
+
+    roi = _roi(K, T_cam, verts, T, (int(round(2 * K[0, 2])), int(round(2 * K[1, 2]))))
+    if roi is None:
+        return 0.0
+    c = part_centre(verts, T)
+    ga, ma = shaded.render(verts, faces, turned(T, c, math.radians(turn_deg)), K, T_cam, roi)
+    gb, mb = shaded.render(verts, faces, turned(T, c, -math.radians(turn_deg)), K, T_cam, roi)
+    m = cv2.erode((ma & mb).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    return 1.0 - _gradient_ncc(_grad(ga), _grad(gb), m)
 
 
 def _project(K: np.ndarray, T_cam: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -208,14 +240,16 @@ def _edge(ax: int, sh: int) -> np.ndarray:
 
 
 def refine(rgb: np.ndarray, K: np.ndarray, T_cam: np.ndarray, verts: np.ndarray, faces: np.ndarray,
-           T_believed: np.ndarray, fold: int = 1, search_deg: float = 20.0, search_mm: float = 6.0
-           ) -> tuple[np.ndarray | None, dict]:
+           T_believed: np.ndarray, fold: int = 1, search_deg: float = 20.0, search_mm: float = 6.0,
+           shaded: ShadedTemplates | None = None) -> tuple[np.ndarray | None, dict]:
     """The part's pose from one hand-eye image: (T (4, 4) | None, info). T is ``T_believed`` turned about the
     vertical through its centre and shifted on the table so that the mesh's silhouette best overlaps the part
     cut out of ``rgb`` (h, w, 3) (K (3, 3), T_cam (4, 4) world_T_optical of the image). ``fold``: the part's
     symmetry about the vertical (:func:`vertical_symmetry`): turns are searched within ±min(search_deg,
     180/fold). None (with info['why']) when the part is not in view, too small, or the match is not clear:
-    overlap (soft IoU) under 0.6, or no turn better than another (a silhouette that does not show it)."""
+    overlap (soft IoU) under 0.6, or no turn better than another (a silhouette that does not show it). With
+    ``shaded`` (:class:`ShadedTemplates`) a round outline's turn is taken from the shading inside it instead:
+    the mesh rendered shaded at each turn, its inner gradients correlated with the image's."""
     if fold == 0:
         return None, {"why": "symmetric about the vertical: no azimuth to see"}
     h_img, w_img = rgb.shape[:2]
@@ -300,37 +334,164 @@ def refine(rgb: np.ndarray, K: np.ndarray, T_cam: np.ndarray, verts: np.ndarray,
     # a clear turn: the sweep's best beats turns a few degrees away (a near-round silhouette does not)
     far = np.abs(angles - angles[best]) >= math.radians(4.0)
     if far.any() and scores.max() - scores[far].max() < 0.01:
-        return None, {**info, "why": "the silhouette does not show the turn (as good 4 degrees away)"}
+        if shaded is None:
+            return None, {**info, "why": "the silhouette does not show the turn (as good 4 degrees away)"}
+        # the outline is round: the turn from the part's shading inside it (holes, faces) against the mesh
+        # rendered shaded, at the silhouette's position
+        a, match = _shaded_turn(shaded, crop, obs > 0.5, K, T_cam, verts, faces, T_believed, c, s, span, roi)
+        info.update(shaded=match)
+        if a is None:
+            return None, {**info, "why": "neither the silhouette nor the shading shows the turn"}
+        info["turn_deg"] = round(math.degrees(a), 2)
     return turned(T_believed, c, a, s), info
 
 
+def _grad(g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    import cv2
+
+    return cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+
+
+def _gradient_ncc(a: tuple, b: tuple, m: np.ndarray) -> float:
+    """Normalised correlation of two images' gradient fields (gx, gy) over the pixels ``m``: 1 alike, 0 unrelated
+    (the same shapes in a different shading model or light still correlate)."""
+    if m.sum() < 10:
+        return 0.0
+    ax, ay, bx, by = a[0][m], a[1][m], b[0][m], b[1][m]
+    den = math.sqrt(float((ax * ax + ay * ay).sum()) * float((bx * bx + by * by).sum()))
+    return float((ax * bx + ay * by).sum()) / den if den > 1e-9 else 0.0
+
+
+def _shaded_turn(shaded, crop, cut, K, T_cam, verts, faces, T_believed, c, shift, span, roi):
+    """The turn whose shaded render's inner gradients best match the image's inside the part, and the match
+    figures; (None, figures) when no turn stands out (best within 0.02 of one 4 degrees or more away)."""
+    import cv2
+
+    obs = _grad(cv2.cvtColor(np.ascontiguousarray(crop), cv2.COLOR_RGB2GRAY).astype(np.float32))
+    inner = cv2.erode(cut.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+
+    def score(a: float) -> float:
+        g, m = shaded.render(verts, faces, turned(T_believed, c, a, shift), K, T_cam, roi)
+        return _gradient_ncc(_grad(g), obs, inner & (cv2.erode(m.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0))
+
+    angles = np.arange(-span, span + 1e-9, math.radians(1.0))
+    sc = np.array([score(a) for a in angles])
+    best = int(np.argmax(sc))
+    fine = np.arange(angles[best] - math.radians(1.0), angles[best] + math.radians(1.01), math.radians(0.2))
+    fs = np.array([score(a) for a in fine])
+    far = np.abs(angles - angles[best]) >= math.radians(4.0)
+    margin = float(sc[best] - sc[far].max()) if far.any() else 0.0
+    figures = {"ncc": round(float(fs.max()), 3), "margin": round(margin, 3)}
+    if margin < 0.02:
+        return None, figures
+    k = int(np.argmax(fs))
+    a = float(fine[k])
+    if 0 < k < len(fs) - 1:  # the peak of the parabola through the best fine score and its neighbours
+        den = fs[k - 1] - 2 * fs[k] + fs[k + 1]
+        if den < 0:
+            a += float(np.clip(0.5 * (fs[k - 1] - fs[k + 1]) / den, -0.5, 0.5)) * math.radians(0.2)
+    return a, figures
+
+
+class ShadedTemplates:
+    """The part's mesh rendered shaded from a camera (a private PyBullet client, TinyRenderer, nothing else in
+    the scene): the templates of the intensity match. ``rgba``: the part's paint (the cell's default)."""
+
+    def __init__(self, rgba=(0.8, 0.5, 0.2, 1.0)):
+        self.rgba = [float(v) for v in rgba]
+        self._client = None
+        self._body, self._key = None, None
+
+    def render(self, verts, faces, T_part, K, T_cam, roi) -> tuple[np.ndarray, np.ndarray]:
+        """(gray (h, w) float32, mask (h, w) bool) of the part at T_part (4, 4) seen by the camera (K, T_cam
+        world_T_optical) in the window ``roi`` (u0, v0, u1, v1) of its image."""
+        import pybullet as p
+        from pybullet_utils import bullet_client
+
+        from sim.cameras import CameraModel, view_matrix
+
+        if self._client is None:
+            self._client = bullet_client.BulletClient(p.DIRECT)
+        c = self._client
+        key = _key(verts, faces, np.zeros(3))
+        if key != self._key:
+            if self._body is not None:
+                c.removeBody(self._body)
+            import os
+            import tempfile
+
+            import trimesh
+
+            # from an OBJ file, with its vertex normals (a mesh given by vertices and indices renders unlit)
+            fd, path = tempfile.mkstemp(suffix=".obj")
+            os.close(fd)
+            try:
+                trimesh.Trimesh(np.asarray(verts, float), np.asarray(faces, int), process=False).export(path)
+                vis = c.createVisualShape(p.GEOM_MESH, fileName=path, rgbaColor=self.rgba)
+            finally:
+                os.unlink(path)
+            self._body, self._key = c.createMultiBody(0, -1, vis, [0, 0, 0]), key
+        from scipy.spatial.transform import Rotation
+
+        c.resetBasePositionAndOrientation(self._body, np.asarray(T_part)[:3, 3].tolist(),
+                                          Rotation.from_matrix(np.asarray(T_part)[:3, :3]).as_quat().tolist())
+        u0, v0, u1, v1 = roi
+        cam = CameraModel(u1 - u0, v1 - v0, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]) - u0,
+                          float(K[1, 2]) - v0)
+        w, h, rgba, _, seg = c.getCameraImage(cam.width, cam.height, view_matrix(T_cam), cam.projection_matrix(),
+                                              renderer=p.ER_TINY_RENDERER)
+        rgb = np.asarray(rgba, np.uint8).reshape(h, w, 4)[:, :, :3]
+        gray = rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+        return gray, np.asarray(seg).reshape(h, w) == self._body
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.disconnect()
+            self._client = None
+
+
 def look(verts: np.ndarray, faces: np.ndarray, T_believed: np.ndarray, fold: int, camera, image, move_camera,
-         toward_xy) -> tuple[np.ndarray | None, dict]:
+         toward_xy, shaded: ShadedTemplates | None = None, max_views: int = 3) -> tuple[np.ndarray | None, dict]:
     """One hand-eye look at a presented part: the camera arm hovers over the believed pose and looks down
     at it, and :func:`refine` matches the part's mesh to the image. Returns (T (4, 4) | None, info).
 
     camera() -> (K (3, 3), T_cam (4, 4) world_T_optical now); image() -> (h, w, 3) uint8 RGB taken after
     the arm came to rest (None: no frame); move_camera(T_cam_wanted, T_cam_now) -> bool, the camera arm
     moved so its camera is at T_cam_wanted (reached); ``toward_xy`` (2,): the camera arm's base, the side
-    it looks from (:func:`view_poses`). None with info['why'] when no view is reachable, no frame came or
-    the image does not settle the azimuth."""
+    it looks from first (:func:`view_poses`). With ``shaded``, a part whose turn neither its silhouette nor its
+    shading shows from there is looked at from the sides around it where a turn changes its shaded render
+    most (:func:`distinguishability`), up to ``max_views`` views in all. None with info['why'] when no view is
+    reachable, no frame came or no view settles the azimuth."""
     K, T_now = camera()
     c = part_centre(verts, T_believed)
     size = float(np.linalg.norm(np.ptp(np.asarray(verts, float), axis=0)))
     h_img = int(round(2 * K[1, 2]))
-    view, T_cam = None, None
-    for i, T_view in enumerate(view_poses(c, size, toward_xy, float(K[0, 0]), h_img)):
-        reached = move_camera(T_view, T_now)
-        K, T_now = camera()
-        if reached and np.linalg.norm(T_now[:3, 3] - T_view[:3, 3]) < 0.01:
-            view, T_cam = i, T_now
+    views = iter(view_poses(c, size, toward_xy, float(K[0, 0]), h_img))
+    tried: list[dict] = []
+    T, info = None, {"why": "the camera arm reaches no view of the part"}
+    while len(tried) < max_views:
+        T_cam = None
+        for T_view in views:  # the next one the arm reaches
+            reached = move_camera(T_view, T_now)
+            K, T_now = camera()
+            if reached and np.linalg.norm(T_now[:3, 3] - T_view[:3, 3]) < 0.01:
+                T_cam = T_now
+                break
+        if T_cam is None:
             break
-    if view is None:
-        return None, {"why": "the camera arm reaches no view of the part"}
-    rgb = image()
-    if rgb is None:
-        return None, {"why": "no hand-eye frame came", "view": view}
-    T, info = refine(rgb, K, T_cam, verts, faces, T_believed, fold=fold)
-    info["view"] = view
-    info["distance_m"] = round(float(np.linalg.norm(T_cam[:3, 3] - c)), 3)
+        rgb = image()
+        if rgb is None:
+            info = {"why": "no hand-eye frame came"}
+            break
+        T, info = refine(rgb, K, T_cam, verts, faces, T_believed, fold=fold, shaded=shaded)
+        info["distance_m"] = round(float(np.linalg.norm(T_cam[:3, 3] - c)), 3)
+        tried.append({"eye": [round(float(v), 3) for v in T_cam[:3, 3]], **{k: info[k] for k in ("why",)
+                                                                             if k in info}})
+        if T is not None or shaded is None or "shows the turn" not in info.get("why", ""):
+            break
+        if len(tried) == 1:  # other sides, ranked by how much a turn would show there (renders only)
+            others = view_poses(c, size, toward_xy, float(K[0, 0]), h_img, elevations=(55.0, 35.0, 20.0, 12.0),
+                                sides=(45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0))
+            views = iter(sorted(others, key=lambda V: -distinguishability(shaded, K, V, verts, faces, T_believed)))
+    info["views"] = tried
     return T, info

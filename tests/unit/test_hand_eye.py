@@ -63,7 +63,7 @@ def cell():
     c.close()
 
 
-def _cell_look(cell, mesh, T_believed, fold):
+def _cell_look(cell, mesh, T_believed, fold, shaded=None):
     def camera():
         return cell.camera_model("hand_eye").K, cell.camera_pose("hand_eye")
 
@@ -75,7 +75,7 @@ def _cell_look(cell, mesh, T_believed, fold):
         return cell.move_arm_to("right", T_cam_wanted @ np.linalg.inv(T_ee_cam))
 
     base = cell.fk("right", cell.params.arm_home)[:2, 3]
-    return he.look(mesh.vertices, mesh.faces, T_believed, fold, camera, image, move_camera, base)
+    return he.look(mesh.vertices, mesh.faces, T_believed, fold, camera, image, move_camera, base, shaded=shaded)
 
 
 @pytest.mark.parametrize("part_id, slot, turn_deg", [("motor_plate", 2, 7.0), ("shaft_nut", 3, -6.0),
@@ -109,25 +109,53 @@ def test_the_hand_eye_look_finds_the_turn_the_holder_gave(cell, tmp_path, part_i
     assert np.linalg.norm(c[:2]) < 5e-4, info
 
 
-def test_a_silhouette_that_cannot_show_the_turn_is_said_so(cell, tmp_path):
-    """motor_pulley lying flat: round from above but for a set-screw hole in its side (1-fold). Its silhouette
-    is as good at every turn, so the look gives no pose (the pick keeps the overhead one) and says why."""
+def _present_and_look(cell, tmp_path, part_id, slot, yaw, shaded):
     from arcell.cell import assembly as asm
     from arcell.products.registry import builtin_product
 
     product = builtin_product("belt_drive")
-    mesh = product.part("motor_pulley").mesh
+    mesh = product.part(part_id).mesh
     fold = he.vertical_symmetry(mesh.vertices, mesh.faces, np.eye(3))
-    T_true = asm.tray_presentation(product, "motor_pulley", np.eye(3), cell.tray_slot_pose(0), yaw=0.1)
-    path = tmp_path / "mp.obj"
+    T_true = asm.tray_presentation(product, part_id, np.eye(3), cell.tray_slot_pose(slot), yaw=yaw)
+    path = tmp_path / f"{part_id}.obj"
     mesh.export(path)
-    cell.spawn_part("motor_pulley", str(path), T_true, fixed=True)
+    cell.spawn_part(part_id, str(path), T_true, fixed=True)
     try:
-        T, info = _cell_look(cell, mesh, asm.tray_presentation(product, "motor_pulley", np.eye(3),
-                                                               cell.tray_slot_pose(0)), fold)
+        T_believed = asm.tray_presentation(product, part_id, np.eye(3), cell.tray_slot_pose(slot))
+        T, info = _cell_look(cell, mesh, T_believed, fold, shaded)
     finally:
-        cell.remove_part("motor_pulley")
-    assert fold == 1 and T is None and "does not show the turn" in info["why"], info
+        cell.remove_part(part_id)
+        cell.move_arm_to("right", cell.fk("right", cell.params.arm_home))
+    return fold, T_true, T, info
+
+
+def test_a_round_outline_is_turned_by_its_shading(cell, tmp_path):
+    """The motor standing up: its outline is round from every view, so the silhouette says nothing (and the look
+    says so); with the mesh rendered shaded (the two screw holes in its face), the turn is found within 1
+    degree, half the cell's tolerance: the holes, 12 mm out, move 0.2 mm (0.6 px at 0.22 m) per degree, and the
+    gradient match resolves about half a pixel between the templates' TinyRenderer and the cell's renderer."""
+    fold, T_true, T, info = _present_and_look(cell, tmp_path, "motor", 2, -0.12, None)
+    assert fold == 2 and T is None and "silhouette does not show the turn" in info["why"], info
+    shaded = he.ShadedTemplates()
+    try:
+        fold, T_true, T, info = _present_and_look(cell, tmp_path, "motor", 2, -0.12, shaded)
+    finally:
+        shaded.close()
+    assert T is not None, info
+    assert abs(he.azimuth_error(T[:3, :3] @ T_true[:3, :3].T, fold)) < 1.0, info
+
+
+def test_a_part_whose_turn_no_view_shows_is_said_so(cell, tmp_path):
+    """motor_pulley lying flat: round but for a set-screw hole in its hub, under the flange (1-fold). Neither
+    its outline nor its shading changes with a turn from any view the camera arm reaches (three tried), so the
+    look gives no pose (the pick keeps the overhead one) and says why."""
+    shaded = he.ShadedTemplates()
+    try:
+        fold, _, T, info = _present_and_look(cell, tmp_path, "motor_pulley", 0, 0.1, shaded)
+    finally:
+        shaded.close()
+    assert fold == 1 and T is None and "neither the silhouette nor the shading" in info["why"], info
+    assert len(info["views"]) == 3
 
 
 class _Port:
