@@ -112,6 +112,9 @@ class ExecParams:
     look_aside: float = 0.2  # m: before a look the assembly arm's hand moves this far outward (at home it is on
     # the overhead camera's line of sight to two tray slots)
     hand_eye_look: bool = True  # refine the azimuth (and position) with the hand-eye camera before the grasp
+    # 'pockets': each part in the next tray slot's holder, turned by the jitter; 'random': anywhere in the tray
+    # area (seeded), at any azimuth about the vertical (one part on the tray at a time: none overlap)
+    tray_layout: str = "pockets"
     second_look_turn: float = 1.5707963267948966  # rad: before the second look the holder turns the part this
     # much about the vertical (another side of it to the camera), when the locator can follow (``turned``)
     seed: int = 0
@@ -128,6 +131,8 @@ class ExecParams:
     def __post_init__(self):
         if self.insertion not in ("join", "skill"):
             raise ValueError(f"insertion must be 'join' or 'skill', got {self.insertion!r}")
+        if self.tray_layout not in ("pockets", "random"):
+            raise ValueError(f"tray_layout must be 'pockets' or 'random', got {self.tray_layout!r}")
         for name in ("seat_tol_mm", "finger_clearance", "min_entry_depth", "insert_timeout_s"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
@@ -168,6 +173,9 @@ class Locate(Protocol):
     A locator may also have ``presentation_yaw(part_id, R_world (3, 3), slot_pose (4, 4)) -> rad``: the turn
     about the vertical the tray holder gives the part so its camera sees it (arcell.learning.tray.facing_yaw);
     the executor adds it to the presentation's jitter.
+
+    With ``tray_layout: random`` the executor tells it ``presented_in_area(part_id, R_world, lo (2,), hi (2,))``
+    instead: the part's footprint centre is somewhere in that box, turned by an unknown azimuth.
 
     And ``hand_eye(part_id, T_believed (4, 4), fold, move_camera, toward_xy) -> (T (4, 4) | None, info)``: the
     look before the grasp (arcell.perception.hand_eye.look), the camera arm moved by the executor's
@@ -269,10 +277,34 @@ class Executor:
         return rec
 
     # ------------------------------------------------------------------ one part
+    def _tray_area(self, part_id: str, R_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where a part at any azimuth fits wholly in the tray: (lo (2,), hi (2,)) of its footprint centre, the
+        slots' span widened by half a pitch, less the part's largest radius about the vertical (5 mm kept)."""
+        n = self.port.tray_slots()
+        xy = np.array([np.asarray(self.port.tray_slot(i))[:2, 3] for i in range(n)])
+        pitch = float(np.min([np.linalg.norm(a - b) for i, a in enumerate(xy) for b in xy[i + 1:]])) if n > 1 else 0.09
+        v = self.product.part(part_id).mesh.vertices @ np.asarray(R_world, float).T
+        r = float(np.max(np.linalg.norm(v[:, :2] - (v.min(axis=0) + v.max(axis=0))[:2] / 2, axis=1))) + 0.005
+        lo, hi = xy.min(axis=0) - pitch / 2 + r, xy.max(axis=0) + pitch / 2 - r
+        mid = (xy.min(axis=0) + xy.max(axis=0)) / 2
+        return np.minimum(lo, mid), np.maximum(hi, mid)
+
     def _present(self, part_id: str, R_world: np.ndarray) -> tuple[int, np.ndarray]:
         slot = self.state.slot % self.port.tray_slots()
         self.state.slot += 1
         slot_pose = self.port.tray_slot(slot)
+        if self.p.tray_layout == "random":  # anywhere in the tray, any azimuth: the locator is told only the area
+            lo, hi = self._tray_area(part_id, R_world)
+            S = np.array(slot_pose, dtype=float, copy=True)
+            S[:2, 3] = self.rng.uniform(lo, hi)
+            yaw = float(self.rng.uniform(-np.pi, np.pi))
+            told = getattr(self.locate, "presented_in_area", None)
+            if told is not None:
+                told(part_id, R_world, lo, hi)
+            T = asm.tray_presentation(self.product, part_id, R_world, S, lift=self.p.lift, yaw=yaw)
+            self.port.spawn(part_id, self.mesh_files[part_id], T, hold=True)
+            self.port.watch_contacts(part_id)
+            return slot, T
         yaw = float(self.rng.uniform(-self.p.tray_yaw_jitter, self.p.tray_yaw_jitter))
         off = self.rng.uniform(-self.p.tray_xy_jitter, self.p.tray_xy_jitter, 2)
         # the holder turns a part the camera would see edge-on (a washer stood on edge) to face it (the locator

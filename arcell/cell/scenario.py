@@ -593,6 +593,8 @@ class _NodeLocator:
         self.looks: list[dict] = []  # per look: part, look, found, wait_s, detections
         self.hand_eye_looks: list[dict] = []  # per hand-eye look before a grasp: part, refined, why / iou, turn_deg
         self.shaded = None  # arcell.perception.hand_eye.ShadedTemplates, made at the first hand-eye look
+        self.search_r: dict[str, float] = {}  # part -> how far from slot_xy its detection may lie (random layout)
+        self.azimuth_unknown: set[str] = set()  # parts presented at any azimuth (random layout)
         self.held_s = 0.0  # the longest a look waited for the node's detections
         self.nominal: dict[str, np.ndarray] = {}  # part -> the orientation the holder presents it in (no jitter)
         self.slot_xy: dict[str, np.ndarray] = {}  # part -> the centre of the slot it was presented in
@@ -639,10 +641,19 @@ class _NodeLocator:
         if self.shaded is None:
             self.shaded = he.ShadedTemplates()
         T, info = he.look(mesh.vertices, mesh.faces, T_believed, fold, camera, image, move_camera, toward_xy,
-                          shaded=self.shaded)
+                          shaded=self.shaded, search_deg=180.0 if part_id in self.azimuth_unknown else 20.0)
         self.hand_eye_looks.append({"part": part_id, "refined": T is not None,
                                     **{k: info[k] for k in ("why", "iou", "turn_deg", "view") if k in info}})
         return T, info
+
+    def presented_in_area(self, part_id: str, R_world, lo, hi) -> None:
+        """``tray_layout: random``: the part lies somewhere in the box lo..hi (2,) of the tray, in its assembly
+        orientation R_world turned by an unknown azimuth (the hand-eye look searches every turn)."""
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        self.nominal[part_id] = np.asarray(R_world, float)
+        self.slot_xy[part_id] = (lo + hi) / 2
+        self.search_r[part_id] = float(np.linalg.norm(hi - lo)) / 2 + 0.01
+        self.azimuth_unknown.add(part_id)
 
     def turned(self, part_id: str, angle: float) -> None:
         """The holder turned the part by ``angle`` rad about the vertical (the executor's second look)."""
@@ -676,7 +687,9 @@ class _NodeLocator:
         score = self.P.detect_score if look == 0 else self.P.second_look_score
         xy, info = locate_with_azimuth(tray.keypoints_from_payload(data), K, T_cam,
                                        self.ex[0].product.part(part_id).mesh, T_tray, self.nominal.get(part_id),
-                                       score_threshold=score, search_xy=self.slot_xy.get(part_id))
+                                       score_threshold=score, search_xy=self.slot_xy.get(part_id),
+                                       max_dist=self.search_r.get(part_id, 0.045),
+                                       azimuth_known=part_id not in self.azimuth_unknown)
         rec.update(found=xy is not None, detections=info["candidates"], score=info.get("score"),
                    azimuth=info.get("azimuth"))
         if info.get("turn_deg") is not None:
@@ -685,7 +698,7 @@ class _NodeLocator:
 
 
 def locate_with_azimuth(dets: list[dict], K, T_cam, mesh, T_tray, R_nominal, score_threshold: float,
-                        search_xy=None):
+                        search_xy=None, max_dist: float = 0.045, azimuth_known: bool = True):
     """The presented part's position and azimuth from a frame's detections: (xy | None, info with ``R`` (3, 3),
     the believed orientation, and ``azimuth``). ``R_nominal`` is the orientation the holder was told to present
     the part in (None: unknown, then T_tray's is used and info has no ``R``: the tray_yaw_truth shortcut);
@@ -693,7 +706,9 @@ def locate_with_azimuth(dets: list[dict], K, T_cam, mesh, T_tray, R_nominal, sco
     T_tray's, the presented one). Only T_tray's height is used otherwise (the holder's post: known).
     The azimuth is 'irrelevant' for a part radially symmetric about the vertical (a turn does not change it:
     the holder's orientation is taken), 'vision' where the detection's silhouette axis gives the turn
-    (arcell.learning.tray.azimuth_from_axis), else 'nominal' (no clear axis: a hex nut, a tiny part)."""
+    (arcell.learning.tray.azimuth_from_axis), else 'nominal' (no clear axis: a hex nut, a tiny part).
+    ``max_dist``: how far from the search centre the detection may lie (m); ``azimuth_known`` False (a part
+    presented at any azimuth): R is R_nominal's, azimuth 'unknown' (the hand-eye look finds it)."""
     from arcell.cell.assembly import radial_symmetry
     from arcell.learning import tray
 
@@ -704,9 +719,11 @@ def locate_with_azimuth(dets: list[dict], K, T_cam, mesh, T_tray, R_nominal, sco
     T_nom[:3, :3] = R_nominal
     if search_xy is not None:
         T_nom = tray.pose_at_located(T_nom, verts, search_xy)
-    xy, info = tray.locate_presented(dets, K, T_cam, verts, T_nom, score_threshold=score_threshold)
+    xy, info = tray.locate_presented(dets, K, T_cam, verts, T_nom, score_threshold=score_threshold, max_dist=max_dist)
     if xy is None:
         return xy, info
+    if not azimuth_known:
+        return xy, {**info, "R": np.asarray(R_nominal, float), "azimuth": "unknown"}
     sym = radial_symmetry(mesh)
     if sym is not None and abs(float((np.asarray(R_nominal) @ sym[0])[2])) > 0.99:
         return xy, {**info, "R": np.asarray(R_nominal, float), "azimuth": "irrelevant"}
@@ -717,7 +734,8 @@ def locate_with_azimuth(dets: list[dict], K, T_cam, mesh, T_tray, R_nominal, sco
     if turn is None:
         return xy, {**info, "R": np.asarray(R_nominal, float), "azimuth": "nominal"}
     T_nom[:3, :3] = rot_z(turn)[:3, :3] @ R_nominal
-    xy2, info2 = tray.locate_presented(dets, K, T_cam, verts, T_nom, score_threshold=score_threshold)
+    xy2, info2 = tray.locate_presented(dets, K, T_cam, verts, T_nom, score_threshold=score_threshold,
+                                       max_dist=max_dist)
     if xy2 is None:  # cannot happen (the same detections, a turned part): keep the first answer
         return xy, {**info, "R": np.asarray(R_nominal, float), "azimuth": "nominal"}
     return xy2, {**info2, "R": T_nom[:3, :3].copy(), "azimuth": "vision", "turn_deg": float(np.degrees(turn))}

@@ -451,7 +451,8 @@ class ShadedTemplates:
 
 
 def look(verts: np.ndarray, faces: np.ndarray, T_believed: np.ndarray, fold: int, camera, image, move_camera,
-         toward_xy, shaded: ShadedTemplates | None = None, max_views: int = 3) -> tuple[np.ndarray | None, dict]:
+         toward_xy, shaded: ShadedTemplates | None = None, max_views: int = 3, search_deg: float = 20.0
+         ) -> tuple[np.ndarray | None, dict]:
     """One hand-eye look at a presented part: the camera arm hovers over the believed pose and looks down
     at it, and :func:`refine` matches the part's mesh to the image. Returns (T (4, 4) | None, info).
 
@@ -461,7 +462,8 @@ def look(verts: np.ndarray, faces: np.ndarray, T_believed: np.ndarray, fold: int
     it looks from first (:func:`view_poses`). With ``shaded``, a part whose turn neither its silhouette nor its
     shading shows from there is looked at from the sides around it where a turn changes its shaded render
     most (:func:`distinguishability`), up to ``max_views`` views in all. None with info['why'] when no view is
-    reachable, no frame came or no view settles the azimuth."""
+    reachable, no frame came or no view settles the azimuth. ``search_deg``: the turns searched either side of
+    the believed azimuth (180: a part presented at any azimuth)."""
     K, T_now = camera()
     c = part_centre(verts, T_believed)
     size = float(np.linalg.norm(np.ptp(np.asarray(verts, float), axis=0)))
@@ -483,7 +485,7 @@ def look(verts: np.ndarray, faces: np.ndarray, T_believed: np.ndarray, fold: int
         if rgb is None:
             info = {"why": "no hand-eye frame came"}
             break
-        T, info = refine(rgb, K, T_cam, verts, faces, T_believed, fold=fold, shaded=shaded)
+        T, info = refine(rgb, K, T_cam, verts, faces, T_believed, fold=fold, shaded=shaded, search_deg=search_deg)
         info["distance_m"] = round(float(np.linalg.norm(T_cam[:3, 3] - c)), 3)
         tried.append({"eye": [round(float(v), 3) for v in T_cam[:3, 3]], **{k: info[k] for k in ("why",)
                                                                              if k in info}})
