@@ -260,15 +260,17 @@ def refine(rgb: np.ndarray, K: np.ndarray, T_cam: np.ndarray, verts: np.ndarray,
     ext = float(np.max(hi - lo))
     if ext < 12:
         return None, {"why": f"the part spans {ext:.0f} px in the hand-eye image"}
-    pad = int(math.ceil(0.35 * ext + 16))
+    # margin: how far a turn of span (the chord of a point ext/2 out) and a shift of search_mm can move the outline;
+    # the window keeps a ring of background beyond it
+    r_px = ext * math.sin(min(span, math.pi) / 2) + search_mm * 1e-3 * K[0, 0] / max(
+        float(np.linalg.norm(T_cam[:3, 3] - c)), 1e-3)
+    pad = int(math.ceil(r_px + max(16.0, 0.25 * ext)))
     roi = (int(max(lo[0] - pad, 0)), int(max(lo[1] - pad, 0)), int(min(hi[0] + pad, w_img)),
            int(min(hi[1] + pad, h_img)))
     if roi[2] - roi[0] < 8 or roi[3] - roi[1] < 8 or lo[0] < 0 or lo[1] < 0 or hi[0] > w_img or hi[1] > h_img:
         return None, {"why": "the part is not wholly in the hand-eye image"}
     crop = rgb[roi[1]:roi[3], roi[0]:roi[2]]
     expect = silhouette(K, T_cam, verts, faces, T_believed, roi, ss=1) > 0.5
-    # margin: how far a turn of span and a shift of search_mm can move the silhouette's outline
-    r_px = ext / 2 * math.sin(span) + search_mm * 1e-3 * K[0, 0] / max(float(np.linalg.norm(T_cam[:3, 3] - c)), 1e-3)
     obs = segment(crop, expect, int(math.ceil(r_px + 3))).astype(np.float32)
     if obs.sum() < 20:
         return None, {"why": "no part pixels in the hand-eye image"}
@@ -463,7 +465,8 @@ def look(verts: np.ndarray, faces: np.ndarray, T_believed: np.ndarray, fold: int
     shading shows from there is looked at from the sides around it where a turn changes its shaded render
     most (:func:`distinguishability`), up to ``max_views`` views in all. None with info['why'] when no view is
     reachable, no frame came or no view settles the azimuth. ``search_deg``: the turns searched either side of
-    the believed azimuth (180: a part presented at any azimuth)."""
+    the believed azimuth (180: a part presented at any azimuth; then the shifts searched reach 35 % of the
+    part's size, the believed box centre being that of the wrong turn)."""
     K, T_now = camera()
     c = part_centre(verts, T_believed)
     size = float(np.linalg.norm(np.ptp(np.asarray(verts, float), axis=0)))
@@ -485,7 +488,8 @@ def look(verts: np.ndarray, faces: np.ndarray, T_believed: np.ndarray, fold: int
         if rgb is None:
             info = {"why": "no hand-eye frame came"}
             break
-        T, info = refine(rgb, K, T_cam, verts, faces, T_believed, fold=fold, shaded=shaded, search_deg=search_deg)
+        T, info = refine(rgb, K, T_cam, verts, faces, T_believed, fold=fold, shaded=shaded, search_deg=search_deg,
+                         search_mm=6.0 if search_deg <= 20.0 else max(6.0, 350.0 * size))
         info["distance_m"] = round(float(np.linalg.norm(T_cam[:3, 3] - c)), 3)
         tried.append({"eye": [round(float(v), 3) for v in T_cam[:3, 3]], **{k: info[k] for k in ("why",)
                                                                              if k in info}})

@@ -231,3 +231,47 @@ def test_the_executor_refines_with_the_hand_eye_look_and_says_when_it_cannot():
     ex._score_azimuth("motor_plate", T, T_true, rec)
     assert len(loc.asked) == 2 and rec.azimuth == "nominal" and "holds the assembly" in rec.hand_eye["why"]
     assert rec.azimuth_error_deg == pytest.approx(5.0)
+
+
+def test_random_layout_presents_anywhere_in_the_tray_at_any_azimuth():
+    """tray_layout 'random': each part's footprint lies wholly in the tray (the slots' span widened by half a
+    pitch) at a seeded position and azimuth; the locator is told only the area (presented_in_area), and the same
+    seed presents the same poses."""
+    from arcell.cell.executor import ExecParams, Executor
+    from arcell.products.registry import builtin_product
+    from tests.unit.test_cell_executor import _TrayPort
+
+    product = builtin_product("belt_drive")
+
+    class Locator:
+        def __init__(self):
+            self.areas = []
+
+        def __call__(self, part_id, slot, T_tray, look=0):
+            return None, {}
+
+        def presented_in_area(self, part_id, R_world, lo, hi):
+            self.areas.append((part_id, np.asarray(lo), np.asarray(hi)))
+
+    def present(seed):
+        port, loc = _TrayPort(), Locator()
+        ex = Executor(port, product, {p.id: "" for p in product.parts}, ExecParams(tray_layout="random", seed=seed),
+                      locate=loc)
+        slots = np.array([port.tray_slot(i)[:2, 3] for i in range(6)])
+        out = []
+        for pid in ("motor_plate", "idler_washer", "shaft_nut") * 4:
+            _, T = ex._present(pid, np.eye(3))
+            v = product.part(pid).mesh.vertices @ T[:3, :3].T + T[:3, 3]
+            assert np.all(v[:, :2].min(axis=0) >= slots.min(axis=0) - 0.045 - 1e-9)
+            assert np.all(v[:, :2].max(axis=0) <= slots.max(axis=0) + 0.045 + 1e-9)
+            c = (v.min(axis=0) + v.max(axis=0))[:2] / 2
+            _, lo, hi = loc.areas[-1]
+            assert np.all(c >= lo - 1e-9) and np.all(c <= hi + 1e-9)
+            out.append(T)
+        return out
+
+    a, b = present(3), present(3)
+    assert all(np.allclose(x, y) for x, y in zip(a, b))
+    yaws = np.degrees([math.atan2(T[1, 0], T[0, 0]) for T in a])
+    assert np.ptp(yaws) > 90.0  # any azimuth, not the pockets' few degrees of jitter
+    assert len({tuple(np.round(T[:2, 3], 3)) for T in a}) == len(a)
