@@ -35,6 +35,7 @@ from typing import Protocol
 import numpy as np
 
 from arcell.cell import assembly as asm
+from arcell.cell.graph import LinkError
 from arcell.cell.report import StepRecord
 from arcell.products.model import Product
 
@@ -472,8 +473,12 @@ class Executor:
 
         def move_camera(T_cam_wanted, T_cam_now) -> bool:  # the hand-eye camera to T_cam_wanted (4, 4)
             T_ee_cam = np.linalg.inv(self.port.ee_pose(arm)) @ np.asarray(T_cam_now, float)
-            return bool(self.port.move(arm, np.asarray(T_cam_wanted, float) @ np.linalg.inv(T_ee_cam),
-                                       linear=False, speed=self.p.free_speed))
+            try:
+                return bool(self.port.move(arm, np.asarray(T_cam_wanted, float) @ np.linalg.inv(T_ee_cam),
+                                           linear=False, speed=self.p.free_speed))
+            except LinkError as exc:  # the cell's planner: unreachable (RosPort; DirectPort says False)
+                log.info("hand-eye view of %s not reached: %s", part_id, exc)
+                return False
 
         home = np.asarray(self.port.home_pose(arm), float)
         try:

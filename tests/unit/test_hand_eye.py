@@ -168,7 +168,11 @@ class _Port:
         return np.eye(4)
 
     def move(self, arm, T, linear=False, speed=0.1):
+        from arcell.cell.graph import LinkError
+
         self.moves.append((arm, np.asarray(T)))
+        if np.asarray(T)[2, 3] > 1.0:  # as RosPort: the cell's planner refuses an unreachable target
+            raise LinkError("cell command failed: plan_move target is unreachable for the right arm")
         return True
 
     def home_pose(self, arm):
@@ -205,6 +209,9 @@ def test_the_executor_refines_with_the_hand_eye_look_and_says_when_it_cannot():
 
         def hand_eye(self, part_id, T_believed, fold, move_camera, toward_xy):
             self.asked.append((part_id, fold))
+            far = np.eye(4)
+            far[2, 3] = 2.0
+            assert not move_camera(far, np.eye(4))  # unreachable: a view not reached, not the end of the run
             assert move_camera(np.eye(4), np.eye(4))
             T = T_believed.copy()
             T[:3, :3] = _turn(math.radians(180.5))  # motor_plate has no symmetry: 180.5 degrees off is wrong
