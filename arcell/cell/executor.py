@@ -463,6 +463,8 @@ class Executor:
         if fold == 0:
             rec.azimuth = "irrelevant"
             return T
+        if rec.azimuth == "irrelevant":  # the locator took it for round (by its inertia): it is the holder's
+            rec.azimuth = "nominal"
         look = getattr(self.locate, "hand_eye", None)
         if look is None or not self.p.hand_eye_look:
             return T

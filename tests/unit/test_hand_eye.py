@@ -232,12 +232,13 @@ def test_the_executor_refines_with_the_hand_eye_look_and_says_when_it_cannot():
     ex._score_azimuth("bearing_plate_washer_1", T, T_true, rec)
     assert rec.azimuth == "irrelevant" and rec.azimuth_error_deg is None and len(loc.asked) == 2
     ex.state.arm_hold = True
-    rec = StepRecord(0, "motor_plate", "-z", "left")
-    rec.azimuth = "nominal"
-    T = ex._hand_eye_look("motor_plate", T_bel, rec)
-    ex._score_azimuth("motor_plate", T, T_true, rec)
-    assert len(loc.asked) == 2 and rec.azimuth == "nominal" and "holds the assembly" in rec.hand_eye["why"]
-    assert rec.azimuth_error_deg == pytest.approx(5.0)
+    for pid, said in (("motor_plate", "nominal"), ("shaft_nut", "irrelevant")):  # a hex nut is round by inertia
+        rec = StepRecord(0, pid, "-z", "left")
+        rec.azimuth = said
+        T = ex._hand_eye_look(pid, T_bel, rec)
+        ex._score_azimuth(pid, T, T_true, rec)
+        assert len(loc.asked) == 2 and rec.azimuth == "nominal" and "holds the assembly" in rec.hand_eye["why"]
+        assert rec.azimuth_error_deg == pytest.approx(5.0)
 
 
 def test_random_layout_presents_anywhere_in_the_tray_at_any_azimuth():
