@@ -776,12 +776,13 @@ AZIMUTH_TOLERANCE_DEG = 2.0  # the cell's angle tolerance (ExecParams.tolerance_
 def _azimuth_figures(looked) -> dict:
     """report.json's azimuth figures: how each detected presentation's azimuth was found (hand_eye: the hand-eye
     look before the grasp; vision: the overhead silhouette's axis; nominal: the holder's, nothing saw it;
-    irrelevant: symmetric about the vertical, needs none; truth: the tray_yaw_truth shortcut), its error against
+    irrelevant: symmetric about the vertical, needs none; unknown: presented at any azimuth (tray_layout random)
+    and not refined; truth: the tray_yaw_truth shortcut), its error against
     the presented pose modulo the part's symmetry about the vertical (``azimuth_fold``; scoring only), the share
     within the tolerance of those that need one, and every such presentation."""
     det = [s for s in looked if s.detected]
     by = {k: sum(1 for s in det if (s.azimuth or "truth") == k)
-          for k in ("hand_eye", "vision", "nominal", "irrelevant", "truth")}
+          for k in ("hand_eye", "vision", "nominal", "unknown", "irrelevant", "truth")}
     need = [s for s in det if s.azimuth_error_deg is not None]
     errs = np.abs([s.azimuth_error_deg for s in need])
     out = {"presentations": len(det), **by, "tolerance_deg": AZIMUTH_TOLERANCE_DEG,

@@ -195,18 +195,25 @@ def silhouette(K: np.ndarray, T_cam: np.ndarray, verts: np.ndarray, faces: np.nd
     return cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
 
 
-def segment(rgb: np.ndarray, expect: np.ndarray, margin_px: int) -> np.ndarray:
+def _codes(rgb: np.ndarray) -> np.ndarray:
+    q = (np.asarray(rgb, np.uint8) // 16).astype(np.int32)
+    return (q[..., 0] * 16 + q[..., 1]) * 16 + q[..., 2]
+
+
+def segment(rgb: np.ndarray, expect: np.ndarray, margin_px: int, ring: np.ndarray | None = None) -> np.ndarray:
     """(h, w) bool: the pixels of ``rgb`` (h, w, 3) uint8 whose colour is none of the background's, where the
-    background is what lies further than ``margin_px`` from ``expect`` (h, w) bool, the part as believed
+    background is what lies further than ``margin_px`` from ``expect`` (h, w) bool, the part as believed,
+    and ``ring`` ((n, 3) uint8 pixels from around the window, e.g. what a wide search leaves no room for in it)
     (colours quantised to 16 levels a channel, a level of slack each way), kept where connected to the
     neighbourhood of ``expect``."""
     import cv2
 
-    q = (np.asarray(rgb, np.uint8) // 16).astype(np.int32)
-    code = (q[..., 0] * 16 + q[..., 1]) * 16 + q[..., 2]
+    code = _codes(rgb)
     ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
     near = cv2.dilate(expect.astype(np.uint8), ker) > 0
     bg = code[~near]
+    if ring is not None and len(ring):
+        bg = np.concatenate([bg, _codes(np.asarray(ring, np.uint8).reshape(-1, 1, 3)).reshape(-1)])
     fg = np.zeros(code.shape, bool)
     if bg.size < 20:
         return fg
@@ -271,7 +278,13 @@ def refine(rgb: np.ndarray, K: np.ndarray, T_cam: np.ndarray, verts: np.ndarray,
         return None, {"why": "the part is not wholly in the hand-eye image"}
     crop = rgb[roi[1]:roi[3], roi[0]:roi[2]]
     expect = silhouette(K, T_cam, verts, faces, T_believed, roi, ss=1) > 0.5
-    obs = segment(crop, expect, int(math.ceil(r_px + 3))).astype(np.float32)
+    # the background's colours also from a band around the window (a wide search leaves little of it outside
+    # the margin); the part lies wholly inside the window
+    band = int(math.ceil(max(24.0, 0.25 * ext)))
+    outer = np.zeros(rgb.shape[:2], bool)
+    outer[max(roi[1] - band, 0):roi[3] + band, max(roi[0] - band, 0):roi[2] + band] = True
+    outer[roi[1]:roi[3], roi[0]:roi[2]] = False
+    obs = segment(crop, expect, int(math.ceil(r_px + 3)), ring=rgb[outer]).astype(np.float32)
     if obs.sum() < 20:
         return None, {"why": "no part pixels in the hand-eye image"}
     # px per metre of a shift on the table (the local Jacobian of the centre's image)
