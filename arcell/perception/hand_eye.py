@@ -263,23 +263,30 @@ def refine(rgb: np.ndarray, K: np.ndarray, T_cam: np.ndarray, verts: np.ndarray,
     c = part_centre(verts, T_believed)
     span = math.radians(min(search_deg, 180.0 / max(fold, 1)))
     uv = _project(K, T_cam, np.asarray(verts, float) @ T_believed[:3, :3].T + T_believed[:3, 3])
-    lo, hi = uv.min(axis=0), uv.max(axis=0)
-    ext = float(np.max(hi - lo))
+    ext = float(np.max(uv.max(axis=0) - uv.min(axis=0)))
     if ext < 12:
         return None, {"why": f"the part spans {ext:.0f} px in the hand-eye image"}
-    # margin: how far a turn of span (the chord of a point ext/2 out) and a shift of search_mm can move the outline;
-    # the window keeps a ring of background beyond it
-    r_px = ext * math.sin(min(span, math.pi) / 2) + search_mm * 1e-3 * K[0, 0] / max(
-        float(np.linalg.norm(T_cam[:3, 3] - c)), 1e-3)
+    if uv.min() < 0 or uv[:, 0].max() > w_img or uv[:, 1].max() > h_img:
+        return None, {"why": "the part is not wholly in the hand-eye image"}
+    # where the part may be: its silhouettes turned across the span (every 10 degrees at most), grown by what a
+    # shift of search_mm and the turn between two of them move the outline; the window keeps a ring of
+    # background beyond that
+    shift_px = search_mm * 1e-3 * K[0, 0] / max(float(np.linalg.norm(T_cam[:3, 3] - c)), 1e-3)
+    turns = np.linspace(-span, span, max(2, int(math.ceil(2 * span / math.radians(10.0)))) + 1)
+    swept = np.vstack([_project(K, T_cam, np.asarray(verts, float) @ T[:3, :3].T + T[:3, 3])
+                       for T in (turned(T_believed, c, a) for a in turns)])
+    lo, hi = swept.min(axis=0), swept.max(axis=0)
+    r_px = shift_px + ext * math.sin(float(turns[1] - turns[0]) / 4)
     pad = int(math.ceil(r_px + max(16.0, 0.25 * ext)))
     roi = (int(max(lo[0] - pad, 0)), int(max(lo[1] - pad, 0)), int(min(hi[0] + pad, w_img)),
            int(min(hi[1] + pad, h_img)))
-    if roi[2] - roi[0] < 8 or roi[3] - roi[1] < 8 or lo[0] < 0 or lo[1] < 0 or hi[0] > w_img or hi[1] > h_img:
+    if roi[2] - roi[0] < 8 or roi[3] - roi[1] < 8:
         return None, {"why": "the part is not wholly in the hand-eye image"}
     crop = rgb[roi[1]:roi[3], roi[0]:roi[2]]
-    expect = silhouette(K, T_cam, verts, faces, T_believed, roi, ss=1) > 0.5
-    # the background's colours also from a band around the window (a wide search leaves little of it outside
-    # the margin); the part lies wholly inside the window
+    expect = np.zeros(crop.shape[:2], bool)
+    for a in turns:
+        expect |= silhouette(K, T_cam, verts, faces, turned(T_believed, c, a), roi, ss=1) > 0.5
+    # the background's colours also from a band around the window; the part lies wholly inside the window
     band = int(math.ceil(max(24.0, 0.25 * ext)))
     outer = np.zeros(rgb.shape[:2], bool)
     outer[max(roi[1] - band, 0):roi[3] + band, max(roi[0] - band, 0):roi[2] + band] = True
