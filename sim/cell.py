@@ -32,7 +32,7 @@ from sim.robot import FINGER_OPEN, Arm, load_arm
 log = logging.getLogger(__name__)
 
 _GRASP_CHECK_EVERY = 4  # physics steps between finger-contact checks
-_MIN_GRASP_GAP = 0.003  # m between the fingers for a part to count as held between them
+_MIN_GRASP_GAP = 0.001  # m between the fingers for a part to count as held between them (a 4 mm pin reads 3.5)
 _BED_JAMMED_STIFFNESS = 2.0e5
 _BED_JAMMED_DAMPING = 2.0e3
 _JIG_BASE_THICKNESS = 0.015
@@ -197,7 +197,8 @@ class Cell:
         self.arms: dict[str, Arm] = {}
         for arm, sign in (("left", 1.0), ("right", -1.0)):
             self.arms[arm] = load_arm(c, arm, [0.0, sign * P.arm_spacing / 2, base_h], 0.0, P.robot_visual,
-                                      P.finger_friction, P.finger_spinning_friction)
+                                      P.finger_friction, P.finger_spinning_friction,
+                                      pads=P.grasp_model == "friction")
         # rotating stage: fixed pedestal + a turntable link on a revolute z joint
         r, h, disc = P.stage_radius, P.stage_height, 0.01
         ped_col = c.createCollisionShape(p.GEOM_CYLINDER, radius=r * 0.9, height=h - disc)
@@ -238,17 +239,23 @@ class Cell:
             self.set_arm_positions(arm, P.arm_home)
             self._finger_targets(arm, FINGER_OPEN)
             if P.grasp_model == "friction":
-                self._couple_fingers(arm)
+                self._friction_fingers(arm)
         c.setJointMotorControl2(self.stage, 0, p.POSITION_CONTROL, targetPosition=0.0,
                                 maxVelocity=P.stage_max_speed, force=20.0)
 
-    def _couple_fingers(self, arm: str) -> None:
-        """The Franka hand drives both fingers from one motor: they move together, so a squeezed part is
-        centred between them instead of pushed to the side of the weaker finger."""
-        a = self.arms[arm]
-        cid = self.client.createConstraint(a.body, a.fingers[0], a.body, a.fingers[1], p.JOINT_GEAR, [1, 0, 0],
-                                           [0, 0, 0], [0, 0, 0])
-        self.client.changeConstraint(cid, gearRatio=-1, erp=0.1, maxForce=2 * self.params.gripper_force)
+    def _friction_fingers(self, arm: str) -> None:
+        """Fingers fit to hold a part by friction (with the box pads of sim.robot.FINGER_BOXES and the speed-limited
+        closing of _motor): the Franka fingers' mass (15 g, not the URDF's 0.1 kg with 0.1 kg*m^2) and stiff pads
+        (the URDF's 3e4 N/m squashes 1.3 mm under 40 N). With the URDF's values, the fingers driven to 0 at full
+        force (they met a part at 0.5 m/s, 2 mm a physics step) and coupled by a gear constraint (solved with the
+        contacts, it let them drift 1 mm apart and pushed a held pin sideways), one finger stopped on a 4 mm pin
+        and the other sank through it (6 mm into it, the fingers closed to 0.1 mm). No gear now: both fingers
+        close at the same speed, each under its own force limit, so they meet a part centred between them."""
+        a, P = self.arms[arm], self.params
+        for f in a.fingers:
+            self.client.changeDynamics(a.body, f, mass=P.finger_mass, localInertiaDiagonal=[P.finger_mass * 1e-4] * 3,
+                                       contactStiffness=P.finger_contact_stiffness,
+                                       contactDamping=P.finger_contact_damping)
 
     def _set_bed(self, jammed: bool) -> None:
         P = self.params
@@ -355,9 +362,18 @@ class Cell:
         a = self.arms[arm]
         P = self.params
         self._targets[arm] = np.asarray(targets, dtype=np.float64).copy()
-        forces = [P.arm_max_force] * 7 + [P.gripper_force] * 2
-        self.client.setJointMotorControlArray(a.body, a.joints + a.fingers, p.POSITION_CONTROL,
-                                              targetPositions=self._targets[arm].tolist(), forces=forces)
+        if P.grasp_model != "friction":
+            forces = [P.arm_max_force] * 7 + [P.gripper_force] * 2
+            self.client.setJointMotorControlArray(a.body, a.joints + a.fingers, p.POSITION_CONTROL,
+                                                  targetPositions=self._targets[arm].tolist(), forces=forces)
+            return
+        self.client.setJointMotorControlArray(a.body, a.joints, p.POSITION_CONTROL,
+                                              targetPositions=self._targets[arm][:7].tolist(), forces=[P.arm_max_force] * 7)
+        # a friction grasp: the fingers go to their targets at gripper_speed at most, under gripper_force (closed on
+        # a part: they squeeze it with that force; the Franka hand's grasp(width, speed, force))
+        for j, q in zip(a.fingers, self._targets[arm][7:]):
+            self.client.setJointMotorControl2(a.body, j, p.POSITION_CONTROL, targetPosition=float(q),
+                                              maxVelocity=P.gripper_speed, force=P.gripper_force)
 
     def _finger_targets(self, arm: str, width_each: float) -> None:
         t = self._targets[arm].copy()

@@ -70,6 +70,15 @@ class CellParams:
                            "(a simulator shortcut, labelled grasp_constraint in the record); 'friction': the fingers "
                            "squeeze it under gripper_force and only contact friction holds it", default="constraint")
     finger_friction: float = doc("lateral friction of the finger pads (rubber-tipped Franka fingers)", default=1.2)
+    gripper_speed: float = doc("'friction': finger closing/opening speed m/s (libfranka's grasp speed; the URDF's limit "
+                               "is 0.2): closed under velocity control limited by gripper_force, so a finger cannot "
+                               "cross a thin part in one physics step", default=0.1)
+    finger_mass: float = doc("'friction': mass of each finger kg (franka_description: 15 g; pybullet_data's URDF says "
+                             "0.1 kg with 0.1 kg*m^2 of inertia, which starves the contact solver on a gram-light part)",
+                             default=0.015)
+    finger_contact_stiffness: float = doc("'friction': finger pad contact stiffness N/m (pybullet_data's URDF: 3e4, "
+                                          "a 1.3 mm squash under 40 N, half a 4 mm pin's radius)", default=1.0e6)
+    finger_contact_damping: float = doc("'friction': finger pad contact damping N*s/m", default=1.0e3)
     finger_spinning_friction: float = doc("spinning friction of the finger pads, m (resists a part turning "
                                           "about the squeeze axis)", default=0.01)
     stage_xy: list[float] = doc("rotating stage centre on the table (x, y)", default_factory=lambda: [0.55, -0.3])
@@ -153,6 +162,10 @@ class CellParams:
             raise ValueError("jig_mass must be > 0.5 kg (beads 0.45 kg) and jig_height > 25 mm")
         if self.grasp_model not in ("constraint", "friction"):
             raise ValueError(f"grasp_model must be 'constraint' or 'friction', got {self.grasp_model!r}")
+        for name in ("gripper_speed", "finger_mass", "finger_contact_stiffness", "finger_contact_damping"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v}")
         if not (math.isfinite(self.finger_friction) and self.finger_friction > 0 and self.finger_spinning_friction >= 0):
             raise ValueError("finger_friction must be > 0 and finger_spinning_friction >= 0")
         if self.part_collision not in ("hull", "pieces"):

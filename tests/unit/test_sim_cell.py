@@ -394,3 +394,42 @@ def test_reading_a_peak_with_stop_ends_the_watch_through_the_command_server(cell
     assert srv.handle({"op": "peak_contact", "part": "box", "stop": True})["force_n"] > 0
     with pytest.raises(ValueError, match="not watched"):
         srv.handle({"op": "peak_contact", "part": "box"})
+
+
+@pytest.mark.parametrize("diameter, length", [(0.004, 0.046), (0.008, 0.040)])
+def test_a_friction_grasp_lifts_a_thin_steel_pin_and_reads_its_diameter(diameter, length):
+    # case_study_1's 4 mm cross pin and the bolt's 8 mm shank, standing in a tray holder (a fixed constraint,
+    # as sim.assembly's), squeezed 12 mm below the top. Steel (7850 kg/m^3): 4.5 g and 15.8 g. The fingers'
+    # box pads have no collision margin, so the width reads the diameter less the contact's penetration
+    # (0.25 mm a side measured for the pin); within 1 mm. Before the fix one finger sank through the pin
+    # and the fingers closed to 0.1 mm.
+    import pybullet as p
+
+    c = Cell(CellParams(renderer="tiny", grasp_model="friction", part_collision="pieces"))
+    try:
+        pin = trimesh.creation.cylinder(radius=diameter / 2, height=length, sections=32)
+        mass = 7850.0 * np.pi * (diameter / 2) ** 2 * length
+        slot = c.tray_slot_pose(0)
+        T = _up(slot, 0.02 + length / 2)
+        c.spawn_part("pin", pin, T, mass=mass)
+        pos, quat = c.client.getBasePositionAndOrientation(c.body_id("pin"))
+        holder = c.client.createConstraint(c.body_id("pin"), -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos,
+                                           childFrameOrientation=quat)
+        constraints = c.client.getNumConstraints()
+        grasp = np.diag([1.0, -1.0, -1.0, 1.0])  # straight down, closing along world y
+        grasp[:3, 3] = T[:3, 3] + [0.0, 0.0, length / 2 - 0.012]
+        assert c.move_arm_to("right", _up(grasp, 0.06))
+        assert c.move_arm_linear("right", grasp, speed=0.05, tol=0.002)
+        c.set_gripper("right", True)
+        c.step(120)
+        c.client.removeConstraint(holder)
+        z0 = c.part_pose("pin")[2, 3]
+        c.move_arm_linear("right", _up(grasp, 0.06), speed=0.05)
+        c.step(120)
+        width = c.gripper_width("right")
+        assert c.client.getNumConstraints() == constraints - 1  # only the holder is gone: nothing joins hand and pin
+        assert c.grasped_part("right") == "pin"
+        assert c.part_pose("pin")[2, 3] - z0 == pytest.approx(0.06, abs=0.003)  # lifted with the hand
+        assert diameter - 0.001 < width < diameter + 0.001, width
+    finally:
+        c.close()
