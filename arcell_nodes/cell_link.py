@@ -241,13 +241,14 @@ class RosPort:
         self.hz = physics_hz
         self._n_slots = None
 
-    def spawn(self, part_id, mesh_file, pose, hold=False, join=False):
+    def spawn(self, part_id, mesh_file, pose, hold=False, join=False, mass=None):
+        extra = {} if mass is None else {"mass": float(mass)}
         if hold or join:
             self.link.cmd("spawn", part=part_id, mesh=str(mesh_file), pose=np.asarray(pose, dtype=float).tolist(),
-                          hold=bool(hold), join=bool(join))
+                          hold=bool(hold), join=bool(join), **extra)
             return
         text = schemas.dumps(schemas.SPAWN_PART, {"id": part_id, "mesh": str(mesh_file),
-                                                  "pose": np.asarray(pose, dtype=float).tolist()})
+                                                  "pose": np.asarray(pose, dtype=float).tolist(), **extra})
         res = self.link.call(self.link.spawn_client, AddDiagnostics.Request(load_namespace=text))
         if not res.success:
             raise LinkError(res.message)

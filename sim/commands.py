@@ -213,7 +213,10 @@ class CommandServer:
                 raise ValueError("spawn needs a part id")
             if not isinstance(req.get("mesh"), str):
                 raise ValueError("spawn needs a mesh file")
-            c.spawn_part(pid, req["mesh"], self._pose(req))
+            mass = req.get("mass")
+            if mass is not None and not (isinstance(mass, (int, float)) and math.isfinite(mass) and mass > 0):
+                raise ValueError(f"spawn: mass must be a number > 0 kg, got {mass!r}")
+            c.spawn_part(pid, req["mesh"], self._pose(req), mass=None if mass is None else float(mass))
             if req.get("hold", False):
                 a.hold_in_tray(pid)
             if req.get("join", False):  # a scripted placement: joins the assembly where it was put

@@ -44,7 +44,8 @@ log = logging.getLogger(__name__)
 class CellPort(Protocol):
     """What the executor needs from the cell (real or simulated)."""
 
-    def spawn(self, part_id: str, mesh_file: str, pose: np.ndarray, hold: bool = False, join: bool = False) -> None: ...
+    def spawn(self, part_id: str, mesh_file: str, pose: np.ndarray, hold: bool = False, join: bool = False,
+              mass: float | None = None) -> None: ...  # mass kg (None: the cell's part_density)
     def part_poses(self, part_ids) -> dict[str, np.ndarray]: ...
     def remove(self, part_id: str) -> None: ...
     def part_pose(self, part_id: str) -> np.ndarray: ...
@@ -221,6 +222,11 @@ class Executor:
                 rec.shortcuts.append(text)
         rec.method = "scripted"
 
+    def _mass(self, part_id: str) -> dict:
+        """The spawn's mass keyword: in the physics path the part's own (a 4.5 g steel pin, not the cell's default
+        density's 0.7 g raised to the 1 g floor: a friction grasp squeezes a lighter part deeper); none else."""
+        return {"mass": self.product.part(part_id).resolved_mass} if self._skill else {}
+
     def _graspable(self, part_id: str, R_world: np.ndarray) -> asm.Grasp:
         v = self.product.part(part_id).mesh.vertices @ R_world.T
         return asm.top_grasp(v, depth=self.p.grasp_depth)
@@ -277,7 +283,7 @@ class Executor:
             yaw += float(face(part_id, R_world, slot_pose))
         T = asm.tray_presentation(self.product, part_id, R_world, slot_pose, lift=self.p.lift,
                                   yaw=yaw, offset_xy=off)
-        self.port.spawn(part_id, self.mesh_files[part_id], T, hold=True)
+        self.port.spawn(part_id, self.mesh_files[part_id], T, hold=True, **self._mass(part_id))
         self.port.watch_contacts(part_id)
         return slot, T
 
@@ -424,7 +430,7 @@ class Executor:
         T[:2, 3] += footprint(T_tray) - footprint(T)
         self.port.primitive("forget", part=part_id)
         self.port.remove(part_id)
-        self.port.spawn(part_id, self.mesh_files[part_id], T, hold=True)
+        self.port.spawn(part_id, self.mesh_files[part_id], T, hold=True, **self._mass(part_id))
         self.port.watch_contacts(part_id)
         turned(part_id, self.p.second_look_turn)
         return T
@@ -946,8 +952,9 @@ class DirectPort:
     def _cmd(self, op: str, **kw) -> dict:
         return self.server.handle({"op": op, **kw})
 
-    def spawn(self, part_id, mesh_file, pose, hold=False, join=False):
-        self._cmd("spawn", part=part_id, mesh=str(mesh_file), pose=pose, hold=hold, join=join)
+    def spawn(self, part_id, mesh_file, pose, hold=False, join=False, mass=None):
+        self._cmd("spawn", part=part_id, mesh=str(mesh_file), pose=pose, hold=hold, join=join,
+                  **({} if mass is None else {"mass": float(mass)}))
 
     def part_poses(self, part_ids):
         poses = self._cmd("part_poses")["poses"]

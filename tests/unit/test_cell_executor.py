@@ -197,7 +197,7 @@ class _TrayPort:
     def move(self, arm, T, linear=False, speed=0.1):
         return True
 
-    def spawn(self, part_id, mesh_file, pose, hold=False, join=False):
+    def spawn(self, part_id, mesh_file, pose, hold=False, join=False, mass=None):
         self.calls.append(("spawn", np.asarray(pose), hold))
 
     def primitive(self, op, **kw):
