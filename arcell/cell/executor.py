@@ -121,7 +121,7 @@ class ExecParams:
     # wrench, nothing joined or fastened; the cell should collide parts through convex pieces (part_collision)
     insertion: str = "join"
     seat_tol_mm: float = 2.0  # skill: the hand stopping further from its planned seat (short of it or past it) is no seat
-    finger_clearance: float = 0.002  # skill: at the seat the fingertips stay this far above the mates beside the part
+    finger_clearance: float = 0.0015  # skill: at the seat the fingertips stay this far above the mates beside the part
     min_entry_depth: float = 0.002  # skill: a part that sits on its mates (no bore) meets them this far below the entry
     insert_timeout_s: float = 30.0  # skill: sim seconds for one insertion
 
@@ -137,9 +137,10 @@ class ExecParams:
 # the Franka finger pads beside a grasped part (grasp frame): how far they reach past the part along the
 # closing axis (y) and across it (x), for the grasp's clearance above the mates at the seat
 FINGER_REACH, FINGER_HALF_WIDTH = 0.012, 0.011
-FINGERTIP_BELOW = 0.0112  # m: the fingertips reach this far past the grasp frame along its z (the finger links' box)
-MIN_GRASP_DEPTH = 0.004  # m of the part between the pads above the fingertips, at the least (3 mm missed
-# case_study_1's 5 mm plate: the pads' round ends sit inside the finger links' box)
+FINGERTIP_BELOW = 0.0074  # m: the fingertips reach this far past the grasp frame along its z: the friction grasp's
+# box pads (sim.robot.FINGER_BOXES: their lower face 54 mm down the finger, 58.4 mm below the hand, the grasp frame
+# 105 mm; the URDF's finger meshes, with their 1 mm margin and round ends, reached 11.2 mm)
+MIN_GRASP_DEPTH = 0.003  # m of the part between the pads above the fingertips, at the least (flat box pads)
 MIN_FINGER_GAP = 0.001  # m: fingers closer than this hold nothing (as arcell.cell.skills.InsertParams.min_width)
 FINGER_SLACK = 0.005  # m: a closed hand reads up to this much wider than the part (pads tilting on a thin edge,
 # the collision margin of the part's pieces: 42.2 mm on case_study_1's 40 mm plate)
@@ -539,13 +540,17 @@ class Executor:
         stroke, as deep (m below the part's top) as lets the fingertips stay ``finger_clearance`` above the
         mates beside them at the seat (no join lets them pass through). Sets the closing axis; returns the
         depth, or None and why when no grasp keeps MIN_GRASP_DEPTH of the part between the fingers."""
-        why = ""
-        for axis in (0, 1):
-            depth, why = self._grasp_depth_on(part_id, target, axis)
-            if depth is not None:
-                self._grasp_axis = axis
-                return depth, ""
-        return None, why
+        best, why = None, ""
+        for axis in (0, 1):  # the axis that keeps more of the part between the pads (the narrower on a tie)
+            depth, why_here = self._grasp_depth_on(part_id, target, axis)
+            if depth is None:
+                why = why or why_here
+            elif best is None or depth > best[0] + 1e-9:
+                best = (depth, axis)
+        if best is None:
+            return None, why
+        self._grasp_axis = best[1]
+        return best[0], ""
 
     def _grasp_depth_on(self, part_id: str, target: np.ndarray, axis: int) -> tuple[float | None, str]:
         v = self.product.part(part_id).mesh.vertices @ target[:3, :3].T + target[:3, 3]

@@ -35,6 +35,13 @@ def _target(ex: Executor, part_id: str) -> np.ndarray:
     return ex.state.T_world_product @ ex.product.part(part_id).pose
 
 
+def test_the_planned_fingertips_are_the_friction_grasps_box_pads():
+    from sim.robot import FINGER_BOXES
+
+    (_, _, z), (_, _, sz) = FINGER_BOXES[-1]  # the pad: its lower face, down the finger from its joint
+    assert FINGERTIP_BELOW == pytest.approx(0.0584 + z + sz / 2 - 0.105, abs=1e-9)  # joint 58.4 mm, grasp frame 105
+
+
 def test_exec_params_reject_an_unknown_insertion_mode():
     with pytest.raises(ValueError, match="insertion"):
         ExecParams(insertion="teleport")
@@ -68,13 +75,18 @@ def test_grasp_keeps_the_fingertips_above_the_mates_at_the_seat():
     ex = _planned([])
     assert ex._grasp_depth("p1", _target(ex, "p1"))[0] == pytest.approx(0.005, abs=1e-6)
     assert ex._grasp_depth("p5", _target(ex, "p5"))[0] == pytest.approx(ex.p.grasp_depth)
-    # p3 onto p5: across its 40 mm the fingers would come down flush beside p5's sides; across its 60 mm they
-    # pass 10 mm outside p5 (the other axis is taken)
+    # p3 onto p5: across its 40 mm the fingers come down flush beside p5's sides (the pads stop above p5: 3.5 mm of
+    # edge between them); across its 60 mm they pass 10 mm outside p5 and hold its whole 5 mm edge: that axis wins
     ex = _planned(["p5"])
     depth, why = ex._grasp_depth("p3", _target(ex, "p3"))
     assert why == "" and ex._grasp_axis == 1 and depth == pytest.approx(0.005, abs=1e-6)
-    # p2 onto p3, flush on all four sides: a 5 mm plate leaves no MIN_GRASP_DEPTH above the clearance: reported
+    # p2 onto p3, flush on all four sides: the flat pads hold the 5 mm plate's edge above p3 (their tips
+    # finger_clearance above it, the grasp frame FINGERTIP_BELOW above the tips: over the plate's top)
     ex = _planned(["p5", "p3"])
+    depth, why = ex._grasp_depth("p2", _target(ex, "p2"))
+    assert why == "" and depth == pytest.approx(0.005 - ex.p.finger_clearance - FINGERTIP_BELOW, abs=1e-6)
+    # a plate thinner than MIN_GRASP_DEPTH + finger_clearance on flush mates has no collision-free grasp: reported
+    ex.p = ExecParams(insertion="skill", finger_clearance=0.0025)
     depth, why = ex._grasp_depth("p2", _target(ex, "p2"))
     assert depth is None and "no collision-free grasp" in why
 
