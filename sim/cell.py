@@ -32,7 +32,8 @@ from sim.robot import FINGER_OPEN, Arm, load_arm
 log = logging.getLogger(__name__)
 
 _GRASP_CHECK_EVERY = 4  # physics steps between finger-contact checks
-_MIN_GRASP_GAP = 0.001  # m between the fingers for a part to count as held between them (a 4 mm pin reads 3.5)
+_MIN_GRASP_GAP = 0.003  # m between the fingers for a part to count as held between them ('constraint' grasps)
+_MIN_FRICTION_GAP = 0.001  # m, the same for 'friction' grasps (their box pads: a 4 mm steel pin reads 3.5 mm)
 _BED_JAMMED_STIFFNESS = 2.0e5
 _BED_JAMMED_DAMPING = 2.0e3
 _JIG_BASE_THICKNESS = 0.015
@@ -155,6 +156,8 @@ class Cell:
         self._dislodged: dict[str, str] = {}
         self._grasped: dict[str, tuple[str, int] | None] = {a: None for a in ARMS}
         self._gripper_closed = {a: False for a in ARMS}
+        self._friction = self.params.grasp_model == "friction"
+        self._squeezing: dict[str, set[int]] = {a: set() for a in ARMS}  # finger joints pressing on a body by force
         self._traj: dict[str, _Trajectory | None] = {a: None for a in ARMS}
         self._targets = {a: np.concatenate([np.asarray(self.params.arm_home, float), [FINGER_OPEN] * 2])
                          for a in ARMS}
@@ -245,8 +248,8 @@ class Cell:
 
     def _friction_fingers(self, arm: str) -> None:
         """Fingers fit to hold a part by friction (with the box pads of sim.robot.FINGER_BOXES and the speed-limited
-        closing of _motor): the Franka fingers' mass (15 g, not the URDF's 0.1 kg with 0.1 kg*m^2) and stiff pads
-        (the URDF's 3e4 N/m squashes 1.3 mm under 40 N). With the URDF's values, the fingers driven to 0 at full
+        closing of _motor and the force of _squeeze): finger_mass with an inertia to match (the URDF gives each
+        finger 0.1 kg*m^2) and stiff pads (the URDF's 3e4 N/m squashes 1.3 mm under 40 N). With the URDF's values, the fingers driven to 0 at full
         force (they met a part at 0.5 m/s, 2 mm a physics step) and coupled by a gear constraint (solved with the
         contacts, it let them drift 1 mm apart and pushed a held pin sideways), one finger stopped on a 4 mm pin
         and the other sank through it (6 mm into it, the fingers closed to 0.1 mm). No gear now: both fingers
@@ -256,6 +259,24 @@ class Cell:
             self.client.changeDynamics(a.body, f, mass=P.finger_mass, localInertiaDiagonal=[P.finger_mass * 1e-4] * 3,
                                        contactStiffness=P.finger_contact_stiffness,
                                        contactDamping=P.finger_contact_damping)
+
+    def _squeeze(self, arm: str) -> None:
+        """A closed friction hand, each physics step: a finger that touches a body presses on it with gripper_force
+        (force control, the Franka hand's grasp force), one that touches nothing closes at gripper_speed (position
+        control). A speed-driven finger stalled on a part presses only as hard as the contact's softness lets the
+        solver push (16 N whatever gripper_force, measured on an 8 mm pin)."""
+        a, c, P = self.arms[arm], self.client, self.params
+        for j in a.fingers:
+            touching = any(cp[2] != a.body for cp in c.getContactPoints(bodyA=a.body, linkIndexA=j))
+            if touching:
+                if j not in self._squeezing[arm]:
+                    c.setJointMotorControl2(a.body, j, p.VELOCITY_CONTROL, targetVelocity=0.0, force=0.0)
+                    self._squeezing[arm].add(j)
+                c.setJointMotorControl2(a.body, j, p.TORQUE_CONTROL, force=-P.gripper_force)
+            elif j in self._squeezing[arm]:
+                self._squeezing[arm].discard(j)
+                c.setJointMotorControl2(a.body, j, p.POSITION_CONTROL, targetPosition=0.0,
+                                        maxVelocity=P.gripper_speed, force=P.gripper_force)
 
     def _set_bed(self, jammed: bool) -> None:
         P = self.params
@@ -291,6 +312,10 @@ class Cell:
             for arm in ARMS:
                 self._apply_trajectory(arm, t)
             self._apply_pushes(t)
+            if self._friction:
+                for arm in ARMS:
+                    if self._gripper_closed[arm]:
+                        self._squeeze(arm)
             c.stepSimulation()
             self._steps += 1
             if self._holds:
@@ -369,11 +394,12 @@ class Cell:
             return
         self.client.setJointMotorControlArray(a.body, a.joints, p.POSITION_CONTROL,
                                               targetPositions=self._targets[arm][:7].tolist(), forces=[P.arm_max_force] * 7)
-        # a friction grasp: the fingers go to their targets at gripper_speed at most, under gripper_force (closed on
-        # a part: they squeeze it with that force; the Franka hand's grasp(width, speed, force))
+        # a friction grasp: the fingers go to their targets at gripper_speed at most, under gripper_force; a
+        # closed finger touching something presses on it with gripper_force (_squeeze)
         for j, q in zip(a.fingers, self._targets[arm][7:]):
-            self.client.setJointMotorControl2(a.body, j, p.POSITION_CONTROL, targetPosition=float(q),
-                                              maxVelocity=P.gripper_speed, force=P.gripper_force)
+            if j not in self._squeezing[arm]:
+                self.client.setJointMotorControl2(a.body, j, p.POSITION_CONTROL, targetPosition=float(q),
+                                                  maxVelocity=P.gripper_speed, force=P.gripper_force)
 
     def _finger_targets(self, arm: str, width_each: float) -> None:
         t = self._targets[arm].copy()
@@ -667,6 +693,7 @@ class Cell:
         """Close (a part between the fingers gets attached when both touch it) or open (releases it)."""
         self._arm(arm)
         self._gripper_closed[arm] = bool(closed)
+        self._squeezing[arm].clear()
         if closed:
             self._finger_targets(arm, 0.0)
         else:
@@ -699,7 +726,8 @@ class Cell:
             bodies = {cp[2] for cp in c.getContactPoints(bodyA=a.body, linkIndexA=link)}
             touching.append(bodies)
         common = touching[0] & touching[1]
-        if not common or self.gripper_width(arm) < _MIN_GRASP_GAP:
+        gap = _MIN_FRICTION_GAP if self.params.grasp_model == "friction" else _MIN_GRASP_GAP
+        if not common or self.gripper_width(arm) < gap:
             return None  # closed on nothing: touching a part with the fingertips is a push, not a grasp
         for pid, part in self._parts.items():
             if part.body in common and not part.fixed:
@@ -1156,6 +1184,7 @@ class Cell:
         for arm in ARMS:
             self._release(arm)
             self._gripper_closed[arm] = False
+            self._squeezing[arm].clear()
             self.set_arm_positions(arm, self.params.arm_home)
             self._finger_targets(arm, FINGER_OPEN)
         self.client.resetJointState(self.stage, 0, 0.0, 0.0)

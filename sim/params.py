@@ -73,9 +73,9 @@ class CellParams:
     gripper_speed: float = doc("'friction': finger closing/opening speed m/s (libfranka's grasp speed; the URDF's limit "
                                "is 0.2): closed under velocity control limited by gripper_force, so a finger cannot "
                                "cross a thin part in one physics step", default=0.1)
-    finger_mass: float = doc("'friction': mass of each finger kg (franka_description: 15 g; pybullet_data's URDF says "
-                             "0.1 kg with 0.1 kg*m^2 of inertia, which starves the contact solver on a gram-light part)",
-                             default=0.015)
+    finger_mass: float = doc("'friction': mass of each finger kg, its inertia set to mass x 1e-4 m^2 (pybullet_data's "
+                             "URDF: 0.1 kg with 0.1 kg*m^2; franka_description's 15 g let bench insert's 20 g peg "
+                             "squeeze through a 0.2 mm interference fit)", default=0.1)
     finger_contact_stiffness: float = doc("'friction': finger pad contact stiffness N/m (pybullet_data's URDF: 3e4, "
                                           "a 1.3 mm squash under 40 N, half a 4 mm pin's radius)", default=1.0e6)
     finger_contact_damping: float = doc("'friction': finger pad contact damping N*s/m", default=1.0e3)

@@ -399,9 +399,9 @@ def test_reading_a_peak_with_stop_ends_the_watch_through_the_command_server(cell
 @pytest.mark.parametrize("diameter, length", [(0.004, 0.046), (0.008, 0.040)])
 def test_a_friction_grasp_lifts_a_thin_steel_pin_and_reads_its_diameter(diameter, length):
     # case_study_1's 4 mm cross pin and the bolt's 8 mm shank, standing in a tray holder (a fixed constraint,
-    # as sim.assembly's), squeezed 12 mm below the top. Steel (7850 kg/m^3): 4.5 g and 15.8 g. The fingers'
-    # box pads have no collision margin, so the width reads the diameter less the contact's penetration
-    # (0.25 mm a side measured for the pin); within 1 mm. Before the fix one finger sank through the pin
+    # as sim.assembly's), squeezed 12 mm below the top at 40 N. Steel (7850 kg/m^3): 4.5 g and 15.8 g. The
+    # fingers' box pads have no collision margin, so the width reads the diameter less the contact's
+    # penetration (3.64 and 7.99 mm measured); within 1 mm. Before the fix one finger sank through the pin
     # and the fingers closed to 0.1 mm.
     import pybullet as p
 
