@@ -34,6 +34,10 @@ log = logging.getLogger(__name__)
 _GRASP_CHECK_EVERY = 4  # physics steps between finger-contact checks
 _MIN_GRASP_GAP = 0.003  # m between the fingers for a part to count as held between them ('constraint' grasps)
 _MIN_FRICTION_GAP = 0.001  # m, the same for 'friction' grasps (their box pads: a 4 mm steel pin reads 3.5 mm)
+# The friction hand's finger coupling once both fingers press (N per m of difference in their openings, N s/m):
+# stiff enough that a cap pushed at the closing speed stays within 1 mm of the hand's centre line, soft enough
+# for an explicit step at 240 Hz with 0.1 kg fingers (k dt^2 / m = 0.5, c dt / m = 0.6).
+_FINGER_COUPLING_K, _FINGER_COUPLING_C = 3000.0, 15.0
 _BED_JAMMED_STIFFNESS = 2.0e5
 _BED_JAMMED_DAMPING = 2.0e3
 _JIG_BASE_THICKNESS = 0.015
@@ -261,18 +265,25 @@ class Cell:
                                        contactDamping=P.finger_contact_damping)
 
     def _squeeze(self, arm: str) -> None:
-        """A closed friction hand, each physics step: a finger that touches a body presses on it with gripper_force
-        (force control, the Franka hand's grasp force), one that touches nothing closes at gripper_speed (position
-        control). A speed-driven finger stalled on a part presses only as hard as the contact's softness lets the
-        solver push (16 N whatever gripper_force, measured on an 8 mm pin)."""
+        """A closed friction hand, each physics step. The Franka hand's two fingers are driven by one motor: until
+        both touch a body they close together at gripper_speed (position control, up to gripper_force), so a
+        part touched by one finger first is pushed towards the hand's centre line, not away from it; once both
+        touch, each presses with gripper_force (force control, the Franka hand's grasp force). A speed-driven
+        finger stalled on a part presses only as hard as the contact's softness lets the solver push (16 N
+        whatever gripper_force, measured on an 8 mm pin), hence the switch. Independent fingers (one pressing
+        at force while the other still closed) pushed a 34 mm cap 9.6 mm off the hand's centre."""
         a, c, P = self.arms[arm], self.client, self.params
-        for j in a.fingers:
-            touching = any(cp[2] != a.body for cp in c.getContactPoints(bodyA=a.body, linkIndexA=j))
-            if touching:
+        touching = [any(cp[2] != a.body for cp in c.getContactPoints(bodyA=a.body, linkIndexA=j)) for j in a.fingers]
+        both = all(touching)
+        if both:  # the one motor's rack keeps the fingers symmetric: a stiff coupling on their difference
+            (q0, v0), (q1, v1) = ((st[0], st[1]) for st in c.getJointStates(a.body, a.fingers))
+            push = _FINGER_COUPLING_K * (q0 - q1) + _FINGER_COUPLING_C * (v0 - v1)
+        for k, j in enumerate(a.fingers):
+            if both:
                 if j not in self._squeezing[arm]:
                     c.setJointMotorControl2(a.body, j, p.VELOCITY_CONTROL, targetVelocity=0.0, force=0.0)
                     self._squeezing[arm].add(j)
-                c.setJointMotorControl2(a.body, j, p.TORQUE_CONTROL, force=-P.gripper_force)
+                c.setJointMotorControl2(a.body, j, p.TORQUE_CONTROL, force=-P.gripper_force + (-push if k == 0 else push))
             elif j in self._squeezing[arm]:
                 self._squeezing[arm].discard(j)
                 c.setJointMotorControl2(a.body, j, p.POSITION_CONTROL, targetPosition=0.0,
