@@ -157,10 +157,10 @@ FINGER_SLACK = 0.005  # m: a closed hand reads up to this much wider than the pa
 # the collision margin of the part's pieces: 42.2 mm on case_study_1's 40 mm plate)
 
 
-REBASE_SEAT_FORCE = 12.0  # N: the sub-assembly pushed onto its new base, the skill's insertion force. 5 N (with
-# the earlier finger model: 12 N had pressed motor_plate_bolts' plate 1 mm into the motor's pieces, it sprang back
-# and the jig lost the motor) left peg_cap's cap stalled 1 mm down its peg under the box pads and coupled fingers
-# (the base 1.6 deg tilted on the bed, the cap 1.1 deg in the hand: the 0.5 mm clearance allows 2.4 deg)
+REBASE_SEAT_FORCE = 8.0  # N: the sub-assembly pushed onto its new base, the skill's insertion force. With the box
+# pads and coupled fingers, 5 N left peg_cap's cap stalled 1 mm down its peg (the base 1.6 deg tilted on the bed,
+# the cap 1.1 deg in the hand, against the 2.4 deg its 0.5 mm clearance allows) and 12 N pressed motor_plate_bolts'
+# plate into the motor until the jig lost it (200 N peak); 8 N seats the cap and keeps the motor (17 N peak)
 
 
 MAX_HAND_TURN = np.radians(100.0)  # the most a re-fix turns the parts about the vertical in one grasp (the
