@@ -23,10 +23,18 @@ from arcell.frames import AXES, as_pose, direction_vector, pose_error, rot_z, tr
 from arcell.frames import angle_between as _angle_between
 from arcell.products.model import Product
 
-__all__ = ["AXES", "Grasp", "direction_vector", "hand_target", "mount_pose", "part_target", "pose_error",
+__all__ = ["AXES", "Grasp", "closed_on", "direction_vector", "hand_target", "mount_pose", "part_target", "pose_error",
            "radial_symmetry", "relative_error", "rot_z", "top_grasp", "translation", "tray_presentation"]
 
 GRIPPER_MAX_OPENING = 0.078  # Panda: 2 x 40 mm, less a margin
+MIN_FINGER_GAP = 0.001  # m: fingers closer than this hold nothing (as arcell.cell.skills.InsertParams.min_width)
+FINGER_SLACK = 0.005  # m: a closed hand reads up to this much wider than the part (pads tilting on a thin edge,
+# the collision margin of the part's pieces: 42.2 mm on case_study_1's 40 mm plate)
+
+
+def closed_on(measured_width: float, grasp_width: float) -> bool:
+    """The fingers, closed to ``measured_width`` m, hold something no wider than the planned ``grasp_width``."""
+    return MIN_FINGER_GAP <= measured_width <= grasp_width + FINGER_SLACK
 
 
 def _points(product: Product, ids: Sequence[str]) -> np.ndarray:

@@ -152,9 +152,6 @@ FINGERTIP_BELOW = 0.0074  # m: the fingertips reach this far past the grasp fram
 # box pads (sim.robot.FINGER_BOXES: their lower face 54 mm down the finger, 58.4 mm below the hand, the grasp frame
 # 105 mm; the URDF's finger meshes, with their 1 mm margin and round ends, reached 11.2 mm)
 MIN_GRASP_DEPTH = 0.003  # m of the part between the pads above the fingertips, at the least (flat box pads)
-MIN_FINGER_GAP = 0.001  # m: fingers closer than this hold nothing (as arcell.cell.skills.InsertParams.min_width)
-FINGER_SLACK = 0.005  # m: a closed hand reads up to this much wider than the part (pads tilting on a thin edge,
-# the collision margin of the part's pieces: 42.2 mm on case_study_1's 40 mm plate)
 
 
 REBASE_SEAT_FORCE = 8.0  # N: the sub-assembly pushed onto its new base, the skill's insertion force. With the box
@@ -255,6 +252,15 @@ class Executor:
         """The spawn's mass keyword: in the physics path the part's own (a 4.5 g steel pin, not the cell's default
         density's 0.7 g raised to the 1 g floor: a friction grasp squeezes a lighter part deeper); none else."""
         return {"mass": self.product.part(part_id).resolved_mass} if self._skill else {}
+
+    def _vertices(self, part_id: str, T: np.ndarray) -> np.ndarray:
+        """The part's mesh vertices (n, 3) with the part at pose ``T`` (4, 4)."""
+        return self.product.part(part_id).mesh.vertices @ T[:3, :3].T + T[:3, 3]
+
+    def _footprint_centre(self, part_id: str, T: np.ndarray) -> np.ndarray:
+        """The middle (2,) of the part's footprint (its vertices' x-y box) at pose ``T``."""
+        v = self._vertices(part_id, T)
+        return (v.min(axis=0) + v.max(axis=0))[:2] / 2
 
     def _graspable(self, part_id: str, R_world: np.ndarray) -> asm.Grasp:
         v = self.product.part(part_id).mesh.vertices @ R_world.T
@@ -400,8 +406,7 @@ class Executor:
             self.port.remove(part_id)
             return False
         # grasp from the believed pose; the fingers centre the part as they close
-        verts = self.product.part(part_id).mesh.vertices
-        v = verts @ T_guess[:3, :3].T + T_guess[:3, 3]
+        v = self._vertices(part_id, T_guess)
         g = self._top_grasp(v, self._grasp_d, self._grasp_axis) if self._skill else asm.top_grasp(
             v, depth=self.p.grasp_depth)
         pre = asm.translation([0, 0, self.p.approach]) @ g.T_world_ee
@@ -524,13 +529,8 @@ class Executor:
         if fold == 0:
             rec.azimuth = "irrelevant"
         rec.azimuth_error_deg = azimuth_error(T[:3, :3] @ T_tray[:3, :3].T, fold)
-        verts = self.product.part(part_id).mesh.vertices
-
-        def centre(P):
-            v = verts @ P[:3, :3].T + P[:3, 3]
-            return (v.min(axis=0) + v.max(axis=0))[:2] / 2
-
-        rec.pick_error_mm = float(np.linalg.norm(centre(T) - centre(T_tray)) * 1000)
+        rec.pick_error_mm = float(np.linalg.norm(self._footprint_centre(part_id, T)
+                                                 - self._footprint_centre(part_id, T_tray)) * 1000)
 
     def _turn_in_holder(self, part_id: str, T_tray: np.ndarray) -> np.ndarray:
         """The part presented again turned by ``second_look_turn`` about the vertical through its footprint
@@ -539,15 +539,9 @@ class Executor:
         turned = getattr(self.locate, "turned", None)
         if turned is None or not self.p.second_look_turn:
             return T_tray
-        verts = self.product.part(part_id).mesh.vertices
-
-        def footprint(T):
-            v = verts @ T[:3, :3].T + T[:3, 3]
-            return (v.min(axis=0) + v.max(axis=0))[:2] / 2
-
         T = T_tray.copy()
         T[:3, :3] = asm.rot_z(self.p.second_look_turn)[:3, :3] @ T_tray[:3, :3]
-        T[:2, 3] += footprint(T_tray) - footprint(T)
+        T[:2, 3] += self._footprint_centre(part_id, T_tray) - self._footprint_centre(part_id, T)
         self.port.primitive("forget", part=part_id)
         self.port.remove(part_id)
         self.port.spawn(part_id, self.mesh_files[part_id], T, hold=True, **self._mass(part_id))
@@ -672,7 +666,7 @@ class Executor:
         return best[0], ""
 
     def _grasp_depth_on(self, part_id: str, target: np.ndarray, axis: int) -> tuple[float | None, str]:
-        v = self.product.part(part_id).mesh.vertices @ target[:3, :3].T + target[:3, 3]
+        v = self._vertices(part_id, target)
         g = self._top_grasp(v, self.p.grasp_depth, axis)
         if not g.feasible:
             return None, g.reason
@@ -707,7 +701,7 @@ class Executor:
     def _grasp_measured(self, g: asm.Grasp, rec: StepRecord) -> bool:
         """The fingers closed on something no wider than the planned grasp (the measured opening)."""
         width = float(self.port.gripper_width(self.p.assembly_arm))
-        if MIN_FINGER_GAP <= width <= g.width + FINGER_SLACK:
+        if asm.closed_on(width, g.width):
             return True
         rec.note = (rec.note + "; " if rec.note else "") + (
             f"the fingers closed to {width * 1000:.1f} mm for a {g.width * 1000:.1f} mm grasp")
@@ -719,7 +713,7 @@ class Executor:
         above), ``depth`` above the tip's seat; a part that sits on its mates gets min_entry_depth."""
         from scipy.spatial import ConvexHull
 
-        v = self.product.part(part_id).mesh.vertices @ target[:3, :3].T + target[:3, 3]
+        v = self._vertices(part_id, target)
         tip = float(v[:, 2].min())
         depth = 0.0
         if self.state.members:
@@ -902,9 +896,9 @@ class Executor:
                         + (f"; {', '.join(others)} held on it by their fits only" if others else "") + ")")
         if not placed:
             self._note(rec, "the hand did not reach its placing pose")
-        held = self.port.vacuum(True)
+        self.port.vacuum(True)
         self.port.wait(self.p.settle_s)
-        held = self.port.vacuum(True)
+        held = self.port.vacuum(True)  # what the jig holds once the parts have settled on it
         if carry not in held:
             self._note(rec, f"re-fix failed: the jig does not hold {carry} after the re-fix")
             return False
@@ -916,8 +910,8 @@ class Executor:
         ``carry``, centred on the footprint, at the height of the sub-assembly's centre of mass (within the
         carrying part, MIN_GRASP_DEPTH below its top at the highest). (grasp (4, 4), width m, '') or (None, 0,
         why)."""
-        vc = self.product.part(carry).mesh.vertices @ believed[carry][:3, :3].T + believed[carry][:3, 3]
-        v = np.vstack([self.product.part(m).mesh.vertices @ believed[m][:3, :3].T + believed[m][:3, 3]
+        vc = self._vertices(carry, believed[carry])
+        v = np.vstack([self._vertices(m, believed[m])
                        for m in members])
         y = np.asarray(axis, dtype=float)
         u = np.cross([0.0, 0.0, 1.0], y)  # across the pads, horizontal: after the tilt it points up
@@ -996,10 +990,10 @@ class Executor:
         now = self._member_poses()
         low = float(top[2, 3])
         for m in self.state.members:
-            v = over_bed(self.product.part(m).mesh.vertices @ now[m][:3, :3].T + now[m][:3, 3])
+            v = over_bed(self._vertices(m, now[m]))
             if len(v):
                 low = min(low, float(v[:, 2].min()))
-        v = over_bed(self.product.part(part_id).mesh.vertices @ target[:3, :3].T + target[:3, 3])
+        v = over_bed(self._vertices(part_id, target))
         return low - float(v[:, 2].min()) if len(v) else 0.0
 
     def _hold_part(self, members: list[str] | None = None) -> str:
@@ -1151,7 +1145,7 @@ class Executor:
         (:meth:`_grasp_depth_on`): the fingers clear of the ``others`` (the mates beside them) now and, with
         ``seat`` = (new base, its product frame (4, 4)), of the new base where the hand puts the part down.
         None and why when no closing axis does both."""
-        v = self.product.part(carry).mesh.vertices @ believed[carry][:3, :3].T + believed[carry][:3, 3]
+        v = self._vertices(carry, believed[carry])
         saved = self.state.members, self.state.T_world_product, self.state.frame_truth
         why = ""
         try:
@@ -1167,7 +1161,7 @@ class Executor:
                 T_seat = T_wp @ self.product.part(carry).pose
                 y_seat = (T_seat @ np.linalg.inv(believed[carry]) @ g.T_world_ee)[:3, 1]  # the fingers' axis there
                 self.state.members, self.state.T_world_product, self.state.frame_truth = [base], T_wp, False
-                v_seat = self.product.part(carry).mesh.vertices @ T_seat[:3, :3].T + T_seat[:3, 3]
+                v_seat = self._vertices(carry, T_seat)
                 for axis_seat in (0, 1):
                     if abs(float(self._top_grasp(v_seat, depth, axis_seat).T_world_ee[:3, 1] @ y_seat)) < 0.99:
                         continue  # another pair of sides: not the grasp the hand holds
@@ -1191,8 +1185,7 @@ class Executor:
         carry = members[0]
         arm = holder.arm
         Th = holder.hand_for(carry, T_wp @ self.product.part(carry).pose)
-        v = np.vstack([self.product.part(m).mesh.vertices @ (T_wp @ self.product.part(m).pose)[:3, :3].T
-                       + (T_wp @ self.product.part(m).pose)[:3, 3] for m in members])
+        v = np.vstack([self._vertices(m, T_wp @ self.product.part(m).pose) for m in members])
         low = float(v[:, 2].min())
         eq = ConvexHull(v[:, :2]).equations
         saved = self.state.members, self.state.T_world_product, self.state.frame_truth

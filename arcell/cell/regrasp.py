@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from arcell.cell.assembly import closed_on
 from arcell.frames import rot_z, translation
 
 TURN_ATOL = 1e-6  # |R[2, 2] - 1| of the relative turn below this: a turn about the vertical only
@@ -35,12 +36,10 @@ class HoldParams:
     free_speed: float = 0.25
     slow_speed: float = 0.04  # grasp descent, lift off, lowering to the entry
     settle_s: float = 0.25
-    min_gap: float = 0.001  # the fingers closer than this hold nothing
-    slack: float = 0.005  # a closed hand reads up to this much wider than the grasped part
     turn_step: float = 0.05  # rad: the most the hand turns the held parts in one joint move
 
     def __post_init__(self):
-        for name in ("approach", "lift", "free_speed", "slow_speed", "settle_s", "min_gap", "slack", "turn_step"):
+        for name in ("approach", "lift", "free_speed", "slow_speed", "settle_s", "turn_step"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v}")
@@ -123,7 +122,7 @@ class Holder:
             port.move(arm, T_grasp, linear=True, speed=p.slow_speed / 2)
         port.gripper(arm, True)
         self.measured = float(port.gripper_width(arm))
-        if not (p.min_gap <= self.measured <= width + p.slack):
+        if not closed_on(self.measured, width):
             port.gripper(arm, False)
             port.move(arm, pre, linear=True, speed=p.free_speed)
             return (f"the {arm} hand closed to {self.measured * 1000:.1f} mm for a {width * 1000:.1f} mm grasp "
@@ -137,7 +136,7 @@ class Holder:
     def held(self) -> bool:
         """The fingers still hold something no wider than the grasp (measured opening)."""
         w = float(self.port.gripper_width(self.arm))
-        return self.p.min_gap <= w <= self.width + self.p.slack
+        return closed_on(w, self.width)
 
     def believed(self) -> dict[str, np.ndarray]:
         """World poses (4, 4) of the held parts from the hand's forward kinematics and the planned grasp."""

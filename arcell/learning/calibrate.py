@@ -144,7 +144,7 @@ def fit_position(detector, frames: list[dict], iou_threshold: float = 0.5, score
 
     boxes, labels, target = [], [], []
     for f in frames:
-        dets = [d for d in detector.detect(f["rgb"], score_threshold=score_threshold, orientation_min_score=2.0)]
+        dets = detector.detect(f["rgb"], score_threshold=score_threshold, orientation_min_score=2.0)
         if not dets:
             continue
         pb = np.array([d["bbox"] for d in dets], np.float64).reshape(-1, 4)
