@@ -79,6 +79,9 @@ class CollectionSession:
                     for op in ("start", "stop")}
         self.progress_pub = self.node.create_publisher(DiagnosticArray, names.COLLECTION_PROGRESS, 10)
         self._inbox: deque[dict] = deque(maxlen=50)
+        self.progress_published = 0
+        self._recorded: dict[str, int] = {}  # topic -> messages the recorder reports in its bag
+        self.node.create_subscription(DiagnosticArray, names.SIM_DIAGNOSTICS, self._on_diagnostics, 10)
         self.node.create_subscription(String, names.ANNOTATIONS, self._on_annotations, names.QOS_SENSOR)
         self._clock: list[int] = []  # sim times (ns) received since the last placement
         self.node.create_subscription(Clock, names.CLOCK, lambda m: self._clock.append(time_from_msg(m.clock)),
@@ -97,6 +100,17 @@ class CollectionSession:
         if frame and frame != names.camera_frame(self.camera):
             return
         self._inbox.append(data)
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for st in msg.status:
+            if st.name != names.RECORDER:
+                continue
+            for kv in st.values:
+                if kv.key.endswith(" recorded"):
+                    try:
+                        self._recorded[kv.key[:-len(" recorded")]] = int(kv.value)
+                    except ValueError:
+                        pass
 
     def _spin_until(self, predicate, timeout: float) -> bool:
         deadline = time.monotonic() + timeout
@@ -131,6 +145,17 @@ class CollectionSession:
 
         self._spin_until(lambda: not missing(), timeout)
         return missing()
+
+    def wait_progress_recorded(self, timeout: float) -> bool:
+        """Wait until the recorder's diagnostics count every progress message published in its bag:
+        a stop sent at once can overtake the last one (its kept-frame stamp would be lost to
+        `arcell dataset --session`). False when it does not within ``timeout``."""
+        return self._spin_until(
+            lambda: self._recorded.get(names.COLLECTION_PROGRESS, -1) >= self.progress_published, timeout)
+
+    @property
+    def recorded_progress(self) -> int:
+        return self._recorded.get(names.COLLECTION_PROGRESS, 0)
 
     def recorder(self, op: str) -> tuple[bool, str]:
         try:
@@ -210,6 +235,7 @@ class CollectionSession:
                         hardware_id="arcell record", values=values)
         stamp = self.node.get_clock().now().nanoseconds
         self.progress_pub.publish(diagnostics_to_msg([status], header("", stamp)))
+        self.progress_published += 1
         rclpy.spin_once(self.node, timeout_sec=0)
 
     def destroy(self) -> None:

@@ -197,7 +197,8 @@ def run(args) -> int:
         session = CollectionSession(db, coverage, args.camera, nodes.dead)
         session.wait_ready(args.start_timeout)
         late = session.wait_recorded([names.image_topic(args.camera), names.camera_info_topic(args.camera),
-                                      names.JOINT_STATES, names.ANNOTATIONS, names.GT_PART_POSES], args.start_timeout)
+                                      names.JOINT_STATES, names.ANNOTATIONS, names.GT_PART_POSES,
+                                      names.COLLECTION_PROGRESS], args.start_timeout)
         if late:
             print(f"warning: the recorder does not subscribe {late} yet; their first messages may be missing",
                   file=sys.stderr, flush=True)
@@ -214,6 +215,9 @@ def run(args) -> int:
                   end="", flush=True)
         print()
         session.clear()
+        if not session.wait_progress_recorded(10.0):
+            print(f"warning: the recorder reports {session.recorded_progress} of {session.progress_published} "
+                  "progress message(s) in the bag; stopping anyway", file=sys.stderr, flush=True)
         ok, msg = session.recorder("stop")
         print(msg if ok else f"recorder stop failed: {msg}")
         rc = 0 if ok else 1

@@ -130,6 +130,7 @@ def export_dataset(bag: str | Path, out: str | Path, make_annotator: Callable, *
     c = report.counts
     ts = typestore()
     annotator, intr_key = None, None
+    seen: set[int] = set()
     for m in read_bag(bag, report.bag, topics=[image_topic, info_topic]):
         try:
             if m.msgtype not in (IMAGE_TYPE, INFO_TYPE):
@@ -156,6 +157,8 @@ def export_dataset(bag: str | Path, out: str | Path, make_annotator: Callable, *
         if only_stamps is not None and stamp not in only_stamps:
             c["not_selected"] += 1
             continue
+        if only_stamps is not None:
+            seen.add(stamp)
         if annotator is None:
             c["no_camera_info"] += 1
             continue
@@ -188,5 +191,9 @@ def export_dataset(bag: str | Path, out: str | Path, make_annotator: Callable, *
                 log.warning("annotation skipped: %s", exc)
                 c["bad_annotation"] += 1
         c["images"] += 1
+    if only_stamps is not None and only_stamps - seen:
+        # Kept by the session, yet not in the bag (the recorder lost the image): said, not hidden.
+        c["selected_not_in_bag"] += len(only_stamps - seen)
+        log.warning("%d of %d selected frame(s) are not in the bag", len(only_stamps - seen), len(only_stamps))
     ds.write(out / "annotations.json")
     return report

@@ -48,7 +48,8 @@ def test_record_then_dataset(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     with contextlib.redirect_stdout(io.StringIO()):
         coco = COCO(str(tmp_path / "ds" / "annotations.json"))
-    assert len(coco.dataset["images"]) == session["kept_frames"]
+    counts = json.loads((tmp_path / "ds" / "report.json").read_text())["counts"]
+    assert len(coco.dataset["images"]) == session["kept_frames"], counts
     anns = coco.dataset["annotations"]
     assert len(anns) >= session["kept_frames"]
     for a in anns:
