@@ -61,6 +61,27 @@ def _wait_matched(node, pubs, timeout=20.0):
         "recorder never subscribed"
 
 
+def _recorder_diagnostics(node) -> list:
+    """The recorder's diagnostic statuses, as they arrive (it counts per topic what it received and recorded)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from arcell_msgs_py.diagnostics import diagnostics_from_msg
+
+    diags = []
+    node.create_subscription(DiagnosticArray, "/diagnostics",
+                             lambda m: diags.extend(s for s in diagnostics_from_msg(m) if s.name == "recorder"), 10)
+    return diags
+
+
+def _wait_recorded(node, diags, n: int, timeout=30.0) -> bool:
+    """Until the recorder reports n messages recorded on every test topic (not a fixed sleep: a loaded
+    machine delivers late)."""
+    def done():
+        return any(all(d.values.get(f"{t} recorded") == str(n) for t in TOPICS) for d in diags)
+
+    return wait_for(done, timeout, node)
+
+
 def _stop_with(proc, sig, timeout=15.0) -> int:
     os.killpg(proc.pid, sig) if sig == signal.SIGKILL else proc.send_signal(sig)
     return proc.wait(timeout)
@@ -107,11 +128,12 @@ def test_signal_closes_bag_readable(ros_node, tmp_path, sig):
     proc = start_node("recorder", tmp_path / "logs", "params/recorder.yaml",
                       _params(tmp_path, output=str(bag), autostart="true"))
     try:
+        diags = _recorder_diagnostics(ros_node)
         pubs = _publishers(ros_node)
         _wait_matched(ros_node, pubs)
         time.sleep(0.5)  # discovery on the recorder side settles
         sent = _publish(ros_node, pubs, 40)
-        wait_for(lambda: False, 1.0, ros_node)  # let the last ones arrive
+        assert _wait_recorded(ros_node, diags, 40), diags[-1:]  # the last ones arrived
         assert _stop_with(proc, sig) == 0
     finally:
         if proc.poll() is None:
@@ -130,14 +152,7 @@ def test_services_and_sqlite3(ros_node, tmp_path):
         start = ros_node.create_client(Trigger, "/recorder/start")
         stop = ros_node.create_client(Trigger, "/recorder/stop")
         assert not call(ros_node, stop, Trigger.Request()).success  # not recording yet
-        from diagnostic_msgs.msg import DiagnosticArray
-
-        from arcell_msgs_py.diagnostics import diagnostics_from_msg
-
-        diags = []
-        ros_node.create_subscription(
-            DiagnosticArray, "/diagnostics",
-            lambda m: diags.extend(s for s in diagnostics_from_msg(m) if s.name == "recorder"), 10)
+        diags = _recorder_diagnostics(ros_node)
         pubs = _publishers(ros_node)
         _wait_matched(ros_node, pubs)
         r = call(ros_node, start, Trigger.Request())
@@ -145,8 +160,8 @@ def test_services_and_sqlite3(ros_node, tmp_path):
         assert not call(ros_node, start, Trigger.Request()).success  # already recording
         sent = _publish(ros_node, pubs, 20)
         # Diagnostics count, per topic, what arrived, what was written and what the middleware lost.
-        assert wait_for(lambda: any(d.values.get(f"{TOPICS[1]} recorded") == "20" for d in diags), 10, ros_node)
-        last = [d for d in diags if d.values.get(f"{TOPICS[1]} recorded") == "20"][-1]
+        assert _wait_recorded(ros_node, diags, 20), diags[-1:]
+        last = [d for d in diags if all(d.values.get(f"{t} recorded") == "20" for t in TOPICS)][-1]
         assert last.values[f"{TOPICS[1]} received"] == "20" and last.values[f"{TOPICS[1]} lost"] == "0"
         assert last.values["recording"] == "True" and last.level == 0
         r = call(ros_node, stop, Trigger.Request())
