@@ -17,6 +17,16 @@ def key_of(*parts) -> str:
     return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def mesh_content_key(mesh) -> str:
+    """A short stable hash of a mesh's content (vertices rounded to 1e-6, faces): the key of every
+    per-mesh cache (collection sets, tray detectors, exported shapes)."""
+    import numpy as np
+
+    v = np.round(np.asarray(mesh.vertices, np.float64), 6)
+    f = np.asarray(mesh.faces, np.int64)
+    return hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()[:16]
+
+
 def folder_stamp(spec: str) -> tuple | None:
     """A fingerprint of a product folder's files (names, sizes, mtimes); None for built-ins."""
     path = Path(spec)

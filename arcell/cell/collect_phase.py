@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from arcell.cache import mesh_content_key
 from arcell.products.format import file_stem
 
 log = logging.getLogger(__name__)
@@ -42,10 +43,7 @@ def short_params():
                             max_misses=8, workers=0, plan="closed")
 
 
-def mesh_key(mesh) -> str:
-    v = np.round(np.asarray(mesh.vertices, np.float64), 6)
-    f = np.asarray(mesh.faces, np.int64)
-    return hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()[:16]
+mesh_key = mesh_content_key
 
 
 def distinct_parts(product) -> tuple[list[str], dict[str, list[str]]]:

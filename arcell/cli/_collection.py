@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import os
 import time
 from collections import Counter, deque
@@ -16,6 +15,7 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
+from arcell.cache import mesh_content_key
 from arcell_msgs_py import names, schemas
 from arcell_msgs_py.detections import detections_from_msg
 from arcell_msgs_py.diagnostics import OK, WARN, Status, diagnostics_to_msg
@@ -38,7 +38,7 @@ def pedestal_spawn_requests(obj, dictionary: str, x: float, y: float, yaw_deg: f
     cache = Path(cache_dir) if cache_dir is not None else Path(DEFAULT_CACHE)
     disc, cells = write_pedestal_geometry(obj.pedestal, dictionary, list(obj.marker_ids), cache)
     mesh = obj.trimesh()
-    key = hashlib.sha1(mesh.vertices.tobytes() + mesh.faces.tobytes()).hexdigest()[:16]
+    key = mesh_content_key(mesh)
     shape = cache / f"object_{key}.obj"
     if not shape.exists():
         tmp = shape.with_suffix(f".{os.getpid()}.tmp")

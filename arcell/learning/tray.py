@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 import torch
 
+from arcell.cache import mesh_content_key
 from arcell.frames import rot_z
 from arcell.learning.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from arcell.learning.data import color_jitter
@@ -89,10 +90,7 @@ class TrayConfig:
 
 
 # ----------------------------------------------------------------------------- product content
-def _mesh_key(mesh) -> str:
-    v = np.round(np.asarray(mesh.vertices, np.float64), 6)
-    f = np.asarray(mesh.faces, np.int64)
-    return hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()[:16]
+_mesh_key = mesh_content_key
 
 
 def part_classes(product, grouping: str = "part") -> tuple[list[str], dict[str, str]]:

@@ -25,6 +25,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from arcell.cache import mesh_content_key
+
 # 24 colour-chart tiles (a Macbeth-like set, linear RGB 0-1), 6 x 4, 15 mm each
 CHART_RGB = np.array([
     [0.45, 0.32, 0.26], [0.76, 0.59, 0.51], [0.38, 0.48, 0.61], [0.35, 0.42, 0.27], [0.51, 0.50, 0.69],
@@ -169,13 +171,11 @@ class WorkScene:
         return rgb, np.asarray(seg, np.int32).reshape(P.height, P.width)
 
     def _add(self, mesh, rgba, T) -> int:
-        import hashlib
-
         import pybullet as p
         import trimesh
         from scipy.spatial.transform import Rotation
 
-        key = hashlib.sha1(mesh.vertices.tobytes() + mesh.faces.tobytes()).hexdigest()[:16]
+        key = mesh_content_key(mesh)
         path = self.cache / f"mesh_{key}.obj"
         if not path.exists():
             trimesh.exchange.export.export_mesh(mesh, str(path), file_type="obj", include_texture=False)
