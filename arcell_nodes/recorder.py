@@ -6,7 +6,8 @@ parameter (set it beforehand) or to runs/bags/session-<UTC time>. Subscriptions 
 closed; a SIGKILL loses at most ``flush_period_s``. With ``standby`` (a second recorder process beside it), the
 recorder that does not hold the bag's writer lock buffers and takes over when the writer dies
 (arcell.recording.standby). Diagnostics on /diagnostics count,
-per topic, what was received, recorded and reported lost by the middleware.
+per topic, what was received, recorded (by this writer; "in bag": every split of the session) and
+reported lost by the middleware.
 """
 
 from __future__ import annotations
@@ -302,10 +303,12 @@ class RecorderNode(Node):
         if bag is not None:
             values["recorded_total"] = str(bag.message_count)
             values["bytes"] = str(bag.bytes)
+        in_bag = bag.total_counts if bag else {}
         for topic in sorted(self._subs):
             rec = bag.counts[topic] if bag else 0
             values[f"{topic} received"] = str(self.received[topic])
-            values[f"{topic} recorded"] = str(rec)
+            values[f"{topic} recorded"] = str(rec)  # by this writer
+            values[f"{topic} in bag"] = str(in_bag.get(topic, 0))  # every split of the session
             values[f"{topic} lost"] = str(self.lost[topic])
         missing = sorted(set(self.binding.params.topics) - set(self._subs))
         values["not_yet_seen"] = " ".join(missing)

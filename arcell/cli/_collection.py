@@ -80,7 +80,7 @@ class CollectionSession:
         self.progress_pub = self.node.create_publisher(DiagnosticArray, names.COLLECTION_PROGRESS, 10)
         self._inbox: deque[dict] = deque(maxlen=50)
         self.progress_published = 0
-        self._recorded: dict[str, int] = {}  # topic -> messages the recorder reports in its bag
+        self._recorded: dict[str, int] = {}  # topic -> messages the recorder reports in its bag (all splits)
         self.node.create_subscription(DiagnosticArray, names.SIM_DIAGNOSTICS, self._on_diagnostics, 10)
         self.node.create_subscription(String, names.ANNOTATIONS, self._on_annotations, names.QOS_SENSOR)
         self._clock: list[int] = []  # sim times (ns) received since the last placement
@@ -106,9 +106,9 @@ class CollectionSession:
             if st.name != names.RECORDER:
                 continue
             for kv in st.values:
-                if kv.key.endswith(" recorded"):
+                if kv.key.endswith(" in bag"):
                     try:
-                        self._recorded[kv.key[:-len(" recorded")]] = int(kv.value)
+                        self._recorded[kv.key[:-len(" in bag")]] = int(kv.value)
                     except ValueError:
                         pass
 

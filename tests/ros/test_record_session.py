@@ -31,6 +31,8 @@ def test_record_then_dataset(tmp_path):
     r = _arcell("record", "--frames", "2", "--objects", "PB-A,P-A", "-o", str(bag))
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert "2/2 scenes" in r.stdout and "recorded" in r.stdout
+    # every progress message reached the bag before the stop (the last one carries its kept frame's stamp)
+    assert "progress of 2 scene(s), up to scene 2 of 2" in r.stdout, r.stdout[-2000:]
     meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert meta["version"] == 9 and meta["storage_identifier"] == "mcap"
     report = ReadReport()
