@@ -11,8 +11,11 @@ from __future__ import annotations
 import importlib
 import sys
 
+from arcell_nodes._starttrace import mark
+
 
 def main(argv: list[str]) -> int:
+    mark("main")
     if len(argv) < 2 or argv[1].startswith("-"):
         print("usage: python -m arcell_nodes NODE [--ros-args ...]", file=sys.stderr)
         return 2
@@ -20,9 +23,12 @@ def main(argv: list[str]) -> int:
     sys.argv = [f"arcell_nodes.{name}", *argv[2:]]  # what the node's own main() and rclpy read
     import rclpy
 
+    mark("rclpy_imported")
     rclpy.init(args=sys.argv)  # run_node finds the context up and does not init again
+    mark("rclpy_init")
     try:
         module = importlib.import_module(f"arcell_nodes.{name}")
+        mark("module_imported")
     except BaseException:
         rclpy.try_shutdown()
         raise

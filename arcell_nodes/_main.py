@@ -8,6 +8,8 @@ from collections.abc import Callable
 import rclpy
 from rclpy.executors import ExternalShutdownException
 
+from arcell_nodes._starttrace import mark
+
 
 def run_node(factory: Callable[[], object], name: str, args=None,
              start_errors: tuple[type[BaseException], ...] = (ValueError,), exit_code: int = 1,
@@ -23,11 +25,13 @@ def run_node(factory: Callable[[], object], name: str, args=None,
         rclpy.init(args=args)
     node = None
     try:
+        mark("construct")
         try:
             node = factory()
         except start_errors as exc:
             print(f"{name}: {exc}", file=sys.stderr)
             return exit_code
+        mark("spin")
         rclpy.spin(node, executor() if executor is not None else None)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -31,6 +31,7 @@ from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from arcell.cell.graph import LinkError
+from arcell.supervision import dds
 from arcell_msgs_py import detections, names, schemas
 from arcell_msgs_py.fixing import FIXING_PLAN
 from arcell_msgs_py.images import image_from_msg
@@ -57,6 +58,7 @@ class CellLink:
 
     def __init__(self, node_name: str = "cell_scenario", service_timeout_s: float = 30.0):
         self.timeout = service_timeout_s
+        dds.announce_fast()  # a restarted node reaches us within ANNOUNCE_S (first participant of the process only)
         self.context = rclpy.Context()
         rclpy.init(args=[], context=self.context)
         self.node = rclpy.create_node(node_name, context=self.context, start_parameter_services=False)

@@ -39,6 +39,7 @@ from arcell_msgs_py.joints import JointSample, joint_state_to_msg, trajectory_fr
 from arcell_msgs_py.params import ParamBinding
 from arcell_msgs_py.stamps import header, time_to_msg
 from arcell_nodes._main import run_node
+from arcell_nodes._starttrace import mark
 from sim.cell import Cell
 from sim.commands import CommandServer
 from sim.params import CellParams
@@ -64,7 +65,9 @@ class CellSimNode(Node):
         self.binding = ParamBinding(self, CellParams, on_change=self._on_params)
         P = self.binding.params
         # with render workers the physics process renders only as a fallback: skip the EGL plugin there
+        mark("cell_sim.params")
         self.cell = Cell(dataclasses.replace(P, renderer="tiny") if P.render_workers else P)
+        mark("cell_sim.cell_built")
         self.commands = CommandServer(self.cell)
         self._applied_params = P
         log = self.get_logger()
@@ -73,8 +76,10 @@ class CellSimNode(Node):
             try:
                 for cam in names.CAMERAS:  # start them in parallel, then wait
                     self.workers[cam] = RenderWorker(P, [cam], wait=False)
+                mark("cell_sim.workers_spawned")
                 for w in self.workers.values():
                     w.wait_ready()
+                mark("cell_sim.workers_ready")
             except Exception as exc:  # e.g. no /dev/shm: render inline instead
                 log.warning(f"render workers unavailable ({exc}); rendering in the physics process")
                 self._close_workers()

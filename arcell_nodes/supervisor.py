@@ -15,7 +15,7 @@ import rclpy
 from rcl_interfaces.srv import ListParameters
 from rclpy.executors import SingleThreadedExecutor
 
-from arcell.supervision import NodeSpec, Supervisor, SupervisorParams
+from arcell.supervision import NodeSpec, Supervisor, SupervisorParams, dds
 
 PARAMS_CLASS = SupervisorParams
 PING_RESEND_S = 1.0  # liveness: one ping a second, answered or not
@@ -40,6 +40,7 @@ class GraphProbe:
 
     def __init__(self, node_name: str = "supervisor"):
         self._created = time.monotonic()
+        dds.announce_fast()  # a restarted node learns of us within ANNOUNCE_S, not Fast DDS's 3 s (dds module doc)
         self._context = rclpy.Context()
         rclpy.init(args=[], context=self._context)
         self.node = rclpy.create_node(node_name, context=self._context, start_parameter_services=False)

@@ -49,9 +49,11 @@ class _Probe:
         from rclpy.executors import SingleThreadedExecutor
         from std_msgs.msg import String
 
+        from arcell.supervision import dds
         from arcell_msgs_py import names
 
         self._rclpy = rclpy
+        dds.announce_fast()  # the supervisor's probe in this process has set it already: the same profile
         self.ctx = rclpy.Context()
         rclpy.init(args=[], context=self.ctx)
         self.node = rclpy.create_node("bench_faults", context=self.ctx, start_parameter_services=False)
@@ -151,6 +153,8 @@ class _Probe:
                 answered.append(time.monotonic() - t_kill)
 
         result: dict = {}
+        stale = self._rosout_gids(node)  # the dead instance's writer lingers in the graph (its lease)
+        discovered: list[float] = []
 
         def watch_topics():
             result["topics"] = self._first_messages([(t, ty, q) for t, (ty, q) in topics], timeout, t_kill)
@@ -160,6 +164,8 @@ class _Probe:
         futs, sent = [], 0.0
         deadline = t_kill + timeout
         while not answered and time.monotonic() < deadline:
+            if not discovered and self._rosout_gids(node) - stale:
+                discovered.append(time.monotonic() - t_kill)
             if time.monotonic() - sent >= PING_RESEND_S:
                 fut = client.call_async(ListParameters.Request(depth=1))
                 fut.add_done_callback(on_done)
@@ -174,7 +180,16 @@ class _Probe:
         times = [ping, *per_topic.values()]
         return {"serving_again_s": None if any(t is None for t in times) else round(max(times), 3),
                 "answered_s": None if ping is None else round(ping, 3),
+                "discovered_s": round(discovered[0], 3) if discovered else None,
                 "topics_s": {t: (None if s is None else round(s, 3)) for t, s in per_topic.items()}}
+
+    def _rosout_gids(self, node: str) -> set[bytes]:
+        """Endpoint gids of ``node``'s /rosout writers as this participant's graph has them."""
+        try:
+            return {bytes(i.endpoint_gid) for i in self.node.get_publishers_info_by_topic("/rosout")
+                    if i.node_name == node}
+        except Exception:
+            return set()
 
     def close(self):
         try:
@@ -183,6 +198,40 @@ class _Probe:
         finally:
             self._rclpy.try_shutdown(context=self.ctx)
             self._thread.join(2.0)
+
+
+PHASES = ("seen_dead", "spawned", "forked", "main", "rclpy_imported", "rclpy_init", "module_imported",
+          "construct", "spin")  # then the probe's: discovered, answered, serving
+
+
+def start_phases(trace: Path, events, node: str, t_kill: float) -> dict[str, float]:
+    """Seconds from ``t_kill`` to each start phase of ``node``'s next instance: the supervisor's events
+    (``seen_dead``: the crash seen, ``spawned``) and the marks that instance wrote to ``trace``
+    (arcell_nodes._starttrace: the fork, ``python -m arcell_nodes`` entered, rclpy imported and
+    initialised, the node module imported, its construction begun and done)."""
+    from arcell.supervision import events as ev
+
+    out: dict[str, float] = {}
+    pid = None
+    for e in events.snapshot():
+        if e.node != node or e.mono < t_kill:
+            continue
+        if e.kind == ev.CRASH and "seen_dead" not in out:
+            out["seen_dead"] = e.mono - t_kill
+        elif e.kind == ev.SPAWN and pid is None:
+            out["spawned"] = e.mono - t_kill
+            pid = e.detail.get("pid")
+    if pid is not None and trace.exists():
+        for line in trace.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue  # a line being written
+            if rec.get("pid") == pid and rec.get("phase") not in out:
+                out[rec["phase"]] = rec["mono"] - t_kill
+    # the standard phases in order, then a node's own marks (cell_sim.cell_built, ...) in time order
+    extra = sorted((k for k in out if k not in PHASES), key=out.get)
+    return {k: round(out[k], 3) for k in [*PHASES, *extra] if k in out}
 
 
 def bag_readable(bag: Path) -> tuple[bool, str]:
@@ -253,6 +302,21 @@ def _recorder_params(tmp: Path, bag: Path, standby: bool | None = None) -> Path:
     return pf
 
 
+def _median_phases(rows: list[dict]) -> dict[str, float]:
+    """Per phase (start phases, then discovered / answered / serving), the median over the trials that have it."""
+    vals: dict[str, list[float]] = {k: [] for k in PHASES}
+    for r in rows:
+        for k, v in r.get("phases_s", {}).items():
+            vals.setdefault(k, []).append(v)
+    vals.update({k: [] for k in ("discovered", "answered", "serving")})
+    for r in rows:
+        for k in ("discovered", "answered", "serving"):
+            v = r.get(f"{k}_s" if k != "serving" else "serving_again_s")
+            if v is not None:
+                vals[k].append(v)
+    return {k: round(statistics.median(v), 3) for k, v in vals.items() if v}
+
+
 def main(argv: list[str]) -> int:
     logging.getLogger("arcell.supervision").setLevel(logging.ERROR)  # the faults here are on purpose
     ap = argparse.ArgumentParser(prog="arcell bench faults", description=__doc__.splitlines()[0])
@@ -278,6 +342,7 @@ def main(argv: list[str]) -> int:
     from arcell.recording.standby import lock_holder
     from arcell.supervision import load_config, specs_from_config, with_recorder_standby, with_recorder_state
     from arcell.supervision.spec import replace
+    from arcell_nodes._starttrace import ENV as START_TRACE_ENV
     from arcell_nodes.supervisor import CellSupervisor
 
     cfg = load_config()
@@ -300,6 +365,8 @@ def main(argv: list[str]) -> int:
     recording = "recorder" in names
     print(f"nodes {', '.join(names)}; {args.trials} SIGKILL(s) each; run folder {tmp / 'run'}", flush=True)
 
+    trace = tmp / "start_trace.jsonl"
+    os.environ[START_TRACE_ENV] = str(trace)  # the children's start phases (the supervisor passes env on)
     sup = CellSupervisor(specs, tmp / "run", poll_period_s=cfg.poll_period_s)
     probe = None
     nodes: dict[str, dict] = {}
@@ -331,9 +398,12 @@ def main(argv: list[str]) -> int:
                     ok, why = bag_readable(bag)
                     checks.append({"after_kill_of": name, "trial": trial, "readable": ok, "detail": why})
                 row = probe.serving_again(victim, topics, t_kill, args.timeout)
+                row["phases_s"] = start_phases(trace, sup.events, victim, t_kill)
                 rows.append(row)
                 print(f"  {victim} #{trial + 1}: serving again {row['serving_again_s']} s (answered "
                       f"{row['answered_s']} s; topics {row['topics_s']})", flush=True)
+                print("    " + ", ".join(f"{k} {v}" for k, v in row["phases_s"].items())
+                      + f", discovered {row['discovered_s']}, answered {row['answered_s']}", flush=True)
                 if row["serving_again_s"] is None or not sup.wait_ready(victim, args.timeout):
                     print(f"  {victim} did not serve again: {sup.status()[victim].get('reason', '')}")
                     break
@@ -341,7 +411,8 @@ def main(argv: list[str]) -> int:
             served = [r["serving_again_s"] for r in rows if r["serving_again_s"] is not None]
             nodes[name] = {"serving_again_s": round(statistics.median(served), 3) if len(served) == len(rows) else None,
                            "trials": len(rows), "each_s": [r["serving_again_s"] for r in rows],
-                           "answered_s": [r["answered_s"] for r in rows], "topics": [t for t, _ in topics]}
+                           "answered_s": [r["answered_s"] for r in rows], "topics": [t for t, _ in topics],
+                           "phases_median_s": _median_phases(rows), "trials_detail": rows}
         recorder_kill = None
         if recording:
             # the ticks end before the stop: those published while the stop is under way are no loss
@@ -367,6 +438,9 @@ def main(argv: list[str]) -> int:
     for name, r in nodes.items():
         print(f"  {name:18s} {r['serving_again_s']} s over {r['trials']} trial(s) (probes: list_parameters"
               + "".join(f", {t}" for t in r["topics"]) + ")")
+    print("start phases, seconds after the kill (medians):")
+    for name, r in nodes.items():
+        print(f"  {name:18s} " + ", ".join(f"{k} {v}" for k, v in r["phases_median_s"].items()))
     if recorder_kill is not None:
         bad = [c for c in recorder_kill["checks"] if not c["readable"]]
         print(f"recorder kill: ticks lost per kill {recorder_kill['lost_each_s']} s (worst {recorder_kill['lost_s']} s; "

@@ -18,6 +18,13 @@ so a respawned node would take the dead one's again. While a Fast DDS listener i
 port. So the supervisor notes the ports a ready child listens on (:func:`listening_port_locks`)
 and, when the child is gone, holds those locks itself for ``QUARANTINE_S`` (:class:`PortLocks`).
 
+The long-lived participants that watch the nodes (the supervisor's graph probe, the benches' probes,
+the CLI's cell link) announce every ``ANNOUNCE_S`` too (:func:`announce_fast`, a profile with no
+participant id for the whole process). A restarted node learns of a participant from that
+participant's periodic announcement: at Fast DDS's 3 s period the node waited 1-2.5 s after it was
+spinning before the supervisor's or the bench's probe could reach it (``arcell bench faults``'
+start trace, README).
+
 Left alone: another RMW than Fast DDS, or a user's own Fast DDS profile file (the environment names
 one): the user's settings win.
 """
@@ -28,6 +35,7 @@ import errno
 import fcntl
 import os
 import socket
+import tempfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -39,6 +47,7 @@ QUARANTINE_S = 15.0  # an id a child left is not given again this long
 # from the top down.
 IDS = tuple(range(31, 3, -1))
 PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+OWN_PROFILE_VAR = "ARCELL_DDS_OWN_PROFILE"  # the profile announce_fast() set: ours, not the user's
 FASTDDS_RMWS = ("", "rmw_fastrtps_cpp", "rmw_fastrtps_dynamic_cpp")
 
 # RTPS 2.2 9.6.1.1 well-known ports (Fast DDS defaults)
@@ -46,8 +55,37 @@ PORT_BASE, DOMAIN_GAIN, PARTICIPANT_GAIN, D_META_UNICAST, D_USER_UNICAST = 7400,
 
 
 def applies(env: Mapping[str, str]) -> bool:
-    """True where the supervisor should set the children's Fast DDS profile (Fast DDS, no user profile)."""
-    return env.get("RMW_IMPLEMENTATION", "") in FASTDDS_RMWS and not any(env.get(v) for v in PROFILE_VARS)
+    """True where the supervisor should set the children's Fast DDS profile (Fast DDS, no user profile:
+    the one :func:`announce_fast` set does not count)."""
+    own = env.get(OWN_PROFILE_VAR)
+    return env.get("RMW_IMPLEMENTATION", "") in FASTDDS_RMWS and not any(
+        env.get(v) and env.get(v) != own for v in PROFILE_VARS)
+
+
+def announce_fast(env=None, folder: Path | None = None, announce_s: float = ANNOUNCE_S) -> Path | None:
+    """Have this process's Fast DDS participants announce every ``announce_s`` (no participant id).
+
+    Call it before the process's first participant (``rclpy.init``): Fast DDS reads the profile file
+    once, when it creates its first participant; a later call changes nothing. Sets
+    ``FASTRTPS_DEFAULT_PROFILES_FILE`` in ``env`` (default ``os.environ``, which the C library reads)
+    and returns the profile's path; None, changing nothing, where :func:`applies` says no (another
+    RMW, a user's profile). Child processes inherit it; the supervisor gives its children their own.
+    """
+    env = os.environ if env is None else env
+    if not applies(env):
+        return None
+    if env.get(OWN_PROFILE_VAR) and env.get(PROFILE_VARS[0]) == env[OWN_PROFILE_VAR]:
+        return Path(env[OWN_PROFILE_VAR])
+    folder = Path(folder) if folder is not None else Path(tempfile.gettempdir()) / f"arcell_dds_{os.getuid()}"
+    path = folder / f"announce_{int(round(announce_s * 1000))}ms.xml"
+    text = profile_xml(None, announce_s)
+    if not path.exists() or path.read_text() != text:
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / f".{path.name}.{os.getpid()}"
+        tmp.write_text(text)
+        tmp.replace(path)  # atomic: another process may read it now
+    env[PROFILE_VARS[0]] = env[OWN_PROFILE_VAR] = str(path)
+    return path
 
 
 def domain_of(env: Mapping[str, str]) -> int:

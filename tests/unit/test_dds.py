@@ -130,3 +130,22 @@ def test_listening_port_locks_names_the_port_lock_files_a_process_has_open():
             os.close(fd)
         path.unlink(missing_ok=True)
         other.unlink(missing_ok=True)
+
+
+def test_announce_fast_gives_this_process_a_fast_profile_that_the_supervisor_does_not_take_for_the_users(tmp_path):
+    env: dict[str, str] = {}
+    path = dds.announce_fast(env, folder=tmp_path)
+    assert env["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(path) and path.parent == tmp_path
+    root = ET.fromstring(path.read_text())
+    assert root.find("f:participant/f:rtps/f:participantID", NS) is None  # several participants share it
+    ann = root.find("f:participant/f:rtps/f:builtin/f:discovery_config/f:leaseAnnouncement", NS)
+    assert float(ann.find("f:sec", NS).text) + int(ann.find("f:nanosec", NS).text) / 1e9 == dds.ANNOUNCE_S
+    assert dds.applies(env)  # the supervisor still writes its children their own profile
+    assert dds.announce_fast(env, folder=tmp_path / "elsewhere") == path  # once per process
+    # a user's profile (or one set after ours) wins: nothing is changed
+    user = {"FASTRTPS_DEFAULT_PROFILES_FILE": "/etc/mine.xml"}
+    assert dds.announce_fast(user, folder=tmp_path) is None and user == {"FASTRTPS_DEFAULT_PROFILES_FILE": "/etc/mine.xml"}
+    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = "/etc/mine.xml"
+    assert not dds.applies(env)
+    other_rmw = {"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}
+    assert dds.announce_fast(other_rmw, folder=tmp_path) is None and "FASTRTPS_DEFAULT_PROFILES_FILE" not in other_rmw
