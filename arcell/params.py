@@ -89,3 +89,36 @@ def load(cls, node_name: str, path: str | Path | None = None):
     """Load ``params/<node_name>.yaml`` (or ``path``) into ``cls``."""
     path = Path(path) if path is not None else PARAMS_DIR / f"{node_name}.yaml"
     return from_dict(cls, read_params_file(path, node_name))
+
+
+def from_ros_args(cls, node_name: str, argv: list[str]):
+    """What a node's ``cls`` params will be, read from its command line without ROS: the ``--params-file``
+    files and ``-p name:=value`` overrides after ``--ros-args``, for the node name ``-r __node:=`` gives
+    (else ``node_name``). Keys ``cls`` lacks are skipped, as a ROS node skips undeclared parameters.
+    A guess ahead of the node (a spare preparing its helpers): the node must compare it with the params
+    it really got. ValueError on a value ``cls`` refuses."""
+    files: list[str] = []
+    over: dict = {}
+    ros = False
+    args = iter(argv)
+    for a in args:
+        if a == "--ros-args":
+            ros = True
+        elif a == "--":
+            ros = False
+        elif ros and a == "--params-file":
+            files.append(next(args, ""))
+        elif ros and a in ("-p", "--param"):
+            name, sep, value = next(args, "").partition(":=")
+            if sep:
+                over[name] = yaml.safe_load(value)
+        elif ros and a in ("-r", "--remap"):
+            src, sep, dst = next(args, "").partition(":=")
+            if sep and src == "__node":
+                node_name = dst
+    values: dict = {}
+    for f in files:
+        values.update(read_params_file(f, node_name))
+    values.update(over)
+    types = field_types(cls)
+    return from_dict(cls, {k: v for k, v in values.items() if k in types})

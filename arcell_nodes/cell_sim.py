@@ -71,11 +71,12 @@ class CellSimNode(Node):
         self.commands = CommandServer(self.cell)
         self._applied_params = P
         log = self.get_logger()
-        self.workers: dict[str, RenderWorker] = {}
+        self.workers: dict[str, RenderWorker] = take_prepared(P)  # a spare's, built for these params
         if P.render_workers:
             try:
                 for cam in names.CAMERAS:  # start them in parallel, then wait
-                    self.workers[cam] = RenderWorker(P, [cam], wait=False)
+                    if cam not in self.workers:
+                        self.workers[cam] = RenderWorker(P, [cam], wait=False)
                 mark("cell_sim.workers_spawned")
                 for w in self.workers.values():
                     w.wait_ready()
@@ -430,6 +431,41 @@ class CellSimNode(Node):
         self._close_workers()
         self.cell.close()
         super().destroy_node()
+
+
+_prepared: dict[str, RenderWorker] = {}  # render workers a spare started before its go (prepare)
+
+
+def prepare(argv: list[str]) -> None:
+    """Called by a spare (arcell_nodes.__main__) before it waits: start the render workers now, from the
+    params its command line names, and render once in each (their start was 3-5 s of a 4-9 s restart
+    at load 8-11, the node's own start 0.1-0.7 s). The node takes them if its real params are the same."""
+    from arcell.params import from_ros_args
+
+    try:
+        P = from_ros_args(CellParams, names.CELL_SIM, argv)
+    except (ValueError, OSError) as exc:
+        print(f"cell_sim spare: no render workers ahead ({exc})", file=sys.stderr)
+        return
+    if not P.render_workers:
+        return
+    try:
+        for cam in names.CAMERAS:
+            _prepared[cam] = RenderWorker(P, [cam], wait=False, warm=True)
+        for w in _prepared.values():
+            w.wait_ready()
+    except Exception as exc:  # the node starts its own
+        print(f"cell_sim spare: render workers did not start ({exc})", file=sys.stderr)
+        close_all(_prepared.values())
+        _prepared.clear()
+
+
+def take_prepared(params: CellParams) -> dict[str, RenderWorker]:
+    """The workers prepare() started, where they render for ``params`` (else they are closed): {} if none."""
+    got = {cam: w for cam, w in _prepared.items() if w.params == params and w.alive()}
+    close_all(w for cam, w in _prepared.items() if cam not in got)
+    _prepared.clear()
+    return got
 
 
 def main(args=None):

@@ -99,6 +99,17 @@ class _Probe:
         finally:
             self.node.destroy_client(client)
 
+    def wait_for_nodes(self, nodes, timeout: float) -> None:
+        """Until this participant's graph lists every one of ``nodes`` and one more second has passed
+        (their endpoints follow the participants), or ``timeout``."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            have = {n for n, _ns in self.node.get_node_names_and_namespaces()}
+            if set(nodes) <= have:
+                time.sleep(1.0)
+                return
+            time.sleep(0.05)
+
     def own_topics(self, node: str) -> list[tuple[str, object]]:
         """(topic, QoS) of the topics only ``node`` publishes that deliver a message within TOPIC_SEEN_S."""
         try:
@@ -200,15 +211,16 @@ class _Probe:
             self._thread.join(2.0)
 
 
-PHASES = ("seen_dead", "spawned", "forked", "main", "rclpy_imported", "rclpy_init", "module_imported",
+PHASES = ("seen_dead", "spawned", "forked", "main", "rclpy_imported", "module_imported", "go", "rclpy_init",
           "construct", "spin")  # then the probe's: discovered, answered, serving
 
 
 def start_phases(trace: Path, events, node: str, t_kill: float) -> dict[str, float]:
     """Seconds from ``t_kill`` to each start phase of ``node``'s next instance: the supervisor's events
-    (``seen_dead``: the crash seen, ``spawned``) and the marks that instance wrote to ``trace``
-    (arcell_nodes._starttrace: the fork, ``python -m arcell_nodes`` entered, rclpy imported and
-    initialised, the node module imported, its construction begun and done)."""
+    (``seen_dead``: the crash seen, ``spawned``: a new process started or a spare given its go) and
+    the marks that instance wrote to ``trace`` (arcell_nodes._starttrace: the fork, ``python -m
+    arcell_nodes`` entered, rclpy imported and initialised, the node module imported, a spare's go,
+    its construction begun and done), in time order (a spare's first marks come before the kill)."""
     from arcell.supervision import events as ev
 
     out: dict[str, float] = {}
@@ -231,7 +243,15 @@ def start_phases(trace: Path, events, node: str, t_kill: float) -> dict[str, flo
                 out[rec["phase"]] = rec["mono"] - t_kill
     # the standard phases in order, then a node's own marks (cell_sim.cell_built, ...) in time order
     extra = sorted((k for k in out if k not in PHASES), key=out.get)
-    return {k: round(out[k], 3) for k in [*PHASES, *extra] if k in out}
+    return dict(sorted(((k, round(out[k], 3)) for k in [*PHASES, *extra] if k in out), key=lambda kv: kv[1]))
+
+
+def from_spare(events, node: str, t_kill: float) -> bool | None:
+    """Whether ``node``'s first start after ``t_kill`` was a spare's go (None: no start seen)."""
+    from arcell.supervision import events as ev
+
+    return next((bool(e.detail.get("spare")) for e in events.snapshot()
+                 if e.node == node and e.kind == ev.SPAWN and e.mono >= t_kill), None)
 
 
 def bag_readable(bag: Path) -> tuple[bool, str]:
@@ -314,7 +334,7 @@ def _median_phases(rows: list[dict]) -> dict[str, float]:
             v = r.get(f"{k}_s" if k != "serving" else "serving_again_s")
             if v is not None:
                 vals[k].append(v)
-    return {k: round(statistics.median(v), 3) for k, v in vals.items() if v}
+    return dict(sorted(((k, round(statistics.median(v), 3)) for k, v in vals.items() if v), key=lambda kv: kv[1]))
 
 
 def main(argv: list[str]) -> int:
@@ -377,6 +397,7 @@ def main(argv: list[str]) -> int:
         sup.start()
         print(f"graph up in {time.monotonic() - t:.1f} s", flush=True)
         probe = _Probe()
+        probe.wait_for_nodes(names, 10.0)  # own_topics asks this participant's graph: it must have them
         if recording:
             probe.ticking = True
             time.sleep(1.0)  # the recorder discovers the tick topic
@@ -390,6 +411,8 @@ def main(argv: list[str]) -> int:
             rows = []
             for trial in range(args.trials):
                 victim = (lock_holder(bag) or name) if name == "recorder" else name
+                # a healthy run includes the node's spare, where it has one (params/supervisor.yaml spare)
+                spare_ready = sup.wait_spare(victim, args.timeout)
                 t_kill = time.monotonic()
                 sup.kill(victim, signal.SIGKILL, cause="bench faults")
                 if name == "recorder":
@@ -399,10 +422,13 @@ def main(argv: list[str]) -> int:
                     checks.append({"after_kill_of": name, "trial": trial, "readable": ok, "detail": why})
                 row = probe.serving_again(victim, topics, t_kill, args.timeout)
                 row["phases_s"] = start_phases(trace, sup.events, victim, t_kill)
+                row["spare"] = from_spare(sup.events, victim, t_kill)
+                row["spare_ready_at_kill"] = spare_ready
                 rows.append(row)
                 print(f"  {victim} #{trial + 1}: serving again {row['serving_again_s']} s (answered "
                       f"{row['answered_s']} s; topics {row['topics_s']})", flush=True)
-                print("    " + ", ".join(f"{k} {v}" for k, v in row["phases_s"].items())
+                print(f"    {'spare' if row['spare'] else 'new process'}: "
+                      + ", ".join(f"{k} {v}" for k, v in row["phases_s"].items())
                       + f", discovered {row['discovered_s']}, answered {row['answered_s']}", flush=True)
                 if row["serving_again_s"] is None or not sup.wait_ready(victim, args.timeout):
                     print(f"  {victim} did not serve again: {sup.status()[victim].get('reason', '')}")
@@ -412,6 +438,7 @@ def main(argv: list[str]) -> int:
             nodes[name] = {"serving_again_s": round(statistics.median(served), 3) if len(served) == len(rows) else None,
                            "trials": len(rows), "each_s": [r["serving_again_s"] for r in rows],
                            "answered_s": [r["answered_s"] for r in rows], "topics": [t for t, _ in topics],
+                           "spare": [r.get("spare") for r in rows],
                            "phases_median_s": _median_phases(rows), "trials_detail": rows}
         recorder_kill = None
         if recording:

@@ -2,7 +2,7 @@
 # ROS 2 params form. Top-level keys are defaults for every node; node.<name>.<key> overrides one
 # (keys: topics, services, ping, log_pattern, settle_s, module, params_file, ros_args,
 #  ready_timeout_s, grace_s, max_restarts, backoff_initial_s, backoff_factor, backoff_max_s,
-#  stable_after_s, start_retries, liveness_timeout_s). Readiness = every listed topic/service is in the ROS graph for that
+#  stable_after_s, start_retries, liveness_timeout_s, spare). Readiness = every listed topic/service is in the ROS graph for that
 # node and (ping) the node answers its ~/list_parameters service. Shutdown runs in reverse order.
 supervisor:
   ros__parameters:
@@ -19,6 +19,9 @@ supervisor:
     # kill + restart a ready node that answers no ping (~/list_parameters, once a second) this long: hung.
     # Per node below: cell_sim, detector and jig_planner run long callbacks on one executor thread.
     liveness_timeout_s: 15.0
+    # once the graph is up, each node keeps a spare process waiting (Python started, its module imported,
+    # no DDS participant): a restart hands it the go instead of starting Python and importing again
+    spare: true
     poll_period_s: 0.05
     chaos_targets: [detector, sequence_planner]
     chaos_first_after_s: 5.0

@@ -71,25 +71,28 @@ def render_frame(cell, cam: str, stamp: float, with_mask: bool, with_depth: bool
                  time.perf_counter() - t0, jpeg)
 
 
-def _serve(conn, params: CellParams, cameras: list[str], threads: int) -> None:
+def _serve(conn, params: CellParams, cameras: list[str], threads: int, warm: bool = False) -> None:
     import signal
 
     # Ctrl-C of the process group is for the parent; the worker ends when its pipe closes or says stop
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        _loop(conn, params, cameras, threads)
+        _loop(conn, params, cameras, threads, warm)
     except (EOFError, BrokenPipeError, ConnectionResetError):
         pass  # the parent went away
     finally:
         conn.close()
 
 
-def _loop(conn, params: CellParams, cameras: list[str], threads: int) -> None:
+def _loop(conn, params: CellParams, cameras: list[str], threads: int, warm: bool = False) -> None:
     if threads > 0:
         os.environ["LP_NUM_THREADS"] = str(threads)  # llvmpipe (EGL) threads; before the plugin loads
     from sim.cell import Cell
 
     cell = Cell(params, render_only=True)
+    if warm:  # a renderer's first frame costs more (0.5-1.5 s against 0.4-0.9 s at load 10): pay it now
+        for cam in cameras:
+            cell.render(cam, mask=True)
     conn.send(("ready", os.getpid()))
     while True:
         msg = conn.recv()
@@ -106,13 +109,17 @@ def _loop(conn, params: CellParams, cameras: list[str], threads: int) -> None:
 
 
 class RenderWorker:
-    """A process rendering ``cameras`` of a mirrored cell; one request in flight at a time."""
+    """A process rendering ``cameras`` of a mirrored cell; one request in flight at a time.
 
-    def __init__(self, params: CellParams, cameras: list[str], threads: int = 0, wait: bool = True):
+    ``warm``: render each camera once before it says ready (for a worker started ahead of need)."""
+
+    def __init__(self, params: CellParams, cameras: list[str], threads: int = 0, wait: bool = True,
+                 warm: bool = False):
         ctx = mp.get_context("spawn")  # never fork a process that runs DDS threads
         self._conn, child = ctx.Pipe()
         self.cameras = list(cameras)
-        self._proc = ctx.Process(target=_serve, args=(child, params, self.cameras, threads), daemon=True,
+        self.params = params
+        self._proc = ctx.Process(target=_serve, args=(child, params, self.cameras, threads, warm), daemon=True,
                                  name=f"render-{'-'.join(cameras)}")
         self._proc.start()
         child.close()

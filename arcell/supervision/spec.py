@@ -97,6 +97,10 @@ class NodeSpec:
     turns it on for every node, with a longer timeout for nodes that run long callbacks on a
     single-threaded executor (they do not answer while in one).
 
+    ``spare``: once the graph is up, keep a spare process of this node waiting (Python started, the
+    node module imported, no DDS participant yet); a restart hands it the go instead of starting a
+    new process (``arcell_nodes.__main__``). Only for ``python -m arcell_nodes NODE`` nodes.
+
     With an empty ``cmd`` the command is
     ``python -m <module> --ros-args --params-file <params_file> -r __node:=<name> <ros_args...>``,
     and for a module of arcell_nodes ``python -m arcell_nodes <node module> --ros-args ...``, which
@@ -113,6 +117,7 @@ class NodeSpec:
     grace_s: float = 5.0
     env: Mapping[str, str] = field(default_factory=dict)
     liveness_timeout_s: float = 0.0
+    spare: bool = False
 
     def __post_init__(self):
         if not self.name or not self.name.replace("_", "").isalnum():
@@ -125,6 +130,12 @@ class NodeSpec:
     @property
     def module_name(self) -> str:
         return self.module or f"arcell_nodes.{self.name}"
+
+    @property
+    def spare_capable(self) -> bool:
+        """Run as ``python -m arcell_nodes NODE``, which can wait as a spare (imported, not yet in the graph)."""
+        package, _, node = self.module_name.partition(".")
+        return not self.cmd and package == "arcell_nodes" and bool(node) and "." not in node
 
     def command(self) -> list[str]:
         if self.cmd:
@@ -158,6 +169,8 @@ class SupervisorParams:
     ping: bool = doc("ready only once the node answers ~/list_parameters", default=True)
     liveness_timeout_s: float = doc("restart a ready node that answers no ping this long (0: off; "
                                  "one ping a second, so use >= 3)", default=0.0)
+    spare: bool = doc("keep a spare process of each node waiting, imported, for its next restart "
+                      "(the restart skips Python's start and the node's imports)", default=False)
     poll_period_s: float = doc("how often processes and probes are checked", default=0.05)
     chaos_targets: list[str] = doc("nodes --chaos SIGKILLs, once each", default_factory=list)
     chaos_first_after_s: float = doc("seconds after bring-up of the first chaos kill", default=5.0)
@@ -192,7 +205,7 @@ _NODE_KEYS: dict[str, type] = {
     "ros_args": list[str], "log_pattern": str, "settle_s": float, "ping": bool,
     "ready_timeout_s": float, "grace_s": float, "max_restarts": int, "backoff_initial_s": float,
     "backoff_factor": float, "backoff_max_s": float, "stable_after_s": float, "start_retries": int,
-    "liveness_timeout_s": float,
+    "liveness_timeout_s": float, "spare": bool,
 }
 
 
@@ -230,6 +243,7 @@ def node_spec(cfg: SupervisorParams, name: str, params_dir: str | Path | None = 
         ),
         grace_s=float(get("grace_s")),
         liveness_timeout_s=float(get("liveness_timeout_s")),
+        spare=bool(get("spare")),
     )
 
 

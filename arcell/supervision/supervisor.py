@@ -3,6 +3,13 @@
 A node that fails after running ready for ``stable_after_s`` is restarted at once; backoff (growing
 per restart) applies to the restarts that follow a short run, i.e. to a crash loop.
 
+Spares (``NodeSpec.spare``): once the whole graph is up and a node has been ready ``SPARE_DELAY_S``,
+a second process of it is started as a spare (``python -m arcell_nodes NODE`` with ``ARCELL_SPARE_FD``:
+Python started, the node module imported, no DDS participant). The next start of that node hands
+the spare its go line (with this start's Fast DDS profile) instead of spawning a process, and a new
+spare follows. Measured with ``arcell bench faults``' start trace: Python's start and the node's
+imports were 0.6-2 s of a 1.5-3 s restart at load 4-10 (README).
+
 ROS-free: readiness conditions that need the ROS graph are delegated to a ``GraphProbe`` (the rclpy
 one lives in ``arcell_nodes.supervisor``). One monitor thread drives every node's state machine::
 
@@ -38,6 +45,9 @@ log = logging.getLogger(__name__)
 PENDING, STARTING, READY, BACKOFF, STOPPING, STOPPED, FAILED = (
     "pending", "starting", "ready", "backoff", "stopping", "stopped", "failed")
 TERM_WAIT_S = 3.0  # after SIGTERM, before SIGKILL
+SPARE_DELAY_S = 1.0  # a node's spare starts this long after it was ready: not beside its start on 2 cores
+SPARE_FAILS_MAX = 3  # spares of a node that died before their go: no more spares for it after this many
+SPARE_FD_ENV = "ARCELL_SPARE_FD"  # arcell_nodes.__main__: the fd on which a spare says it is ready
 
 
 class GraphProbe(Protocol):
@@ -89,6 +99,18 @@ class _Node:
     reason: str = ""
     dds_id: int | None = None  # the Fast DDS participant id this start was given (None: Fast DDS chose)
     shm_ports: list = field(default_factory=list)  # its shared-memory port lock files, noted when ready
+    spare: _Spare | None = None  # a process of this node waiting for its go (NodeSpec.spare)
+    spare_fails: int = 0
+    from_spare: bool = False  # this start is a spare that got its go
+
+
+@dataclass
+class _Spare:
+    proc: subprocess.Popen
+    env: dict  # what it was started with: the go line sets what this start needs differently
+    key: tuple  # the spec's command and env: a changed spec does not take a spare of the old one
+    status_fd: int  # read end: the spare writes "ready" once imported
+    ready: bool = False
 
 
 def describe_returncode(rc: int | None) -> str:
@@ -144,6 +166,7 @@ class Supervisor:
         self._stopping = False
         self._stopped = False
         self._monitor: threading.Thread | None = None
+        self._graph_up = False  # start() brought every node up: spares may start
         self.failure: str | None = None
         self._failed_node = ""
 
@@ -191,7 +214,26 @@ class Supervisor:
         if self._stop_requested.is_set():
             self.stop()
             return False
+        with self._lock:
+            self._graph_up = True
         return True
+
+    def wait_spare(self, node: str, timeout: float | None = None) -> bool:
+        """Block until ``node``'s spare is ready (True); False at ``timeout``, at stop, or if the node
+        has no spare to wait for (not ``spec.spare``, or its spares keep dying)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            while True:
+                n = self._node(node)
+                if n.spare is not None and n.spare.ready:
+                    return True
+                if (not (n.spec.spare and n.spec.spare_capable) or n.spare_fails >= SPARE_FAILS_MAX
+                        or self._stopping or n.state == FAILED):
+                    return False
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return False
+                self._cond.wait(0.2 if left is None else min(left, 0.2))
 
     def wait_ready(self, node: str, timeout: float | None = None) -> bool:
         """Block until ``node`` is ready (True) or failed / timed out / stop requested (False)."""
@@ -267,9 +309,13 @@ class Supervisor:
                 return {name: self._nodes[name].last_rc for name in self._order}
             self._stopping = True
         self._stop_requested.set()
+        with self._lock:
+            for n in self._nodes.values():
+                self._discard_spare(n)
         for name in reversed(self._order):
             with self._lock:
                 n = self._nodes[name]
+                self._discard_spare(n)  # one the monitor started meanwhile
                 proc, n.proc = n.proc, None
                 was = n.state
                 if n.state != FAILED:
@@ -287,6 +333,8 @@ class Supervisor:
         if self._monitor is not None and self._monitor is not threading.current_thread():
             self._monitor.join(5.0)
         with self._lock:
+            for n in self._nodes.values():
+                self._discard_spare(n)
             self._stopped = True
             if self._port_locks is not None:
                 self._port_locks.close()
@@ -303,11 +351,13 @@ class Supervisor:
             return None if p is None else p.pid
 
     def status(self) -> dict[str, dict]:
-        """Per node: state, pid, starts, restarts (total), last return code, last failure reason."""
+        """Per node: state, pid, starts, restarts (total), last return code, last failure reason, spare
+        (None, or its pid and whether it is ready)."""
         with self._lock:
             return {name: {"state": n.state, "pid": None if n.proc is None else n.proc.pid,
                            "starts": n.starts, "restarts": n.total_restarts, "last_rc": n.last_rc,
-                           "reason": n.reason}
+                           "reason": n.reason,
+                           "spare": None if n.spare is None else {"pid": n.spare.proc.pid, "ready": n.spare.ready}}
                     for name, n in ((k, self._nodes[k]) for k in self._order)}
 
     def log_path(self, node: str) -> Path:
@@ -382,19 +432,22 @@ class Supervisor:
                 n.dds_id = self._dds_ids.take(time.monotonic(), live)
                 env[dds.PROFILE_VARS[0]] = str(dds.write_profile(
                     self.run_dir / "dds", f"{spec.name}.{n.starts}", n.dds_id))
-            try:
-                n.proc = subprocess.Popen(spec.command(), stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                          env=env, cwd=self.cwd, start_new_session=True,
-                                          preexec_fn=_die_with_parent)
-            except OSError as exc:
-                n.proc = None
-                self._on_failure(n, f"could not be spawned: {exc}", time.monotonic())
-                return
+            n.proc = self._go_spare(n, env)
+            n.from_spare = n.proc is not None
+            if n.proc is None:
+                try:
+                    n.proc = subprocess.Popen(spec.command(), stdout=f, stderr=subprocess.STDOUT,
+                                              stdin=subprocess.DEVNULL, env=env, cwd=self.cwd,
+                                              start_new_session=True, preexec_fn=_die_with_parent)
+                except OSError as exc:
+                    n.proc = None
+                    self._on_failure(n, f"could not be spawned: {exc}", time.monotonic())
+                    return
         n.spawned_mono = time.monotonic()
         n.log_matched = False
         if self.probe is not None and (spec.readiness.needs_graph or spec.liveness_timeout_s > 0):
             self.probe.begin(spec)
-        self.events.add(ev.SPAWN, spec.name, pid=n.proc.pid, start=n.starts,
+        self.events.add(ev.SPAWN, spec.name, pid=n.proc.pid, start=n.starts, spare=n.from_spare,
                         **({} if n.dds_id is None else {"dds_participant_id": n.dds_id}))
         log.info("started %s (pid %d, start #%d)", spec.name, n.proc.pid, n.starts)
         self._set(n, STARTING)
@@ -447,6 +500,7 @@ class Supervisor:
             if rc is not None:
                 self._on_exit(n, rc, now)
                 return
+            self._tend_spare(n, now)
             if n.restarts and now - n.ready_mono >= n.spec.restart.stable_after_s:
                 n.restarts = 0  # up long enough: the restart budget is back
             timeout = n.spec.liveness_timeout_s
@@ -463,6 +517,99 @@ class Supervisor:
                     self._on_failure(n, f"hung: no heartbeat answer for {quiet:.1f} s (killed)", now, rc)
         elif n.state in (PENDING, BACKOFF) and n.launch and not self._stopping and now >= n.next_start_mono:
             self._spawn(n)
+
+    # ----- spares (monitor thread, lock held) -----
+    def _spare_key(self, spec: NodeSpec) -> tuple:
+        return tuple(spec.command()), tuple(sorted(spec.env.items()))
+
+    def _tend_spare(self, n: _Node, now: float) -> None:
+        """Start ``n``'s spare when due, note when it is ready, drop one that died."""
+        spec = n.spec
+        if not (spec.spare and spec.spare_capable) or self._stopping:
+            return
+        sp = n.spare
+        if sp is None:
+            if self._graph_up and n.spare_fails < SPARE_FAILS_MAX and now - n.ready_mono >= SPARE_DELAY_S:
+                self._start_spare(n)
+            return
+        if sp.proc.poll() is not None:
+            n.spare_fails += 1
+            log.warning("the spare of %s exited with %s before its go (%d of %d); see %s", spec.name,
+                        describe_returncode(sp.proc.returncode), n.spare_fails, SPARE_FAILS_MAX,
+                        self.log_path(spec.name))
+            self._discard_spare(n)
+            return
+        if not sp.ready:
+            try:
+                got = os.read(sp.status_fd, 64)
+            except BlockingIOError:
+                got = b""
+            if b"ready" in got:
+                sp.ready = True
+                self._cond.notify_all()
+
+    def _start_spare(self, n: _Node) -> None:
+        spec = n.spec
+        env = dict(self._env)
+        env.update(spec.env)
+        r, w = os.pipe()
+        os.set_blocking(r, False)
+        env[SPARE_FD_ENV] = str(w)
+        path = self.log_path(spec.name)
+        try:
+            with path.open("ab") as f:
+                stamp = datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+                f.write(f"=== arcell supervisor: spare of {spec.name} at {stamp} (waits for the next start)\n".encode())
+                f.flush()
+                proc = subprocess.Popen(spec.command(), stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.PIPE,
+                                        env=env, cwd=self.cwd, start_new_session=True,
+                                        preexec_fn=_die_with_parent, pass_fds=(w,))
+        except OSError as exc:
+            os.close(r)
+            n.spare_fails += 1
+            log.warning("the spare of %s could not be spawned: %s", spec.name, exc)
+            return
+        finally:
+            os.close(w)
+        env.pop(SPARE_FD_ENV)
+        n.spare = _Spare(proc, env, self._spare_key(spec), r)
+
+    def _go_spare(self, n: _Node, env: dict) -> subprocess.Popen | None:
+        """Hand ``n``'s spare its go with ``env`` (this start's environment); the process, or None where
+        there is no live spare of this spec (the caller spawns one). A spare still importing gets the
+        line too: it reads it when done, sooner than a new process would be."""
+        sp, n.spare = n.spare, None
+        if sp is None:
+            return None
+        if sp.key != self._spare_key(n.spec) or sp.proc.poll() is not None:
+            n.spare = sp
+            self._discard_spare(n)
+            return None
+        go = {"env": {k: v for k, v in env.items() if sp.env.get(k) != v}}
+        try:
+            sp.proc.stdin.write((json.dumps(go) + "\n").encode())
+            sp.proc.stdin.close()
+        except OSError:  # it died just now
+            n.spare = sp
+            self._discard_spare(n)
+            return None
+        os.close(sp.status_fd)
+        return sp.proc
+
+    def _discard_spare(self, n: _Node) -> None:
+        sp, n.spare = n.spare, None
+        if sp is None:
+            return
+        _signal_group(sp.proc, signal.SIGKILL)  # it has done nothing yet: no state to save
+        try:
+            sp.proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            pass
+        for close in (sp.proc.stdin.close, lambda: os.close(sp.status_fd)):
+            try:
+                close()
+            except OSError:
+                pass
 
     def _unmet(self, n: _Node, now: float) -> list[str]:
         r = n.spec.readiness
