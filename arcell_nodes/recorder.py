@@ -24,7 +24,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile
 from std_srvs.srv import Trigger
 
-from arcell.recording.bag import STATE_KEY, BagWriter, bag_info, known_type, read_metadata
+from arcell.recording.bag import STATE_KEY, BagWriter, bag_info, known_type, read_metadata, typestore
 from arcell.recording.recorder import (
     RecorderParams,
     bag_compression,
@@ -321,6 +321,12 @@ class RecorderNode(Node):
             ok, text = self.stop()
             (self.get_logger().info if ok else self.get_logger().error)(text)
         return super().destroy_node()
+
+
+def prepare(argv: list[str]) -> None:
+    """Called by a spare (arcell_nodes.__main__) before it waits: build the Jazzy typestore now (0.5-1 s
+    at load 10-20, which a restarted recorder otherwise spent in its first _discover or resume)."""
+    typestore()
 
 
 def main(args=None):

@@ -6,7 +6,14 @@ node, ``--trials`` times (each timed as the first fault after a healthy run, whi
 restarts without delay): SIGKILL, then seconds until the new instance serves: it answers
 ``/<node>/list_parameters`` (its executor serves requests) and every topic it alone publishes
 delivers a message to a fresh subscription (measured here, from the kill, with our own rclpy
-participant; not the supervisor's readiness). The median is reported.
+participant; not the supervisor's readiness). The median is reported. A healthy run includes the
+node's spare (params/supervisor.yaml ``spare``): each kill waits until the supervisor has one ready.
+
+Each trial is traced: the nodes write their start phases (arcell_nodes._starttrace: forked, rclpy
+imported, module imported, a spare's go, rclpy.init, construction, spinning, and cell_sim's own), the
+supervisor's events give when it saw the death and started the next instance, and the probe notes
+when its graph first holds the new instance (a /rosout writer gid not seen at the kill) and when it
+first answered: printed per trial and as medians, in seconds after the kill, and in the JSON.
 
 While the nodes are killed the recorder records a 50 Hz tick topic this bench publishes into one
 bag; its own kills (the recorder's trials) measure the seconds of ticks lost per kill (target
