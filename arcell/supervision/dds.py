@@ -41,7 +41,10 @@ from pathlib import Path
 
 ANNOUNCE_S = 0.5  # SPDP announcement period of a supervised node (Fast DDS default: 3 s)
 LEASE_S = 20  # participant lease (Fast DDS default), kept: a longer gap is a dead node
-QUARANTINE_S = 15.0  # an id a child left is not given again this long
+# An id (and the SHM ports) a child left is not given again this long. It must outlast the dead
+# participant's lease: until that runs out its peers keep it, and with it their mappings of its ports;
+# a port reused earlier (Fast DDS resets a dead owner's port segment) may be written into the old one.
+QUARANTINE_S = LEASE_S + 5.0
 # LOCALHOST discovery (rmw_fastrtps) announces to participant ids 0-31 only (maxInitialPeersRange 32).
 # Auto-assigned participants (the supervisor's own, CLIs, benches) take the lowest free ids: hand out
 # from the top down.

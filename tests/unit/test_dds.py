@@ -149,3 +149,10 @@ def test_announce_fast_gives_this_process_a_fast_profile_that_the_supervisor_doe
     assert not dds.applies(env)
     other_rmw = {"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}
     assert dds.announce_fast(other_rmw, folder=tmp_path) is None and "FASTRTPS_DEFAULT_PROFILES_FILE" not in other_rmw
+
+
+def test_the_quarantine_outlasts_the_dead_participants_lease():
+    # its peers drop a dead participant (and their hold on its ports) only when its lease runs out,
+    # up to one announcement period after its last announcement
+    assert dds.QUARANTINE_S > dds.LEASE_S + dds.ANNOUNCE_S
+    assert dds.ParticipantIds(0).quarantine_s == dds.PortLocks().quarantine_s == dds.QUARANTINE_S
