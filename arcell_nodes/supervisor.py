@@ -110,11 +110,13 @@ class GraphProbe:
                 st["sent"] = now
             return False
 
-    def conflict(self, spec: NodeSpec, timeout_s: float = 1.5) -> str | None:
+    def conflict(self, spec: NodeSpec, timeout_s: float = 4.0) -> str | None:
         """Before a first start: is a live node of this name already in the graph (another cell)?
 
         Readiness goes by node name, so a second live instance would make the new one look ready.
-        Stale entries of a killed instance do not count: only a node that answers is live.
+        Stale entries of a killed instance do not count: only a node that answers is live (within
+        ``timeout_s``, generous: a live node on a loaded machine may answer late, and a missed conflict
+        makes two cells share one node).
         """
         if spec.name not in self._settled_names():
             return None

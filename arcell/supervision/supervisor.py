@@ -4,7 +4,7 @@ A node that fails after running ready for ``stable_after_s`` is restarted at onc
 per restart) applies to the restarts that follow a short run, i.e. to a crash loop.
 
 Spares (``NodeSpec.spare``): once the whole graph is up and a node has been ready ``SPARE_DELAY_S``,
-a second process of it is started as a spare (``python -m arcell_nodes NODE`` with ``ARCELL_SPARE_FD``:
+a second process of it is started as a spare, one importing at a time (``python -m arcell_nodes NODE`` with ``ARCELL_SPARE_FD``:
 Python started, the node module imported, no DDS participant). The next start of that node hands
 the spare its go line (with this start's Fast DDS profile) instead of spawning a process, and a new
 spare follows. Measured with ``arcell bench faults``' start trace: Python's start and the node's
@@ -529,7 +529,11 @@ class Supervisor:
             return
         sp = n.spare
         if sp is None:
-            if self._graph_up and n.spare_fails < SPARE_FAILS_MAX and now - n.ready_mono >= SPARE_DELAY_S:
+            # one spare imports at a time: seven at once took both cores from the live graph for ~20 s
+            # after bring-up (the cell's streams slowed to a third of their rates at load 14)
+            busy = any(m.spare is not None and not m.spare.ready for m in self._nodes.values())
+            if (self._graph_up and not busy and n.spare_fails < SPARE_FAILS_MAX
+                    and now - n.ready_mono >= SPARE_DELAY_S):
                 self._start_spare(n)
             return
         if sp.proc.poll() is not None:
