@@ -118,6 +118,12 @@ ANNOTATOR_BACKGROUND = "/annotator/background"  # sensor_msgs/Image, latched: em
 DETECTIONS = "/perception/detections"  # std_msgs/String, schema arcell.detections/1
 DETECTION_MARKERS = "/perception/detection_markers"  # visualization_msgs/MarkerArray
 COLLECTION_PROGRESS = "/recording/progress"  # diagnostic_msgs/DiagnosticArray
+# the whole-cell run's own collection sessions (the surprise part on the rotating stage, in the scenario's
+# process): its camera frames and the marker annotator's labels, for the run's bag
+COLLECTION_IMAGE = "/collection/image_raw"  # sensor_msgs/Image, rgb8
+COLLECTION_CAMERA_INFO = "/collection/camera_info"  # sensor_msgs/CameraInfo
+COLLECTION_ANNOTATIONS = "/collection/annotations"  # std_msgs/String, schema arcell.detections/1
+COLLECTION_FRAME = "collection_camera"  # frame_id of the collection's camera
 
 # --- planning ---
 ASSEMBLY_PLAN = "/planning/assembly_plan"  # std_msgs/String, schema arcell.assembly_plan/1, latched

@@ -20,12 +20,13 @@ import time
 
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from diagnostic_msgs.srv import AddDiagnostics
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.executors import SingleThreadedExecutor
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
@@ -82,6 +83,13 @@ class CellLink:
         self.traj_pubs = {a: n.create_publisher(JointTrajectory, names.arm_trajectory_topic(a), names.QOS_COMMAND)
                           for a in names.ARMS}
         self.steps_pub = n.create_publisher(String, names.CELL_STEPS, names.QOS_LATCHED)
+        # the run's own collection session (the surprise part): created now, so the recorder has subscribed
+        # them long before the first frame
+        q = names.QOS_RECORD
+        self.collection_pubs = {"image": n.create_publisher(Image, names.COLLECTION_IMAGE, q),
+                                "info": n.create_publisher(CameraInfo, names.COLLECTION_CAMERA_INFO, q),
+                                "annotations": n.create_publisher(String, names.COLLECTION_ANNOTATIONS, q),
+                                "progress": n.create_publisher(DiagnosticArray, names.COLLECTION_PROGRESS, 10)}
         self._clients: dict[tuple[str, str], object] = {}
         # every callback here only stores a message: one thread answers service responses fastest
         # (a multi-threaded executor doubled the round trip of a /cell/command call under /clock traffic)
@@ -138,6 +146,29 @@ class CellLink:
     def publish_steps(self, payload: dict) -> None:
         """The run's step states on /cell/steps (latched); schemas.SchemaError on a bad payload."""
         self.steps_pub.publish(steps_to_msg(payload))
+
+    def _stamp_ns(self) -> int:
+        """The cell's sim time (the bag's other topics carry it), ns; 0 before the first /clock."""
+        return int(round((self._sim_t or 0.0) * 1e9))
+
+    def publish_collection_frame(self, frame) -> None:
+        """A frame of the run's collection session: image, camera info and the annotator's labels, stamped
+        with the cell's sim time (the collection renders in the scenario's own simulator)."""
+        from arcell_msgs_py.detections import detections_to_msg
+        from arcell_msgs_py.images import Intrinsics, camera_info_to_msg, image_to_msg
+
+        h = header(names.COLLECTION_FRAME, self._stamp_ns())
+        w, hh, fx, fy, cx, cy = frame.intrinsics
+        self.collection_pubs["image"].publish(image_to_msg(frame.rgb, "rgb8", h))
+        self.collection_pubs["info"].publish(camera_info_to_msg(Intrinsics(int(w), int(hh), fx, fy, cx, cy), h))
+        payload = frame.result.payload(self._stamp_ns(), names.COLLECTION_FRAME, source="collector")
+        self.collection_pubs["annotations"].publish(detections_to_msg(payload))
+
+    def publish_collection_progress(self, values: dict[str, str], message: str) -> None:
+        from arcell_msgs_py.diagnostics import OK, Status, diagnostics_to_msg
+
+        st = Status("collection", OK, message, hardware_id="arcell up", values=values)
+        self.collection_pubs["progress"].publish(diagnostics_to_msg([st], header("", self._stamp_ns())))
 
     # ------------------------------------------------------------------ subscriptions
     def _on_clock(self, msg: Clock) -> None:

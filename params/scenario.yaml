@@ -16,6 +16,12 @@ scenario:
     detection_wait_s: 90.0     # longest hold of a pick for the detector node's detections (a node that is down)
     chaos_first_after_s: 3.0
     chaos_interval_s: 8.0
+    surprise_learn: true       # the surprise part: collected on the stage, the tray detector fine-tuned for it
+    surprise_budget_s: 90.0    # the fine-tune's wall budget (in a child process; the new part's pick waits for it)
+    surprise_max_frames: 24    # frames of the surprise part's collection at most (stops at full coverage)
+    surprise_precision: auto   # auto: bf16 where native (AMX / AVX512-BF16), else fp32; or fp32 / bf16
+    surprise_new_share: 0.5    # share of the fine-tune's pasted parts that are the new part
+    surprise_reuse: false      # true: a cached collection / fine-tune of the surprise part is reused
     collect: true              # short collection of the product's distinct parts on the rotating stage (radar charts)
     collect_max_parts: 40      # distinct parts collected (identical meshes once): all of belt_drive's 25
     collect_budget_s: 180.0    # no further part is started after this many seconds
@@ -32,3 +38,7 @@ scenario:
       - /planning/fixing_plan
       - /perception/detections
       - /diagnostics
+      - /collection/image_raw        # the surprise part's collection on the rotating stage
+      - /collection/camera_info
+      - /collection/annotations
+      - /recording/progress

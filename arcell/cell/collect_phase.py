@@ -93,18 +93,31 @@ def radar_charts(folder: Path, parts: list[dict], elevations, bins: int, per_bin
     return names
 
 
+def _chosen(product, max_parts: int, parts) -> tuple[list[str], list[str], dict[str, list[str]]]:
+    """(the distinct parts collected, those over the cap, first id -> ids of the same mesh); ``parts``: only
+    these part ids (a surprise part), else all of the product's."""
+    firsts, same = distinct_parts(product)
+    if parts is not None:
+        unknown = sorted(set(parts) - set(product.ids))
+        if unknown:
+            raise ValueError(f"{product.name} has no part(s) {unknown}")
+        firsts = [f for f in firsts if set(same[f]) & set(parts)]
+        same = {f: same[f] for f in firsts}
+    return firsts[:max_parts], firsts[max_parts:], same
+
+
 def dataset_folder(product, cache_dir: str | Path, *, max_parts: int = 12, max_frames: int = 24, params=None,
-                   cell_params=None) -> Path:
+                   cell_params=None, parts: list[str] | None = None) -> Path:
     """Where :func:`collect_product` keeps (or will keep) this session's COCO set, before it has run."""
     params = params or short_params()
-    chosen = distinct_parts(product)[0][:max_parts]
+    chosen = _chosen(product, max_parts, parts)[0]
     key = cache_key(product, chosen, params, max_frames, cell_params)
     return Path(cache_dir).expanduser() / f"{file_stem(product.name, keep='-_', limit=40)}_{key}"
 
 
 def collect_product(product, cache_dir: str | Path, out_dir: str | Path | None = None, *, max_parts: int = 12,
                     budget_s: float = 90.0, max_frames: int = 24, params=None, cell_params=None, db=None,
-                    progress=None) -> dict:
+                    progress=None, parts: list[str] | None = None, on_frame=None, reuse: bool = True) -> dict:
     """Summary of a short collection of ``product``'s distinct parts, from the cache when it has one.
 
     product : arcell.products.model.Product or a built-in product name
@@ -113,6 +126,10 @@ def collect_product(product, cache_dir: str | Path, out_dir: str | Path | None =
     out_dir : the charts are copied to ``out_dir/collection/``; the summary's ``charts`` are then
         relative to ``out_dir`` (else to the cache folder)
     progress : called with each part's dict as it is done, with ``k`` (parts done) and ``n`` (parts chosen)
+    parts : collect only these part ids (the surprise part of a variant), else every distinct part
+    on_frame : called with every rendered frame (arcell.perception.collection.CollectedFrame) as it comes
+        (the scenario publishes them for the run's bag); not called for a cached session
+    reuse : False: collect again even when the cache has this session (the folder is replaced)
     """
     t0 = time.monotonic()
     if isinstance(product, str):
@@ -122,18 +139,17 @@ def collect_product(product, cache_dir: str | Path, out_dir: str | Path | None =
     if max_parts < 1 or max_frames < 1 or budget_s <= 0:
         raise ValueError("max_parts, max_frames >= 1 and budget_s > 0 required")
     params = params or short_params()
-    firsts, same = distinct_parts(product)
-    chosen, over_cap = firsts[:max_parts], firsts[max_parts:]
+    chosen, over_cap, same = _chosen(product, max_parts, parts)
     folder = dataset_folder(product, cache_dir, max_parts=max_parts, max_frames=max_frames, params=params,
-                            cell_params=cell_params)
-    summary = _load_cached(folder)
+                            cell_params=cell_params, parts=parts)
+    summary = _load_cached(folder) if reuse else None
     if summary is not None:
         summary["cached"] = True
     else:
         summary = _collect(product, folder, chosen, over_cap, same, params, max_frames, budget_s, cell_params, db,
-                           progress)
+                           progress, on_frame)
         summary["cached"] = False
-        _publish(folder, summary)
+        _publish(folder, summary, replace=not reuse)
     summary["dataset"] = str(folder)
     summary["seconds"] = round(time.monotonic() - t0, 2)
     if out_dir is not None:
@@ -167,19 +183,19 @@ def _load_cached(folder: Path) -> dict | None:
 
 
 def _collect(product, folder: Path, chosen, over_cap, same, params, max_frames, budget_s, cell_params, db,
-             progress) -> dict:
+             progress, on_frame=None) -> dict:
     tmp = folder.with_name(f"{folder.name}.tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     try:
         return _collect_into(tmp, product, chosen, over_cap, same, params, max_frames, budget_s, cell_params, db,
-                             progress)
+                             progress, on_frame)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 
 def _collect_into(tmp: Path, product, chosen, over_cap, same, params, max_frames, budget_s, cell_params, db,
-                  progress) -> dict:
+                  progress, on_frame=None) -> dict:
     from arcell.perception.adapted_sets import CollectionWriter
     from arcell.perception.collection import Collector, ObjectReport
     from arcell.perception.objects import load_db
@@ -189,6 +205,13 @@ def _collect_into(tmp: Path, product, chosen, over_cap, same, params, max_frames
     label = {pid: f"{product.name}/{pid}" for pid in chosen}
     writer = CollectionWriter(tmp, [label[p] for p in chosen])
     parts, budget_cut = [], []
+
+    def add(frame):
+        kept = writer.add(frame)
+        if on_frame is not None:
+            on_frame(frame)
+        return kept
+
     with Collector(db, params, cell_params=cell_params) as col:
         t_start = time.monotonic() - t0
         for pid in chosen:
@@ -197,7 +220,7 @@ def _collect_into(tmp: Path, product, chosen, over_cap, same, params, max_frames
                 continue
             t1 = time.monotonic()
             try:
-                rep = col.collect_object(label[pid], writer.add, max_frames=max_frames)
+                rep = col.collect_object(label[pid], add, max_frames=max_frames)
             except (ValueError, KeyError) as exc:
                 rep = ObjectReport(label[pid], stopped=f"failed: {exc}")
             d = {"part": pid, "label": label[pid], "same_mesh": same[pid], "frames": rep.frames,
@@ -224,11 +247,12 @@ def _collect_into(tmp: Path, product, chosen, over_cap, same, params, max_frames
     return {**summary, "_tmp": str(tmp)}
 
 
-def _publish(folder: Path, summary: dict) -> None:
-    """Move the finished temporary folder into place (a concurrent run's complete copy wins)."""
+def _publish(folder: Path, summary: dict, replace: bool = False) -> None:
+    """Move the finished temporary folder into place (a concurrent run's complete copy wins, unless
+    ``replace``: this session was collected again on purpose)."""
     tmp = Path(summary.pop("_tmp"))
     folder.parent.mkdir(parents=True, exist_ok=True)
-    if folder.exists() and _load_cached(folder) is None:
+    if folder.exists() and (replace or _load_cached(folder) is None):
         shutil.rmtree(folder, ignore_errors=True)  # a stale, incomplete folder
     try:
         tmp.rename(folder)

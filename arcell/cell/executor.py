@@ -431,6 +431,9 @@ class Executor:
             self.port.remove(part_id)
             return False
         self._pre = pre
+        picked = getattr(self.locate, "picked", None)  # the locator times a surprise part's learning to here
+        if picked is not None:
+            picked(part_id)
         return True
 
     def _believed_pose(self, part_id: str, slot: int, T_tray: np.ndarray, rec: StepRecord) -> np.ndarray | None:

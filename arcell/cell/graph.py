@@ -56,5 +56,12 @@ class GraphLink(Protocol):
     def publish_steps(self, payload: dict) -> None:
         """Publish the run's step states (arcell.cell.steps.steps_payload), latched, for live views."""
 
+    def publish_collection_frame(self, frame) -> None:
+        """Publish one frame of the run's own collection session (arcell.perception.collection.CollectedFrame:
+        image, camera info, the marker annotator's labels) for the run's bag."""
+
+    def publish_collection_progress(self, values: dict[str, str], message: str) -> None:
+        """Publish a collection session's live coverage (arcell.perception.progress keys) on /recording/progress."""
+
     def close(self) -> None:
         """Release the link (the scenario calls it once, at the end of its run)."""

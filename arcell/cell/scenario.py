@@ -110,9 +110,24 @@ class ScenarioParams:
     record_topics: list[str] = doc("topics the run's bag records", default_factory=lambda: [
         "/clock", "/cell/joint_states", "/cell/part_ids", "/cell/ground_truth/part_poses",
         "/cell/overhead/image_raw", "/cell/overhead/camera_info", "/planning/assembly_plan",
-        "/planning/fixing_plan", "/perception/detections", "/diagnostics"])
+        "/planning/fixing_plan", "/perception/detections", "/diagnostics", "/collection/image_raw",
+        "/collection/camera_info", "/collection/annotations", "/recording/progress"])
     chaos_first_after_s: float = doc("--chaos: first kill this long after execution starts", default=3.0)
     chaos_interval_s: float = doc("--chaos: seconds between a recovery and the next kill", default=8.0)
+    surprise_learn: bool = doc("the surprise part is learned in the run: a short collection of it on the rotating "
+                               "stage, then a fine-tune of the tray detector (from its checkpoint, on the old set + "
+                               "the new part's cut-outs) that the detector node serves before the part is picked",
+                               default=True)
+    surprise_budget_s: float = doc("the surprise fine-tune's wall budget (cut-outs, backgrounds and training)",
+                                   default=90.0)
+    surprise_max_frames: int = doc("frames the surprise part's collection renders at most (it stops earlier when "
+                                   "every (viewpoint, azimuth sector) bin holds a kept frame)", default=24)
+    surprise_precision: str = doc("the fine-tune's arithmetic: auto (bf16 where the CPU runs it natively: AMX / "
+                                  "AVX512-BF16), fp32 or bf16", default="auto")
+    surprise_new_share: float = doc("share of the parts pasted into the fine-tune's tray frames that are the new part",
+                                    default=0.5)
+    surprise_reuse: bool = doc("reuse a cached collection and fine-tune of the surprise part (false: learn it "
+                               "again in every run)", default=False)
     collect: bool = doc("short collection session of the product's distinct parts on the rotating stage "
                         "(COCO set + coverage radar charts; cached per product)", default=True)
     collect_max_parts: int = doc("distinct parts (identical meshes count once) the collection covers", default=40)
@@ -132,6 +147,11 @@ class ScenarioParams:
             raise ValueError(f"detector_adapt must be one of {METHODS}, got {self.detector_adapt!r}")
         if not 0 < self.second_look_score <= self.detect_score <= 1:
             raise ValueError("0 < second_look_score <= detect_score <= 1 required")
+        if self.surprise_precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"surprise_precision must be auto, fp32 or bf16, got {self.surprise_precision!r}")
+        if self.surprise_budget_s <= 0 or self.surprise_max_frames < 1 or not 0 < self.surprise_new_share <= 1:
+            raise ValueError("surprise_budget_s > 0, surprise_max_frames >= 1 and 0 < surprise_new_share <= 1 "
+                             "required")
 
 
 def load_params(args) -> ScenarioParams:
@@ -268,6 +288,7 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
     phase = _Phases(report, progress)
     chaos = None
     job = watch = None
+    learning = None  # the surprise part's fine-tune (_SurpriseLearning)
     rc = EXIT_ABORTED
     t_run = time.monotonic()
     steps, shown, label = None, spec.product, "initial"  # what /cell/steps shows
@@ -346,6 +367,7 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
                 if _stopping(supervisor):
                     raise _Interrupted(f"interrupted (SIGINT/SIGTERM) before step {k + 1}")
                 if swap_at is not None and k == swap_at:
+                    t_arrival = time.monotonic()
                     with phase("surprise_replan"):
                         new = _surprise(link, spec, ex, report, run_dir, [s[0] for s in steps[:k]], P,
                                         progress=progress)
@@ -353,6 +375,15 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
                         product, steps, fix_steps = new
                         label = "after_surprise"
                         shown = getattr(product, "name", shown)
+                        if P.use_detector and P.surprise_learn and locator is not None:
+                            with phase("surprise_collect", "the surprise part on the rotating stage"):
+                                _cell_pace(link, P, False, progress)
+                                try:
+                                    learning = _learn_surprise(link, spec, product, report, run_dir, P, t_arrival,
+                                                               detector, progress, supervisor, phase)
+                                finally:
+                                    _cell_pace(link, P, True, progress)
+                            locator.learning = learning
                     swap_at = None
                     _show_steps(link, shown, steps, report.steps, running=k, plan=label)
                 part, d = steps[k]
@@ -388,6 +419,8 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
     finally:
         if watch is not None:
             watch.stop()
+        if learning is not None:
+            learning.finish(cancel=rc == EXIT_ABORTED)
         if job is not None and not job.done():
             if rc == EXIT_ABORTED:
                 job.cancel()  # a run that ended early: no half-trained detector goes on in the background
@@ -553,6 +586,219 @@ def _surprise(link, spec: ScenarioSpec, ex: Executor, report: rpt.RunReport, run
     return product, list(zip(order, dirs)), fixing["steps"]
 
 
+def _learn_surprise(link, spec: ScenarioSpec, product, report: rpt.RunReport, run_dir: Path, P, t_arrival: float,
+                    detector, progress: Progress, supervisor, phase):
+    """The surprise part learned in the run: a short collection of it on the rotating stage (the collect
+    phase's collector; its frames, annotations and live coverage go out through the link for the run's bag),
+    then the fine-tune of the tray detector in a child process (:class:`_SurpriseLearning`). None when the
+    collection failed (the report says why; the part is then looked for with the detector as it is)."""
+    from arcell.cell.collect_phase import collect_product, short_params
+    from arcell.perception import progress as live
+
+    parts = list(report.surprise.get("swapped_parts") or [])
+    info = report.surprise.setdefault("learning", {})
+    info.update(parts=parts, arrival_s=0.0, budget_s=P.surprise_budget_s, max_frames=P.surprise_max_frames)
+    params = short_params()
+    hist = np.zeros((len(params.elevations_deg), params.azimuth_bins), int)
+    seen = {"frames": 0, "annotated": 0, "kept": 0, "published": 0, "done": 0}
+    t0 = time.monotonic()
+    publish_frame = getattr(link, "publish_collection_frame", None)
+    publish_progress = getattr(link, "publish_collection_progress", None)
+
+    def say(label: str, stopped: str = "") -> None:
+        if publish_progress is None:
+            return
+        rate = seen["frames"] / max(time.monotonic() - t0, 1e-6)
+        values = live.live_values(label, hist, params.per_bin, params.elevations_deg, seen["frames"],
+                                  seen["annotated"], seen["kept"], rate, seen["done"], len(parts), stopped)
+        publish_progress(values, f"surprise part {label}: {seen['kept']} kept of {seen['frames']} frames")
+
+    def on_frame(f) -> None:
+        seen["frames"] += 1
+        seen["annotated"] += int(f.result.by_label().get(f.label) is not None)
+        if f.kept and f.bin is not None:
+            seen["kept"] += 1
+            hist[f.bin[0], f.bin[1]] += 1
+        try:
+            if publish_frame is not None:
+                publish_frame(f)
+                seen["published"] += 1
+            say(f.label)
+        except Exception as exc:  # noqa: BLE001 - the bag misses a frame; the learning goes on
+            log.warning("publishing a collection frame failed: %s", exc)
+
+    def on_part(d) -> None:
+        seen["done"] = d.get("k", 0)
+        progress.update(f"surprise part {d['part']}: {d['kept']} kept of {d['frames']} frames, coverage "
+                        f"{100 * d['coverage']:.0f} % ({d['stopped']})", part=d["part"])
+        try:
+            say(d["label"], d["stopped"] or "done")
+        except Exception as exc:  # noqa: BLE001
+            log.warning("publishing the collection's progress failed: %s", exc)
+        if _stopping(supervisor):
+            raise _Interrupted("interrupted (SIGINT/SIGTERM) during the surprise part's collection")
+
+    progress.status(f"the surprise part {parts} on the rotating stage (the cell waits)")
+    try:
+        c = collect_product(product, Path(P.collect_cache).expanduser(), run_dir / "surprise",
+                            max_parts=max(len(parts), 1), budget_s=P.collect_budget_s,
+                            max_frames=P.surprise_max_frames, parts=parts, on_frame=on_frame, progress=on_part,
+                            reuse=P.surprise_reuse)
+    except _Interrupted:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the part is looked for with the detector as it is
+        info["error"] = f"collection failed: {type(exc).__name__}: {exc}"
+        report.notes.append(f"surprise part not learned: {info['error']}")
+        progress.note(info["error"])
+        return None
+    info["collected_s"] = round(time.monotonic() - t_arrival, 1)
+    info["collection"] = {"dataset": c["dataset"], "cached": c["cached"], "images": c["images"],
+                          "frames": c.get("frames"), "published_frames": seen["published"],
+                          "seconds": c["seconds"], "charts": c["charts"],
+                          "parts": [{k: d[k] for k in ("part", "frames", "kept", "coverage", "stopped")}
+                                    for d in c["parts"]]}
+    took = "from the cache" if c["cached"] else f"{c['seconds']:.0f} s"
+    progress.note(f"surprise part collected: {c['images']} kept frames of {parts} ({took}); the detector is fine-tuned "
+                  f"for it (budget {fmt_duration(P.surprise_budget_s)}) while the steps go on")
+    old = report.coverage.get("dataset") if not report.coverage.get("error") else None
+    learning = _SurpriseLearning(parts, product.name, c["dataset"], old, spec.product, detector, link, P, run_dir,
+                                 info, t_arrival, progress, supervisor, phase)
+    learning.poll()
+    return learning
+
+
+class _SurpriseLearning:
+    """The tray detector fine-tuned for the surprise part (arcell.learning.tray_adapt.ensure_finetuned in a
+    child process, from the checkpoint the detector node serves, once that one is trained). The locator calls
+    :meth:`before_look` before every look: the fine-tuned checkpoint is handed to the detector node
+    (SetParameters ``checkpoint``: the node loads it before it accepts it) as soon as it is written, and a look
+    at the new part waits for that. ``info`` (report.surprise['learning']) gets the times from the part's
+    arrival: collected_s (by the caller), trained_s, served_s, detected_s, picked_s."""
+
+    def __init__(self, parts, variant: str, dataset: str, old_dataset: str | None, old_product: str, detector,
+                 link, P, run_dir: Path, info: dict, t_arrival: float, progress: Progress, supervisor, phase):
+        self.parts, self.variant, self.dataset, self.old_dataset = set(parts), variant, dataset, old_dataset
+        self.old_product, self.detector, self.link, self.P, self.run_dir = old_product, detector, link, P, run_dir
+        self.info, self.t0, self.progress, self.supervisor, self.phase = info, t_arrival, progress, supervisor, phase
+        self.job = self.watch = None
+        self.served = False
+        self.failed = False
+
+    def _since(self, t: float | None = None) -> float:
+        return round((time.monotonic() if t is None else t) - self.t0, 1)
+
+    def _base_ready(self) -> bool:
+        d = self.detector
+        return d.resolved or d.job is None or d.job.done()
+
+    def poll(self) -> None:
+        """Start the fine-tune once the base detector is there; serve its checkpoint once it is written."""
+        if self.failed or self.served:
+            return
+        if self.job is None and self._base_ready():
+            self._start(self.detector.get())
+        if self.job is not None and self.job.done():
+            self._serve()
+
+    def _start(self, base) -> None:
+        from arcell.learning import tray
+
+        if base is None:
+            self._fail("no tray detector to fine-tune")
+            return
+        (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
+        self.info.update(base_checkpoint=str(base), old_dataset=self.old_dataset, started_s=self._since())
+        # nice 0: the new part's pick waits for this, so it comes before the cell's other steps
+        self.job = tray.TrainingJob(self.variant, self.P.detector_cache, budget_s=self.P.surprise_budget_s,
+                                    log_file=self.run_dir / "logs" / "surprise_detector.log", nice=0,
+                                    dataset=self.dataset, method=self.P.detector_adapt,
+                                    finetune={"base": str(base), "new_parts": sorted(self.parts),
+                                              "old_dataset": self.old_dataset, "old_product": self.old_product,
+                                              "precision": self.P.surprise_precision,
+                                              "new_share": self.P.surprise_new_share, "reuse": self.P.surprise_reuse})
+        self.watch = _DetectorWatch(self.job, self.progress).start()
+
+    def _fail(self, why: str) -> None:
+        self.failed = True
+        self.info["error"] = why
+        self.progress.note(f"the surprise part is looked for with the detector as it is: {why}", phase="detector")
+
+    def _serve(self) -> None:
+        from arcell.learning import tray
+
+        self.info["trained_s"] = self._since(getattr(self.job, "done_at", None))
+        if self.job.path is None:
+            self._fail(f"the fine-tune failed: {self.job.error}")
+            return
+        path = self.job.path
+        try:
+            meta = tray.load_tray(path).meta
+            rejected = self.link.set_params("detector", timeout=30.0, checkpoint=str(path))
+        except Exception as exc:  # noqa: BLE001 - the node keeps its detector; the report says why
+            rejected = [f"{type(exc).__name__}: {exc}"]
+            meta = {}
+        if rejected:
+            self._fail(f"the detector node did not take {path.name}: {rejected}")
+            return
+        self.served = True
+        self.info.update(served_s=self._since(), checkpoint=str(path), **_finetune_figures(meta))
+        self.progress.note(f"the detector node serves the tray detector fine-tuned for {sorted(self.parts)} "
+                           f"({self.info['trained_s']:.0f} s after it arrived; {self.info.get('steps')} steps, "
+                           f"{self.info.get('precision')})", phase="detector")
+
+    def before_look(self, part_id: str) -> None:
+        """Before a look: serve the fine-tune if it is done; for the new part, wait for it."""
+        self.poll()
+        if part_id not in self.parts or self.served or self.failed:
+            return
+        with self.phase("surprise_learn", f"the pick of {part_id} waits for the detector fine-tuned for it"):
+            _cell_pace(self.link, self.P, False, self.progress)
+            try:
+                self.progress.status(f"picking {part_id} held: the detector is being fine-tuned for it")
+                while not (self.served or self.failed):
+                    if _stopping(self.supervisor):
+                        raise _Interrupted("interrupted (SIGINT/SIGTERM) while the surprise part was learned")
+                    if self.job is None:
+                        self._start(self.detector.get())  # waits for the base detector's training
+                    self.poll()
+                    time.sleep(0.5)
+            finally:
+                _cell_pace(self.link, self.P, True, self.progress)
+
+    def looked(self, part_id: str, found: bool) -> None:
+        if part_id in self.parts and found and "detected_s" not in self.info:
+            self.info["detected_s"] = self._since()
+            self.info["detected_with"] = "fine-tuned" if self.served else "the detector as it was"
+
+    def picked(self, part_id: str) -> None:
+        if part_id in self.parts and "picked_s" not in self.info:
+            self.info["picked_s"] = self._since()
+
+    def finish(self, cancel: bool = False) -> None:
+        """The run ends: a fine-tune still running is stopped (nothing waits for it any more)."""
+        if self.watch is not None:
+            self.watch.stop()
+        if self.job is not None and not self.job.done():
+            self.job.cancel()
+            self.info.setdefault("note", "the run ended before the fine-tune" + (" (aborted)" if cancel else ""))
+
+
+def _finetune_figures(meta: dict) -> dict:
+    """What the report says of a fine-tuned tray detector: source, set size, steps, time, precision path."""
+    import torch
+
+    try:
+        capability = torch.backends.cpu.get_cpu_capability()
+    except (AttributeError, RuntimeError):
+        capability = None
+    return {"training_source": meta.get("training_source"), "finetuned_from": meta.get("finetuned_from"),
+            "set": {k: meta.get(k) for k in ("new_cutouts", "old_cutouts", "new_parts", "new_share", "frames",
+                                                 "old_dataset", "dataset")},
+            "steps": meta.get("steps"), "training_s": round(float(meta.get("seconds") or 0.0), 1),
+            "prep_s": round(float(meta.get("render_s") or 0.0), 1), "precision": meta.get("precision"),
+            "cpu_capability": capability}
+
+
 class _FrameGrabber:
     """A rendered view of the jig after each step (the cell's snapshot command), as PNGs in the run folder.
 
@@ -598,6 +844,7 @@ class _NodeLocator:
         self.held_s = 0.0  # the longest a look waited for the node's detections
         self.nominal: dict[str, np.ndarray] = {}  # part -> the orientation the holder presents it in (no jitter)
         self.slot_xy: dict[str, np.ndarray] = {}  # part -> the centre of the slot it was presented in
+        self.learning: _SurpriseLearning | None = None  # the surprise part's fine-tune, once it arrived
         link.watch_detections()
         link.watch_image("hand_eye")  # the look before the grasp (hand_eye)
 
@@ -655,6 +902,11 @@ class _NodeLocator:
         self.search_r[part_id] = float(np.linalg.norm(hi - lo)) / 2 + 0.01
         self.azimuth_unknown.add(part_id)
 
+    def picked(self, part_id: str) -> None:
+        """The executor holds the part (its grasp closed on it)."""
+        if self.learning is not None:
+            self.learning.picked(part_id)
+
     def turned(self, part_id: str, angle: float) -> None:
         """The holder turned the part by ``angle`` rad about the vertical (the executor's second look)."""
         if part_id in self.nominal:
@@ -665,6 +917,8 @@ class _NodeLocator:
 
         rec = {"part": part_id, "look": look, "found": False}
         self.looks.append(rec)
+        if self.learning is not None:  # the detector fine-tuned for the surprise part: served, or waited for
+            self.learning.before_look(part_id)
         if self.ckpt_fn() is None or not self.ex:  # no detector: nothing is seen (no nominal pose either)
             rec["error"] = "no tray detector"
             return None, rec
@@ -692,6 +946,8 @@ class _NodeLocator:
                                        azimuth_known=part_id not in self.azimuth_unknown)
         rec.update(found=xy is not None, detections=info["candidates"], score=info.get("score"),
                    azimuth=info.get("azimuth"))
+        if self.learning is not None:
+            self.learning.looked(part_id, xy is not None)
         if info.get("turn_deg") is not None:
             rec["turn_deg"] = round(info["turn_deg"], 2)
         return xy, ({**rec, "R": info["R"]} if xy is not None and info.get("R") is not None else rec)

@@ -442,21 +442,29 @@ def roi_batches(next_frame: Callable[[np.random.Generator], dict], side: int, co
 
 
 def fit_tray_net(n_classes: int, config: TrayConfig, batch: Callable, train_budget: float,
-                 rng: np.random.Generator, progress: Callable[[dict], None] | None = None, t0: float | None = None):
+                 rng: np.random.Generator, progress: Callable[[dict], None] | None = None, t0: float | None = None,
+                 *, init: dict | None = None, precision: str = "auto", warmup: int = 30):
     """Train a tray CenterNet for ``train_budget`` s (at least ``config.min_steps`` steps) on the batches
     ``batch(rng)`` gives: (images (size, size, 3) uint8, boxes (n, 4) input px centred on the keypoints,
-    labels (n,)) per image. Returns (net, steps, smoothed loss, bf16 used)."""
+    labels (n,)) per image. Returns (net, steps, smoothed loss, bf16 used).
+
+    init : a state dict to start from (a fine-tune), else random weights
+    precision : 'auto' (bf16 autocast where the CPU runs it natively), 'fp32' or 'bf16'
+    warmup : steps of linear learning-rate warm-up"""
     t0 = time.monotonic() if t0 is None else t0
     fmt = torch.channels_last  # oneDNN's fast layout; with bf16 where native (arcell.learning.infer.autocast)
-    net = CenterNet(n_classes, DetectorConfig(width=config.width, head=2 * config.width)).to(memory_format=fmt)
-    amp, bf16 = autocast(torch.device("cpu"))
+    net = CenterNet(n_classes, DetectorConfig(width=config.width, head=2 * config.width))
+    if init is not None:
+        net.load_state_dict(init)
+    net = net.to(memory_format=fmt)
+    amp, bf16 = autocast(torch.device("cpu"), precision)
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=1e-4)
     t1 = time.monotonic()
     step, ema = 0, None
     net.train()
     while time.monotonic() - t1 < train_budget or step < config.min_steps:
         frac = (time.monotonic() - t1) / train_budget
-        lr = config.lr * min(1.0, (step + 1) / 30) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+        lr = config.lr * min(1.0, (step + 1) / max(warmup, 1)) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
         for g in opt.param_groups:
             g["lr"] = lr
         imgs, boxes, labels = batch(rng)
@@ -582,7 +590,10 @@ class TrainingJob:
 
     ``product`` is a built-in product name or folder (the child loads it: the same content hash as
     the parent's ``load_product(product)``). With ``dataset`` (a collection's COCO folder) the detector is
-    trained from it, adapted by ``method`` (arcell.learning.tray_adapt), instead of from simulator renders. The child's stdout/stderr (pybullet and EGL banners
+    trained from it, adapted by ``method`` (arcell.learning.tray_adapt), instead of from simulator renders;
+    with ``finetune`` as well ({base: checkpoint, new_parts: [...], old_dataset, old_product, precision,
+    new_share, reuse}) the checkpoint ``base`` is fine-tuned for the new parts of ``product`` collected in
+    ``dataset`` (arcell.learning.tray_adapt.ensure_finetuned). The child's stdout/stderr (pybullet and EGL banners
     included) and its log records go to ``log_file``; its progress dicts (``train_tray_detector``'s)
     come back through :meth:`poll`. ``nice`` lowers the child's CPU priority, so work the run waits
     for first (collection, planning, the cell) is not slowed by it on a small machine.
@@ -590,19 +601,20 @@ class TrainingJob:
 
     def __init__(self, product: str, cache_dir: str | Path, *, budget_s: float = 240.0,
                  log_file: str | Path | None = None, nice: int = 0, dataset: str | Path | None = None,
-                 method: str = "BS"):
+                 method: str = "BS", finetune: dict | None = None):
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")  # no fork of a process with ROS / render threads
         self._queue = ctx.Queue()
         self.path: Path | None = None
         self.error: str | None = None
+        self.done_at: float | None = None
         self.last: dict = {}
         self._lock = threading.Lock()
         self._proc = ctx.Process(target=_training_child, name="tray-detector-training", daemon=True,
                                  args=(product, str(cache_dir), float(budget_s),
                                        None if log_file is None else str(log_file), int(nice), self._queue,
-                                       None if dataset is None else str(dataset), method))
+                                       None if dataset is None else str(dataset), method, finetune))
         self._proc.start()
 
     def poll(self) -> list[dict]:
@@ -624,6 +636,7 @@ class TrainingJob:
                 out.append(payload)
             elif kind == "done":
                 self.path = Path(payload)
+                self.done_at = time.monotonic()  # when the parent heard it (as often as it polls)
             elif kind == "error":
                 self.error = payload
         return out
@@ -664,7 +677,7 @@ class TrainingJob:
 
 
 def _training_child(product: str, cache_dir: str, budget_s: float, log_file: str | None, nice: int, q,
-                    dataset: str | None = None, method: str = "BS") -> None:
+                    dataset: str | None = None, method: str = "BS", finetune: dict | None = None) -> None:
     if log_file is not None:
         fd = os.open(log_file, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
         os.dup2(fd, 1)
@@ -684,7 +697,15 @@ def _training_child(product: str, cache_dir: str, budget_s: float, log_file: str
         def progress(d):
             q.put(("progress", _plain(d)))
 
-        if dataset is None:
+        if finetune is not None:  # a detector fine-tuned for a new part (arcell.learning.tray_adapt)
+            from arcell.learning.tray_adapt import ensure_finetuned
+
+            kw = dict(finetune)
+            old = kw.pop("old_product", None)
+            path = ensure_finetuned(kw.pop("base"), load_product(product), dataset, kw.pop("new_parts"), cache_dir,
+                                    method=method, budget_s=budget_s, progress=progress,
+                                    old_product=None if old is None else load_product(old), **kw)
+        elif dataset is None:
             path = ensure_tray_detector(load_product(product), cache_dir, budget_s=budget_s, progress=progress)
         else:  # from the cell's collection, adapted to the tray scene
             from arcell.learning.tray_adapt import ensure_from_collection

@@ -105,7 +105,7 @@ class TrayCompositor:
     """
 
     def __init__(self, product, cutouts: list[dict], method: str, config: tray.TrayConfig, cell_params=None,
-                 seed: int = 0):
+                 seed: int = 0, part_weights: dict[str, float] | None = None):
         os.environ.setdefault("LP_NUM_THREADS", "1")
         from sim.cell import Cell
         from sim.params import CellParams
@@ -142,6 +142,12 @@ class TrayCompositor:
             by_part.setdefault(c["part"], []).append(i)
         self.by_part = by_part
         self.parts = sorted(by_part)
+        self.p_part = None  # None: every part as likely (a weight per part id: those parts more often)
+        if part_weights:
+            w = np.array([float(part_weights.get(p, 1.0)) for p in self.parts])
+            if not np.all(w >= 0) or w.sum() <= 0:
+                raise ValueError(f"part weights must be >= 0 and not all 0: {part_weights}")
+            self.p_part = w / w.sum()
 
     def sample(self, rng: np.random.Generator) -> dict:
         cfg = self.config
@@ -150,7 +156,8 @@ class TrayCompositor:
         ox, oy, side = self.roi
         objs = []
         for slot in rng.choice(len(self.slots), size=k, replace=False):
-            part = self.parts[int(rng.integers(len(self.parts)))]
+            part = self.parts[int(rng.integers(len(self.parts)) if self.p_part is None
+                                  else rng.choice(len(self.parts), p=self.p_part))]
             c = self.cutouts[self.by_part[part][int(rng.integers(len(self.by_part[part])))]]
             p = self.slots[int(slot)] + [*rng.uniform(-cfg.xy_jitter, cfg.xy_jitter, 2),
                                          self.centre_height.get(part, 0.03)]
@@ -222,21 +229,28 @@ def _train(product, dataset, out, method: str, config: tray.TrayConfig, cell_par
                                              rng, progress, t0)
     wall = time.monotonic() - t0
     parts = sorted({c["part"] for c in cutouts})
-    meta = {
-        "format": tray.TRAY_FORMAT, "product": product.name, "grouping": config.grouping,
-        "part_class": comp.part_class, "region": comp.region, "input_size": config.input_size,
-        "train_K": np.asarray(comp.K).tolist(), "train_camera_pose": np.asarray(comp.T_cam).tolist(),
-        "train_image_wh": list(comp.image_wh),
-        "centre_height": {tray.GENERIC: float(np.median(list(comp.centre_height.values())))},
-        "config": asdict(config), "frames": seen[0], "steps": step, "render_s": prep_s, "seconds": wall,
-        "final_loss": ema, "bf16": bf16, "training_source": f"adapted:{method}",
-        "dataset": str(dataset), "cutouts": len(cutouts), "collected_parts": parts,
-    }
+    meta = _meta(product, comp, config, method, dataset, cutouts, frames=seen[0], steps=step, prep_s=prep_s,
+                 seconds=wall, loss=ema, bf16=bf16)
     tray.save_tray(out, comp.classes, config, net, meta)
     log.info("tray detector for %s from %d collected cut-outs (%s): %d steps in %.0f s -> %s", product.name,
              len(cutouts), method, step, wall, out)
     return {"checkpoint": str(out), "cutouts": len(cutouts), "frames": seen[0], "steps": step, "seconds": wall,
             "training_source": f"adapted:{method}", "final_loss": ema, "parts": parts}
+
+
+def _meta(product, comp: TrayCompositor, config: tray.TrayConfig, method: str, dataset, cutouts: list[dict], *,
+          frames: int, steps: int, prep_s: float, seconds: float, loss, bf16: bool) -> dict:
+    """The checkpoint's ``tray`` meta of a detector trained on ``comp``'s composed frames."""
+    return {
+        "format": tray.TRAY_FORMAT, "product": product.name, "grouping": config.grouping,
+        "part_class": comp.part_class, "region": comp.region, "input_size": config.input_size,
+        "train_K": np.asarray(comp.K).tolist(), "train_camera_pose": np.asarray(comp.T_cam).tolist(),
+        "train_image_wh": list(comp.image_wh),
+        "centre_height": {tray.GENERIC: float(np.median(list(comp.centre_height.values())))},
+        "config": asdict(config), "frames": frames, "steps": steps, "render_s": prep_s, "seconds": seconds,
+        "final_loss": loss, "bf16": bf16, "training_source": f"adapted:{method}",
+        "dataset": str(dataset), "cutouts": len(cutouts), "collected_parts": sorted({c["part"] for c in cutouts}),
+    }
 
 
 def ensure_from_collection(product, dataset: str | Path, cache_dir: str | Path, *, method: str = "BS",
@@ -253,4 +267,107 @@ def ensure_from_collection(product, dataset: str | Path, cache_dir: str | Path, 
         except CheckpointError as exc:
             log.warning("cached tray detector unusable (%s); training again", exc)
     train_from_collection(product, dataset, path, method, config, cell_params, progress)
+    return path
+
+
+# ----------------------------------------------------------------------------- fine-tune for a new part
+FINETUNE_LR = 1e-3  # a third of a first training's: the weights start good for the old parts
+FINETUNE_MIN_STEPS = 60  # done even past the budget (a contended CPU)
+FINETUNE_WARMUP = 10
+
+
+def finetune_config(base_meta: dict, budget_s: float) -> tray.TrayConfig:
+    """The base detector's training settings (its network's shape) with the fine-tune's budget and rate."""
+    known = set(tray.TrayConfig.__dataclass_fields__)
+    cfg = {k: v for k, v in (base_meta.get("config") or {}).items() if k in known}
+    return tray.TrayConfig(**{**cfg, "budget_s": float(budget_s), "lr": FINETUNE_LR,
+                              "min_steps": FINETUNE_MIN_STEPS})
+
+
+def finetuned_path(base_ckpt: str | Path, product, new_dataset: str | Path, cache_dir: str | Path, *,
+                   method: str = "BS", budget_s: float = 90.0, precision: str = "auto", new_share: float = 0.5,
+                   old_dataset: str | Path | None = None) -> Path:
+    """Where the fine-tune of ``base_ckpt`` for ``product``'s new part(s) is cached: keyed by the base
+    checkpoint's bytes, the product, both collections, the method and the settings."""
+    _check_method(method)
+    h = hashlib.sha1(Path(base_ckpt).read_bytes())
+    h.update(f"{product.name}|{Path(new_dataset).name}|{Path(old_dataset).name if old_dataset else ''}|{method}|"
+             f"{float(budget_s)}|{precision}|{float(new_share)}|{FINETUNE_LR}|{FINETUNE_MIN_STEPS}".encode())
+    return Path(cache_dir).expanduser() / (f"tray_{file_stem(product.name, keep='-_', limit=40)}_"
+                                           f"{method.replace('+', '-')}_ft_{h.hexdigest()[:16]}.pt")
+
+
+def finetune_from_collection(base_ckpt: str | Path, product, new_dataset: str | Path, new_parts: list[str],
+                             out: str | Path, *, old_dataset: str | Path | None = None, old_product=None,
+                             method: str = "BS", budget_s: float = 90.0, precision: str = "auto",
+                             new_share: float = 0.5, cell_params=None,
+                             progress: Callable[[dict], None] | None = None) -> dict:
+    """Fine-tune the tray detector ``base_ckpt`` for the new part(s) of ``product`` (a variant): trained on,
+    from its own weights, tray frames composed from the new collection's cut-outs of ``new_parts`` (a share
+    ``new_share`` of the pasted parts) and the old collection's cut-outs of the other parts (``old_dataset``,
+    annotated for ``old_product``; the old versions of ``new_parts`` left out), ``budget_s`` s in all
+    (cut-outs, backgrounds and at least FINETUNE_MIN_STEPS steps). Writes ``out``; returns a summary."""
+    _check_method(method)
+    if not 0 < new_share <= 1:
+        raise ValueError(f"new_share must be in (0, 1], got {new_share}")
+    t0 = time.monotonic()
+    base = tray.load_tray(base_ckpt)
+    config = finetune_config(base.meta, budget_s)
+    with tray.seeded_threads(config) as rng:
+        new = [c for c in load_cutouts(new_dataset, product) if c["part"] in set(new_parts)]
+        if not new:
+            raise ValueError(f"no cut-out of {new_parts} in the collection {new_dataset}")
+        old = []
+        if old_dataset is not None:
+            old = [c for c in load_cutouts(old_dataset, old_product or product) if c["part"] not in set(new_parts)]
+        old_parts, got = sorted({c["part"] for c in old}), sorted({c["part"] for c in new})
+        weights = None
+        if old_parts and new_share < 1:
+            weights = {**{p: (1 - new_share) / len(old_parts) for p in old_parts},
+                       **{p: new_share / len(got) for p in got}}
+        cutouts = old + new
+        comp = TrayCompositor(product, cutouts, method, config, cell_params, seed=config.seed,
+                              part_weights=weights if old_parts else None)
+        if comp.classes != base.classes:
+            raise ValueError(f"the base detector's classes {base.classes} are not the product's {comp.classes}")
+        prep_s = time.monotonic() - t0
+        seen = [0]
+
+        def frame(r):
+            seen[0] += 1
+            return comp.sample(r)
+
+        init = {k: v.detach().clone() for k, v in base.net.state_dict().items()}
+        net, step, ema, bf16 = tray.fit_tray_net(len(comp.classes), config, tray.roi_batches(frame, comp.roi[2], config),
+                                                 max(budget_s - prep_s, 5.0), rng, progress, t0, init=init,
+                                                 precision=precision, warmup=FINETUNE_WARMUP)
+    wall = time.monotonic() - t0
+    meta = _meta(product, comp, config, method, new_dataset, cutouts, frames=seen[0], steps=step, prep_s=prep_s,
+                 seconds=wall, loss=ema, bf16=bf16)
+    meta.update(finetuned_from=str(base_ckpt), base_training_source=base.meta.get("training_source"),
+                old_dataset=None if old_dataset is None else str(old_dataset), new_parts=got,
+                new_cutouts=len(new), old_cutouts=len(old), new_share=new_share if weights else None,
+                precision="bf16" if bf16 else "fp32")
+    tray.save_tray(out, comp.classes, config, net, meta)
+    log.info("tray detector for %s fine-tuned from %s on %d new + %d old cut-outs (%s, %s): %d steps in %.0f s -> %s",
+             product.name, base_ckpt, len(new), len(old), method, meta["precision"], step, wall, out)
+    return {"checkpoint": str(out), "cutouts": len(cutouts), "new_cutouts": len(new), "old_cutouts": len(old),
+            "frames": seen[0], "steps": step, "seconds": wall, "prep_s": prep_s, "bf16": bf16,
+            "training_source": f"adapted:{method}", "final_loss": ema, "new_parts": got}
+
+
+def ensure_finetuned(base_ckpt: str | Path, product, new_dataset: str | Path, new_parts: list[str],
+                     cache_dir: str | Path, *, reuse: bool = True, **kw) -> Path:
+    """The fine-tuned detector from the cache (``reuse``), or fine-tuned now (about ``budget_s`` s); ``kw``
+    as :func:`finetune_from_collection`."""
+    keys = ("method", "budget_s", "precision", "new_share", "old_dataset")
+    path = finetuned_path(base_ckpt, product, new_dataset, cache_dir, **{k: kw[k] for k in keys if k in kw})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if reuse and path.is_file():
+        try:
+            tray.load_tray(path)
+            return path
+        except CheckpointError as exc:
+            log.warning("cached fine-tuned tray detector unusable (%s); fine-tuning again", exc)
+    finetune_from_collection(base_ckpt, product, new_dataset, new_parts, path, **kw)
     return path
