@@ -179,8 +179,17 @@ class TrayCompositor:
         if rng.random() < self.config.recolor + 0.4:  # a collected grey part: any paint (the cell's or another)
             fg *= rng.uniform(0.25, 1.1, 3)[None, None, :] * (255.0 / max(float(fg.max()), 1.0))
         method = self.method if self.method != "Mixed" else ("Original", "BS")[int(rng.integers(2))]
-        alpha = (np.ones((h, w), np.float32) if method == "Original"
-                 else cv2.resize(c["alpha"], (w, h), interpolation=cv2.INTER_AREA))
+        if method == "Original":
+            alpha = np.ones((h, w), np.float32)
+        else:
+            alpha = cv2.resize(c["alpha"], (w, h), interpolation=cv2.INTER_AREA)
+            peak = float(alpha.max())
+            if peak < 0.05:  # nothing of the part is left at this scale
+                return None
+            # a part a few pixels thin (a pin, a screw: 3 px on the stage, 1 px in the tray) keeps under half
+            # its alpha once blurred and shrunk, so it would be pasted faint and never labelled; the cell's
+            # renderer draws it solid (no anti-aliasing): so is it here
+            alpha = np.clip(alpha / peak, 0.0, 1.0)
         x0, y0 = int(round(uv[0] - w / 2)), int(round(uv[1] - h / 2))
         H, W = img.shape[:2]
         xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + w, W), min(y0 + h, H)
