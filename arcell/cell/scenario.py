@@ -742,6 +742,7 @@ class _SurpriseLearning:
             return
         self.served = True
         self.info.update(served_s=self._since(), checkpoint=str(path), **_finetune_figures(meta))
+        self.progress.status(f"the detector node serves the detector fine-tuned for {sorted(self.parts)}")
         self.progress.note(f"the detector node serves the tray detector fine-tuned for {sorted(self.parts)} "
                            f"({self.info['trained_s']:.0f} s after it arrived; {self.info.get('steps')} steps, "
                            f"{self.info.get('precision')})", phase="detector")

@@ -124,6 +124,24 @@ def test_surprise_part_replans_the_rest(run):
     assert report["fixing_plans"]["after_surprise"]["steps"]
 
 
+def test_surprise_part_learned_in_the_run(run):
+    """The new part collected on the stage (its frames in the bag), the detector fine-tuned for it and served by
+    the node before the part was detected and picked, with the times from its arrival."""
+    _, _, report = run
+    learn = report["surprise"].get("learning")
+    assert learn and "error" not in learn, report["surprise"]
+    assert learn["parts"] == ["p4"] and learn["collection"]["parts"][0]["kept"] > 0
+    keys = ("arrival_s", "collected_s", "trained_s", "served_s", "detected_s", "picked_s")
+    times = [learn[k] for k in keys]
+    assert times == sorted(times), dict(zip(keys, times))
+    assert learn["detected_with"] == "fine-tuned" and learn["training_source"] == "adapted:BS"
+    assert learn["set"]["new_parts"] == ["p4"] and learn["set"]["new_cutouts"] > 0 and learn["precision"]
+    counts = report["bag_messages"]
+    assert counts.get("/collection/image_raw", 0) == learn["collection"]["published_frames"] > 0, counts
+    assert counts.get("/collection/annotations", 0) == learn["collection"]["published_frames"]
+    assert counts.get("/recording/progress", 0) > 0
+
+
 def test_chaos_faults_recovered_and_bag_readable(run):
     _, _, report = run
     faults = {f["node"]: f for f in report["faults"]}
