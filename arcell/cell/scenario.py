@@ -683,6 +683,7 @@ class _SurpriseLearning:
         self.job = self.watch = None
         self.served = False
         self.failed = False
+        self._restarts = 0  # detector node restarts seen when the fine-tune was served
 
     def _since(self, t: float | None = None) -> float:
         return round((time.monotonic() if t is None else t) - self.t0, 1)
@@ -691,8 +692,24 @@ class _SurpriseLearning:
         d = self.detector
         return d.resolved or d.job is None or d.job.done()
 
+    def _detector_restarts(self) -> int:
+        """How often the supervisor saw the detector node die (it restarts it with the base checkpoint)."""
+        events = getattr(self.supervisor, "events", None)
+        try:
+            return sum(1 for f in events.faults() if f.get("node") == "detector") if events is not None else 0
+        except Exception:  # noqa: BLE001 - no fault record: nothing to redo
+            return 0
+
     def poll(self) -> None:
-        """Start the fine-tune once the base detector is there; serve its checkpoint once it is written."""
+        """Start the fine-tune once the base detector is there; serve its checkpoint once it is written (and
+        again to a detector node restarted since)."""
+        if self.served and self._detector_restarts() > self._restarts:
+            try:
+                if not self.link.set_params("detector", timeout=30.0, checkpoint=str(self.job.path)):
+                    self._restarts = self._detector_restarts()
+                    self.info["served_again"] = self.info.get("served_again", 0) + 1
+            except Exception as exc:  # noqa: BLE001 - not up yet: the next look tries again
+                log.warning("the restarted detector node did not take the fine-tuned checkpoint yet: %s", exc)
         if self.failed or self.served:
             return
         if self.job is None and self._base_ready():
@@ -741,6 +758,7 @@ class _SurpriseLearning:
             self._fail(f"the detector node did not take {path.name}: {rejected}")
             return
         self.served = True
+        self._restarts = self._detector_restarts()
         self.info.update(served_s=self._since(), checkpoint=str(path), **_finetune_figures(meta))
         self.progress.status(f"the detector node serves the detector fine-tuned for {sorted(self.parts)}")
         self.progress.note(f"the detector node serves the tray detector fine-tuned for {sorted(self.parts)} "

@@ -126,7 +126,8 @@ def test_the_new_part_waits_for_the_served_finetune_and_the_times_are_in_order(c
     phase = scenario._Phases(report, progress)
     link = _Link()
     detector = types.SimpleNamespace(resolved=True, job=None, get=lambda: base)
-    sup = types.SimpleNamespace(failure=None)
+    faults: list[dict] = []
+    sup = types.SimpleNamespace(failure=None, events=types.SimpleNamespace(faults=lambda: list(faults)))
     t0 = time.monotonic()
     learning = scenario._learn_surprise(link, scenario.spec_for("case_study_1"), new_p, report, tmp_path, P, t0,
                                         detector, progress, sup, phase)
@@ -145,6 +146,13 @@ def test_the_new_part_waits_for_the_served_finetune_and_the_times_are_in_order(c
     pace = [v for n, v in link.params if n == "cell_sim"]
     assert pace[-2:] == [{"real_time": True, "camera_rate_hz": 0.0},
                          {"real_time": P.real_time, "camera_rate_hz": P.camera_rate_hz}]
+    # a detector node restarted since (the supervisor starts it with the base checkpoint) is given it again
+    faults.append({"node": "sequence_planner"})
+    learning.before_look("p5")
+    assert [v["checkpoint"] for n, v in link.params if n == "detector"] == served
+    faults.append({"node": "detector"})
+    learning.before_look("p5")
+    assert [v["checkpoint"] for n, v in link.params if n == "detector"] == served * 2 and info["served_again"] == 1
     learning.looked("p4", True)
     learning.picked("p4")
     learning.finish()
