@@ -22,7 +22,9 @@ import yaml
 
 from tests.ros.graph import REPO
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+# the run under a loaded 2-core machine: 557 s at load 10-12 before the surprise part was learned in it (about
+# 2 min more now); the run's own subprocess timeout is 1200 s
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(1500)]
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +35,8 @@ def run(tmp_path_factory):
     sc = yaml.safe_load((params / "scenario.yaml").read_text())
     # the detector trained on simulator renders: at this short budget the collection-trained one missed 1 and 2 of
     # the 5 presentations in two runs here (README, the vision loop), and this test needs every step to pass
-    sc["scenario"]["ros__parameters"].update(detector_budget_s=30.0, detector_training="simulator",
+    # the surprise part's fine-tune at a short budget too (at least its 60 steps): the test checks the path
+    sc["scenario"]["ros__parameters"].update(detector_budget_s=30.0, detector_training="simulator", surprise_budget_s=30.0,
                                              detector_cache=str(tmp / "cache"),
                                              collect_cache=str(tmp / "collections"))
     (params / "scenario.yaml").write_text(yaml.safe_dump(sc))
