@@ -97,6 +97,39 @@ def load_cutouts(dataset: str | Path, product, db=None, min_elevation_deg: float
     return out
 
 
+CUTOUTS_FORMAT = "arcell.cutouts/1"
+
+
+def cached_cutouts(dataset: str | Path, product, db=None) -> list[dict]:
+    """:func:`load_cutouts`, kept beside the collection (``cutouts_<key>.npz``, keyed by its annotations and the
+    product's name; the collection folder itself is keyed by content): a collection that every fine-tune uses
+    is cut out once, not once per fine-tune. A cache that cannot be read or written is only logged."""
+    root = Path(dataset)
+    key = hashlib.sha1(CUTOUTS_FORMAT.encode() + product.name.encode()
+                       + (root / "annotations.json").read_bytes()).hexdigest()[:16]
+    f = root / f"cutouts_{key}.npz"
+    if f.is_file():
+        try:
+            with np.load(f, allow_pickle=False) as z:
+                return [{"part": str(z["parts"][i]), "rgb": z[f"rgb_{i}"], "alpha": z[f"alpha_{i}"],
+                         "fx": float(z["fx"][i]), "z": float(z["z"][i])} for i in range(len(z["fx"]))]
+        except (OSError, ValueError, KeyError) as exc:
+            log.warning("cached cut-outs %s unusable (%s); cutting them out again", f, exc)
+    cuts = load_cutouts(root, product, db)
+    arrays = {"parts": np.array([c["part"] for c in cuts]), "fx": np.array([c["fx"] for c in cuts]),
+              "z": np.array([c["z"] for c in cuts])}
+    for i, c in enumerate(cuts):
+        arrays[f"rgb_{i}"], arrays[f"alpha_{i}"] = c["rgb"], c["alpha"]
+    tmp = f.with_name(f"{f.stem}.tmp{os.getpid()}.npz")
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, f)
+    except OSError as exc:
+        log.warning("cut-outs of %s not cached: %s", root, exc)
+        tmp.unlink(missing_ok=True)
+    return cuts
+
+
 class TrayCompositor:
     """Tray frames composed from cut-outs on overhead frames of the empty cell (no part in them).
 
@@ -328,7 +361,7 @@ def finetune_from_collection(base_ckpt: str | Path, product, new_dataset: str | 
             raise ValueError(f"no cut-out of {new_parts} in the collection {new_dataset}")
         old = []
         if old_dataset is not None:
-            old = [c for c in load_cutouts(old_dataset, old_product or product) if c["part"] not in set(new_parts)]
+            old = [c for c in cached_cutouts(old_dataset, old_product or product) if c["part"] not in set(new_parts)]
         old_parts, got = sorted({c["part"] for c in old}), sorted({c["part"] for c in new})
         weights = None
         if old_parts and new_share < 1:

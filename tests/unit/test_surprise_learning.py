@@ -82,6 +82,18 @@ def test_finetune_starts_from_the_base_weights_and_leaves_the_old_part_out(cell_
     assert r1["old_cutouts"] + r1["new_cutouts"] == n_old and r1["new_parts"] == ["p1"]
 
 
+def test_the_old_sets_cutouts_are_cut_out_once(cell_sets, monkeypatch):
+    old_p, _new_p, old, _base, _tmp = cell_sets
+    want = tray_adapt.load_cutouts(old, old_p)
+    first = tray_adapt.cached_cutouts(old, old_p)
+    monkeypatch.setattr(tray_adapt, "load_cutouts", lambda *a, **k: pytest.fail("cut out again"))
+    again = tray_adapt.cached_cutouts(old, old_p)
+    assert len(first) == len(again) == len(want)
+    for a, b in zip(want, again):
+        assert a["part"] == b["part"] and a["fx"] == b["fx"] and a["z"] == b["z"]
+        assert np.array_equal(a["rgb"], b["rgb"]) and np.array_equal(a["alpha"], b["alpha"])
+
+
 def test_new_part_is_pasted_at_its_share(cell_sets):
     old_p, new_p, old, _base, tmp = cell_sets
     new = cp.collect_product(new_p, tmp / "coll", None, max_frames=6, params=_tiny(), parts=["p4"])["dataset"]
