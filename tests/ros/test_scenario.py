@@ -22,7 +22,9 @@ import yaml
 
 from tests.ros.graph import REPO
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+# the run under a loaded 2-core machine: 557 s at load 10-12 before the surprise part was learned in it (about
+# 2 min more now); the run's own subprocess timeout is 1200 s
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(1500)]
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +35,8 @@ def run(tmp_path_factory):
     sc = yaml.safe_load((params / "scenario.yaml").read_text())
     # the detector trained on simulator renders: at this short budget the collection-trained one missed 1 and 2 of
     # the 5 presentations in two runs here (README, the vision loop), and this test needs every step to pass
-    sc["scenario"]["ros__parameters"].update(detector_budget_s=30.0, detector_training="simulator",
+    # the surprise part's fine-tune at a short budget too (at least its 60 steps): the test checks the path
+    sc["scenario"]["ros__parameters"].update(detector_budget_s=30.0, detector_training="simulator", surprise_budget_s=30.0,
                                              detector_cache=str(tmp / "cache"),
                                              collect_cache=str(tmp / "collections"))
     (params / "scenario.yaml").write_text(yaml.safe_dump(sc))
@@ -122,6 +125,24 @@ def test_surprise_part_replans_the_rest(run):
     assert [s["plan"] for s in report["steps"]] == ["initial"] * k + ["after_surprise"] * (5 - k)
     assert report["plans"]["executed_after_surprise"]["executed"][:k] == sp["placed_kept"]
     assert report["fixing_plans"]["after_surprise"]["steps"]
+
+
+def test_surprise_part_learned_in_the_run(run):
+    """The new part collected on the stage (its frames in the bag), the detector fine-tuned for it and served by
+    the node before the part was detected and picked, with the times from its arrival."""
+    _, _, report = run
+    learn = report["surprise"].get("learning")
+    assert learn and "error" not in learn, report["surprise"]
+    assert learn["parts"] == ["p4"] and learn["collection"]["parts"][0]["kept"] > 0
+    keys = ("arrival_s", "collected_s", "trained_s", "served_s", "detected_s", "picked_s")
+    times = [learn[k] for k in keys]
+    assert times == sorted(times), dict(zip(keys, times))
+    assert learn["detected_with"] == "fine-tuned" and learn["training_source"] == "adapted:BS"
+    assert learn["set"]["new_parts"] == ["p4"] and learn["set"]["new_cutouts"] > 0 and learn["precision"]
+    counts = report["bag_messages"]
+    assert counts.get("/collection/image_raw", 0) == learn["collection"]["published_frames"] > 0, counts
+    assert counts.get("/collection/annotations", 0) == learn["collection"]["published_frames"]
+    assert counts.get("/recording/progress", 0) > 0
 
 
 def test_chaos_faults_recovered_and_bag_readable(run):
