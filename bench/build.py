@@ -6,9 +6,10 @@ The sequence planner's order (its ROS-free core, SequencePlanner, with the node'
 for one jig and given Algorithm 1's fixing plan exactly as the scenario does (arcell.cell.scenario's
 _execution_plan); the executor runs it with ``ExecParams(insertion="skill")`` over ``DirectPort`` on a
 ``sim.Cell`` with friction grasps (``grasp_model: friction``) and parts colliding through convex pieces
-(``part_collision: pieces``): nothing joined, fastened or read from the simulator on the way in. No
-detector (the picks take the presented tray pose: the ``tray_truth`` shortcut, so no step is ``arm``
-until the locator runs here too; issue 14).
+(``part_collision: pieces``): nothing joined, fastened or read from the simulator on the way in. Each pick
+aims at the pose the hand-eye look measured (arcell.cell.locator.PocketLocator: the camera arm's camera over
+the part's tray pocket, the part's mesh matched to its silhouette); a part the look does not find is not
+picked. ``--no-locator``: the picks take the presented tray pose instead (the ``tray_truth`` shortcut).
 
 Prints per step: the part, method (arm / scripted), the skill's insertion outcome, the seated depth, the
 error at the end (mm / deg, the simulator's truth: scoring only), the peak contact force, the shortcuts
@@ -26,9 +27,10 @@ import time
 from pathlib import Path
 
 
-def build(product_name: str, seed: int = 0, cache: str = "") -> dict:
+def build(product_name: str, seed: int = 0, cache: str = "", locator: bool = True) -> dict:
     """Plan and build ``product_name`` on the physics path; the run's figures as a dict (see the module doc)."""
     from arcell.cell.executor import DirectPort, ExecParams, Executor
+    from arcell.cell.locator import PocketLocator
     from arcell.cell.report import RunReport
     from arcell.cell.scenario import _execution_plan, _export
     from arcell.planning.planner import SequencePlanner, SequencePlannerParams
@@ -44,10 +46,13 @@ def build(product_name: str, seed: int = 0, cache: str = "") -> dict:
     product, meshes = _export(product_name, folder)
     order, dirs, info, fixing = _execution_plan(product, planner.data, [])
     report = RunReport(product=product_name, started=time.strftime("%Y-%m-%dT%H:%M:%S"))
+    locate = None
     cell = Cell(CellParams(grasp_model="friction", part_collision="pieces", collision_cache=cache,
                            real_time=False, renderer="tiny", seed=seed))
     try:
-        ex = Executor(DirectPort(cell), product, meshes, ExecParams(insertion="skill", seed=seed))
+        port, params = DirectPort(cell), ExecParams(insertion="skill", seed=seed)
+        locate = PocketLocator(port, product, lift=params.lift, camera_arm=params.camera_arm) if locator else None
+        ex = Executor(port, product, meshes, params, locate=locate)
         fix_steps = fixing["steps"]
         report.steps.append(ex.start(order[0], fix_steps[0]))
         for k in range(1, len(order)):
@@ -62,14 +67,18 @@ def build(product_name: str, seed: int = 0, cache: str = "") -> dict:
                     st.success = False
                     st.note = (st.note + "; " if st.note else "") + "outside tolerance at the end"
     finally:
+        if locate is not None:
+            locate.close()
         cell.close()
     steps = [{"index": s.index, "part": s.part, "direction": s.direction, "success": s.success, "method": s.method,
               "insertion": s.insertion, "seated_depth_mm": s.seated_depth_mm,
               "position_error_mm": s.position_error_mm, "angle_error_deg": s.angle_error_deg,
               "peak_contact_force_n": s.peak_contact_force_n, "shortcuts": [k.split(":", 1)[0] for k in s.shortcuts],
-              "blocked_by": s.blocked_by, "note": s.note} for s in report.steps]
+              "blocked_by": s.blocked_by, "pick_error_mm": s.pick_error_mm, "azimuth_error_deg": s.azimuth_error_deg,
+              "located_by": (s.hand_eye or {}).get("source") if s.detected else None,
+              "note": s.note} for s in report.steps]
     summary = report.summary()
-    # no locator in-process: every pick is tray_truth; the steps the arms did under physics apart from that one
+    # with --no-locator every pick is tray_truth: the steps the arms did under physics apart from that one
     summary["arm_built_but_tray_truth"] = sum(1 for s in steps if s["success"] and set(s["shortcuts"]) <= {"tray_truth"})
     return {"product": product_name, "seed": seed, "order": order, "directions": dirs, "repair": info,
             "summary": summary, "steps": steps, "wall_s": round(time.monotonic() - t0, 1)}
@@ -85,8 +94,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cache", default="", help="collision pieces cache folder ('': ~/.cache/arcell/collision)")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--no-locator", action="store_true", help="the picks take the presented tray pose (tray_truth)")
     a = ap.parse_args(argv)
-    out = build(a.product, a.seed, a.cache)
+    out = build(a.product, a.seed, a.cache, locator=not a.no_locator)
     print(f"{a.product}: order {' '.join(out['order'])} (seed {a.seed})")
     print(f"{'#':>2} {'part':<14} {'method':<8} {'insertion':<10} {'depth':>6} {'mm':>6} {'deg':>6} {'peak N':>7}  "
           f"shortcuts / note")
@@ -94,7 +104,9 @@ def main(argv=None) -> int:
         print(f"{s['index']:>2} {s['part']:<14} {s['method'] + ('' if s['success'] else '!'):<8} "
               f"{s['insertion'] or '-':<10} {_fmt(s['seated_depth_mm']):>6} {_fmt(s['position_error_mm'], 2):>6} "
               f"{_fmt(s['angle_error_deg'], 2):>6} {_fmt(s['peak_contact_force_n']):>7}  "
-              f"{','.join(s['shortcuts']) or '-'} | {s['note']}")
+              f"{','.join(s['shortcuts']) or '-'} | "
+              + (f"pick {_fmt(s['pick_error_mm'], 2)} mm / {_fmt(s['azimuth_error_deg'], 2)} deg off (truth); "
+                 if s["pick_error_mm"] is not None else "") + s["note"])
     sm = out["summary"]
     print(f"arm_built {sm['arm_built']}  scripted {sm['scripted']}  failed {sm['failed']}  of {sm['steps']} steps "
           f"('!': failed); by the arms under physics but for tray_truth: {sm['arm_built_but_tray_truth']}; "

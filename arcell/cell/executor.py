@@ -37,7 +37,6 @@ from typing import Protocol
 import numpy as np
 
 from arcell.cell import assembly as asm
-from arcell.cell.graph import LinkError
 from arcell.cell.report import StepRecord
 from arcell.products.model import Product
 
@@ -217,6 +216,10 @@ class Executor:
         self._grasp_d = params.grasp_depth  # skill: the grasp depth planned for the step's seat
         self._grasp_axis = 0  # skill: the fingers close across the footprint's narrower (0) or wider (1) extent
         self._T_ee_part: np.ndarray | None = None  # skill: the in-hand pose estimated at the last grasp
+        # part -> (slot, T_tray, believed pose | None): presented and looked at before its pick (a rebase looks at
+        # the new base before the camera arm takes the sub-assembly: its hand-eye camera is busy after that)
+        self._prelocated: dict[str, tuple[int, np.ndarray, np.ndarray | None]] = {}
+        self._camera_arm_holds = False  # the camera arm holds a sub-assembly (a rebase): it cannot look
 
     # ------------------------------------------------------------------ helpers
     def set_product(self, product: Product, mesh_files: dict[str, str]) -> None:
@@ -398,8 +401,11 @@ class Executor:
 
     def _pick(self, part_id: str, R_world: np.ndarray, rec: StepRecord) -> bool:
         arm = self.p.assembly_arm
-        slot, T_tray = self._present(part_id, R_world)
-        T_guess = self._believed_pose(part_id, slot, T_tray, rec)
+        if part_id in self._prelocated:
+            slot, T_tray, T_guess = self._prelocated.pop(part_id)
+        else:
+            slot, T_tray = self._present(part_id, R_world)
+            T_guess = self._believed_pose(part_id, slot, T_tray, rec)
         if T_guess is None:
             rec.note = (rec.note + "; " if rec.note else "") + "not detected on either look: not picked"
             self.port.primitive("forget", part=part_id)
@@ -441,6 +447,10 @@ class Executor:
         if self.locate is None:
             self._shortcut(rec, "tray_truth")
             return T_tray
+        if getattr(self.locate, "arm", None) == self.p.camera_arm and (self.state.arm_hold or self._camera_arm_holds):
+            rec.looks, rec.detected = 0, False
+            self._note(rec, f"not looked at: the {self.p.camera_arm} arm (the locator's camera) holds the assembly")
+            return None
         # the assembly arm's hand out of the overhead camera's line of sight first (at home it hides two of the
         # six tray slots)
         arm = self.p.assembly_arm
@@ -465,6 +475,9 @@ class Executor:
             T[:3, :3] = np.asarray(R, dtype=float)
             rec.azimuth = str(info.get("azimuth"))
         T[:2, 3] = xy
+        if isinstance(info, dict) and info.get("T") is not None:  # the locator measured the whole pose
+            T = np.array(info["T"], dtype=float)
+            rec.hand_eye = info.get("hand_eye")
         if R is not None:
             T = self._hand_eye_look(part_id, T, rec)
             self._score_azimuth(part_id, T, T_tray, rec)
@@ -497,17 +510,10 @@ class Executor:
         if self.state.arm_hold:
             rec.hand_eye = {"why": f"not looked: the {self.p.camera_arm} arm (the camera's) holds the assembly"}
             return T
+        from arcell.cell.locator import camera_mover
+
         arm = self.p.camera_arm
-
-        def move_camera(T_cam_wanted, T_cam_now) -> bool:  # the hand-eye camera to T_cam_wanted (4, 4)
-            T_ee_cam = np.linalg.inv(self.port.ee_pose(arm)) @ np.asarray(T_cam_now, float)
-            try:
-                return bool(self.port.move(arm, np.asarray(T_cam_wanted, float) @ np.linalg.inv(T_ee_cam),
-                                           linear=False, speed=self.p.free_speed))
-            except LinkError as exc:  # the cell's planner: unreachable (RosPort; DirectPort says False)
-                log.info("hand-eye view of %s not reached: %s", part_id, exc)
-                return False
-
+        move_camera = camera_mover(self.port, arm, self.p.free_speed)  # the hand-eye camera to a wanted pose
         home = np.asarray(self.port.home_pose(arm), float)
         try:
             T2, info = look(part_id, T, fold, move_camera, home[:2, 3])
@@ -1056,6 +1062,12 @@ class Executor:
         self._shortcut(rec, "rebase", "pose_truth")
         return True
 
+    def _unpresent(self, part_id: str) -> None:
+        """A part presented and looked at for a pick that is not made: out of the tray again."""
+        if self._prelocated.pop(part_id, None) is not None:
+            self.port.primitive("forget", part=part_id)
+            self.port.remove(part_id)
+
     def _note(self, rec: StepRecord, text: str) -> None:
         rec.note = (rec.note + "; " if rec.note else "") + text
 
@@ -1091,6 +1103,10 @@ class Executor:
         if g is None:
             self._note(rec, f"rebase scripted: no grasp of {carry} that carries the sub-assembly ({why})")
             return None
+        target = asm.part_target(self.product, part_id, T_wp)
+        if self.locate is not None and self._skill:  # the new base looked at while the camera arm is free
+            slot, T_tray = self._present(part_id, target[:3, :3])
+            self._prelocated[part_id] = (slot, T_tray, self._believed_pose(part_id, slot, T_tray, rec))
         arm = self.p.camera_arm
         holder = regrasp.Holder(self.port, arm, regrasp.HoldParams(approach=self.p.approach,
                                                                    free_speed=self.p.free_speed,
@@ -1105,6 +1121,7 @@ class Executor:
         if why:
             self._note(rec, f"rebase failed: {why}")
             self.port.home(arm)
+            self._unpresent(part_id)
             return False
         self._note(rec, f"the {arm} arm holds the sub-assembly by {carry}" + (
             f" ({', '.join(others)} resting on it, nothing fastened)" if others else ""))
@@ -1114,10 +1131,11 @@ class Executor:
             self._note(rec, "rebase failed: the sub-assembly slipped out of the hand when lifted")
             holder.release()
             self.port.home(arm)
+            self._unpresent(part_id)
             return False
         # the assembly arm puts the new base on the bed (the sub-assembly is not on the jig now)
-        target = asm.part_target(self.product, part_id, T_wp)
         self.state.members = []
+        self._camera_arm_holds = True
         try:
             if not self._pick_and_place(part_id, target, rec, join=False):
                 self.port.spawn(part_id, self.mesh_files[part_id], asm.translation([0, 0, 0.003]) @ target)
@@ -1125,6 +1143,8 @@ class Executor:
                 self._shortcut(rec, "placed")
         finally:
             self.state.members = members
+            self._camera_arm_holds = False
+            self._prelocated.pop(part_id, None)
         self.port.home(self.p.assembly_arm)
         self.port.wait(0.5)
         if part_id not in self.port.vacuum(True):
@@ -1454,3 +1474,12 @@ class DirectPort:
 
     def grasp_model(self):
         return str(self.cell.params.grasp_model)
+
+    # the cameras (arcell.cell.locator): what a real cell's camera drivers and calibration give
+    def camera(self, name):
+        """(K (3, 3), T_cam (4, 4) world_T_optical) of camera ``name`` now (its calibration, the arm's FK)."""
+        return self.cell.camera_model(name).K, self.cell.camera_pose(name)
+
+    def image(self, name):
+        """(h, w, 3) uint8 RGB of camera ``name`` now."""
+        return self.cell.render(name, mask=False)[0]

@@ -248,7 +248,7 @@ def _edge(ax: int, sh: int) -> np.ndarray:
 
 def refine(rgb: np.ndarray, K: np.ndarray, T_cam: np.ndarray, verts: np.ndarray, faces: np.ndarray,
            T_believed: np.ndarray, fold: int = 1, search_deg: float = 20.0, search_mm: float = 6.0,
-           shaded: ShadedTemplates | None = None) -> tuple[np.ndarray | None, dict]:
+           shaded: ShadedTemplates | None = None, position_only: bool = False) -> tuple[np.ndarray | None, dict]:
     """The part's pose from one hand-eye image: (T (4, 4) | None, info). T is ``T_believed`` turned about the
     vertical through its centre and shifted on the table so that the mesh's silhouette best overlaps the part
     cut out of ``rgb`` (h, w, 3) (K (3, 3), T_cam (4, 4) world_T_optical of the image). ``fold``: the part's
@@ -256,12 +256,14 @@ def refine(rgb: np.ndarray, K: np.ndarray, T_cam: np.ndarray, verts: np.ndarray,
     180/fold). None (with info['why']) when the part is not in view, too small, or the match is not clear:
     overlap (soft IoU) under 0.6, or no turn better than another (a silhouette that does not show it). With
     ``shaded`` (:class:`ShadedTemplates`) a round outline's turn is taken from the shading inside it instead:
-    the mesh rendered shaded at each turn, its inner gradients correlated with the image's."""
-    if fold == 0:
+    the mesh rendered shaded at each turn, its inner gradients correlated with the image's. ``position_only``:
+    a part symmetric about the vertical (fold 0) is still found, its shift alone (T keeps the believed azimuth,
+    which cannot matter); otherwise such a part gives None."""
+    if fold == 0 and not position_only:
         return None, {"why": "symmetric about the vertical: no azimuth to see"}
     h_img, w_img = rgb.shape[:2]
     c = part_centre(verts, T_believed)
-    span = math.radians(min(search_deg, 180.0 / max(fold, 1)))
+    span = 0.0 if fold == 0 else math.radians(min(search_deg, 180.0 / max(fold, 1)))
     uv = _project(K, T_cam, np.asarray(verts, float) @ T_believed[:3, :3].T + T_believed[:3, 3])
     ext = float(np.max(uv.max(axis=0) - uv.min(axis=0)))
     if ext < 12:
@@ -336,15 +338,16 @@ def refine(rgb: np.ndarray, K: np.ndarray, T_cam: np.ndarray, verts: np.ndarray,
     from scipy.optimize import minimize
 
     scale = np.array([math.radians(0.5), 0.5e-3, 0.5e-3])
+    n_free = 2 if span == 0.0 else 3  # no turn to search: the shift alone (x, y)
 
     def cost(z):
-        a, sx, sy = z * scale
+        a, sx, sy = np.concatenate([np.zeros(3 - n_free), z]) * scale
         return -iou(render(a0 + a, s0 + [sx, sy]))
 
-    res = minimize(cost, np.zeros(3), method="Nelder-Mead",
+    res = minimize(cost, np.zeros(n_free), method="Nelder-Mead",
                    options={"xatol": 0.02, "fatol": 1e-5, "maxfev": 160,
-                            "initial_simplex": np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])})
-    da, sx, sy = res.x * scale
+                            "initial_simplex": np.vstack([np.zeros(n_free), np.eye(n_free)])})
+    da, sx, sy = np.concatenate([np.zeros(3 - n_free), res.x]) * scale
     a, s = a0 + da, s0 + np.array([sx, sy])
     score = -float(res.fun)
     spread = float(scores.max() - np.percentile(scores, 10)) if len(scores) > 2 else 0.0
@@ -473,8 +476,8 @@ class ShadedTemplates:
 
 
 def look(verts: np.ndarray, faces: np.ndarray, T_believed: np.ndarray, fold: int, camera, image, move_camera,
-         toward_xy, shaded: ShadedTemplates | None = None, max_views: int = 3, search_deg: float = 20.0
-         ) -> tuple[np.ndarray | None, dict]:
+         toward_xy, shaded: ShadedTemplates | None = None, max_views: int = 3, search_deg: float = 20.0,
+         position_only: bool = False) -> tuple[np.ndarray | None, dict]:
     """One hand-eye look at a presented part: the camera arm hovers over the believed pose and looks down
     at it, and :func:`refine` matches the part's mesh to the image. Returns (T (4, 4) | None, info).
 
@@ -486,7 +489,7 @@ def look(verts: np.ndarray, faces: np.ndarray, T_believed: np.ndarray, fold: int
     most (:func:`distinguishability`), up to ``max_views`` views in all. None with info['why'] when no view is
     reachable, no frame came or no view settles the azimuth. ``search_deg``: the turns searched either side of
     the believed azimuth (180: a part presented at any azimuth; then the shifts searched reach 35 % of the
-    part's size, the believed box centre being that of the wrong turn)."""
+    part's size, the believed box centre being that of the wrong turn). ``position_only``: see :func:`refine`."""
     K, T_now = camera()
     c = part_centre(verts, T_believed)
     size = float(np.linalg.norm(np.ptp(np.asarray(verts, float), axis=0)))
@@ -509,7 +512,7 @@ def look(verts: np.ndarray, faces: np.ndarray, T_believed: np.ndarray, fold: int
             info = {"why": "no hand-eye frame came"}
             break
         T, info = refine(rgb, K, T_cam, verts, faces, T_believed, fold=fold, shaded=shaded, search_deg=search_deg,
-                         search_mm=6.0 if search_deg <= 20.0 else max(6.0, 350.0 * size))
+                         search_mm=6.0 if search_deg <= 20.0 else max(6.0, 350.0 * size), position_only=position_only)
         info["distance_m"] = round(float(np.linalg.norm(T_cam[:3, 3] - c)), 3)
         tried.append({"eye": [round(float(v), 3) for v in T_cam[:3, 3]], **{k: info[k] for k in ("why",)
                                                                              if k in info}})
