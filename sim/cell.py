@@ -1074,6 +1074,12 @@ class Cell:
         T_jig_inv = np.linalg.inv(self.jig_top_pose())
         R, tvec = T_jig_inv[:3, :3], T_jig_inv[:3, 3]  # a sliding jig: judge in its moving frame
         grasped = {g[0] for g in self._grasped.values() if g}
+        if self._holds and self.params.grasp_model == "friction":  # a part the fingers touch, as a fixed grasp: the
+            # squeeze, and its last contacts while the fingers open, are no load on the jig (judged per contact, the
+            # opening fingers lost a motor the bed was evacuated under, and it sprang 2 mm out of the bed)
+            bodies = {cp[2] for a in ARMS for link in self.arms[a].finger_links
+                      for cp in c.getContactPoints(bodyA=self.arms[a].body, linkIndexA=link)}
+            grasped |= {pid for pid, part in self._parts.items() if part.body in bodies}
         t = self.time_s
         for pid in list(self._holds):
             h = self._holds[pid]

@@ -151,12 +151,21 @@ FINGERTIP_BELOW = 0.0074  # m: the fingertips reach this far past the grasp fram
 # box pads (sim.robot.FINGER_BOXES: their lower face 54 mm down the finger, 58.4 mm below the hand, the grasp frame
 # 105 mm; the URDF's finger meshes, with their 1 mm margin and round ends, reached 11.2 mm)
 MIN_GRASP_DEPTH = 0.003  # m of the part between the pads above the fingertips, at the least (flat box pads)
+PAD_ABOVE = 0.018 - FINGERTIP_BELOW  # m: the 18 mm pads reach this far above the grasp frame
+MAX_GRASP_DEPTH = 0.040  # m below the part's top, at most: the hand's palm, about 46 mm above the grasp frame, stays
+# clear of it (a motor grasped by its body under a 20 mm shaft: 30.6 mm)
 
 
 REBASE_SEAT_FORCE = 8.0  # N: the sub-assembly pushed onto its new base, the skill's insertion force. With the box
 # pads and coupled fingers, 5 N left peg_cap's cap stalled 1 mm down its peg (the base 1.6 deg tilted on the bed,
 # the cap 1.1 deg in the hand, against the 2.4 deg its 0.5 mm clearance allows) and 12 N pressed motor_plate_bolts'
 # plate into the motor until the jig lost it (200 N peak); 8 N seats the cap and keeps the motor (17 N peak)
+
+
+REBASE_ASIDE = 0.25  # m: the camera arm carries the sub-assembly this far aside from the jig while the other arm puts
+# the new base down. At regrasp's 0.16 m the two hands met over the jig (Panda hands about 0.2 m along their
+# closing axis): motor_plate_bolts' motor, carried in by the left hand, stopped 13 mm short and was set down 9 mm
+# off and tilted 6 deg
 
 
 MAX_HAND_TURN = np.radians(100.0)  # the most a re-fix turns the parts about the vertical in one grasp (the
@@ -677,10 +686,13 @@ class Executor:
         if not g.feasible:
             return None, g.reason
         top = float(v[:, 2].max())
-        # the grasp frame (the pads' middle) on the part's widest section (a bolt's head): the pads close on it
+        # the pads on the part's widest section (a bolt's head, a motor's body under its shaft): the grasp frame
+        # grasp_depth below the top, but no higher than lets the pads' full height lie on the section, no lower than
+        # its bottom, and never so deep that the palm meets the part's top
         across = (v - g.T_world_ee[:3, 3]) @ g.T_world_ee[:3, 1]
-        widest = float(v[np.abs(across) >= g.width / 2 - 0.0005, 2].min())
-        depth = min(self.p.grasp_depth, max(top - widest, MIN_GRASP_DEPTH))
+        section = v[np.abs(across) >= g.width / 2 - 0.0005, 2]
+        frame = max(float(section.min()), min(top - self.p.grasp_depth, float(section.max()) - PAD_ABOVE))
+        depth = min(max(top - frame, MIN_GRASP_DEPTH), MAX_GRASP_DEPTH)
         # the fingers' prisms at the seat: from 1 mm inside the part's width to FINGER_REACH past it, each side
         c, gx, gy = g.T_world_ee[:3, 3], g.T_world_ee[:2, 0], g.T_world_ee[:2, 1]
         tops = []
@@ -731,7 +743,7 @@ class Executor:
         return depth, tip + depth
 
     def _place_by_arm(self, part_id: str, target: np.ndarray, rec: StepRecord) -> bool:
-        """A base part onto the jig: down to its target with the estimated in-hand pose, and let go."""
+        """A base part onto the jig: down to its target with the estimated in-hand pose, vacuum on, and let go."""
         arm = self.p.assembly_arm
         self.port.primitive("release_from_tray", part=part_id)
         self.port.move(arm, self._pre, linear=True, speed=self.p.free_speed / 2)
@@ -740,6 +752,10 @@ class Executor:
         self.port.move(arm, above @ Th, linear=False, speed=self.p.free_speed)
         ok = self.port.move(arm, Th, linear=True, speed=self.p.insert_speed)
         self.port.wait(self.p.settle_s)
+        # the bed evacuated while the hand still holds the part where it was put (pressed 2 mm in, mount_pose's sink):
+        # let go on the vented bed (250 N/m a contact) the plate sprang back 2 mm, and motor_plate_bolts' 0.25 kg
+        # motor sank 4.9 mm (set on the surface) or jumped 11 mm aside (pressed in), off the frame the plan believes
+        self.port.vacuum(True)
         self.port.gripper(arm, False)
         self.port.move(arm, above @ Th, linear=True, speed=self.p.free_speed / 2)
         rec.success = bool(ok)
@@ -1111,7 +1127,8 @@ class Executor:
         holder = regrasp.Holder(self.port, arm, regrasp.HoldParams(approach=self.p.approach,
                                                                    free_speed=self.p.free_speed,
                                                                    slow_speed=self.p.insert_speed,
-                                                                   settle_s=self.p.settle_s))
+                                                                   settle_s=self.p.settle_s,
+                                                                   aside=REBASE_ASIDE))
         T_grasp = regrasp.facing(g.T_world_ee, self.port.home_pose(arm))
         self.port.home(self.p.assembly_arm)  # out of the way: the last step may have left it over the jig
         self._unhold()
