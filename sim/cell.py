@@ -1103,7 +1103,10 @@ class Cell:
             h.window.append((F, X))
             if len(h.window) > P.jig_filter_steps:
                 h.window.pop(0)
-            if pid in grasped or len(h.window) < P.jig_filter_steps:
+            if pid in grasped:  # the grasp's forces are no load on the jig: judged from when the hand lets go
+                h.window.clear()
+                continue
+            if len(h.window) < P.jig_filter_steps:
                 continue
             Fs = np.concatenate([w[0] for w in h.window]) / len(h.window)
             if len(Fs) == 0 or np.abs(Fs.sum(axis=0)).max() < 1e-3 and np.abs(Fs).max() < 1e-3:

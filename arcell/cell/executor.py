@@ -162,6 +162,7 @@ REBASE_SEAT_FORCE = 8.0  # N: the sub-assembly pushed onto its new base, the ski
 # plate into the motor until the jig lost it (200 N peak); 8 N seats the cap and keeps the motor (17 N peak)
 
 
+BED_SINK = 0.0005  # m: a base part put on the bed by the arm is pressed this far into it (Executor._sink)
 REBASE_ASIDE = 0.25  # m: the camera arm carries the sub-assembly this far aside from the jig while the other arm puts
 # the new base down. At regrasp's 0.16 m the two hands met over the jig (Panda hands about 0.2 m along their
 # closing axis): motor_plate_bolts' motor, carried in by the left hand, stopped 13 mm short and was set down 9 mm
@@ -265,6 +266,13 @@ class Executor:
         density's 0.7 g raised to the 1 g floor: a friction grasp squeezes a lighter part deeper); none else."""
         return {"mass": self.product.part(part_id).resolved_mass} if self._skill else {}
 
+    def _sink(self) -> dict:
+        """mount_pose's keyword for a base part the arm puts on the bed: on the physics path 0.5 mm into it, enough
+        to touch it when the bed is evacuated under the hand; pressed 2 mm in, the part held there sprang back up
+        2 mm when the bed was vented for a rebase (1.9 mm off the grasp the camera arm planned); the scripted path
+        keeps its 2 mm."""
+        return {"sink": BED_SINK} if self._skill else {}
+
     def _vertices(self, part_id: str, T: np.ndarray) -> np.ndarray:
         """The part's mesh vertices (n, 3) with the part at pose ``T`` (4, 4)."""
         return self.product.part(part_id).mesh.vertices @ T[:3, :3].T + T[:3, 3]
@@ -286,7 +294,7 @@ class Executor:
         fixed = tuple(fixing_step["fixed_parts"])
         if base_id not in fixed:
             fixed = (base_id,)
-        T_wp = asm.mount_pose(self.product, R, [base_id], self.port.jig_top())
+        T_wp = asm.mount_pose(self.product, R, [base_id], self.port.jig_top(), **self._sink())
         target = asm.part_target(self.product, base_id, T_wp)
         rec = StepRecord(index=0, part=base_id, direction="-z", arm=self.p.assembly_arm,
                          fixed_part=base_id, posture=fixing_step.get("posture"))
@@ -752,9 +760,9 @@ class Executor:
         self.port.move(arm, above @ Th, linear=False, speed=self.p.free_speed)
         ok = self.port.move(arm, Th, linear=True, speed=self.p.insert_speed)
         self.port.wait(self.p.settle_s)
-        # the bed evacuated while the hand still holds the part where it was put (pressed 2 mm in, mount_pose's sink):
-        # let go on the vented bed (250 N/m a contact) the plate sprang back 2 mm, and motor_plate_bolts' 0.25 kg
-        # motor sank 4.9 mm (set on the surface) or jumped 11 mm aside (pressed in), off the frame the plan believes
+        # the bed evacuated while the hand still holds the part where it was put (_sink): let go on the vented bed
+        # (250 N/m a contact) the plate sprang back 2 mm, and motor_plate_bolts' 0.25 kg motor sank 4.9 mm (set on
+        # the surface) or jumped 11 mm aside (pressed 2 mm in), off the frame the plan believes
         self.port.vacuum(True)
         self.port.gripper(arm, False)
         self.port.move(arm, above @ Th, linear=True, speed=self.p.free_speed / 2)
@@ -1104,7 +1112,7 @@ class Executor:
         carry, others = members[0], members[1:]
         R = np.asarray(fixing_step["rotation"], dtype=float)
         jig_top = self.port.jig_top()
-        T_wp = asm.mount_pose(self.product, R, [part_id], jig_top)
+        T_wp = asm.mount_pose(self.product, R, [part_id], jig_top, **self._sink())
         turn = regrasp.turn_about_vertical(self.state.T_world_product[:3, :3], T_wp[:3, :3])
         if turn is None:
             tilt = regrasp.tilt_deg(self.state.T_world_product[:3, :3], T_wp[:3, :3])
