@@ -37,7 +37,6 @@ from typing import Protocol
 import numpy as np
 
 from arcell.cell import assembly as asm
-from arcell.cell.graph import LinkError
 from arcell.cell.report import StepRecord
 from arcell.products.model import Product
 
@@ -152,12 +151,22 @@ FINGERTIP_BELOW = 0.0074  # m: the fingertips reach this far past the grasp fram
 # box pads (sim.robot.FINGER_BOXES: their lower face 54 mm down the finger, 58.4 mm below the hand, the grasp frame
 # 105 mm; the URDF's finger meshes, with their 1 mm margin and round ends, reached 11.2 mm)
 MIN_GRASP_DEPTH = 0.003  # m of the part between the pads above the fingertips, at the least (flat box pads)
+PAD_ABOVE = 0.018 - FINGERTIP_BELOW  # m: the 18 mm pads reach this far above the grasp frame
+MAX_GRASP_DEPTH = 0.040  # m below the part's top, at most: the hand's palm, about 46 mm above the grasp frame, stays
+# clear of it (a motor grasped by its body under a 20 mm shaft: 30.6 mm)
 
 
 REBASE_SEAT_FORCE = 8.0  # N: the sub-assembly pushed onto its new base, the skill's insertion force. With the box
 # pads and coupled fingers, 5 N left peg_cap's cap stalled 1 mm down its peg (the base 1.6 deg tilted on the bed,
 # the cap 1.1 deg in the hand, against the 2.4 deg its 0.5 mm clearance allows) and 12 N pressed motor_plate_bolts'
 # plate into the motor until the jig lost it (200 N peak); 8 N seats the cap and keeps the motor (17 N peak)
+
+
+BED_SINK = 0.0005  # m: a base part put on the bed by the arm is pressed this far into it (Executor._sink)
+REBASE_ASIDE = 0.25  # m: the camera arm carries the sub-assembly this far aside from the jig while the other arm puts
+# the new base down. At regrasp's 0.16 m the two hands met over the jig (Panda hands about 0.2 m along their
+# closing axis): motor_plate_bolts' motor, carried in by the left hand, stopped 13 mm short and was set down 9 mm
+# off and tilted 6 deg
 
 
 MAX_HAND_TURN = np.radians(100.0)  # the most a re-fix turns the parts about the vertical in one grasp (the
@@ -217,6 +226,10 @@ class Executor:
         self._grasp_d = params.grasp_depth  # skill: the grasp depth planned for the step's seat
         self._grasp_axis = 0  # skill: the fingers close across the footprint's narrower (0) or wider (1) extent
         self._T_ee_part: np.ndarray | None = None  # skill: the in-hand pose estimated at the last grasp
+        # part -> (slot, T_tray, believed pose | None): presented and looked at before its pick (a rebase looks at
+        # the new base before the camera arm takes the sub-assembly: its hand-eye camera is busy after that)
+        self._prelocated: dict[str, tuple[int, np.ndarray, np.ndarray | None]] = {}
+        self._camera_arm_holds = False  # the camera arm holds a sub-assembly (a rebase): it cannot look
 
     # ------------------------------------------------------------------ helpers
     def set_product(self, product: Product, mesh_files: dict[str, str]) -> None:
@@ -253,6 +266,13 @@ class Executor:
         density's 0.7 g raised to the 1 g floor: a friction grasp squeezes a lighter part deeper); none else."""
         return {"mass": self.product.part(part_id).resolved_mass} if self._skill else {}
 
+    def _sink(self) -> dict:
+        """mount_pose's keyword for a base part the arm puts on the bed: on the physics path 0.5 mm into it, enough
+        to touch it when the bed is evacuated under the hand; pressed 2 mm in, the part held there sprang back up
+        2 mm when the bed was vented for a rebase (1.9 mm off the grasp the camera arm planned); the scripted path
+        keeps its 2 mm."""
+        return {"sink": BED_SINK} if self._skill else {}
+
     def _vertices(self, part_id: str, T: np.ndarray) -> np.ndarray:
         """The part's mesh vertices (n, 3) with the part at pose ``T`` (4, 4)."""
         return self.product.part(part_id).mesh.vertices @ T[:3, :3].T + T[:3, 3]
@@ -274,7 +294,7 @@ class Executor:
         fixed = tuple(fixing_step["fixed_parts"])
         if base_id not in fixed:
             fixed = (base_id,)
-        T_wp = asm.mount_pose(self.product, R, [base_id], self.port.jig_top())
+        T_wp = asm.mount_pose(self.product, R, [base_id], self.port.jig_top(), **self._sink())
         target = asm.part_target(self.product, base_id, T_wp)
         rec = StepRecord(index=0, part=base_id, direction="-z", arm=self.p.assembly_arm,
                          fixed_part=base_id, posture=fixing_step.get("posture"))
@@ -398,8 +418,11 @@ class Executor:
 
     def _pick(self, part_id: str, R_world: np.ndarray, rec: StepRecord) -> bool:
         arm = self.p.assembly_arm
-        slot, T_tray = self._present(part_id, R_world)
-        T_guess = self._believed_pose(part_id, slot, T_tray, rec)
+        if part_id in self._prelocated:
+            slot, T_tray, T_guess = self._prelocated.pop(part_id)
+        else:
+            slot, T_tray = self._present(part_id, R_world)
+            T_guess = self._believed_pose(part_id, slot, T_tray, rec)
         if T_guess is None:
             rec.note = (rec.note + "; " if rec.note else "") + "not detected on either look: not picked"
             self.port.primitive("forget", part=part_id)
@@ -444,6 +467,10 @@ class Executor:
         if self.locate is None:
             self._shortcut(rec, "tray_truth")
             return T_tray
+        if getattr(self.locate, "arm", None) == self.p.camera_arm and (self.state.arm_hold or self._camera_arm_holds):
+            rec.looks, rec.detected = 0, False
+            self._note(rec, f"not looked at: the {self.p.camera_arm} arm (the locator's camera) holds the assembly")
+            return None
         # the assembly arm's hand out of the overhead camera's line of sight first (at home it hides two of the
         # six tray slots)
         arm = self.p.assembly_arm
@@ -468,6 +495,9 @@ class Executor:
             T[:3, :3] = np.asarray(R, dtype=float)
             rec.azimuth = str(info.get("azimuth"))
         T[:2, 3] = xy
+        if isinstance(info, dict) and info.get("T") is not None:  # the locator measured the whole pose
+            T = np.array(info["T"], dtype=float)
+            rec.hand_eye = info.get("hand_eye")
         if R is not None:
             T = self._hand_eye_look(part_id, T, rec)
             self._score_azimuth(part_id, T, T_tray, rec)
@@ -500,17 +530,10 @@ class Executor:
         if self.state.arm_hold:
             rec.hand_eye = {"why": f"not looked: the {self.p.camera_arm} arm (the camera's) holds the assembly"}
             return T
+        from arcell.cell.locator import camera_mover
+
         arm = self.p.camera_arm
-
-        def move_camera(T_cam_wanted, T_cam_now) -> bool:  # the hand-eye camera to T_cam_wanted (4, 4)
-            T_ee_cam = np.linalg.inv(self.port.ee_pose(arm)) @ np.asarray(T_cam_now, float)
-            try:
-                return bool(self.port.move(arm, np.asarray(T_cam_wanted, float) @ np.linalg.inv(T_ee_cam),
-                                           linear=False, speed=self.p.free_speed))
-            except LinkError as exc:  # the cell's planner: unreachable (RosPort; DirectPort says False)
-                log.info("hand-eye view of %s not reached: %s", part_id, exc)
-                return False
-
+        move_camera = camera_mover(self.port, arm, self.p.free_speed)  # the hand-eye camera to a wanted pose
         home = np.asarray(self.port.home_pose(arm), float)
         try:
             T2, info = look(part_id, T, fold, move_camera, home[:2, 3])
@@ -674,10 +697,13 @@ class Executor:
         if not g.feasible:
             return None, g.reason
         top = float(v[:, 2].max())
-        # the grasp frame (the pads' middle) on the part's widest section (a bolt's head): the pads close on it
+        # the pads on the part's widest section (a bolt's head, a motor's body under its shaft): the grasp frame
+        # grasp_depth below the top, but no higher than lets the pads' full height lie on the section, no lower than
+        # its bottom, and never so deep that the palm meets the part's top
         across = (v - g.T_world_ee[:3, 3]) @ g.T_world_ee[:3, 1]
-        widest = float(v[np.abs(across) >= g.width / 2 - 0.0005, 2].min())
-        depth = min(self.p.grasp_depth, max(top - widest, MIN_GRASP_DEPTH))
+        section = v[np.abs(across) >= g.width / 2 - 0.0005, 2]
+        frame = max(float(section.min()), min(top - self.p.grasp_depth, float(section.max()) - PAD_ABOVE))
+        depth = min(max(top - frame, MIN_GRASP_DEPTH), MAX_GRASP_DEPTH)
         # the fingers' prisms at the seat: from 1 mm inside the part's width to FINGER_REACH past it, each side
         c, gx, gy = g.T_world_ee[:3, 3], g.T_world_ee[:2, 0], g.T_world_ee[:2, 1]
         tops = []
@@ -728,7 +754,7 @@ class Executor:
         return depth, tip + depth
 
     def _place_by_arm(self, part_id: str, target: np.ndarray, rec: StepRecord) -> bool:
-        """A base part onto the jig: down to its target with the estimated in-hand pose, and let go."""
+        """A base part onto the jig: down to its target with the estimated in-hand pose, vacuum on, and let go."""
         arm = self.p.assembly_arm
         self.port.primitive("release_from_tray", part=part_id)
         self.port.move(arm, self._pre, linear=True, speed=self.p.free_speed / 2)
@@ -737,6 +763,10 @@ class Executor:
         self.port.move(arm, above @ Th, linear=False, speed=self.p.free_speed)
         ok = self.port.move(arm, Th, linear=True, speed=self.p.insert_speed)
         self.port.wait(self.p.settle_s)
+        # the bed evacuated while the hand still holds the part where it was put (_sink): let go on the vented bed
+        # (250 N/m a contact) the plate sprang back 2 mm, and motor_plate_bolts' 0.25 kg motor sank 4.9 mm (set on
+        # the surface) or jumped 11 mm aside (pressed 2 mm in), off the frame the plan believes
+        self.port.vacuum(True)
         self.port.gripper(arm, False)
         self.port.move(arm, above @ Th, linear=True, speed=self.p.free_speed / 2)
         rec.success = bool(ok)
@@ -1059,6 +1089,12 @@ class Executor:
         self._shortcut(rec, "rebase", "pose_truth")
         return True
 
+    def _unpresent(self, part_id: str) -> None:
+        """A part presented and looked at for a pick that is not made: out of the tray again."""
+        if self._prelocated.pop(part_id, None) is not None:
+            self.port.primitive("forget", part=part_id)
+            self.port.remove(part_id)
+
     def _note(self, rec: StepRecord, text: str) -> None:
         rec.note = (rec.note + "; " if rec.note else "") + text
 
@@ -1079,7 +1115,7 @@ class Executor:
         carry, others = members[0], members[1:]
         R = np.asarray(fixing_step["rotation"], dtype=float)
         jig_top = self.port.jig_top()
-        T_wp = asm.mount_pose(self.product, R, [part_id], jig_top)
+        T_wp = asm.mount_pose(self.product, R, [part_id], jig_top, **self._sink())
         turn = regrasp.turn_about_vertical(self.state.T_world_product[:3, :3], T_wp[:3, :3])
         if turn is None:
             tilt = regrasp.tilt_deg(self.state.T_world_product[:3, :3], T_wp[:3, :3])
@@ -1094,11 +1130,16 @@ class Executor:
         if g is None:
             self._note(rec, f"rebase scripted: no grasp of {carry} that carries the sub-assembly ({why})")
             return None
+        target = asm.part_target(self.product, part_id, T_wp)
+        if self.locate is not None and self._skill:  # the new base looked at while the camera arm is free
+            slot, T_tray = self._present(part_id, target[:3, :3])
+            self._prelocated[part_id] = (slot, T_tray, self._believed_pose(part_id, slot, T_tray, rec))
         arm = self.p.camera_arm
         holder = regrasp.Holder(self.port, arm, regrasp.HoldParams(approach=self.p.approach,
                                                                    free_speed=self.p.free_speed,
                                                                    slow_speed=self.p.insert_speed,
-                                                                   settle_s=self.p.settle_s))
+                                                                   settle_s=self.p.settle_s,
+                                                                   aside=REBASE_ASIDE))
         T_grasp = regrasp.facing(g.T_world_ee, self.port.home_pose(arm))
         self.port.home(self.p.assembly_arm)  # out of the way: the last step may have left it over the jig
         self._unhold()
@@ -1108,6 +1149,7 @@ class Executor:
         if why:
             self._note(rec, f"rebase failed: {why}")
             self.port.home(arm)
+            self._unpresent(part_id)
             return False
         self._note(rec, f"the {arm} arm holds the sub-assembly by {carry}" + (
             f" ({', '.join(others)} resting on it, nothing fastened)" if others else ""))
@@ -1117,10 +1159,11 @@ class Executor:
             self._note(rec, "rebase failed: the sub-assembly slipped out of the hand when lifted")
             holder.release()
             self.port.home(arm)
+            self._unpresent(part_id)
             return False
         # the assembly arm puts the new base on the bed (the sub-assembly is not on the jig now)
-        target = asm.part_target(self.product, part_id, T_wp)
         self.state.members = []
+        self._camera_arm_holds = True
         try:
             if not self._pick_and_place(part_id, target, rec, join=False):
                 self.port.spawn(part_id, self.mesh_files[part_id], asm.translation([0, 0, 0.003]) @ target)
@@ -1128,6 +1171,8 @@ class Executor:
                 self._shortcut(rec, "placed")
         finally:
             self.state.members = members
+            self._camera_arm_holds = False
+            self._prelocated.pop(part_id, None)
         self.port.home(self.p.assembly_arm)
         self.port.wait(0.5)
         if part_id not in self.port.vacuum(True):
@@ -1457,3 +1502,12 @@ class DirectPort:
 
     def grasp_model(self):
         return str(self.cell.params.grasp_model)
+
+    # the cameras (arcell.cell.locator): what a real cell's camera drivers and calibration give
+    def camera(self, name):
+        """(K (3, 3), T_cam (4, 4) world_T_optical) of camera ``name`` now (its calibration, the arm's FK)."""
+        return self.cell.camera_model(name).K, self.cell.camera_pose(name)
+
+    def image(self, name):
+        """(h, w, 3) uint8 RGB of camera ``name`` now."""
+        return self.cell.render(name, mask=False)[0]
