@@ -4,3 +4,4 @@ jig_planner:
     natural_up: "+z"
     follow_plan_directions: true
     cog_tolerance: 1.0e-6
+    keep_posture: false

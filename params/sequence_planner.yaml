@@ -15,4 +15,5 @@ sequence_planner:
     max_repair_volume_pct: 1.0
     plan_on_start: true
     watch_period_s: 2.0
+    cell_feasible: false
     plan_cache_dir: runs/plan_cache

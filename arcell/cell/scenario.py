@@ -234,7 +234,12 @@ def _execution_plan(product, plan: dict, placed: list[str]) -> tuple[list[str], 
     the one assembly, and Algorithm 1's fixing plan for that order (arcell.fixing, the jig planner's
     core). Relations are extracted once for both. Returns (order, directions, repair info, fixing plan).
     """
-    from arcell.fixing.service import JigPlanner, relation_arrays, request_from_assembly_plan
+    from arcell.fixing.service import (
+        JigPlanner,
+        JigPlannerParams,
+        relation_arrays,
+        request_from_assembly_plan,
+    )
     from arcell.planning.relations import extract_relations
 
     rel = extract_relations(product)
@@ -247,7 +252,11 @@ def _execution_plan(product, plan: dict, placed: list[str]) -> tuple[list[str], 
     else:  # the repair must not reorder what is already built
         directions = [dirs[p] for p in order]
         info.update(executed=order, note="repair would reorder placed parts")
-    jp = JigPlanner(load_product=lambda _n: product, relations=lambda _p: relation_arrays(rel))
+    # a plan for the cell's hands (the sequence planner's cell_feasible) was judged with the fixing plan that keeps
+    # the posture: the cell runs that one
+    keep = bool(plan.get("params", {}).get("cell_feasible", False))
+    jp = JigPlanner(JigPlannerParams(keep_posture=keep), load_product=lambda _n: product,
+                    relations=lambda _p: relation_arrays(rel))
     req = request_from_assembly_plan({"product": product.name, "order": list(order), "directions": list(directions)})
     return order, directions, info, jp.plan_request(req).to_dict()
 

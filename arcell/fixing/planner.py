@@ -315,6 +315,7 @@ def plan_fixing(
     removal_directions: Sequence[str | None] | None = None,
     natural_up: str | None = "+z",
     disconnected: str = "new",
+    keep_posture: bool = False,
     tol: Tolerances = Tolerances(),
 ) -> FixingPlan:
     """Algorithm 1 on an assembly order.
@@ -331,6 +332,10 @@ def plan_fixing(
     disconnected : a part that touches nothing placed before it: 'new' starts a subassembly of its
         own (kind 'new'; later parts touching several subassemblies join them all, P_t being their
         union), 'stop' ends the plan there as Algorithm 1 line 6-7 does.
+    keep_posture : for a cell whose hands turn the (sub)assembly about the vertical only: among the
+        postures the membrane can take, those with the previous step's up axis come first (no tilt),
+        then those that keep P_t on the jig (no new base), then the lowest CoG. False: the lowest CoG
+        (Algorithm 1, Table 4.2).
     """
     ids = list(ids)
     seq = check_sequence(sequence, ids)
@@ -390,7 +395,8 @@ def plan_fixing(
             for up in _ups(d, natural_up):
                 fixed, moving = (tuple(target), (added,)) if up == d else ((added,), tuple(target))
                 cands.append(_candidate(d, fixed, moving, up, cog, combined, props))
-        best = _choose(cands, tol)
+        prev_up = next((st.up for st in reversed(steps) if st.kind != "new"), None)
+        best = _choose(cands, tol, prev_up if keep_posture else None, keep_posture)
         steps.append(
             FixingStep(
                 index=i + 1,
@@ -422,12 +428,18 @@ def _new_subassembly(index: int, part: str, prop: MassProps, tol: Tolerances) ->
                       rotation=rotation_up(best_up), kind="new")
 
 
-def _choose(cands: list[Candidate], tol: Tolerances) -> Candidate:
-    """Lowest CoG among the postures the membrane can take (first on ties)."""
+def _choose(cands: list[Candidate], tol: Tolerances, up: str | None = None, no_new_base: bool = False
+            ) -> Candidate:
+    """Lowest CoG among the postures the membrane can take (first on ties); with ``up``, among those with that up
+    axis if any; with ``no_new_base``, among those that keep P_t on the jig if any (plan_fixing's keep_posture)."""
     ok = [c for c in cands if c.protrusion <= tol.protrusion]
     if not ok:
         least = min(c.protrusion for c in cands)
         ok = [c for c in cands if c.protrusion <= least + tol.cog]
+    if up is not None:
+        ok = [c for c in ok if c.up == up] or ok
+    if no_new_base:
+        ok = [c for c in ok if c.up == c.direction] or ok  # P_t fixed: the added part is lowered onto it
     best = ok[0]
     for c in ok[1:]:
         if c.cog_height < best.cog_height - tol.cog:

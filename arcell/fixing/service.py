@@ -39,6 +39,9 @@ class JigPlannerParams:
     natural_up: str = doc("product axis that is up as the product is modelled (Table 4.2 keeps it up); 'none': CoG picks both signs", default="+z")
     follow_plan_directions: bool = doc("serve the assembly direction the sequence planner chose for each step", default=True)
     cog_tolerance: float = doc("m: CoG heights closer than this tie (earlier candidate wins)", default=1e-6)
+    keep_posture: bool = doc("for hands that turn the assembly about the vertical only: keep the previous step's up "
+                             "axis and the parts on the jig where a posture allows (false: the lowest CoG, Table 4.2)",
+                             default=False)
     plan_cache_dir: str = doc("folder of the fixing plan of each assembly plan seen: a restarted node serves it "
                               "at once for the same assembly plan (empty: no cache)", default="runs/plan_cache")
 
@@ -199,7 +202,8 @@ class JigPlanner:
         _, rel, props = self.product_data(product)
         dirs = removal_directions if self.params.follow_plan_directions else None
         return plan_fixing(sequence, rel.ids, rel.C, rel.M, props, product=product, removal_directions=dirs,
-                           natural_up=self.params.up, tol=Tolerances(cog=self.params.cog_tolerance))
+                           natural_up=self.params.up, keep_posture=self.params.keep_posture,
+                           tol=Tolerances(cog=self.params.cog_tolerance))
 
     def plan_request(self, req: AssemblyRequest) -> FixingPlan:
         return self.plan(req.product, req.sequence, req.removal_directions)

@@ -9,7 +9,7 @@ the population is evaluated at once with array operations.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -34,6 +34,9 @@ class SequenceProblem:
     blocked: np.ndarray
     insertion: np.ndarray
     constraint: np.ndarray
+    cell: object | None = field(default=None, compare=False)
+    """arcell.planning.cell_feasible.CellModel, or None: with one, ``evaluate`` gives each sequence's cell cost
+    (steps the cell's hands cannot do, then new bases) and the optimiser minimises it first (GAParams.cell_feasible)."""
 
     @classmethod
     def from_relations(cls, R: Relations) -> SequenceProblem:
@@ -95,7 +98,8 @@ def evaluate(problem: SequenceProblem, orders: np.ndarray, dirs: np.ndarray) -> 
     orders : (P, n) int, part indices in assembly order
     dirs : (P, n) int, direction index of the part at each step
     Returns (P,) arrays: feasible, A (Eq 3.3), B (Eq 3.4), Cfit (Eq 3.5), H (Eq 3.2), alpha,
-    beta, r, and cstd (P, n): the CSTD of each step.
+    beta, r, cell (the cell cost, ``problem.cell``'s; 0 without a cell model or for an infeasible
+    sequence), and cstd (P, n): the CSTD of each step.
     """
     orders = np.atleast_2d(np.asarray(orders, dtype=np.int64))
     dirs = np.atleast_2d(np.asarray(dirs, dtype=np.int64))
@@ -128,8 +132,15 @@ def evaluate(problem: SequenceProblem, orders: np.ndarray, dirs: np.ndarray) -> 
     A = np.where(feasible, 2 * eta + alpha - beta - r, eta / 2)
     B = np.where(feasible, 2 * eta - r, eta / 2)
     Cfit = np.where(feasible, 12 * (eta - 1) - H, 0.0)
+    cell = problem.cell.costs(orders, dirs, feasible) if problem.cell is not None else np.zeros(P, dtype=np.int64)
     return {"feasible": feasible, "A": A.astype(float), "B": B.astype(float), "Cfit": Cfit.astype(float),
-            "H": H, "alpha": alpha, "beta": beta, "r": r, "cstd": cstd}
+            "H": H, "alpha": alpha, "beta": beta, "r": r, "cell": cell, "cstd": cstd}
+
+
+def cell_penalty(problem: SequenceProblem) -> float:
+    """What one unit of cell cost weighs against the fitness values: more than any difference of A (at most
+    2.5 n) or of C (at most 12 (n - 1)), so a sequence the cell can do better always dominates."""
+    return 15.0 * problem.n + 1.0
 
 
 def feasible_directions(problem: SequenceProblem, part: int, placed) -> list[int]:

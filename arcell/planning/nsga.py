@@ -33,6 +33,7 @@ from arcell.frames import DIRECTIONS
 from arcell.planning.ga import (
     OPERATOR_RATES,
     SequenceProblem,
+    cell_penalty,
     decode,
     encode,
     evaluate,
@@ -61,6 +62,7 @@ class Solution:
     alpha: int = 0
     beta: int = 0
     r: int = 0
+    cell_cost: int = 0  # with a cell model (GAParams.cell_feasible): arcell.planning.cell_feasible.CellModel.cost
 
     @property
     def sequence(self) -> list[dict]:
@@ -91,12 +93,7 @@ class SequencePymooProblem(Problem):
         super().__init__(n_var=2 * n, n_obj=2 if objective == "nsga2" else 1, xl=0, xu=xu, vtype=int)
 
     def _evaluate(self, X, out, *args, **kwargs):
-        ev = evaluate(self.sp, *decode(X, self.sp.n))
-        if self.objective == "nsga2":
-            out["F"] = -np.column_stack([ev["A"], ev["Cfit"]])
-        else:
-            key = {"A": "A", "B": "B", "C": "Cfit"}[self.objective]
-            out["F"] = -ev[key][:, None]
+        out["F"] = _objectives(self.sp, X, self.objective)[0]
 
 
 class RearrangeSampling(Sampling):
@@ -153,7 +150,8 @@ def _solution(sp: SequenceProblem, x: np.ndarray, ev: dict, k: int) -> Solution:
     return Solution(order=[sp.ids[i] for i in x[:n]], directions=[DIRECTIONS[d] for d in x[n:]],
                     feasible=bool(ev["feasible"][k]), A=float(ev["A"][k]), B=float(ev["B"][k]),
                     C=float(ev["Cfit"][k]), max_cstd=int(ev["H"][k]), cstd=[int(c) for c in ev["cstd"][k]],
-                    alpha=int(ev["alpha"][k]), beta=int(ev["beta"][k]), r=int(ev["r"][k]))
+                    alpha=int(ev["alpha"][k]), beta=int(ev["beta"][k]), r=int(ev["r"][k]),
+                    cell_cost=int(ev["cell"][k]))
 
 
 def seeds_from(solutions: list[Solution], sp: SequenceProblem) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -183,11 +181,14 @@ def _run_pymoo(sp, params: GAParams, pop: int, seeds, problem, rng_seed: int):
 
 
 def _objectives(sp: SequenceProblem, X: np.ndarray, objective: str):
+    """(F (P, m) to minimise, evaluate's dict): -fitness, plus the cell cost's penalty (cell_penalty) with a cell model."""
     ev = evaluate(sp, *decode(X, sp.n))
     if objective == "nsga2":
         F = -np.column_stack([ev["A"], ev["Cfit"]])
     else:
         F = -ev[{"A": "A", "B": "B", "C": "Cfit"}[objective]][:, None]
+    if sp.cell is not None:
+        F = F + cell_penalty(sp) * ev["cell"][:, None]
     return F, ev
 
 
@@ -313,6 +314,8 @@ def optimise(sp: SequenceProblem, params: GAParams | None = None, warm_start: li
 
     X, ev = _solutions(sp, np.concatenate(finals))
     feas = np.flatnonzero(ev["feasible"])
+    if sp.cell is not None and feas.size:  # the sequences the cell can do best, then the dissertation's objectives
+        feas = feas[ev["cell"][feas] == ev["cell"][feas].min()]
     if params.objective == "nsga2":
         pool = feas if feas.size else np.arange(len(X))
         F = -np.column_stack([ev["A"][pool], ev["Cfit"][pool]])

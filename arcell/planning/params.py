@@ -33,6 +33,10 @@ class GAParams:
     seed: int = doc("random seed: the same seed and product give the same plan", default=0)
     engine: str = doc("'fast' (lean NSGA-II loop) or 'pymoo' (pymoo's NSGA2 / GA with the same operators)",
                       default="fast")
+    cell_feasible: bool = doc("minimise first the steps the cell's two-finger hands cannot do (a tilt of the "
+                              "sub-assembly, no collision-free grasp, a second subassembly: "
+                              "arcell.planning.cell_feasible), then new bases, then the objectives; the fixing "
+                              "plan keeps the posture (false: the dissertation's objectives alone)", default=False)
 
     def __post_init__(self):
         if self.engine not in ENGINES:
@@ -69,6 +73,10 @@ class SequencePlannerParams:
     objective: str = doc("'nsga2' over (A, C), or 'A', 'B', 'C' for the single-objective GA", default="nsga2")
     seed: int = doc("random seed: the same seed and product give the same plan", default=0)
     engine: str = doc("'fast' NSGA-II loop or 'pymoo'", default="fast")
+    cell_feasible: bool = doc("plan a sequence the cell's two-finger hands can do: fewest steps with a tilt, no "
+                              "collision-free grasp or a second subassembly, then fewest new bases, then the "
+                              "objectives (the fixing plan keeps the posture); false: the dissertation's objectives",
+                              default=False)
     replan_generations: int = doc("generations per run of a warm-started replan (the previous Pareto set seeds it)",
                                   default=20)
     replan_iterations: int = doc("independent runs of a warm-started replan (each starts from the previous Pareto set)",
@@ -114,4 +122,5 @@ class SequencePlannerParams:
 
     def ga(self) -> GAParams:
         return GAParams(generations=self.generations, iterations=self.iterations, pop_size=self.pop_size,
-                        init=self.init, objective=self.objective, seed=self.seed, engine=self.engine)
+                        init=self.init, objective=self.objective, seed=self.seed, engine=self.engine,
+                        cell_feasible=self.cell_feasible)

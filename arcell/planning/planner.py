@@ -25,6 +25,7 @@ class Plan:
     result: PlanResult
     timing_s: dict
     infeasibility: dict | None = None  # explain_infeasible's answer when the best sequence is infeasible
+    cell: dict | None = None  # cell_feasible: what the cell's hands cannot do in the best sequence (CellModel.report)
 
     @property
     def best(self) -> Solution:
@@ -43,6 +44,10 @@ def plan_product(product: Product, params: GAParams | None = None, tol: Toleranc
     R = extract_relations(product, tol=tol, cache=cache, progress=progress)
     t1 = time.perf_counter()
     sp = SequenceProblem.from_relations(R)
+    if params.cell_feasible:
+        from arcell.planning.cell_feasible import CellModel
+
+        sp = dataclasses.replace(sp, cell=CellModel.from_product(product, R))
 
     def on_run(done: int, total: int) -> None:
         if progress:
@@ -57,12 +62,13 @@ def plan_product(product: Product, params: GAParams | None = None, tol: Toleranc
         why = explain_infeasible(R) or {
             "stuck": [], "text": "a feasible sequence exists (every part can be taken away in turn) but the optimiser "
                                  "did not find one: raise generations or iterations"}
-    return Plan(product=product.name, relations=R, result=result, timing_s=timing, infeasibility=why)
+    cell = sp.cell.report(result.best.order, result.best.directions) if sp.cell is not None else None
+    return Plan(product=product.name, relations=R, result=result, timing_s=timing, infeasibility=why, cell=cell)
 
 
 def _solution_dict(s: Solution) -> dict:
     return {"order": list(s.order), "directions": list(s.directions), "feasible": s.feasible,
-            "A": s.A, "B": s.B, "C": s.C, "max_cstd": s.max_cstd}
+            "A": s.A, "B": s.B, "C": s.C, "max_cstd": s.max_cstd, "cell_cost": s.cell_cost}
 
 
 def plan_to_dict(plan: Plan, history: bool = False) -> dict:
@@ -87,6 +93,8 @@ def plan_to_dict(plan: Plan, history: bool = False) -> dict:
     }
     if plan.infeasibility is not None:
         out["infeasibility"] = plan.infeasibility
+    if plan.cell is not None:
+        out["cell"] = plan.cell
     if history:
         out["history"] = dict(plan.result.history)
     return out
@@ -125,6 +133,11 @@ def summarise(data: dict, limit: int = 12) -> str:
     steps = " ".join(f"{s['part']}({s['direction']})" for s in data["sequence"][:limit])
     more = f" ... (+{len(data['sequence']) - limit})" if len(data["sequence"]) > limit else ""
     rel = data.get("relations", {})
+    cell = data.get("cell")
+    if cell is not None:
+        more += (f"; cell: {cell['steps_with_issues']} step(s) the hands cannot do "
+                 f"({', '.join(sorted({i['part'] + ' ' + i['kind'] for i in cell['issues']})) or 'none'}), "
+                 f"{len(cell['new_bases'])} new base(s)")
     return (f"{data['product']}: {len(data['order'])} parts, {'feasible' if data['feasible'] else 'INFEASIBLE'}, "
             f"A={data['fitness']['A']:g} C={data['fitness']['C']:g} max CSTD {data['max_cstd']}, "
             f"{len(data['pareto'])} Pareto, {data['timing_s']['total']:.2f} s "
