@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 
-def build(product_name: str, seed: int = 0, cache: str = "") -> dict:
+def build(product_name: str, seed: int = 0, cache: str = "", cell_feasible: bool = False) -> dict:
     """Plan and build ``product_name`` on the physics path; the run's figures as a dict (see the module doc)."""
     from arcell.cell.executor import DirectPort, ExecParams, Executor
     from arcell.cell.report import RunReport
@@ -36,7 +36,7 @@ def build(product_name: str, seed: int = 0, cache: str = "") -> dict:
     from sim.params import CellParams
 
     t0 = time.monotonic()
-    planner = SequencePlanner(SequencePlannerParams(product=product_name))
+    planner = SequencePlanner(SequencePlannerParams(product=product_name, cell_feasible=cell_feasible))
     ok, msg = planner.plan(warm_start=False)
     if not ok:
         raise RuntimeError(f"the sequence planner found no plan for {product_name}: {msg}")
@@ -85,8 +85,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cache", default="", help="collision pieces cache folder ('': ~/.cache/arcell/collision)")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--cell-feasible", action="store_true",
+                    help="plan with the sequence planner's cell_feasible (a sequence the two-finger hands can do)")
     a = ap.parse_args(argv)
-    out = build(a.product, a.seed, a.cache)
+    out = build(a.product, a.seed, a.cache, a.cell_feasible)
     print(f"{a.product}: order {' '.join(out['order'])} (seed {a.seed})")
     print(f"{'#':>2} {'part':<14} {'method':<8} {'insertion':<10} {'depth':>6} {'mm':>6} {'deg':>6} {'peak N':>7}  "
           f"shortcuts / note")

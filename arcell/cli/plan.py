@@ -26,6 +26,9 @@ def add_arguments(p) -> None:
                    help="forgive other assembled-pose overlaps up to this share (default max_overlap_frac, 0.05)")
     p.add_argument("--max-repair-volume", type=float, metavar="PCT",
                    help="refuse a mesh repair that changes a part's volume by more than PCT %% (default 1)")
+    p.add_argument("--cell-feasible", action="store_true",
+                   help="a sequence the cell's two-finger hands can do first (fewest tilts, steps without a "
+                        "collision-free grasp, new bases), then the objectives")
     p.add_argument("--recheck", action="store_true", help="re-check the sequence with an independent fcl sweep")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
@@ -59,7 +62,8 @@ def run(args) -> int:
         over = {k: v for k, v in (("seed", args.seed), ("generations", args.generations),
                                   ("iterations", args.iterations), ("objective", args.objective),
                                   ("max_fit_overlap_frac", args.max_fit_overlap), ("max_overlap_frac", args.max_overlap),
-                                  ("max_repair_volume_pct", args.max_repair_volume)) if v is not None}
+                                  ("max_repair_volume_pct", args.max_repair_volume),
+                                  ("cell_feasible", args.cell_feasible or None)) if v is not None}
         p = dataclasses.replace(p, product=args.product, **over)
     except (OSError, ValueError) as exc:
         print(f"arcell plan: bad parameters: {exc}", file=sys.stderr)
@@ -87,6 +91,11 @@ def run(args) -> int:
     t = plan.timing_s
     print(f"time: relations {t['relations']:.2f} s ({t['pairs_computed']} pairs), optimisation {t['optimise']:.2f} s, "
           f"total {t['total']:.2f} s")
+    if plan.cell is not None:
+        print(f"cell: {plan.cell['steps_with_issues']} step(s) the two-finger hands cannot do, new bases "
+              f"{', '.join(plan.cell['new_bases']) or 'none'}")
+        for i in plan.cell["issues"]:
+            print(f"  step {i['index'] + 1} {i['part']}: {i['kind']}: {i['detail']}")
     ovs = plan.relations.overlaps
     print(f"overlaps in the assembled pose: {len(ovs)}" + ("" if ovs else " (none)"))
     for line in overlap_lines(ovs):

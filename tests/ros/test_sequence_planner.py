@@ -170,3 +170,42 @@ def test_answers_while_planning_cancels_on_new_product_and_serves_its_cache_afte
         assert "serving motor_plate_bolts" in msg, msg
     finally:
         assert stop(proc, timeout=10.0) == 0
+
+
+def test_cell_feasible_parameter_plans_for_the_hands(ros_node, tmp_path):
+    """The node's cell_feasible parameter, set at run time: the next plan is judged for the cell's two-finger
+    hands (arcell.planning.cell_feasible) and its payload says what they cannot do."""
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+
+    from arcell_msgs_py import names
+    from arcell_msgs_py.plan import plan_from_msg
+
+    proc = start_node("sequence_planner", tmp_path, REPO / "params" / "sequence_planner.yaml",
+                      {"product": "case_study_1", "iterations": 3, "generations": 40, "plan_on_start": False,
+                       "watch_period_s": 0.0, "plan_cache_dir": ""})
+    try:
+        node = ros_node
+        plans = []
+        node.create_subscription(String, names.ASSEMBLY_PLAN, lambda m: plans.append(plan_from_msg(m)),
+                                 names.QOS_LATCHED)
+        plan_cli = node.create_client(Trigger, "/sequence_planner/plan")
+        res = call(node, plan_cli, Trigger.Request(), timeout=60.0)
+        assert res.success and "cell:" not in res.message, res.message
+        assert wait_for(lambda: plans, 20.0, node) and "cell" not in plans[-1]
+        client = node.create_client(SetParameters, "/sequence_planner/set_parameters")
+        req = SetParameters.Request(parameters=[Parameter(name="cell_feasible", value=ParameterValue(
+            type=ParameterType.PARAMETER_BOOL, bool_value=True))])
+        assert call(node, client, req, timeout=30.0).results[0].successful
+        res = call(node, plan_cli, Trigger.Request(), timeout=60.0)
+        assert res.success and "cell: 1 step(s) the hands cannot do" in res.message, res.message
+        assert wait_for(lambda: len(plans) >= 2, 20.0, node)
+        cell = plans[-1]["cell"]
+        # one step the hands cannot do (the pin crosses the bolt: a quarter tilt before it), no new base
+        assert cell["steps_with_issues"] == 1 and cell["new_bases"] == [] and plans[-1]["order"][-1] == "p4"
+        assert plans[-1]["params"]["cell_feasible"] is True
+        assert stop(proc) == 0, (tmp_path / "sequence_planner.log").read_text()
+    finally:
+        stop(proc)
