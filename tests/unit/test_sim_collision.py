@@ -69,3 +69,38 @@ def test_a_convex_part_keeps_its_hull_and_bad_meshes_are_refused(cache):
         decompose(trimesh.Trimesh(np.eye(3), [[0, 1, 2]]), cache_dir=None)
     with pytest.raises(ValueError):
         DecompositionParams(tol=0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("tilt_deg, dx", [(4.0, 0.002), (-4.0, -0.003)])
+def test_a_plate_released_on_the_block_rests_flat(cache, tilt_deg, dx):
+    """case_study_1's lower plate p3 released 1.5 mm above the block p5 (held on the jig, bolt axis up), tilted
+    4 deg either way about the block's z axis, so that it lands on one edge across the block's slabs (p5 is cut
+    into slabs along x, some a few micrometres thin), comes to rest flat on the block's top: within 0.5 deg, its
+    bottom within 0.5 mm of the top (Bullet's contact slop), whatever the pieces' internal faces. Slow: p5 is
+    cut cold once (a minute at load 2, over 10 at load 18)."""
+    from arcell.cell.regrasp import rotation_about
+    from arcell.products import load_product
+
+    product = load_product("case_study_1")
+    up = np.eye(4)
+    up[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]  # the product's y (the bolt's axis) up
+    tip = np.eye(4)
+    tip[:3, :3] = rotation_about([0.0, 0.0, 1.0], np.radians(tilt_deg))  # about the part frame's z: x tips up
+    cell = Cell(CellParams(renderer="tiny", part_collision="pieces", collision_cache=str(cache)))
+    try:
+        jig = cell.jig_top_pose()
+        p5, p3 = product.part("p5"), product.part("p3")
+        cell.spawn_part("p5", p5.mesh, jig @ translation([0, 0, 0.0155]) @ up, mass=p5.resolved_mass)
+        cell.step(240)
+        cell.set_vacuum(True)
+        cell.step(120)
+        T5 = cell.part_pose("p5")
+        cell.spawn_part("p3", p3.mesh, T5 @ translation([dx, 0.0175 + 0.0015, 0.0]) @ tip, mass=p3.resolved_mass)
+        cell.step(960)
+        T5, T3 = cell.part_pose("p5"), cell.part_pose("p3")
+    finally:
+        cell.close()
+    rel = np.linalg.solve(T5, T3)  # p3 in p5's frame: flat is rel[:3, 1] == y, at y = 15 + 2.5 mm
+    assert np.degrees(np.arccos(np.clip(rel[1, 1], -1.0, 1.0))) < 0.5
+    assert rel[1, 3] == pytest.approx(0.0175, abs=5e-4)
