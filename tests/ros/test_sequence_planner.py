@@ -185,7 +185,7 @@ def test_cell_feasible_parameter_plans_for_the_hands(ros_node, tmp_path):
 
     proc = start_node("sequence_planner", tmp_path, REPO / "params" / "sequence_planner.yaml",
                       {"product": "case_study_1", "iterations": 3, "generations": 40, "plan_on_start": False,
-                       "watch_period_s": 0.0, "plan_cache_dir": ""})
+                       "watch_period_s": 0.0, "plan_cache_dir": str(tmp_path / "cache")})
     try:
         node = ros_node
         plans = []
