@@ -3,7 +3,7 @@
 A node that fails after running ready for ``stable_after_s`` is restarted at once; backoff (growing
 per restart) applies to the restarts that follow a short run, i.e. to a crash loop.
 
-Spares (``NodeSpec.spare``): once the whole graph is up and a node has been ready ``SPARE_DELAY_S``,
+Spares (``NodeSpec.spare``): once the whole graph has been up ``SPARE_AFTER_UP_S`` and a node ready ``SPARE_DELAY_S``,
 a second process of it is started as a spare, one importing at a time (``python -m arcell_nodes NODE`` with ``ARCELL_SPARE_FD``:
 Python started, the node module imported, no DDS participant). The next start of that node hands
 the spare its go line (with this start's Fast DDS profile) instead of spawning a process, and a new
@@ -46,6 +46,8 @@ PENDING, STARTING, READY, BACKOFF, STOPPING, STOPPED, FAILED = (
     "pending", "starting", "ready", "backoff", "stopping", "stopped", "failed")
 TERM_WAIT_S = 3.0  # after SIGTERM, before SIGKILL
 SPARE_DELAY_S = 1.0  # a node's spare starts this long after it was ready: not beside its start on 2 cores
+SPARE_AFTER_UP_S = 15.0  # and not before the whole graph has run this long: the first spares (imports, cell_sim's
+# two render scenes) beside a just-started graph slowed its streams (camera frames bunched in a 4 s window at load 5)
 SPARE_FAILS_MAX = 3  # spares of a node that died before their go: no more spares for it after this many
 SPARE_FD_ENV = "ARCELL_SPARE_FD"  # arcell_nodes.__main__: the fd on which a spare says it is ready
 
@@ -167,6 +169,7 @@ class Supervisor:
         self._stopped = False
         self._monitor: threading.Thread | None = None
         self._graph_up = False  # start() brought every node up: spares may start
+        self._graph_up_mono = 0.0
         self.failure: str | None = None
         self._failed_node = ""
 
@@ -216,6 +219,7 @@ class Supervisor:
             return False
         with self._lock:
             self._graph_up = True
+            self._graph_up_mono = time.monotonic()
         return True
 
     def wait_spare(self, node: str, timeout: float | None = None) -> bool:
@@ -533,7 +537,7 @@ class Supervisor:
             # after bring-up (the cell's streams slowed to a third of their rates at load 14)
             busy = any(m.spare is not None and not m.spare.ready for m in self._nodes.values())
             if (self._graph_up and not busy and n.spare_fails < SPARE_FAILS_MAX
-                    and now - n.ready_mono >= SPARE_DELAY_S):
+                    and now - n.ready_mono >= SPARE_DELAY_S and now - self._graph_up_mono >= SPARE_AFTER_UP_S):
                 self._start_spare(n)
             return
         if sp.proc.poll() is not None:

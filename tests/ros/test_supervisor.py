@@ -152,15 +152,19 @@ def test_a_second_live_node_of_the_same_name_is_refused(tmp_path):
 
     params = write_tiny_params(tmp_path / "tiny.yaml", 20.0)
     first = CellSupervisor([tiny_spec(params)], tmp_path / "run1")
-    second = CellSupervisor([tiny_spec(params)], tmp_path / "run2")
+    second = None
     try:
         assert first.start()
+        # the second cell comes up after the first, as a second `arcell up` would: its probe's discovery
+        # window (DISCOVERY_MAX_S from its creation) starts now, not before the first cell's start
+        second = CellSupervisor([tiny_spec(params)], tmp_path / "run2")
         with pytest.raises(StartError, match="already running") as err:
             second.start()
         assert err.value.node == "tiny" and second.status()["tiny"]["starts"] == 0
         assert first.state("tiny") == "ready"
     finally:
-        second.stop()
+        if second is not None:
+            second.stop()
         first.stop()
 
 
