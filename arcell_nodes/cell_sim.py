@@ -17,6 +17,7 @@ warning or success=False and the reason; the node keeps its state and keeps serv
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 import time
 from pathlib import Path
@@ -44,6 +45,7 @@ from sim.cell import Cell
 from sim.commands import CommandServer
 from sim.params import CellParams
 from sim.render_worker import Frame, RenderWorker, View, close_all, render_frame
+from sim.state import SceneStateFile
 
 PARAMS_CLASS = CellParams
 _MAX_CATCHUP_S = 0.1  # real-time mode: never run more than this much sim time in one tick
@@ -71,6 +73,7 @@ class CellSimNode(Node):
         self.commands = CommandServer(self.cell)
         self._applied_params = P
         log = self.get_logger()
+        self.scene_state, self.restored = self._restore_scene(P)
         self.workers: dict[str, RenderWorker] = take_prepared(P)  # a spare's, built for these params
         if P.render_workers:
             try:
@@ -149,6 +152,33 @@ class CellSimNode(Node):
     def params(self) -> CellParams:
         return self.binding.params
 
+    # ------------------------------------------------------------------ scene state (sim/state.py)
+    def _restore_scene(self, P: CellParams):
+        """The state file's keeper and what it restored (before the node answers anything)."""
+        if not P.state_file:
+            return None, None
+        keeper = SceneStateFile(P.state_file, P.state_rate_hz)
+        report = keeper.restore(self.cell, self.commands)
+        mark("cell_sim.scene_restored")
+        if report is not None:
+            (self.get_logger().error if report.error or report.failed else self.get_logger().warning)(report.summary())
+        return keeper, report
+
+    def _scene_status(self) -> diagnostics.Status:
+        """The restore, labelled: a simulator restart put these parts back (diagnostic, never a step's success)."""
+        k, r = self.scene_state, self.restored
+        values = {"state_file": str(k.path), "saves": str(k.saves), "save_ms": f"{1e3 * k.last_save_s:.2f}",
+                  "save_max_ms": f"{1e3 * k.max_save_s:.2f}", "bytes": str(k.last_bytes), "save_errors": str(k.errors),
+                  "restored": str(r is not None and not r.error).lower()}
+        if r is not None:
+            values.update(restored_parts=",".join(r.parts), restored_held=",".join(r.held),
+                          restored_fastened=",".join(r.fastened), not_restored=json.dumps(r.failed),
+                          dropped="; ".join(r.dropped), restore_s=f"{r.restore_s:.3f}",
+                          state_age_s="" if r.age_s is None else f"{r.age_s:.2f}", restore_error=r.error)
+        level = diagnostics.WARN if r is not None and (r.error or r.failed or r.dropped) else diagnostics.OK
+        msg = "not restored (no saved scene)" if r is None else r.summary()
+        return diagnostics.Status("cell_sim: scene state", level, msg, "cell_sim", values)
+
     # ------------------------------------------------------------------ stepping
     def _tick(self) -> None:
         P, cell = self.params, self.cell
@@ -165,6 +195,8 @@ class CellSimNode(Node):
             self._step_once()
         self._collect_frames(wait=False)
         self._view_tick()
+        if self.scene_state is not None:
+            self.scene_state.tick(cell, self.commands.assembly)
         now = time.monotonic()
         if now - self._diag_wall[0] >= 1.0:
             self._rtf = (cell.time_s - self._diag_wall[1]) / (now - self._diag_wall[0])
@@ -331,7 +363,8 @@ class CellSimNode(Node):
              **{f"{c}_dropped": str(self.dropped[c]) for c in names.CAMERAS},
              **{f"{c}_view_frames": str(self.viewed[c]) for c in names.CAMERAS},
              **{f"{c}_view_only": str(self.view_only[c]) for c in names.CAMERAS}})
-        self.pub_diag.publish(diagnostics.diagnostics_to_msg([st], header("", self._stamp_ns())))
+        extra = [self._scene_status()] if self.scene_state is not None else []
+        self.pub_diag.publish(diagnostics.diagnostics_to_msg([st, *extra], header("", self._stamp_ns())))
 
     # ------------------------------------------------------------------ commands
     def _on_trajectory(self, arm: str, msg: JointTrajectory) -> None:
@@ -428,6 +461,8 @@ class CellSimNode(Node):
         self.workers = {}
 
     def destroy_node(self):
+        if self.scene_state is not None:  # a stop keeps the scene too, as it is now
+            self.scene_state.tick(self.cell, self.commands.assembly, now=float("inf"))
         self._close_workers()
         self.cell.close()
         super().destroy_node()

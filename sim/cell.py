@@ -1164,6 +1164,31 @@ class Cell:
         seg_out = np.asarray(seg, dtype=np.int32).reshape(h, w) if mask else None
         return rgb, seg_out, depth
 
+    # ------------------------------------------------------------------ saved scene (sim/state.py)
+    def anchored_parts(self) -> list[str]:
+        """Parts fixed to the world by :meth:`anchor_part`."""
+        return list(self._anchors)
+
+    def restore_vacuum(self, held) -> None:
+        """Evacuate the jig holding exactly the parts ``held`` where they are now: a saved scene being
+        restored, whose parts were chosen by contacts no physics step has computed yet."""
+        held = [str(pid) for pid in held]
+        for pid in held:
+            self._get(pid)
+        self.set_vacuum(False)
+        self._vacuum = True
+        for pid in held:
+            if not self._parts[pid].fixed:
+                self._hold(pid)
+        self._set_bed(jammed=True)
+
+    def resume_at(self, steps: int) -> None:
+        """Continue the sim clock from ``steps`` physics steps (a restarted cell: its stamps keep increasing)."""
+        steps = int(steps)
+        if steps < 0:
+            raise ValueError(f"steps must be >= 0, got {steps}")
+        self._steps = steps
+
     # ------------------------------------------------------------------ mirroring / reset
     def kinematic_state(self) -> dict:
         """Everything a render mirror needs per frame: arm joints (9,), stage yaw, part COM poses."""

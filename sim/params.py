@@ -114,6 +114,10 @@ class CellParams:
                                        "would close every clearance below it)", default=0.0)
     collision_cache: str = doc("folder of cached collision pieces ('' : ~/.cache/arcell/collision)", default="")
     seed: int = doc("random seed", default=0)
+    state_file: str = doc("node: keep the scene in this JSON file (sim/state.py; '': not kept) and restore it "
+                          "at start: the supervisor names one in its run folder", default="")
+    state_rate_hz: float = doc("node: how often the parts' poses and the joints are saved to state_file (wall "
+                               "clock; a change of the scene's structure is saved at once)", default=5.0)
 
     def __post_init__(self) -> None:
         if self.physics_hz < 30 or self.physics_hz > 2000:
@@ -174,6 +178,8 @@ class CellParams:
             raise ValueError("part_collision_tol must be > 0 and part_collision_margin >= 0")
         if self.gt_mask_every < 0:
             raise ValueError(f"gt_mask_every must be >= 0, got {self.gt_mask_every}")
+        if not (math.isfinite(self.state_rate_hz) and 0.1 <= self.state_rate_hz <= 100.0):
+            raise ValueError(f"state_rate_hz must be in [0.1, 100] Hz, got {self.state_rate_hz}")
         if self.jig_filter_steps < 1 or self.tray_rows < 1 or self.tray_cols < 1:
             raise ValueError("jig_filter_steps, tray_rows, tray_cols must be >= 1")
 
