@@ -367,7 +367,7 @@ def main(argv: list[str]) -> int:
     from std_srvs.srv import Trigger
 
     from arcell.recording.standby import lock_holder
-    from arcell.supervision import load_config, specs_from_config, with_recorder_standby, with_recorder_state
+    from arcell.supervision import load_config, specs_from_config, with_recorder_standby, with_run_state
     from arcell.supervision.spec import replace
     from arcell_nodes._starttrace import ENV as START_TRACE_ENV
     from arcell_nodes.supervisor import CellSupervisor
@@ -379,7 +379,7 @@ def main(argv: list[str]) -> int:
         ap.error(f"unknown node(s) {unknown}; params/supervisor.yaml has {cfg.nodes}")
     tmp = Path(tempfile.mkdtemp(prefix="arcell_bench_faults_"))
     bag = tmp / "bag"
-    specs = with_recorder_state(specs_from_config(cfg, only or None), tmp / "run")
+    specs = with_run_state(specs_from_config(cfg, only or None), tmp / "run")
     # every kill is timed as the first fault after a healthy run (which the supervisor restarts at once):
     # the trials are seconds apart, not stable_after_s (30 s), so that is shortened to STABLE_S here, with
     # a restart budget for all trials and no backoff growth should a kill still come early

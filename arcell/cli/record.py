@@ -76,6 +76,7 @@ class _Nodes:
             specs = [sspec.replace(s, ros_args=tuple(s.ros_args) + tuple(self.ros_args.get(s.name, ())),
                                    readiness=_with_timeout(s.readiness, timeout))
                      for s in sspec.specs_from_config(cfg, only=list(self.nodes))]
+            specs = sspec.with_cell_state(specs, self.run_dir)  # a restarted cell_sim keeps its scene
             specs = sspec.with_recorder_standby(specs, self.run_dir)  # standby: true in params/recorder.yaml
             self.sup = CellSupervisor(specs, self.run_dir)
             if not self.sup.start():

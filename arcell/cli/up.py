@@ -151,10 +151,10 @@ def run(args) -> int:
 
 
 def _up(args, cfg, specs, scenario, run_dir: Path, progress) -> int:
-    from arcell.supervision import Chaos, StartError, with_recorder_standby, with_recorder_state
+    from arcell.supervision import Chaos, StartError, with_recorder_standby, with_run_state
 
     say = progress.note
-    specs = with_recorder_standby(with_recorder_state(specs, run_dir), run_dir)
+    specs = with_recorder_standby(with_run_state(specs, run_dir), run_dir)
     from arcell_nodes.supervisor import CellSupervisor
 
     try:

@@ -320,8 +320,31 @@ def with_recorder_standby(specs: Sequence[NodeSpec], run_dir: str | Path) -> lis
     return out
 
 
+def _with_state_file(specs: Sequence[NodeSpec], node: str, path: Path) -> list[NodeSpec]:
+    arg = ("-p", f"state_file:={path}")
+    return [replace(s, ros_args=tuple(s.ros_args) + arg) if s.name == node else s for s in specs]
+
+
 def with_recorder_state(specs: Sequence[NodeSpec], run_dir: str | Path) -> list[NodeSpec]:
     """Give the recorder a ``state_file`` in ``run_dir``, so that after a restart it finds and resumes
     the bag its killed predecessor was recording (one started through ~/start with no ``output``)."""
-    arg = ("-p", f"state_file:={Path(run_dir) / 'recorder.state'}")
-    return [replace(s, ros_args=tuple(s.ros_args) + arg) if s.name == "recorder" else s for s in specs]
+    return _with_state_file(specs, "recorder", Path(run_dir) / "recorder.state")
+
+
+CELL_STATE = "cell_sim.state.json"
+
+
+def with_cell_state(specs: Sequence[NodeSpec], run_dir: str | Path) -> list[NodeSpec]:
+    """Give cell_sim a ``state_file`` in ``run_dir`` (sim/state.py): it keeps its scene there, and a
+    restarted cell_sim comes back with the parts, the jig's vacuum, the stage and the arms where they were.
+    A file left there by an earlier supervision (a reused run folder) is removed: a new graph starts with
+    an empty cell, as before; only a restart within this one restores."""
+    path = Path(run_dir).resolve() / CELL_STATE
+    if any(s.name == "cell_sim" for s in specs):
+        path.unlink(missing_ok=True)
+    return _with_state_file(specs, "cell_sim", path)
+
+
+def with_run_state(specs: Sequence[NodeSpec], run_dir: str | Path) -> list[NodeSpec]:
+    """Every node's state file in ``run_dir``: the recorder's and cell_sim's."""
+    return with_cell_state(with_recorder_state(specs, run_dir), run_dir)

@@ -383,3 +383,25 @@ def test_a_users_fast_dds_profile_is_passed_through_untouched(tmp_path, monkeypa
         pass
     assert _profiles(sup.log_path("p").read_text()) == [str(mine)]
     assert not (tmp_path / "run" / "dds").exists()
+
+
+def test_cell_sim_gets_a_state_file_in_the_run_folder_and_a_new_graph_starts_empty(tmp_path):
+    from arcell.params import from_ros_args
+    from arcell.supervision import with_cell_state, with_run_state
+    from sim.params import CellParams
+
+    run = tmp_path / "run"
+    run.mkdir()
+    stale = run / "cell_sim.state.json"
+    stale.write_text("{}")  # left by an earlier `arcell up --run-dir run`
+    specs = with_run_state(specs_from_config(load_config(), ["cell_sim", "recorder", "detector"]), run)
+    assert not stale.exists()
+    by = {s.name: s for s in specs}
+    P = from_ros_args(CellParams, "cell_sim", by["cell_sim"].command())  # what the node (and its spare) reads
+    assert P.state_file == str(stale.resolve())
+    assert f"state_file:={run / 'recorder.state'}" in by["recorder"].ros_args
+    assert by["detector"].ros_args == specs_from_config(load_config(), ["detector"])[0].ros_args
+    # a graph without cell_sim leaves a state file alone
+    stale.write_text("{}")
+    with_cell_state(specs_from_config(load_config(), ["detector"]), run)
+    assert stale.exists()
