@@ -1,8 +1,8 @@
 """`arcell bench faults`: SIGKILL each node of the graph, the supervisor restarts it, seconds until it serves again.
 
-`arcell bench faults [--nodes a,b] [--trials 5] [--json FILE] [--standby | --no-standby]`
+`arcell bench faults [--nodes a,b] [--kill a] [--trials 5] [--json FILE] [--standby | --no-standby]`
 The graph of params/supervisor.yaml comes up under the supervisor (as `arcell up` runs it). For each
-node, ``--trials`` times (each timed as the first fault after a healthy run, which the supervisor
+node (or each of ``--kill``, the others only running beside them), ``--trials`` times (each timed as the first fault after a healthy run, which the supervisor
 restarts without delay): SIGKILL, then seconds until the new instance serves: it answers
 ``/<node>/list_parameters`` (its executor serves requests) and every topic it alone publishes
 delivers a message to a fresh subscription (measured here, from the kill, with our own rclpy
@@ -261,6 +261,22 @@ def from_spare(events, node: str, t_kill: float) -> bool | None:
                  if e.node == node and e.kind == ev.SPAWN and e.mono >= t_kill), None)
 
 
+def dds_of_start(events, node: str, t_kill: float) -> dict:
+    """The Fast DDS participant id and the SHM ports of ``node``'s first instance after ``t_kill`` (its
+    ``spawn`` and ``ready`` events): where a slow trial's new instance took a port a dead one had held."""
+    from arcell.supervision import events as ev
+
+    out: dict = {}
+    for e in events.snapshot():
+        if e.node != node or e.mono < t_kill:
+            continue
+        if e.kind == ev.SPAWN and "dds_id" not in out:
+            out["dds_id"] = e.detail.get("dds_participant_id")
+        elif e.kind == ev.READY and "shm_ports" not in out:
+            out["shm_ports"] = e.detail.get("shm_ports")
+    return out
+
+
 def bag_readable(bag: Path) -> tuple[bool, str]:
     """Whether ``bag`` is readable as it stands: a copy of its folder (what a kill of the recorder right now
     would leave) opens in the rosbags reader, every MCAP file's summary and messages read with the mcap
@@ -348,6 +364,7 @@ def main(argv: list[str]) -> int:
     logging.getLogger("arcell.supervision").setLevel(logging.ERROR)  # the faults here are on purpose
     ap = argparse.ArgumentParser(prog="arcell bench faults", description=__doc__.splitlines()[0])
     ap.add_argument("--nodes", default="", help="comma-separated nodes of params/supervisor.yaml (default: all)")
+    ap.add_argument("--kill", default="", help="comma-separated nodes to kill, of those run (default: every one)")
     ap.add_argument("--trials", type=int, default=5, help="SIGKILLs per node (default 5); the median is reported")
     ap.add_argument("--timeout", type=float, default=180.0, help="seconds a killed node may take to serve again")
     ap.add_argument("--json", type=Path, help="write the figures here")
@@ -388,9 +405,13 @@ def main(argv: list[str]) -> int:
                      **({"params_file": str(_recorder_params(tmp, bag, args.standby))} if s.name == "recorder" else {}))
              for s in specs]
     names = [s.name for s in specs]  # a standby recorder is killed as the recorder, when it writes
+    victims = [n for n in args.kill.split(",") if n] or names
+    if set(victims) - set(names):
+        ap.error(f"--kill {sorted(set(victims) - set(names))}: not among the nodes run ({names})")
     specs = with_recorder_standby(specs, tmp / "run")
     recording = "recorder" in names
-    print(f"nodes {', '.join(names)}; {args.trials} SIGKILL(s) each; run folder {tmp / 'run'}", flush=True)
+    print(f"nodes {', '.join(names)}; {args.trials} SIGKILL(s) each of {', '.join(victims)}; run folder {tmp / 'run'}",
+          flush=True)
 
     trace = tmp / "start_trace.jsonl"
     os.environ[START_TRACE_ENV] = str(trace)  # the children's start phases (the supervisor passes env on)
@@ -413,7 +434,7 @@ def main(argv: list[str]) -> int:
                 print(f"recorder did not start: {answer.message}")
                 return 1
             time.sleep(2.0)
-        for name in names:
+        for name in victims:
             topics = probe.own_topics(name)
             rows = []
             for trial in range(args.trials):
@@ -437,7 +458,10 @@ def main(argv: list[str]) -> int:
                 print(f"    {'spare' if row['spare'] else 'new process'}: "
                       + ", ".join(f"{k} {v}" for k, v in row["phases_s"].items())
                       + f", discovered {row['discovered_s']}, answered {row['answered_s']}", flush=True)
-                if row["serving_again_s"] is None or not sup.wait_ready(victim, args.timeout):
+                ready = row["serving_again_s"] is not None and sup.wait_ready(victim, args.timeout)
+                row["dds"] = dds_of_start(sup.events, victim, t_kill)  # its SHM ports: in the ready event
+                print(f"    dds {row['dds']}", flush=True)
+                if not ready:
                     print(f"  {victim} did not serve again: {sup.status()[victim].get('reason', '')}")
                     break
                 time.sleep(2.0 if name == "recorder" else 0.5)  # the recorder's new split holds ticks again

@@ -40,7 +40,12 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 ANNOUNCE_S = 0.5  # SPDP announcement period of a supervised node (Fast DDS default: 3 s)
-LEASE_S = 20  # participant lease (Fast DDS default), kept: a longer gap is a dead node
+LEASE_S = 20  # participant lease (Fast DDS default) of the long-lived watchers (announce_fast)
+# A supervised node's own lease: its peers drop a SIGKILLed node, and every match they held with it,
+# this long after its last announcement (10 of them: a node starved of CPU that long is rediscovered at
+# its next). With 20 s, a peer that kept writing to the dead instance's shared-memory port (see
+# PortLocks) fed the new instance nothing until the lease ran out: annotator restarts of 20.4 and 41.4 s.
+NODE_LEASE_S = 5
 # An id (and the SHM ports) a child left is not given again this long. It must outlast the dead
 # participant's lease: until that runs out its peers keep it, and with it their mappings of its ports;
 # a port reused earlier (Fast DDS resets a dead owner's port segment) may be written into the old one.
@@ -248,8 +253,10 @@ class PortLocks:
         self._held = []
 
 
-def write_profile(folder: Path, name: str, participant_id: int | None, announce_s: float = ANNOUNCE_S) -> Path:
+def write_profile(folder: Path, name: str, participant_id: int | None, announce_s: float = ANNOUNCE_S,
+                  lease_s: int = NODE_LEASE_S) -> Path:
+    """A supervised node's profile: its participant id, announcement period and (short) lease."""
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{name}.xml"
-    path.write_text(profile_xml(participant_id, announce_s))
+    path.write_text(profile_xml(participant_id, announce_s, lease_s))
     return path

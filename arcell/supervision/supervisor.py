@@ -427,9 +427,7 @@ class Supervisor:
             env = dict(self._env)
             env.update(spec.env)
             n.dds_id = None
-            if self._port_locks is not None and n.shm_ports:  # the last instance is gone: guard its ports
-                self._port_locks.hold(n.shm_ports, time.monotonic())
-            n.shm_ports = []
+            self._guard_ports(n, time.monotonic())
             if self._dds_ids is not None and dds.applies(env):
                 live = {m.dds_id for m in self._nodes.values()
                         if m is not n and m.dds_id is not None and m.proc is not None and m.proc.poll() is None}
@@ -656,6 +654,7 @@ class Supervisor:
 
     def _on_failure(self, n: _Node, reason: str, now: float, rc: int | None = None) -> None:
         name, policy = n.spec.name, n.spec.restart
+        self._guard_ports(n, now)
         tail = self._log_tail(n)
         full = f"{reason}; log {self.log_path(name)}" + (f", last lines:\n{tail}" if tail else "")
         n.reason = full
@@ -693,6 +692,14 @@ class Supervisor:
         delay = 0.0 if healthy else policy.delay(n.restarts - (1 if n.immediate else 0))
         self.events.add(ev.RESTART, name, delay_s=delay, restart=n.restarts, reason=reason)
         self._launch(n, delay, BACKOFF)
+
+    def _guard_ports(self, n: _Node, now: float) -> None:
+        """The last instance is gone: hold its SHM port locks (dds.PortLocks) at once. Held only at the
+        next spawn, a spawn that came late (3.8 s after a kill in one trial) found the locks' files already
+        replaced by a peer's port clean-up and its new instance took the dead one's port."""
+        if self._port_locks is not None and n.shm_ports:
+            self._port_locks.hold(n.shm_ports, now)
+        n.shm_ports = []
 
     def _write_summary(self) -> None:
         summary = {"run_dir": str(self.run_dir), "failure": self.failure, "nodes": self.status(),

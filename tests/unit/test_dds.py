@@ -72,6 +72,8 @@ def test_profile_sets_the_id_and_the_announcement_period():
     assert no_id.find("f:participant/f:rtps/f:participantID", NS) is None
     ann = no_id.find("f:participant/f:rtps/f:builtin/f:discovery_config/f:leaseAnnouncement", NS)
     assert (ann.find("f:sec", NS).text, ann.find("f:nanosec", NS).text) == ("1", "250000000")
+    node = ET.fromstring(dds.profile_xml(17, 0.5, dds.NODE_LEASE_S))
+    assert node.find("f:participant/f:rtps/f:builtin/f:discovery_config/f:leaseDuration/f:sec", NS).text == "5"
     for bad in (0.0, -1.0, float(dds.LEASE_S)):
         with pytest.raises(ValueError, match="announce_s"):
             dds.profile_xml(1, announce_s=bad)
@@ -154,5 +156,7 @@ def test_announce_fast_gives_this_process_a_fast_profile_that_the_supervisor_doe
 def test_the_quarantine_outlasts_the_dead_participants_lease():
     # its peers drop a dead participant (and their hold on its ports) only when its lease runs out,
     # up to one announcement period after its last announcement
-    assert dds.QUARANTINE_S > dds.LEASE_S + dds.ANNOUNCE_S
+    assert dds.QUARANTINE_S > max(dds.LEASE_S, dds.NODE_LEASE_S) + dds.ANNOUNCE_S
+    # a node's lease covers several announcements: a node slowed down is not dropped for one late one
+    assert dds.NODE_LEASE_S >= 8 * dds.ANNOUNCE_S
     assert dds.ParticipantIds(0).quarantine_s == dds.PortLocks().quarantine_s == dds.QUARANTINE_S

@@ -372,6 +372,7 @@ def test_each_start_gets_a_fresh_fast_dds_participant_id_and_fast_announcements(
     q_id = int(Path(_profiles(sup.log_path("q").read_text())[0]).read_text().split("<participantID>")[1].split("<")[0])
     assert len(set(ids + [q_id])) == 4  # no id twice: not the live q's, not a killed p's
     assert all("<nanosec>500000000</nanosec>" in t for t in texts)
+    assert all(f"<leaseDuration><sec>{dds.NODE_LEASE_S}</sec></leaseDuration>" in t for t in texts)  # short lease
     spawns = [e.detail.get("dds_participant_id") for e in sup.events.of(ev.SPAWN) if e.node == "p"]
     assert spawns == ids
 
@@ -405,3 +406,33 @@ def test_cell_sim_gets_a_state_file_in_the_run_folder_and_a_new_graph_starts_emp
     stale.write_text("{}")
     with_cell_state(specs_from_config(load_config(), ["detector"]), run)
     assert stale.exists()
+
+
+# A child that listens on a (pretend) Fast DDS SHM port: holds its lock file's flock, as a listener does.
+PORT_LISTENER = r"""
+import fcntl, os, sys, time
+fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT)
+fcntl.flock(fd, fcntl.LOCK_EX)
+print("READY", flush=True)
+while True:
+    time.sleep(0.02)
+"""
+
+
+def test_a_dead_childs_shm_ports_are_held_from_when_its_death_is_seen_not_from_its_next_spawn(tmp_path, monkeypatch):
+    import os
+
+    from arcell.supervision import dds
+
+    for var in dds.PROFILE_VARS + ("RMW_IMPLEMENTATION",):
+        monkeypatch.delenv(var, raising=False)
+    port = dds.SHM / f"fastrtps_port{60000 + os.getpid() % 5000}_el"  # a name no real port has (7000 up)
+    slow = RestartPolicy(max_restarts=2, backoff_initial_s=5.0, backoff_max_s=5.0, stable_after_s=30.0)
+    try:
+        with Supervisor([spec("p", PORT_LISTENER, (str(port),), restart=slow)], tmp_path / "run") as sup:
+            assert sup.events.of(ev.READY)[-1].detail["shm_ports"] == [port.name[len("fastrtps_port"):-3]]
+            sup.kill("p", signal.SIGKILL, cause="test")  # a short run: its restart waits 5 s
+            assert sup._port_locks.held() == [port]  # before the next spawn
+            assert sup.state("p") == "backoff"
+    finally:
+        port.unlink(missing_ok=True)
