@@ -1,6 +1,6 @@
 """`arcell bench faults`: SIGKILL each node of the graph, the supervisor restarts it, seconds until it serves again.
 
-`arcell bench faults [--nodes a,b] [--kill a] [--trials 5] [--json FILE] [--standby | --no-standby]`
+`arcell bench faults [--nodes a,b] [--kill a] [--trials 5] [--scene N] [--json FILE] [--standby | --no-standby]`
 The graph of params/supervisor.yaml comes up under the supervisor (as `arcell up` runs it). For each
 node (or each of ``--kill``, the others only running beside them), ``--trials`` times (each timed as the first fault after a healthy run, which the supervisor
 restarts without delay): SIGKILL, then seconds until the new instance serves: it answers
@@ -8,6 +8,10 @@ restarts without delay): SIGKILL, then seconds until the new instance serves: it
 delivers a message to a fresh subscription (measured here, from the kill, with our own rclpy
 participant; not the supervisor's readiness). The median is reported. A healthy run includes the
 node's spare (params/supervisor.yaml ``spare``): each kill waits until the supervisor has one ready.
+
+With ``--scene N`` the bench first spawns N parts into cell_sim (N - 1 in tray holders, one on the
+evacuated jig); after each cell_sim kill it checks that the new instance lists the same parts at the
+same poses (``scene_kept``: the worst position difference, ground truth read for scoring only).
 
 Each trial is traced: the nodes write their start phases (arcell_nodes._starttrace: forked, rclpy
 imported, module imported, a spare's go, rclpy.init, construction, spinning, and cell_sim's own), the
@@ -261,6 +265,56 @@ def from_spare(events, node: str, t_kill: float) -> bool | None:
                  if e.node == node and e.kind == ev.SPAWN and e.mono >= t_kill), None)
 
 
+def _cell_command(probe: _Probe, **req) -> dict:
+    from diagnostic_msgs.srv import AddDiagnostics
+
+    from arcell_msgs_py import names, schemas
+
+    r = probe.call(AddDiagnostics, names.CELL_COMMAND,
+                   AddDiagnostics.Request(load_namespace=schemas.dumps(schemas.CELL_COMMAND, req)))
+    if not r.success:
+        raise RuntimeError(r.message)
+    return schemas.loads(schemas.CELL_COMMAND_RESULT, r.message)
+
+
+def spawn_scene(probe: _Probe, folder: Path, n: int) -> None:
+    """``n`` boxes in the tray's slots, each held by a tray holder, and one on the evacuated jig: a scene
+    for the restarted cell_sim to restore (sim/state.py)."""
+    import numpy as np
+    import trimesh
+    from std_srvs.srv import SetBool
+
+    from arcell_msgs_py import names
+
+    mesh = folder / "scene_box.stl"
+    box = trimesh.creation.box([0.02, 0.03, 0.04])
+    box.apply_translation([0, 0, 0.02])
+    box.export(mesh)
+    slots = int(_cell_command(probe, op="tray_slots")["n"])
+    for i in range(n - 1):
+        T = np.asarray(_cell_command(probe, op="tray_slot", index=i % slots)["pose"])
+        T[2, 3] += 0.05 * (i // slots)
+        _cell_command(probe, op="spawn", part=f"box{i}", mesh=str(mesh), pose=T.tolist(), hold=True)
+    T = np.asarray(_cell_command(probe, op="jig_top")["pose"])
+    T[2, 3] += 0.001
+    _cell_command(probe, op="spawn", part="on_jig", mesh=str(mesh), pose=T.tolist())
+    time.sleep(1.5)  # it settles into the vented bed
+    probe.call(SetBool, names.JIG_VACUUM, SetBool.Request(data=True))
+    time.sleep(0.5)  # a pose save after the last change
+
+
+def scene_kept(probe: _Probe, before: dict) -> dict:
+    """The restarted cell_sim's parts against ``before`` (id -> pose): same ids, the largest position
+    difference (ground truth: for scoring only)."""
+    import numpy as np
+
+    after = _cell_command(probe, op="part_poses")["poses"]
+    diff = max((float(np.linalg.norm(np.asarray(after[k])[:3, 3] - np.asarray(v)[:3, 3]))
+                for k, v in before.items() if k in after), default=0.0)
+    return {"same_parts": sorted(after) == sorted(before), "max_diff_mm": round(1e3 * diff, 3),
+            "held": _cell_command(probe, op="held_parts")["parts"]}
+
+
 def dds_of_start(events, node: str, t_kill: float) -> dict:
     """The Fast DDS participant id and the SHM ports of ``node``'s first instance after ``t_kill`` (its
     ``spawn`` and ``ready`` events): where a slow trial's new instance took a port a dead one had held."""
@@ -368,6 +422,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--trials", type=int, default=5, help="SIGKILLs per node (default 5); the median is reported")
     ap.add_argument("--timeout", type=float, default=180.0, help="seconds a killed node may take to serve again")
     ap.add_argument("--json", type=Path, help="write the figures here")
+    ap.add_argument("--scene", type=int, default=0, help="spawn this many parts into cell_sim first (the last on "
+                                                         "the evacuated jig): each cell_sim kill then restores them")
     sb = ap.add_mutually_exclusive_group()
     sb.add_argument("--standby", action="store_const", const=True, dest="standby",
                     help="hot-standby recorder (standby: true, the default of params/recorder.yaml): each "
@@ -434,6 +490,8 @@ def main(argv: list[str]) -> int:
                 print(f"recorder did not start: {answer.message}")
                 return 1
             time.sleep(2.0)
+        if args.scene > 0 and "cell_sim" in names:
+            spawn_scene(probe, tmp, args.scene)
         for name in victims:
             topics = probe.own_topics(name)
             rows = []
@@ -441,6 +499,7 @@ def main(argv: list[str]) -> int:
                 victim = (lock_holder(bag) or name) if name == "recorder" else name
                 # a healthy run includes the node's spare, where it has one (params/supervisor.yaml spare)
                 spare_ready = sup.wait_spare(victim, args.timeout)
+                scene = _cell_command(probe, op="part_poses")["poses"] if victim == "cell_sim" and args.scene else None
                 t_kill = time.monotonic()
                 sup.kill(victim, signal.SIGKILL, cause="bench faults")
                 if name == "recorder":
@@ -460,7 +519,9 @@ def main(argv: list[str]) -> int:
                       + f", discovered {row['discovered_s']}, answered {row['answered_s']}", flush=True)
                 ready = row["serving_again_s"] is not None and sup.wait_ready(victim, args.timeout)
                 row["dds"] = dds_of_start(sup.events, victim, t_kill)  # its SHM ports: in the ready event
-                print(f"    dds {row['dds']}", flush=True)
+                if scene is not None and ready:
+                    row["scene"] = scene_kept(probe, scene)
+                print(f"    dds {row['dds']}" + (f"; scene {row['scene']}" if "scene" in row else ""), flush=True)
                 if not ready:
                     print(f"  {victim} did not serve again: {sup.status()[victim].get('reason', '')}")
                     break
@@ -471,6 +532,8 @@ def main(argv: list[str]) -> int:
                            "answered_s": [r["answered_s"] for r in rows], "topics": [t for t, _ in topics],
                            "spare": [r.get("spare") for r in rows],
                            "phases_median_s": _median_phases(rows), "trials_detail": rows}
+            if any("scene" in r for r in rows):
+                nodes[name]["scene_kept"] = [r.get("scene") for r in rows]
         recorder_kill = None
         if recording:
             # the ticks end before the stop: those published while the stop is under way are no loss
@@ -496,6 +559,12 @@ def main(argv: list[str]) -> int:
     for name, r in nodes.items():
         print(f"  {name:18s} {r['serving_again_s']} s over {r['trials']} trial(s) (probes: list_parameters"
               + "".join(f", {t}" for t in r["topics"]) + ")")
+    for name, r in nodes.items():
+        if "scene_kept" in r:
+            kept = [k for k in r["scene_kept"] if k]
+            print(f"  {name}: scene of {args.scene} part(s) kept in {sum(k['same_parts'] for k in kept)} of "
+                  f"{len(r['scene_kept'])} restarts, worst position difference "
+                  f"{max((k['max_diff_mm'] for k in kept), default=None)} mm")
     print("start phases, seconds after the kill (medians):")
     for name, r in nodes.items():
         print(f"  {name:18s} " + ", ".join(f"{k} {v}" for k, v in r["phases_median_s"].items()))
