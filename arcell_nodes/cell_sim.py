@@ -287,6 +287,8 @@ class CellSimNode(Node):
                 state, specs = cell.kinematic_state(), cell.part_specs()
             try:
                 w.submit(cell.time_s, state, specs, self._specs_version, mask=with_mask, view=self._view(cam))
+                if self._camera_ticks == 1:
+                    mark(f"cell_sim.first_submit.{cam}")
                 self._topup[cam] = False
             except (OSError, BrokenPipeError, RuntimeError) as exc:
                 self.get_logger().error(f"render worker {cam} failed ({exc}); rendering inline from now on")
@@ -323,6 +325,9 @@ class CellSimNode(Node):
         self.pub_info[f.camera].publish(camera_info_to_msg(self._intr[f.camera], h))
         if f.mask is not None:
             self.pub_mask[f.camera].publish(image_to_msg(f.mask, "32SC1", h))
+        if self.published[f.camera] == 0:  # bench faults: when a restarted cell's frames start, on its side
+            mark(f"cell_sim.first_frame.{f.camera}")
+            self.get_logger().info(f"first {f.camera} frame published (rendered in {f.render_s:.2f} s)")
         self.published[f.camera] += 1
 
     def _publish_clock(self) -> None:
