@@ -4,7 +4,8 @@ stay where they were while its controller restarts).
 What is kept (schema ``arcell.cell_state/1``, one JSON file, replaced atomically: written beside it,
 then renamed): every part (its mesh, in a content-named ``.npz`` beside the file and written once, its
 pose, mass, fixed flag, colour, texture), the parts anchored to the world, the jig's vacuum and the parts
-it holds, the assembly's members, fasteners (part -> the part it is fixed to) and tray holders, the
+it holds, the assembly's members, fasteners (part -> the part it is fixed to) and tray holders, a sliding
+jig's pose (``jig_fixed: false``), the
 stage's angle and target, each arm's 9 joint positions and its gripper, and the sim clock.
 
 What is not: velocities (restored at zero), a running trajectory (the arm holds where it was), a
@@ -227,7 +228,8 @@ def capture(cell: Cell, assembly, mesh_file) -> dict:
                      "trajectory": cell.trajectory_active(arm)}
     return {"schema": SCHEMA, "saved_wall": time.time(), "steps": cell.steps, "sim_time_s": cell.time_s,
             "parts": parts, "anchored": cell.anchored_parts(),
-            "jig": {"vacuum": cell.vacuum, "held": cell.held_parts()},
+            "jig": {"vacuum": cell.vacuum, "held": cell.held_parts(),
+                    "base": [list(v) for v in cell.client.getBasePositionAndOrientation(cell.jig)]},
             "assembly": {"members": list(assembly.members), "fasteners": _fastened_to(cell, assembly),
                          "holders": sorted(assembly.holders)},
             "stage": {"angle": cell.stage_angle(), "target": cell.stage_target},
@@ -287,6 +289,9 @@ def restore(cell: Cell, commands, state: dict, meshes: Path, path: str = "") -> 
             asm.fasten(pid, to)
             rep.fastened.append(pid)
     jig = state.get("jig") or {}
+    if not cell.params.jig_fixed and jig.get("base"):  # a sliding jig (the force plate of Fig 4.7) stays where it slid
+        pos, quat = jig["base"]
+        cell.client.resetBasePositionAndOrientation(cell.jig, pos, quat)
     if jig.get("vacuum"):
         rep.held = [pid for pid in jig.get("held", []) if pid in have]
         cell.restore_vacuum(rep.held)

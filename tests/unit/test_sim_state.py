@@ -152,3 +152,26 @@ def test_cell_params_take_a_state_file_and_check_the_rate():
     assert CellParams().state_file == ""
     with pytest.raises(ValueError, match="state_rate_hz"):
         CellParams(state_rate_hz=0.0)
+
+
+def test_a_sliding_jig_comes_back_where_it_slid(tmp_path):
+    P = CellParams(renderer="tiny", jig_fixed=False)
+    cell = Cell(P)
+    new = Cell(P)
+    try:
+        cmd = CommandServer(cell)
+        pos, quat = cell.client.getBasePositionAndOrientation(cell.jig)
+        cell.client.resetBasePositionAndOrientation(cell.jig, [pos[0] + 0.05, pos[1], pos[2]], quat)  # slid 5 cm
+        cell.spawn_part("p", _bar([0.03, 0.08, 0.02]), _up(cell.jig_top_pose(), 0.001), mass=0.1)
+        cell.step(120)
+        cell.set_vacuum(True)
+        keeper = SceneStateFile(tmp_path / "s.json")
+        keeper.save(cell, cmd.assembly)
+        report = keeper.restore(new, CommandServer(new))
+        assert not report.error and report.held == ["p"]
+        np.testing.assert_allclose(new.jig_top_pose(), cell.jig_top_pose(), atol=1e-6)
+        new.step(120)
+        assert np.linalg.norm(new.part_pose("p")[:3, 3] - cell.part_pose("p")[:3, 3]) < 1e-3
+    finally:
+        cell.close()
+        new.close()
