@@ -42,10 +42,11 @@ from pathlib import Path
 ANNOUNCE_S = 0.5  # SPDP announcement period of a supervised node (Fast DDS default: 3 s)
 LEASE_S = 20  # participant lease (Fast DDS default) of the long-lived watchers (announce_fast)
 # A supervised node's own lease: its peers drop a SIGKILLed node, and every match they held with it,
-# this long after its last announcement (10 of them: a node starved of CPU that long is rediscovered at
-# its next). With 20 s, a peer that kept writing to the dead instance's shared-memory port (see
-# PortLocks) fed the new instance nothing until the lease ran out: annotator restarts of 20.4 and 41.4 s.
-NODE_LEASE_S = 5
+# this long after its last announcement. 5 s was tried (a peer that kept writing to a dead instance's
+# shared-memory port fed the new instance nothing until the lease ran out: annotator restarts of 20.4
+# and 41.4 s): at load 32-41 cell_sim's first start then never answered the supervisor's ping within
+# 120 s, 3 times of 3 (tests/ros/test_cell_sim_state.py), and passed with 20 s at load 40. Kept at 20 s.
+NODE_LEASE_S = LEASE_S
 # An id (and the SHM ports) a child left is not given again this long. It must outlast the dead
 # participant's lease: until that runs out its peers keep it, and with it their mappings of its ports;
 # a port reused earlier (Fast DDS resets a dead owner's port segment) may be written into the old one.

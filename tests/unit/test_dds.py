@@ -73,7 +73,8 @@ def test_profile_sets_the_id_and_the_announcement_period():
     ann = no_id.find("f:participant/f:rtps/f:builtin/f:discovery_config/f:leaseAnnouncement", NS)
     assert (ann.find("f:sec", NS).text, ann.find("f:nanosec", NS).text) == ("1", "250000000")
     node = ET.fromstring(dds.profile_xml(17, 0.5, dds.NODE_LEASE_S))
-    assert node.find("f:participant/f:rtps/f:builtin/f:discovery_config/f:leaseDuration/f:sec", NS).text == "5"
+    lease = node.find("f:participant/f:rtps/f:builtin/f:discovery_config/f:leaseDuration/f:sec", NS).text
+    assert lease == str(dds.NODE_LEASE_S)
     for bad in (0.0, -1.0, float(dds.LEASE_S)):
         with pytest.raises(ValueError, match="announce_s"):
             dds.profile_xml(1, announce_s=bad)

@@ -372,7 +372,7 @@ def test_each_start_gets_a_fresh_fast_dds_participant_id_and_fast_announcements(
     q_id = int(Path(_profiles(sup.log_path("q").read_text())[0]).read_text().split("<participantID>")[1].split("<")[0])
     assert len(set(ids + [q_id])) == 4  # no id twice: not the live q's, not a killed p's
     assert all("<nanosec>500000000</nanosec>" in t for t in texts)
-    assert all(f"<leaseDuration><sec>{dds.NODE_LEASE_S}</sec></leaseDuration>" in t for t in texts)  # short lease
+    assert all(f"<leaseDuration><sec>{dds.NODE_LEASE_S}</sec></leaseDuration>" in t for t in texts)
     spawns = [e.detail.get("dds_participant_id") for e in sup.events.of(ev.SPAWN) if e.node == "p"]
     assert spawns == ids
 
