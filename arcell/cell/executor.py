@@ -230,12 +230,31 @@ class Executor:
         # the new base before the camera arm takes the sub-assembly: its hand-eye camera is busy after that)
         self._prelocated: dict[str, tuple[int, np.ndarray, np.ndarray | None]] = {}
         self._camera_arm_holds = False  # the camera arm holds a sub-assembly (a rebase): it cannot look
+        # the steps still to come (set_plan): index -> (part, direction, fixing step | None); the look ahead before a
+        # hold of the camera arm presents and looks at the parts picked while it lasts (_look_ahead)
+        self._plan: dict[int, tuple[str, str, dict | None]] = {}
+        self._index = 0  # the step being executed
+        self._ahead: dict[str, StepRecord] = {}  # part -> its look's figures, looked at ahead of its step
 
     # ------------------------------------------------------------------ helpers
     def set_product(self, product: Product, mesh_files: dict[str, str]) -> None:
-        """After a surprise part: same ids, possibly new meshes."""
+        """After a surprise part: same ids, possibly new meshes (a part looked at ahead with another mesh leaves
+        the tray: it is presented again at its step)."""
+        for pid in list(self._ahead):
+            old, new = self.product.part(pid).mesh, product.part(pid).mesh
+            if old.vertices.shape != new.vertices.shape or not np.allclose(old.vertices, new.vertices):
+                self._unpresent(pid)
         self.product = product
         self.mesh_files = mesh_files
+
+    def set_plan(self, order: list[str], directions: list[str], fixing_steps: list[dict]) -> None:
+        """The steps the run will execute (the scenario's order, directions and Algorithm 1's fixing steps: step k
+        >= 1 has fixing step k - 1). The look ahead before a hold of the camera arm (:meth:`_look_ahead`) reads
+        them; a part looked at ahead that is no longer to come leaves the tray."""
+        self._plan = {k: (order[k], directions[k], fixing_steps[k - 1] if k - 1 < len(fixing_steps) else None)
+                      for k in range(1, len(order))}
+        for pid in [p for p in self._ahead if p not in order]:
+            self._unpresent(pid)
 
     @property
     def _skill(self) -> bool:
@@ -338,13 +357,18 @@ class Executor:
         return np.minimum(lo, mid), np.maximum(hi, mid)
 
     def _present(self, part_id: str, R_world: np.ndarray) -> tuple[int, np.ndarray]:
-        slot = self.state.slot % self.port.tray_slots()
-        self.state.slot += 1
+        n = self.port.tray_slots()
+        taken = {s for s, _T, _g in self._prelocated.values()}  # holders with a part waiting for its pick
+        for _ in range(n):
+            slot = self.state.slot % n
+            self.state.slot += 1
+            if slot not in taken:
+                break
         slot_pose = self.port.tray_slot(slot)
         if self.p.tray_layout == "random":  # anywhere in the tray, any azimuth: the locator is told only the area
             lo, hi = self._tray_area(part_id, R_world)
             S = np.array(slot_pose, dtype=float, copy=True)
-            S[:2, 3] = self.rng.uniform(lo, hi)
+            S[:2, 3] = self._free_spot(part_id, R_world, lo, hi)
             yaw = float(self.rng.uniform(-np.pi, np.pi))
             told = getattr(self.locate, "presented_in_area", None)
             if told is not None:
@@ -365,6 +389,23 @@ class Executor:
         self.port.spawn(part_id, self.mesh_files[part_id], T, hold=True, **self._mass(part_id))
         self.port.watch_contacts(part_id)
         return slot, T
+
+    def _free_spot(self, part_id: str, R_world: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """A seeded footprint centre (2,) in lo..hi whose circle about the vertical clears those of the parts waiting
+        in the tray for their pick (looked at ahead: a random layout holds several then); the last draw when 200
+        do not."""
+        v = self.product.part(part_id).mesh.vertices @ np.asarray(R_world, float).T
+        r = float(np.max(np.linalg.norm(v[:, :2] - (v.min(axis=0) + v.max(axis=0))[:2] / 2, axis=1)))
+        others = []
+        for pid, (_s, T, _g) in self._prelocated.items():
+            w = self._vertices(pid, T)
+            c = (w.min(axis=0) + w.max(axis=0))[:2] / 2
+            others.append((c, float(np.max(np.linalg.norm(w[:, :2] - c, axis=1)))))
+        for _ in range(200):
+            xy = self.rng.uniform(lo, hi)
+            if all(np.linalg.norm(xy - c) > r + ro + 0.005 for c, ro in others):
+                break
+        return xy
 
     def _pick_and_place(self, part_id: str, target: np.ndarray, rec: StepRecord, join: bool = True) -> bool:
         """Tray -> target along -z (world). False when the part cannot be grasped (caller scripts it).
@@ -420,6 +461,9 @@ class Executor:
         arm = self.p.assembly_arm
         if part_id in self._prelocated:
             slot, T_tray, T_guess = self._prelocated.pop(part_id)
+            ahead = self._ahead.pop(part_id, None)
+            if ahead is not None:  # looked at before the camera arm's hold: the figures of that look
+                self._take_look(ahead, rec)
         else:
             slot, T_tray = self._present(part_id, R_world)
             T_guess = self._believed_pose(part_id, slot, T_tray, rec)
@@ -544,6 +588,69 @@ class Executor:
             return T
         rec.azimuth = "hand_eye"
         return np.asarray(T2, dtype=float)
+
+    def _look_ahead(self, rec: StepRecord) -> None:
+        """Before the camera arm starts holding the assembly (:meth:`_arm_lift`): the parts it would otherwise not
+        see are presented now and looked at while it is free, each waiting in its holder (fixed there: it does
+        not move) until its step picks it with this look's pose (``_prelocated``; the figures go into that step's
+        record). Those are the picks from the current step (when its part is not in the assembly yet) through the
+        steps the hold lasts: up to the next re-fix or new base of the plan (:meth:`set_plan`), and no more than
+        the tray has free holders. A pick needs the camera arm's look when its part needs an azimuth (not
+        symmetric about the vertical), or, for a locator that looks with the camera arm itself (``locate.arm``),
+        always. Steps the arms do not pick in (a ring, a move that is not downward, a part the hand cannot hold)
+        are left out."""
+        look = getattr(self.locate, "hand_eye", None)
+        own = getattr(self.locate, "arm", None) == self.p.camera_arm
+        if self.locate is None or not self._plan or ((look is None or not self.p.hand_eye_look) and not own):
+            return
+        k = self._index
+        here = self._plan.get(k)
+        R_fix = np.asarray(here[2]["rotation"] if here is not None and here[2] is not None else self.state.rotation,
+                           dtype=float)
+        J = np.asarray(self.port.jig_top(), dtype=float)[:3, :3]
+        ahead = []
+        for j in sorted(i for i in self._plan if i >= k):
+            part_id, direction, fstep = self._plan[j]
+            if j > k and fstep is not None and (part_id in fstep.get("fixed_parts", ()) or
+                                                not np.allclose(fstep["rotation"], R_fix, atol=1e-6)):
+                break  # the hold ends there (a new base or a re-fix vents the jig and lets go)
+            if part_id in self.state.members or part_id in self._prelocated or part_id in ahead:
+                continue
+            if len(self._prelocated) >= self.port.tray_slots():
+                break
+            part = self.product.part(part_id)
+            R_world = J @ R_fix @ np.asarray(part.pose, dtype=float)[:3, :3]
+            if part.deformable == "ring" or (J @ R_fix @ asm.direction_vector(direction))[2] > -0.9:
+                continue  # scripted, not picked
+            if not self._graspable(part_id, R_world).feasible or (not own and self._fold(part_id, R_world) == 0):
+                continue
+            if not ahead:  # from home: the hand may be over the jig (a jig that let go), where moving aside would
+                # sweep it through the assembly that nothing holds yet
+                self.port.home(self.p.assembly_arm)
+            slot, T_tray = self._present(part_id, R_world)
+            seen = StepRecord(index=j, part=part_id, direction=direction, arm=self.p.assembly_arm)
+            T_guess = self._believed_pose(part_id, slot, T_tray, seen)
+            if seen.hand_eye is not None:
+                seen.hand_eye = {**seen.hand_eye, "looked_ahead_in_step": k}
+            self._note(seen, f"looked at in step {k}, before the {self.p.camera_arm} arm's hold; it waited in its "
+                             "holder")
+            self._prelocated[part_id] = (slot, T_tray, T_guess)
+            self._ahead[part_id] = seen
+            ahead.append(part_id)
+        if ahead:
+            self._note(rec, f"looked at {', '.join(ahead)} before the {self.p.camera_arm} arm's hold (picked in "
+                            "their steps)")
+
+    def _take_look(self, seen: StepRecord, rec: StepRecord) -> None:
+        """A look made ahead (:meth:`_look_ahead`): its figures, shortcuts and note into the record of the step
+        that picks the part."""
+        for name in ("looks", "detected", "detection_error_mm", "azimuth", "azimuth_error_deg", "azimuth_fold",
+                     "hand_eye", "pick_error_mm"):
+            setattr(rec, name, getattr(seen, name))
+        for text in seen.shortcuts:
+            self._shortcut(rec, text.split(":", 1)[0])
+        if seen.note:
+            self._note(rec, seen.note)
 
     def _score_azimuth(self, part_id: str, T: np.ndarray, T_tray: np.ndarray, rec: StepRecord) -> None:
         """Scoring only: the pick's azimuth error against the presented pose, modulo the part's symmetry about
@@ -992,6 +1099,8 @@ class Executor:
         """The camera arm holds the assembly ``lift`` above the jig, vented (scripted: a fixed constraint
         on the heaviest member). A bed that froze only some members, or pushed on the others, would
         fight the arm's hold and pull fastened parts out of place."""
+        if not self.state.arm_hold:  # the camera arm is free until now: it looks at what is picked while it holds
+            self._look_ahead(rec)
         grip = self._hold_part()
         self.port.vacuum(False)
         members = list(self.state.members)
@@ -1091,6 +1200,7 @@ class Executor:
 
     def _unpresent(self, part_id: str) -> None:
         """A part presented and looked at for a pick that is not made: out of the tray again."""
+        self._ahead.pop(part_id, None)
         if self._prelocated.pop(part_id, None) is not None:
             self.port.primitive("forget", part=part_id)
             self.port.remove(part_id)
@@ -1270,6 +1380,7 @@ class Executor:
              ) -> StepRecord:
         """Assemble one part with the assembly on the jig."""
         t0 = time.monotonic()
+        self._index = index
         rec = StepRecord(index=index, part=part_id, direction=direction, arm=self.p.assembly_arm, plan=plan)
         part = self.product.part(part_id)
         placed = False

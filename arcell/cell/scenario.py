@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import threading
 import time
 from contextlib import contextmanager
@@ -363,6 +364,7 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
         with phase("execute", f"{len(order)} steps"):
             steps = list(zip(order, dirs))
             fix_steps = fixing["steps"]
+            ex.set_plan(order, dirs, fix_steps)  # the look ahead before a hold of the camera arm reads it
             t_exec = time.monotonic()
             waited0 = report.phases.get("perception", 0.0)  # the ETA leaves out waiting for the detector
             progress.status(f"step 1/{len(steps)} {order[0]}: the base part onto the jig")
@@ -382,6 +384,7 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
                                         progress=progress)
                     if new is not None:
                         product, steps, fix_steps = new
+                        ex.set_plan([p for p, _ in steps], [d for _, d in steps], fix_steps)
                         label = "after_surprise"
                         shown = getattr(product, "name", shown)
                         if P.use_detector and P.surprise_learn and locator is not None:
@@ -873,6 +876,9 @@ class _NodeLocator:
         self.nominal: dict[str, np.ndarray] = {}  # part -> the orientation the holder presents it in (no jitter)
         self.slot_xy: dict[str, np.ndarray] = {}  # part -> the centre of the slot it was presented in
         self.learning: _SurpriseLearning | None = None  # the surprise part's fine-tune, once it arrived
+        # part -> the keypoint (u, v) px of its detection: located and still in the tray (looked at ahead of a hold
+        # of the camera arm, it waits there for its pick); a later look leaves those detections to their parts
+        self.waiting: dict[str, list[float]] = {}
         link.watch_detections()
         link.watch_image("hand_eye")  # the look before the grasp (hand_eye)
 
@@ -932,6 +938,7 @@ class _NodeLocator:
 
     def picked(self, part_id: str) -> None:
         """The executor holds the part (its grasp closed on it)."""
+        self.waiting.pop(part_id, None)
         if self.learning is not None:
             self.learning.picked(part_id)
 
@@ -967,7 +974,10 @@ class _NodeLocator:
             return None, rec
         K, T_cam = self.cam
         score = self.P.detect_score if look == 0 else self.P.second_look_score
-        xy, info = locate_with_azimuth(tray.keypoints_from_payload(data), K, T_cam,
+        self.waiting.pop(part_id, None)
+        dets = [d for d in tray.keypoints_from_payload(data)
+                if all(math.dist(d["keypoint"], kp) > WAITING_PX for kp in self.waiting.values())]
+        xy, info = locate_with_azimuth(dets, K, T_cam,
                                        self.ex[0].product.part(part_id).mesh, T_tray, self.nominal.get(part_id),
                                        score_threshold=score, search_xy=self.slot_xy.get(part_id),
                                        max_dist=self.search_r.get(part_id, 0.045),
@@ -978,7 +988,13 @@ class _NodeLocator:
             self.learning.looked(part_id, xy is not None)
         if info.get("turn_deg") is not None:
             rec["turn_deg"] = round(info["turn_deg"], 2)
+        if xy is not None and info.get("keypoint") is not None:
+            self.waiting[part_id] = [float(v) for v in info["keypoint"]]
         return xy, ({**rec, "R": info["R"]} if xy is not None and info.get("R") is not None else rec)
+
+
+WAITING_PX = 8.0  # a detection this near (px) to that of a part waiting in the tray is that part's (it does not
+# move in its holder: its box centre stays within a pixel or two from frame to frame)
 
 
 def locate_with_azimuth(dets: list[dict], K, T_cam, mesh, T_tray, R_nominal, score_threshold: float,

@@ -283,3 +283,98 @@ def test_random_layout_presents_anywhere_in_the_tray_at_any_azimuth():
     yaws = np.degrees([math.atan2(T[1, 0], T[0, 0]) for T in a])
     assert np.ptp(yaws) > 90.0  # any azimuth, not the pockets' few degrees of jitter
     assert len({tuple(np.round(T[:2, 3], 3)) for T in a}) == len(a)
+
+
+class _HoldPort:
+    """The CellPort calls of a presentation, a look, the camera arm's hold and a pick (tray_slots, spawn, ...),
+    recorded in order."""
+
+    def __init__(self):
+        from tests.unit.test_cell_executor import _TrayPort
+
+        self.tray = _TrayPort()
+        self.calls = self.tray.calls
+
+    def __getattr__(self, name):
+        return getattr(self.tray, name)
+
+    def jig_top(self):
+        from arcell.cell import assembly as asm
+
+        return asm.translation([0.5, -0.1, 0.1])
+
+    def vacuum(self, on):
+        return []
+
+    def part_poses(self, ids):
+        return {i: np.eye(4) for i in ids}
+
+    def wait(self, s):
+        pass
+
+    def ee_pose(self, arm):
+        return np.eye(4)
+
+    def home(self, arm):
+        return True
+
+    def gripper(self, arm, closed):
+        return self.closing if closed else None
+
+    def primitive(self, op, **kw):
+        self.calls.append((op, kw.get("part") or kw.get("grip")))
+
+
+def test_parts_picked_while_the_camera_arm_holds_are_looked_at_before_the_hold():
+    """The camera arm is about to hold the assembly (step 3 of a plan; the hold lasts until step 6's re-fix):
+    before the hold's constraint, the parts of steps 3-5 that need an azimuth are presented and looked at by the
+    hand-eye look (the flat washer, symmetric about the vertical, is not; nor step 6's, after the re-fix), each
+    in its own holder; when its step picks it, the pick aims at that look's pose and its record has the look's
+    figures (azimuth 'hand_eye', the step it was looked at in) instead of 'not looked: ... holds'."""
+    from arcell.cell.executor import Executor
+    from arcell.cell.report import StepRecord
+    from arcell.products.registry import builtin_product
+
+    product = builtin_product("belt_drive")
+    port = _HoldPort()
+
+    class Locator:
+        def __init__(self):
+            self.tray = {}
+
+        def __call__(self, part_id, slot, T_tray, look=0):
+            self.tray[part_id] = np.asarray(T_tray).copy()
+            return np.asarray(T_tray)[:2, 3].copy(), {"R": np.asarray(T_tray)[:3, :3] @ _turn(0.1), "azimuth": "nominal"}
+
+        def hand_eye(self, part_id, T_believed, fold, move_camera, toward_xy):
+            port.calls.append(("hand_eye", part_id))
+            return self.tray[part_id].copy(), {"iou": 0.9}
+
+    loc = Locator()
+    ex = Executor(port, product, {p.id: "" for p in product.parts}, locate=loc)
+    up = np.eye(3).tolist()
+    side = [[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]
+    order = ["base_plate", "bearing_plate", "idler_spacer", "shaft_nut", "bearing_plate_washer_1", "motor_plate",
+             "idler_washer"]
+    fix = [{"rotation": up, "fixed_parts": ["base_plate"]}] * 5 + [{"rotation": side, "fixed_parts": ["base_plate"]}]
+    ex.set_plan(order, ["-z"] * len(order), fix)
+    ex.state.members, ex.state.rotation = ["base_plate", "bearing_plate"], np.eye(3)
+    ex.state.T_world_product = port.jig_top()
+    ex._index = 2
+    rec = StepRecord(2, "idler_spacer", "-z", "left")
+    ex._arm_lift(rec, 0.02, "a test")
+    hold = next(i for i, c in enumerate(port.calls) if c[0] == "place_all")
+    looked = [c[1] for c in port.calls[:hold] if c[0] == "hand_eye"]
+    assert looked == ["idler_spacer", "shaft_nut", "motor_plate"], port.calls
+    assert not any(c[0] == "hand_eye" for c in port.calls[hold:])
+    slots = {s for s, _T, _g in ex._prelocated.values()}
+    assert len(slots) == 3 and ex.state.arm_hold and "looked at idler_spacer, shaft_nut, motor_plate" in rec.note
+    for k, pid in ((2, "idler_spacer"), (3, "shaft_nut"), (5, "motor_plate")):
+        port.closing = pid
+        rec = StepRecord(k, pid, "-z", "left")
+        n = len(port.calls)
+        assert ex._pick(pid, loc.tray[pid][:3, :3], rec)
+        assert not any(c[0] in ("spawn", "hand_eye") for c in port.calls[n:])  # picked from where it waited
+        assert rec.azimuth == "hand_eye" and rec.looks == 1 and rec.hand_eye["looked_ahead_in_step"] == 2, rec
+        assert abs(rec.azimuth_error_deg) < 1e-6 and "before the right arm's hold" in rec.note
+    assert not ex._prelocated and not ex._ahead
