@@ -409,6 +409,10 @@ def _shaded_turn(shaded, crop, cut, K, T_cam, verts, faces, T_believed, c, shift
     figures = {"ncc": round(float(fs.max()), 3), "margin": round(margin, 3)}
     if margin < 0.02:
         return None, figures
+    if span < math.pi - 1e-6 and (best <= 1 or best >= len(angles) - 2):
+        # the best at the end of the span searched is no peak: the score rises on past it, towards turns the part
+        # was not presented at (motor_pulley: -19 degrees 'found' where no view shows its turn)
+        return None, {**figures, "edge": True}
     k = int(np.argmax(fs))
     a = float(fine[k])
     if 0 < k < len(fs) - 1:  # the peak of the parabola through the best fine score and its neighbours

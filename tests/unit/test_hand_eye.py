@@ -378,3 +378,33 @@ def test_parts_picked_while_the_camera_arm_holds_are_looked_at_before_the_hold()
         assert rec.azimuth == "hand_eye" and rec.looks == 1 and rec.hand_eye["looked_ahead_in_step"] == 2, rec
         assert abs(rec.azimuth_error_deg) < 1e-6 and "before the right arm's hold" in rec.note
     assert not ex._prelocated and not ex._ahead
+
+
+def test_a_shaded_match_at_the_end_of_the_searched_turns_is_no_answer():
+    """The shading's best turn at the end of the span searched (the score still rising past it) is not a peak: no
+    turn is given. The same match peaking inside the span gives that turn (within the 0.2 degree fine step)."""
+    rng = np.random.default_rng(0)
+    import cv2
+
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (60, 80)).astype(np.float32), (0, 0), 5.0)
+    base = (base - base.min()) * 255 / np.ptp(base)
+    crop = np.repeat(base[:, :, None], 3, axis=2).astype(np.uint8)
+    cut = np.ones(crop.shape[:2], bool)
+
+    class Shaded:
+        def __init__(self, peak_deg):
+            self.peak = peak_deg
+
+        def render(self, verts, faces, T, K, T_cam, roi):  # the image slid by 0.3 px per degree from the peak
+            a = math.degrees(math.atan2(T[1, 0], T[0, 0]))
+            M = np.float32([[1, 0, 0.3 * (a - self.peak)], [0, 1, 0]])
+            return cv2.warpAffine(base, M, (80, 60), borderMode=cv2.BORDER_REFLECT), np.ones((60, 80), bool)
+
+    verts = np.zeros((1, 3))
+    for peak, want in ((-25.0, None), (7.0, 7.0)):
+        a, figures = he._shaded_turn(Shaded(peak), crop, cut, None, None, verts, None, np.eye(4), np.zeros(3),
+                                     np.zeros(2), math.radians(20.0), None)
+        if want is None:
+            assert a is None and figures.get("edge"), figures
+        else:
+            assert a is not None and abs(math.degrees(a) - want) < 0.3, (a, figures)
