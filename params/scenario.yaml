@@ -13,6 +13,7 @@ scenario:
     detector_adapt: BS         # Original | BS | Mixed (arcell.learning.tray_adapt)
     detect_score: 0.3          # a first look accepts detections from this score
     second_look_score: 0.15    # the second look (another view) from this one
+    tray_layout: pockets       # pockets: each part in a tray slot's holder; random: anywhere in the tray, any azimuth
     detection_wait_s: 90.0     # longest hold of a pick for the detector node's detections (a node that is down)
     chaos_first_after_s: 3.0
     chaos_interval_s: 8.0

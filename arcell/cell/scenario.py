@@ -106,6 +106,9 @@ class ScenarioParams:
     detect_score: float = doc("detection score a first look accepts", default=0.3)
     second_look_score: float = doc("detection score the second look (another view) accepts; the detector node "
                                    "publishes from this score on", default=0.15)
+    tray_layout: str = doc("how parts are presented: 'pockets' (each in the next tray slot's holder in its assembly "
+                           "orientation, turned a few degrees) or 'random' (anywhere in the tray at any azimuth: the "
+                           "overhead look searches the whole tray, the hand-eye look every turn)", default="pockets")
     detection_wait_s: float = doc("longest wall wait for the detector node's detections of a frame (a node that "
                                   "is down holds the pick this long, then the look counts as a miss)", default=90.0)
     record_topics: list[str] = doc("topics the run's bag records", default_factory=lambda: [
@@ -148,6 +151,8 @@ class ScenarioParams:
             raise ValueError(f"detector_adapt must be one of {METHODS}, got {self.detector_adapt!r}")
         if not 0 < self.second_look_score <= self.detect_score <= 1:
             raise ValueError("0 < second_look_score <= detect_score <= 1 required")
+        if self.tray_layout not in ("pockets", "random"):
+            raise ValueError(f"tray_layout must be 'pockets' or 'random', got {self.tray_layout!r}")
         if self.surprise_precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"surprise_precision must be auto, fp32 or bf16, got {self.surprise_precision!r}")
         if self.surprise_budget_s <= 0 or self.surprise_max_frames < 1 or not 0 < self.surprise_new_share <= 1:
@@ -352,7 +357,7 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
         frames = _FrameGrabber(link, run_dir)
         ex_ref: list = []
         locator = _NodeLocator(link, detector.get, ex_ref, P, progress) if P.use_detector else None
-        ex = Executor(port, product, meshes, ExecParams(), locate=locator, frame=frames.grab)
+        ex = Executor(port, product, meshes, ExecParams(tray_layout=P.tray_layout), locate=locator, frame=frames.grab)
         ex_ref.append(ex)
         if getattr(args, "chaos", False):
             from arcell.supervision import Chaos
