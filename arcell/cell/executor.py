@@ -169,6 +169,8 @@ REBASE_ASIDE = 0.25  # m: the camera arm carries the sub-assembly this far aside
 # off and tilted 6 deg
 
 
+LOOK_AHEAD_RISE = 0.15  # m: before the looks ahead of a hold the assembly arm's hand rises this far, then goes home
+
 MAX_HAND_TURN = np.radians(100.0)  # the most a re-fix turns the parts about the vertical in one grasp (the
 # wrist's last joint: a 172 deg turn in one grasp swung peg_cap's cap out of the hand)
 
@@ -624,9 +626,14 @@ class Executor:
                 continue  # scripted, not picked
             if not self._graspable(part_id, R_world).feasible or (not own and self._fold(part_id, R_world) == 0):
                 continue
-            if not ahead:  # from home: the hand may be over the jig (a jig that let go), where moving aside would
-                # sweep it through the assembly that nothing holds yet
-                self.port.home(self.p.assembly_arm)
+            if not ahead:  # the hand may be over the jig (after a jig that let go): straight up first, then home;
+                # moving aside from there swept it through the assembly that nothing holds yet (output_pulley 50 mm
+                # off at its seat)
+                arm = self.p.assembly_arm
+                T_up = np.array(self.port.ee_pose(arm), dtype=float)
+                T_up[2, 3] += LOOK_AHEAD_RISE
+                self.port.move(arm, T_up, linear=True, speed=self.p.free_speed)
+                self.port.home(arm)
             slot, T_tray = self._present(part_id, R_world)
             seen = StepRecord(index=j, part=part_id, direction=direction, arm=self.p.assembly_arm)
             T_guess = self._believed_pose(part_id, slot, T_tray, seen)
