@@ -610,6 +610,12 @@ class Executor:
         R_fix = np.asarray(here[2]["rotation"] if here is not None and here[2] is not None else self.state.rotation,
                            dtype=float)
         J = np.asarray(self.port.jig_top(), dtype=float)[:3, :3]
+        if self.state.rotation is not None and np.allclose(R_fix, self.state.rotation, atol=1e-6) and \
+                self.state.T_world_product is not None:
+            # the posture the assembly is in now: its product frame as the pick will take it (on the join path read
+            # from the base's pose, a few degrees off the plan's; the plan's made output_shaft, so tilted, look
+            # symmetric about the vertical and go unlooked)
+            J = np.asarray(self.state.T_world_product, dtype=float)[:3, :3] @ R_fix.T
         ahead = []
         for j in sorted(i for i in self._plan if i >= k):
             part_id, direction, fstep = self._plan[j]

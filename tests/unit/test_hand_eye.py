@@ -408,3 +408,37 @@ def test_a_shaded_match_at_the_end_of_the_searched_turns_is_no_answer():
             assert a is None and figures.get("edge"), figures
         else:
             assert a is not None and abs(math.degrees(a) - want) < 0.3, (a, figures)
+
+
+def test_the_look_ahead_presents_in_the_posture_the_assembly_is_in():
+    """The assembly a few degrees off its planned posture (on the join path its frame is read from the base's
+    pose): a shaft standing up, symmetric about the vertical in the plan's posture, is 1-fold as the pick will
+    present it (tilted 5 degrees), so the look ahead looks at it, in that orientation."""
+    from arcell.cell.executor import Executor
+    from arcell.cell.report import StepRecord
+    from arcell.products.registry import builtin_product
+
+    product = builtin_product("belt_drive")
+    port = _HoldPort()
+    looked = []
+
+    class Locator:
+        def __call__(self, part_id, slot, T_tray, look=0):
+            return np.asarray(T_tray)[:2, 3].copy(), {"R": np.asarray(T_tray)[:3, :3], "azimuth": "nominal"}
+
+        def hand_eye(self, part_id, T_believed, fold, move_camera, toward_xy):
+            looked.append((part_id, fold, np.asarray(T_believed)[:3, :3].copy()))
+            return None, {"why": "stand-in"}
+
+    side = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+    tilt = trimesh.transformations.rotation_matrix(math.radians(5.0), [1, 0, 0])
+    ex = Executor(port, product, {p.id: "" for p in product.parts}, locate=Locator())
+    ex.set_plan(["base_plate", "output_shaft"], ["-z", "-y"], [{"rotation": side.tolist(), "fixed_parts": ["base_plate"]}])
+    ex.state.members, ex.state.rotation = ["base_plate"], side
+    ex.state.T_world_product = tilt @ port.jig_top() @ np.block([[side, np.zeros((3, 1))], [np.zeros((1, 3)), 1.0]])
+    ex._index = 1
+    ex._arm_lift(StepRecord(1, "output_shaft", "-z", "left"), 0.02, "a test")
+    assert [(p, f) for p, f, _ in looked] == [("output_shaft", 1)], looked
+    want = ex.state.T_world_product[:3, :3] @ product.part("output_shaft").pose[:3, :3]
+    # its axis tilted as the assembly holds it (the holder's jitter turns it about the vertical only)
+    assert abs(float(looked[0][2][2, 2]) - float(want[2, 2])) < 1e-9 and float(want[2, 2]) < math.cos(math.radians(4))
