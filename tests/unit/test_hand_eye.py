@@ -283,3 +283,162 @@ def test_random_layout_presents_anywhere_in_the_tray_at_any_azimuth():
     yaws = np.degrees([math.atan2(T[1, 0], T[0, 0]) for T in a])
     assert np.ptp(yaws) > 90.0  # any azimuth, not the pockets' few degrees of jitter
     assert len({tuple(np.round(T[:2, 3], 3)) for T in a}) == len(a)
+
+
+class _HoldPort:
+    """The CellPort calls of a presentation, a look, the camera arm's hold and a pick (tray_slots, spawn, ...),
+    recorded in order."""
+
+    def __init__(self):
+        from tests.unit.test_cell_executor import _TrayPort
+
+        self.tray = _TrayPort()
+        self.calls = self.tray.calls
+
+    def __getattr__(self, name):
+        return getattr(self.tray, name)
+
+    def jig_top(self):
+        from arcell.cell import assembly as asm
+
+        return asm.translation([0.5, -0.1, 0.1])
+
+    def vacuum(self, on):
+        return []
+
+    def part_poses(self, ids):
+        return {i: np.eye(4) for i in ids}
+
+    def wait(self, s):
+        pass
+
+    def ee_pose(self, arm):
+        return np.eye(4)
+
+    def home(self, arm):
+        return True
+
+    def gripper(self, arm, closed):
+        return self.closing if closed else None
+
+    def primitive(self, op, **kw):
+        self.calls.append((op, kw.get("part") or kw.get("grip")))
+
+
+def test_parts_picked_while_the_camera_arm_holds_are_looked_at_before_the_hold():
+    """The camera arm is about to hold the assembly (step 3 of a plan; the hold lasts until step 6's re-fix):
+    before the hold's constraint, the parts of steps 3-5 that need an azimuth are presented and looked at by the
+    hand-eye look (the flat washer, symmetric about the vertical, is not; nor step 6's, after the re-fix), each
+    in its own holder; when its step picks it, the pick aims at that look's pose and its record has the look's
+    figures (azimuth 'hand_eye', the step it was looked at in) instead of 'not looked: ... holds'."""
+    from arcell.cell.executor import Executor
+    from arcell.cell.report import StepRecord
+    from arcell.products.registry import builtin_product
+
+    product = builtin_product("belt_drive")
+    port = _HoldPort()
+
+    class Locator:
+        def __init__(self):
+            self.tray = {}
+
+        def __call__(self, part_id, slot, T_tray, look=0):
+            self.tray[part_id] = np.asarray(T_tray).copy()
+            return np.asarray(T_tray)[:2, 3].copy(), {"R": np.asarray(T_tray)[:3, :3] @ _turn(0.1), "azimuth": "nominal"}
+
+        def hand_eye(self, part_id, T_believed, fold, move_camera, toward_xy):
+            port.calls.append(("hand_eye", part_id))
+            return self.tray[part_id].copy(), {"iou": 0.9}
+
+    loc = Locator()
+    ex = Executor(port, product, {p.id: "" for p in product.parts}, locate=loc)
+    up = np.eye(3).tolist()
+    side = [[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]
+    order = ["base_plate", "bearing_plate", "idler_spacer", "shaft_nut", "bearing_plate_washer_1", "motor_plate",
+             "idler_washer"]
+    fix = [{"rotation": up, "fixed_parts": ["base_plate"]}] * 5 + [{"rotation": side, "fixed_parts": ["base_plate"]}]
+    ex.set_plan(order, ["-z"] * len(order), fix)
+    ex.state.members, ex.state.rotation = ["base_plate", "bearing_plate"], np.eye(3)
+    ex.state.T_world_product = port.jig_top()
+    ex._index = 2
+    rec = StepRecord(2, "idler_spacer", "-z", "left")
+    ex._arm_lift(rec, 0.02, "a test")
+    hold = next(i for i, c in enumerate(port.calls) if c[0] == "place_all")
+    looked = [c[1] for c in port.calls[:hold] if c[0] == "hand_eye"]
+    assert looked == ["idler_spacer", "shaft_nut", "motor_plate"], port.calls
+    assert not any(c[0] == "hand_eye" for c in port.calls[hold:])
+    slots = {s for s, _T, _g in ex._prelocated.values()}
+    assert len(slots) == 3 and ex.state.arm_hold and "looked at idler_spacer, shaft_nut, motor_plate" in rec.note
+    for k, pid in ((2, "idler_spacer"), (3, "shaft_nut"), (5, "motor_plate")):
+        port.closing = pid
+        rec = StepRecord(k, pid, "-z", "left")
+        n = len(port.calls)
+        assert ex._pick(pid, loc.tray[pid][:3, :3], rec)
+        assert not any(c[0] in ("spawn", "hand_eye") for c in port.calls[n:])  # picked from where it waited
+        assert rec.azimuth == "hand_eye" and rec.looks == 1 and rec.hand_eye["looked_ahead_in_step"] == 2, rec
+        assert abs(rec.azimuth_error_deg) < 1e-6 and "before the right arm's hold" in rec.note
+    assert not ex._prelocated and not ex._ahead
+
+
+def test_a_shaded_match_at_the_end_of_the_searched_turns_is_no_answer():
+    """The shading's best turn at the end of the span searched (the score still rising past it) is not a peak: no
+    turn is given. The same match peaking inside the span gives that turn (within the 0.2 degree fine step)."""
+    rng = np.random.default_rng(0)
+    import cv2
+
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (60, 80)).astype(np.float32), (0, 0), 5.0)
+    base = (base - base.min()) * 255 / np.ptp(base)
+    crop = np.repeat(base[:, :, None], 3, axis=2).astype(np.uint8)
+    cut = np.ones(crop.shape[:2], bool)
+
+    class Shaded:
+        def __init__(self, peak_deg):
+            self.peak = peak_deg
+
+        def render(self, verts, faces, T, K, T_cam, roi):  # the image slid by 0.3 px per degree from the peak
+            a = math.degrees(math.atan2(T[1, 0], T[0, 0]))
+            M = np.float32([[1, 0, 0.3 * (a - self.peak)], [0, 1, 0]])
+            return cv2.warpAffine(base, M, (80, 60), borderMode=cv2.BORDER_REFLECT), np.ones((60, 80), bool)
+
+    verts = np.zeros((1, 3))
+    for peak, want in ((-25.0, None), (7.0, 7.0)):
+        a, figures = he._shaded_turn(Shaded(peak), crop, cut, None, None, verts, None, np.eye(4), np.zeros(3),
+                                     np.zeros(2), math.radians(20.0), None)
+        if want is None:
+            assert a is None and figures.get("edge"), figures
+        else:
+            assert a is not None and abs(math.degrees(a) - want) < 0.3, (a, figures)
+
+
+def test_the_look_ahead_presents_in_the_posture_the_assembly_is_in():
+    """The assembly a few degrees off its planned posture (on the join path its frame is read from the base's
+    pose): a shaft standing up, symmetric about the vertical in the plan's posture, is 1-fold as the pick will
+    present it (tilted 5 degrees), so the look ahead looks at it, in that orientation."""
+    from arcell.cell.executor import Executor
+    from arcell.cell.report import StepRecord
+    from arcell.products.registry import builtin_product
+
+    product = builtin_product("belt_drive")
+    port = _HoldPort()
+    looked = []
+
+    class Locator:
+        def __call__(self, part_id, slot, T_tray, look=0):
+            return np.asarray(T_tray)[:2, 3].copy(), {"R": np.asarray(T_tray)[:3, :3], "azimuth": "nominal"}
+
+        def hand_eye(self, part_id, T_believed, fold, move_camera, toward_xy):
+            looked.append((part_id, fold, np.asarray(T_believed)[:3, :3].copy()))
+            return None, {"why": "stand-in"}
+
+    side = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+    tilt = trimesh.transformations.rotation_matrix(math.radians(5.0), [1, 0, 0])
+    ex = Executor(port, product, {p.id: "" for p in product.parts}, locate=Locator())
+    ex.set_plan(["base_plate", "output_shaft"], ["-z", "-y"], [{"rotation": side.tolist(), "fixed_parts": ["base_plate"]}])
+    ex.state.members, ex.state.rotation = ["base_plate"], side
+    ex.state.T_world_product = tilt @ port.jig_top() @ np.block([[side, np.zeros((3, 1))], [np.zeros((1, 3)), 1.0]])
+    ex._index = 1
+    ex._arm_lift(StepRecord(1, "output_shaft", "-z", "left"), 0.02, "a test")
+    assert [(p, f) for p, f, _ in looked] == [("output_shaft", 1)], looked
+    want = ex.state.T_world_product[:3, :3] @ product.part("output_shaft").pose[:3, :3]
+    # its axis tilted as the assembly holds it (the holder's jitter turns it about the vertical only)
+    assert abs(float(looked[0][2][2, 2]) - float(want[2, 2])) < 1e-9 and float(want[2, 2]) < math.cos(math.radians(4))
