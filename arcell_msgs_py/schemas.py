@@ -155,6 +155,12 @@ CELL_COMMAND = register(
             "poses": {"type": "object", "additionalProperties": _MAT4},
             "eye": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},
             "target": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},
+            # skill_insert (sim.controller): the planned entry point and axis (world), the tip's offset below the
+            # end effector (m), arcell.cell.skills.InsertParams fields
+            "entry": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},
+            "axis": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},
+            "tip_offset": {"type": "number"},
+            "skill_params": {"type": "object", "additionalProperties": {"type": "number"}},
         },
         "additionalProperties": False,
     },

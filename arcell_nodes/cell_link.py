@@ -6,7 +6,11 @@ interfaces:
 
 - :class:`RosPort` (the executor's CellPort): arm motion as ``trajectory_msgs/JointTrajectory``
   planned by the simulator's IK (``/cell/command`` plan_move), grippers and vacuum as
-  ``std_srvs/SetBool``, spawn/remove as ``AddDiagnostics``, waits in sim time from ``/clock``;
+  ``std_srvs/SetBool``, spawn/remove as ``AddDiagnostics``, waits in sim time from ``/clock``; for the
+  physics path the wrist wrench from ``/cell/<arm>/wrench`` and the finger opening from
+  ``/cell/joint_states``, the compliant insertion run by the arm's controller in cell_sim
+  (``skill_insert``, sim.controller: lock-step with its physics, not a DDS round trip per control tick),
+  camera frames on request (``capture``) from the camera topics;
 - the latched assembly and fixing plans, the planner's ``~/replan`` (Trigger) and its product
   parameter (SetParameters), any node's parameters, the latest overhead frame, the detector node's
   detections (the executor picks from them), the recorder's start/stop;
@@ -22,11 +26,12 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from diagnostic_msgs.srv import AddDiagnostics
+from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.executors import SingleThreadedExecutor
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
@@ -35,6 +40,7 @@ from arcell.cell.graph import LinkError
 from arcell.supervision import dds
 from arcell_msgs_py import detections, names, schemas
 from arcell_msgs_py.fixing import FIXING_PLAN
+from arcell_msgs_py.geometry import wrench_from_msg
 from arcell_msgs_py.images import image_from_msg
 from arcell_msgs_py.joints import Trajectory, trajectory_to_msg
 from arcell_msgs_py.plan import plan_from_msg
@@ -266,13 +272,45 @@ class CellLink:
         return schemas.loads(schemas.CELL_COMMAND_RESULT, res.message)
 
 
+def _stamp_s(msg) -> float:
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
 class RosPort:
     """arcell.cell.executor.CellPort over the cell_sim node (see module doc)."""
+
+    SIGNAL_WAIT_S = 10.0  # wall seconds a wrench / joint-state reading may take to come
+    SKILL_POLL_S = 0.1  # sim seconds between two polls of a running insertion
 
     def __init__(self, link: CellLink, physics_hz: float = 240.0):
         self.link = link
         self.hz = physics_hz
         self._n_slots = None
+        self._signals: dict[str, object] = {}  # 'joints' / 'wrench:<arm>' -> the latest message
+        self._signal_cv = threading.Condition()
+        self._T_hand_ee: dict[str, np.ndarray] = {}
+        self._cameras: set[str] = set()  # cameras whose frames the link keeps (image)
+        n = link.node
+        n.create_subscription(JointState, names.JOINT_STATES, lambda m: self._on_signal("joints", m), names.QOS_SENSOR)
+        for arm in names.ARMS:
+            n.create_subscription(WrenchStamped, names.wrench_topic(arm),
+                                  lambda m, arm=arm: self._on_signal(f"wrench:{arm}", m), names.QOS_SENSOR)
+
+    def _on_signal(self, key: str, msg) -> None:
+        with self._signal_cv:
+            self._signals[key] = msg
+            self._signal_cv.notify_all()
+
+    def _signal(self, key: str, what: str):
+        """The first message of ``key`` stamped at or after the cell's clock now (a reading of now, not an old one)."""
+        t = self.link.sim_time()
+        with self._signal_cv:
+            ok = self._signal_cv.wait_for(lambda: key in self._signals and _stamp_s(self._signals[key]) >= t - 1e-6,
+                                          self.SIGNAL_WAIT_S)
+            if not ok:
+                raise LinkError(f"no {what} from the cell simulator stamped at or after sim time {t:.3f} s "
+                                f"within {self.SIGNAL_WAIT_S:g} s")
+            return self._signals[key]
 
     def spawn(self, part_id, mesh_file, pose, hold=False, join=False, mass=None):
         extra = {} if mass is None else {"mass": float(mass)}
@@ -373,3 +411,94 @@ class RosPort:
 
     def home_pose(self, arm):
         return np.asarray(self.link.cmd("home_pose", arm=arm)["pose"], dtype=float)
+
+    # ------------------------------------------------------------------ the physics path (insertion 'skill')
+    def _hand_ee(self, arm: str) -> np.ndarray:
+        """(4, 4) the grasp frame in the hand's frame (rigid: read once per arm, both at one instant)."""
+        if arm not in self._T_hand_ee:
+            d = self.link.cmd("hand_pose", arm=arm)
+            self._T_hand_ee[arm] = np.linalg.inv(np.asarray(d["pose"], float)) @ np.asarray(d["ee"], float)
+        return self._T_hand_ee[arm]
+
+    def wrench(self, arm):
+        """(6,) the wrist wrench of /cell/<arm>/wrench (hand frame, torque about the hand) in world axes, torque
+        about the grasp frame (as arcell.cell.skills.CellArm), turned by the hand's pose now."""
+        if arm not in names.ARMS:
+            raise ValueError(f"unknown arm {arm!r}")
+        w = wrench_from_msg(self._signal(f"wrench:{arm}", f"{names.wrench_topic(arm)} wrench"))
+        T_he = self._hand_ee(arm)
+        R = self.ee_pose(arm)[:3, :3] @ T_he[:3, :3].T  # the hand's orientation
+        f = R @ w[:3]
+        return np.concatenate([f, R @ w[3:] - np.cross(R @ T_he[:3, 3], f)])
+
+    def gripper_width(self, arm):
+        """The finger opening, m: the sum of the arm's two finger joints in /cell/joint_states."""
+        from sim.names import finger_joint_names
+
+        msg = self._signal("joints", f"{names.JOINT_STATES} joint state")
+        pos = dict(zip(msg.name, msg.position))
+        try:
+            return float(sum(pos[j] for j in finger_joint_names(arm)))
+        except KeyError as exc:
+            raise LinkError(f"{names.JOINT_STATES} has no finger joint {exc} of the {arm} arm") from None
+
+    def servo(self, arm, T):
+        self.link.cmd("servo", arm=arm, pose=np.asarray(T, dtype=float).tolist())
+
+    def sim_time(self):
+        return float(self.link.sim_time())
+
+    def touching(self, part_id):
+        return list(self.link.cmd("touching", part=part_id)["parts"])
+
+    def grasp_model(self):
+        return str(self.link.cmd("physics")["grasp_model"])
+
+    def insert(self, arm, entry, axis, tip_offset, params, watched=None):
+        """arcell.cell.skills.insert run by the arm's controller in cell_sim (sim.controller), lock-step with its
+        physics; polled every SKILL_POLL_S of sim time. (InsertResult, the parts ``watched`` touched meanwhile)."""
+        import dataclasses
+
+        from sim.controller import result_from_dict
+
+        self.link.cmd("skill_insert", arm=arm, entry=np.asarray(entry, float).tolist(),
+                      axis=np.asarray(axis, float).tolist(), tip_offset=float(tip_offset),
+                      skill_params=dataclasses.asdict(params), part=watched)
+        limit = 60.0 + 20.0 * float(params.timeout)  # wall s: the skill ends by its own sim-time timeout
+        t_end = time.monotonic() + limit
+        while True:
+            self.link.wait_sim(self.SKILL_POLL_S)
+            st = self.link.cmd("skill_status")
+            if st["state"] == "done":
+                break
+            if st["state"] != "running":
+                raise LinkError("the cell's controller lost the insertion (was cell_sim restarted or reset?)")
+            if time.monotonic() > t_end:
+                self.link.cmd("skill_cancel")
+                raise LinkError(f"the insertion did not end in {limit:.0f} s (cancelled)")
+        if st["result"] is None:
+            raise LinkError(f"the cell's controller ended the insertion without a result: {st['error']}")
+        return result_from_dict(st["result"]), set(st["touched"])
+
+    # the cameras (arcell.cell.locator): what a real cell's camera drivers and calibration give
+    def camera(self, name):
+        """(K (3, 3), T_cam (4, 4) world_T_optical) of camera ``name`` now (its calibration, the arm's FK); the
+        link keeps its frames from now on (image)."""
+        d = self.link.cmd("camera", camera=name)
+        if name not in self._cameras:
+            self.link.watch_image(name)
+            self._cameras.add(name)
+        fx, fy, cx, cy = d["K"]
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), np.asarray(d["pose"], float)
+
+    def image(self, name, tries: int = 3, wait_s: float = 20.0):
+        """(h, w, 3) uint8 RGB of camera ``name`` now: a frame cell_sim renders on request (op capture) at its
+        next physics step, taken from the camera's topic (or a regular frame stamped after the request)."""
+        if name not in self._cameras:
+            self.camera(name)
+        for _ in range(tries):  # a frame lost (a subscription still matching): ask again
+            t = float(self.link.cmd("capture", camera=name)["t"])
+            img = self.link.image_after(name, t, timeout=wait_s)
+            if img is not None:
+                return img
+        raise LinkError(f"no {name} frame from the cell simulator after {tries} requests")

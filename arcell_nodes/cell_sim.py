@@ -123,6 +123,7 @@ class CellSimNode(Node):
         self.create_service(Trigger, names.RESET_CELL, self._on_reset, qos_profile=Q)
         self.create_service(AddDiagnostics, names.CELL_COMMAND, self._on_command, qos_profile=Q)
         self.rejected = 0  # topic commands dropped for a bad value (services answer success=False instead)
+        self._capture: set[str] = set()  # cameras asked for a frame now (/cell/command capture: a software trigger)
 
         self._publish_part_ids()
         self._wall0 = time.monotonic()
@@ -177,7 +178,10 @@ class CellSimNode(Node):
         cam_every = _every(P, P.camera_rate_hz)
         if cam_every and k % cam_every == 0:
             self._camera_tick()
+        elif self._capture:
+            self._capture_frames()
         try:
+            self.commands.controller.before_step()  # the arm's controller: its skill's tick, when due
             cell.step(1)
         except Exception as exc:  # a physics hiccup must not end the node
             self.get_logger().error(f"physics step failed: {exc}")
@@ -232,7 +236,32 @@ class CellSimNode(Node):
             self._topup[cam] = True
             self._last_view[cam] = now  # the next top-up waits a period even if this one is slow
 
+    def _capture_frames(self) -> None:
+        """A frame of each camera asked for (op capture), rendered now and published on its topic as any frame:
+        a camera in trigger mode, for a look between the camera rate's frames (no mask)."""
+        cams, self._capture = sorted(self._capture), set()
+        cell = self.cell
+        if not self.workers:
+            for cam in cams:
+                self._publish_frame(render_frame(cell, cam, cell.time_s, False, False, None))
+            return
+        state, specs = cell.kinematic_state(), cell.part_specs()
+        for cam in cams:
+            w = self.workers.get(cam)
+            if w is None:
+                continue
+            if w.busy:
+                self._collect_one(cam, w, timeout=60.0)
+            try:
+                w.submit(cell.time_s, state, specs, self._specs_version, mask=False, view=None)
+                self._topup[cam] = False
+            except (OSError, BrokenPipeError, RuntimeError) as exc:
+                self.get_logger().error(f"render worker {cam} failed ({exc}); rendering inline from now on")
+                self._close_workers()
+                return
+
     def _camera_tick(self) -> None:
+        self._capture.clear()  # this tick renders every camera
         cell = self.cell
         every = self.params.gt_mask_every
         with_mask = every > 0 and self._camera_ticks % every == 0
@@ -407,7 +436,13 @@ class CellSimNode(Node):
     def _on_command(self, req, res):
         try:
             d = schemas.loads(schemas.CELL_COMMAND, req.load_namespace)
-            out = self.commands.handle(d)
+            if d["op"] == "capture":  # the node's cameras, not the command server's: a frame at the next step
+                if d.get("camera") not in names.CAMERAS:
+                    raise ValueError(f"unknown camera {d.get('camera')!r} (have {list(names.CAMERAS)})")
+                self._capture.add(d["camera"])
+                out = {"t": float(self.cell.time_s)}
+            else:
+                out = self.commands.handle(d)
             res.message = schemas.dumps(schemas.CELL_COMMAND_RESULT, out)
         except ValueError as exc:  # SchemaError, bad op or arguments
             res.success, res.message = False, f"cell command failed: {exc}"

@@ -18,13 +18,18 @@ import numpy as np
 from arcell.frames import as_pose
 from sim.assembly import Assembly
 from sim.cell import Cell
+from sim.controller import SkillController, insert_params_from_dict
 from sim.names import CAMERAS
 
 OPS_QUERY = ("part_pose", "part_poses", "ee_pose", "home_pose", "in_hand", "jig_top", "tray_slot", "tray_slots", "grasped", "held_parts", "part_ids",
-             "plan_move", "arm_status", "camera", "sim_time", "snapshot", "watch_contacts", "peak_contact", "touching")
+             "plan_move", "arm_status", "camera", "sim_time", "snapshot", "watch_contacts", "peak_contact", "touching",
+             "hand_pose", "physics")
 OPS_PRIMITIVE = ("hold_in_tray", "release_from_tray", "set_base", "join", "fasten", "unfasten", "forget",
                  "set_arm_contact", "settle_grip", "unsettle_grip", "place", "place_all", "rebase", "spawn", "reset_assembly")
-OPS = OPS_QUERY + OPS_PRIMITIVE
+# the arm's controller (sim.controller): one streamed servo target, and the compliant insertion skill run
+# lock-step with the physics (started here, polled with skill_status)
+OPS_CONTROL = ("servo", "skill_insert", "skill_status", "skill_cancel")
+OPS = OPS_QUERY + OPS_PRIMITIVE + OPS_CONTROL
 REACH_BOUND_M = 1.5  # no point farther than this from an arm's base is in its reach (checked before IK)
 REACH_TOL_M = 0.01  # a plan_move whose IK ends farther than this from the target is refused
 
@@ -88,8 +93,10 @@ class CommandServer:
     def __init__(self, cell: Cell):
         self.cell = cell
         self.assembly = Assembly(cell)
+        self.controller = SkillController(cell)  # whoever steps the cell calls controller.before_step()
 
     def reset(self) -> None:
+        self.controller.cancel()
         self.assembly = Assembly(self.cell)
 
     def part_removed(self, part_id: str) -> None:
@@ -120,6 +127,32 @@ class CommandServer:
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ValueError(f"{key!r} must be a finite 4x4 matrix")
         return as_pose(T, key)
+
+    @staticmethod
+    def _vec3(req: dict, key: str) -> np.ndarray:
+        v = np.asarray(req.get(key, ()), dtype=np.float64)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"{key!r} must be 3 finite numbers")
+        return v
+
+    def _control(self, op: str, req: dict) -> dict:
+        ctl = self.controller
+        if op == "skill_status":
+            return ctl.status()
+        if op == "skill_cancel":
+            return {"cancelled": ctl.cancel()}
+        arm = self._arm(req)
+        if op == "servo":
+            if ctl.busy:
+                raise ValueError(f"servo refused: the controller runs an insertion on the {ctl.status()['arm']} arm")
+            return {"targets": self.cell.servo_ee(arm, self._pose(req)).tolist()}
+        tip = req.get("tip_offset")
+        if isinstance(tip, bool) or not isinstance(tip, (int, float)):
+            raise ValueError("skill_insert needs tip_offset (m, a number)")
+        watched = self._part(req) if req.get("part") is not None else None
+        job = ctl.start(arm, self._vec3(req, "entry"), self._vec3(req, "axis"), float(tip),
+                        insert_params_from_dict(req.get("skill_params", {})), watched=watched)
+        return {"id": job}
 
     # ------------------------------------------------------------------ dispatch
     def handle(self, req: dict) -> dict:
@@ -156,6 +189,14 @@ class CommandServer:
             return {"ids": list(c.part_ids())}
         if op == "sim_time":
             return {"t": float(c.time_s)}
+        if op == "hand_pose":  # the wrist's frame (the wrench's frame: /cell/<arm>/wrench) and the ee's, one instant
+            arm = self._arm(req)
+            return {"pose": c.hand_pose(arm).tolist(), "ee": c.ee_pose(arm).tolist()}
+        if op == "physics":  # how the cell simulates contact (the executor's path needs friction grasps)
+            P = c.params
+            return {"grasp_model": P.grasp_model, "part_collision": P.part_collision, "physics_hz": int(P.physics_hz)}
+        if op in OPS_CONTROL:
+            return self._control(op, req)
         if op == "watch_contacts":  # start recording a part's peak contact force (a wrist F/T stand-in)
             c.watch_contacts(self._part(req))
             return {"watching": req["part"]}

@@ -777,7 +777,7 @@ class Executor:
         no join, no fastening. Seated when the skill says so and the hand (its forward kinematics) stopped within
         seat_tol_mm of its planned seat (past it: the part slipped in the fingers); otherwise the step failed: the record names the parts
         the inserted one touched (what blocked it) and the part is taken back out and set aside."""
-        from arcell.cell.skills import InsertParams, insert
+        from arcell.cell.skills import InsertParams
 
         arm = self.p.assembly_arm
         self.port.primitive("release_from_tray", part=part_id)
@@ -789,15 +789,14 @@ class Executor:
         self.port.move(arm, above, linear=False, speed=self.p.free_speed)
         # straight down to 5 mm above the entry, then the skill's guarded approach
         self.port.move(arm, asm.translation([0, 0, depth + 0.005]) @ Th, linear=True, speed=self.p.insert_speed)
-        watch = PortArm(self.port, arm, part_id)
-        res = insert(watch, np.array([Th[0, 3], Th[1, 3], entry_z]), np.array([0.0, 0.0, -1.0]), tip_offset,
-                     InsertParams(depth=depth, timeout=self.p.insert_timeout_s))
+        res, touched = run_insert(self.port, arm, np.array([Th[0, 3], Th[1, 3], entry_z]), np.array([0.0, 0.0, -1.0]),
+                                  tip_offset, InsertParams(depth=depth, timeout=self.p.insert_timeout_s), part_id)
         short = float(self.port.ee_pose(arm)[2, 3] - Th[2, 3])  # m the hand stopped above its seat
         rec.insertion, rec.seated_depth_mm = res.outcome, round(res.depth * 1000, 2)
         rec.note = (rec.note + "; " if rec.note else "") + f"insertion {res.outcome}: {res.reason}"
         if not res.success or abs(short) > self.p.seat_tol_mm / 1000:
             if short >= 0:  # it stopped short of its seat: what it touched blocked it (past it: a slip)
-                rec.blocked_by = sorted(watch.touched & set(self.state.members))
+                rec.blocked_by = sorted(touched & set(self.state.members))
             rec.note += (f"; the hand stopped {short * 1000:.1f} mm above its seat" if short >= 0 else
                          f"; the hand went {-short * 1000:.1f} mm past its seat: the part slipped in the fingers")
             if rec.blocked_by:
@@ -1228,7 +1227,7 @@ class Executor:
         and the hand stopped within seat_tol_mm of its planned seat; then the hand opens and backs off."""
         from scipy.spatial import ConvexHull
 
-        from arcell.cell.skills import InsertParams, insert
+        from arcell.cell.skills import InsertParams
 
         carry = members[0]
         arm = holder.arm
@@ -1245,16 +1244,16 @@ class Executor:
         clear = max((top if top is not None else low) - low, self.p.min_entry_depth)
         holder.over(Th, self.p.approach + clear)
         holder.down_to(Th, clear + 0.005)
-        watch = PortArm(self.port, arm, carry)
-        res = insert(watch, np.array([Th[0, 3], Th[1, 3], low + clear]), np.array([0.0, 0.0, -1.0]),
-                     float(Th[2, 3] - low), InsertParams(depth=clear, timeout=self.p.insert_timeout_s, seat_force=REBASE_SEAT_FORCE))
+        res, touched = run_insert(self.port, arm, np.array([Th[0, 3], Th[1, 3], low + clear]), np.array([0.0, 0.0, -1.0]),
+                                  float(Th[2, 3] - low), InsertParams(depth=clear, timeout=self.p.insert_timeout_s,
+                                                                      seat_force=REBASE_SEAT_FORCE), carry)
         short = float(self.port.ee_pose(arm)[2, 3] - Th[2, 3])
         rec.insertion, rec.seated_depth_mm = res.outcome, round(res.depth * 1000, 2)
         self._note(rec, f"sub-assembly onto {base} by the {arm} arm: insertion {res.outcome}: {res.reason}")
         ok = res.success and abs(short) <= self.p.seat_tol_mm / 1000
         if not ok:
             if short >= 0:
-                rec.blocked_by = sorted(watch.touched & {base})
+                rec.blocked_by = sorted(touched & {base})
             self._note(rec, f"the hand stopped {short * 1000:.1f} mm above its seat" if short >= 0 else
                        f"the hand went {-short * 1000:.1f} mm past its seat: the sub-assembly slipped in the fingers")
         holder.release()
@@ -1396,6 +1395,22 @@ class PortArm:
 
     def now(self) -> float:
         return float(self.port.sim_time())
+
+
+def run_insert(port: CellPort, arm: str, entry: np.ndarray, axis: np.ndarray, tip_offset: float, params,
+               watched: str | None = None) -> tuple:
+    """arcell.cell.skills.insert of the part held by ``arm`` (InsertParams ``params``): (InsertResult, the parts
+    ``watched`` touched meanwhile). A port whose arm controller runs the skill itself (``insert``: RosPort, the
+    cell_sim node's sim.controller, lock-step with its physics) is handed the goal; otherwise the skill runs here
+    on the port's signals, tick by tick (:class:`PortArm`: DirectPort, whose calls step the physics)."""
+    own = getattr(port, "insert", None)
+    if own is not None:
+        res, touched = own(arm, entry, axis, tip_offset, params, watched)
+        return res, set(touched)
+    from arcell.cell.skills import insert
+
+    watch = PortArm(port, arm, watched)
+    return insert(watch, entry, axis, tip_offset, params), watch.touched
 
 
 class DirectPort:
