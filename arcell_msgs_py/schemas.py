@@ -152,6 +152,7 @@ CELL_COMMAND = register(
             "join": {"type": "boolean"},
             "stop": {"type": "boolean"},  # peak_contact: end the watch as it is read
             "mesh": {"type": "string", "minLength": 1},
+            "mass": {"type": "number", "exclusiveMinimum": 0},  # spawn: kg (the physics path gives parts their mass)
             "poses": {"type": "object", "additionalProperties": _MAT4},
             "eye": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},
             "target": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},

@@ -27,6 +27,7 @@ scenario:
     collect_budget_s: 180.0    # no further part is started after this many seconds
     collect_cache: ~/.cache/arcell/collections
     idle_cell: true            # the cell at wall-clock pace, cameras off, while the scenario does not use it
+    insertion: join            # join (default, every step scripted) | skill: the physics path (`arcell up --physics`)
     record_topics:
       - /clock
       - /cell/joint_states

@@ -137,6 +137,12 @@ class ScenarioParams:
     idle_cell: bool = doc("while the scenario does not use the cell (bring-up, collection, training, report) it "
                           "runs at wall-clock pace with its cameras off: flat out it burns a core and fills the bag",
                           default=True)
+    insertion: str = doc("the executor's path (arcell.cell.executor.ExecParams.insertion): 'join' (the part joins "
+                         "the assembly with collisions off for the last part of the insertion and is fastened, the "
+                         "grasp a fixed constraint: every step scripted) or 'skill' (the physics path: friction "
+                         "grasps, parts colliding through convex pieces, the compliant skill in cell_sim's arm "
+                         "controller; cell_sim starts with grasp_model friction and part_collision pieces); "
+                         "`arcell up --physics` is 'skill'", default="join")
 
     def __post_init__(self):
         from arcell.learning.tray_adapt import METHODS
@@ -149,6 +155,8 @@ class ScenarioParams:
             raise ValueError("0 < second_look_score <= detect_score <= 1 required")
         if self.surprise_precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"surprise_precision must be auto, fp32 or bf16, got {self.surprise_precision!r}")
+        if self.insertion not in ("join", "skill"):
+            raise ValueError(f"insertion must be 'join' or 'skill', got {self.insertion!r}")
         if self.surprise_budget_s <= 0 or self.surprise_max_frames < 1 or not 0 < self.surprise_new_share <= 1:
             raise ValueError("surprise_budget_s > 0, surprise_max_frames >= 1 and 0 < surprise_new_share <= 1 "
                              "required")
@@ -157,7 +165,18 @@ class ScenarioParams:
 def load_params(args) -> ScenarioParams:
     d = Path(getattr(args, "params_dir", None) or PARAMS_DIR)
     f = d / "scenario.yaml"
-    return load(ScenarioParams, "scenario", f) if f.is_file() else ScenarioParams()
+    P = load(ScenarioParams, "scenario", f) if f.is_file() else ScenarioParams()
+    if getattr(args, "physics", False):  # arcell up --physics
+        P = dataclasses.replace(P, insertion="skill")
+    return P
+
+
+def cell_physics_args(P: ScenarioParams) -> list[str]:
+    """cell_sim's ROS arguments for the scenario's path: the physics path needs friction grasps and collision pieces
+    (parameters read when the node starts)."""
+    if P.insertion != "skill":
+        return []
+    return ["-p", "grasp_model:=friction", "-p", "part_collision:=pieces"]
 
 
 def spec_for(name: str) -> ScenarioSpec:
@@ -189,7 +208,7 @@ def prepare(name: str, specs, args):
         "recorder": ["-p", f"output:={run_dir / 'bag'}", "-p", f"topics:={_ros_list(P.record_topics)}"],
         "cell_sim": ["-p", f"camera_rate_hz:={0.0 if P.idle_cell else P.camera_rate_hz}",
                      "-p", f"real_time:={str(P.idle_cell or P.real_time).lower()}",
-                     "-p", f"clock_rate_hz:={P.clock_rate_hz}"],
+                     "-p", f"clock_rate_hz:={P.clock_rate_hz}", *cell_physics_args(P)],
     })
     return [dataclasses.replace(s, ros_args=(*s.ros_args, *extra.get(s.name, ()))) for s in specs]
 
@@ -351,7 +370,10 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
         frames = _FrameGrabber(link, run_dir)
         ex_ref: list = []
         locator = _NodeLocator(link, detector.get, ex_ref, P, progress) if P.use_detector else None
-        ex = Executor(port, product, meshes, ExecParams(), locate=locator, frame=frames.grab)
+        ex = Executor(port, product, meshes, ExecParams(insertion=P.insertion), locate=locator, frame=frames.grab)
+        report.notes.append(f"execution path: insertion={P.insertion}" + (
+            " (friction grasps, collision pieces, the compliant skill in cell_sim's arm controller)"
+            if P.insertion == "skill" else " (join + fasten, fixed grasps: every step scripted)"))
         ex_ref.append(ex)
         if getattr(args, "chaos", False):
             from arcell.supervision import Chaos

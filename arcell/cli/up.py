@@ -41,6 +41,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="bring up, serve S seconds, shut down cleanly (default: until SIGINT/SIGTERM)")
     p.add_argument("--scenario", metavar="NAME", help=f"run a whole-cell scenario ({SCENARIO_MODULE})")
     p.add_argument("--chaos", action="store_true", help="SIGKILL some nodes once each; report recovery times")
+    p.add_argument("--physics", action="store_true",
+                   help="with --scenario: the executor's physics path (friction grasps, collision pieces, the "
+                        "compliant insertion skill; scenario param insertion: skill)")
     p.add_argument("--config", type=Path, help="supervisor config (default params/supervisor.yaml)")
     p.add_argument("--params-dir", type=Path, help="folder of <node>.yaml params files (default params/)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
