@@ -263,10 +263,10 @@ class CellLink:
                 raise LinkError(f"sim time did not advance {seconds:.2f} s in {limit:.0f} s (is cell_sim paused?)")
 
     # ------------------------------------------------------------------ the cell's command service
-    def cmd(self, op: str, **kw) -> dict:
+    def cmd(self, op: str, timeout: float | None = None, **kw) -> dict:
         req = {"op": op, **{k: v for k, v in kw.items() if v is not None}}
         text = schemas.dumps(schemas.CELL_COMMAND, req)
-        res = self.call(self.cmd_client, AddDiagnostics.Request(load_namespace=text))
+        res = self.call(self.cmd_client, AddDiagnostics.Request(load_namespace=text), timeout)
         if not res.success:
             raise LinkError(res.message)
         return schemas.loads(schemas.CELL_COMMAND_RESULT, res.message)
@@ -312,15 +312,18 @@ class RosPort:
                                 f"within {self.SIGNAL_WAIT_S:g} s")
             return self._signals[key]
 
+    SPAWN_TIMEOUT_S = 300.0  # a mesh's first spawn with part_collision 'pieces' cuts its pieces in the service
+
     def spawn(self, part_id, mesh_file, pose, hold=False, join=False, mass=None):
         extra = {} if mass is None else {"mass": float(mass)}
+        wait = max(self.link.timeout, self.SPAWN_TIMEOUT_S)
         if hold or join:
-            self.link.cmd("spawn", part=part_id, mesh=str(mesh_file), pose=np.asarray(pose, dtype=float).tolist(),
-                          hold=bool(hold), join=bool(join), **extra)
+            self.link.cmd("spawn", timeout=wait, part=part_id, mesh=str(mesh_file),
+                          pose=np.asarray(pose, dtype=float).tolist(), hold=bool(hold), join=bool(join), **extra)
             return
         text = schemas.dumps(schemas.SPAWN_PART, {"id": part_id, "mesh": str(mesh_file),
                                                   "pose": np.asarray(pose, dtype=float).tolist(), **extra})
-        res = self.link.call(self.link.spawn_client, AddDiagnostics.Request(load_namespace=text))
+        res = self.link.call(self.link.spawn_client, AddDiagnostics.Request(load_namespace=text), wait)
         if not res.success:
             raise LinkError(res.message)
 

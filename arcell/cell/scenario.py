@@ -171,6 +171,31 @@ def load_params(args) -> ScenarioParams:
     return P
 
 
+def warm_collision_pieces(mesh_files, args=None) -> dict[str, float]:
+    """Cut each mesh's convex collision pieces (sim.collision) into the cache cell_sim reads (its collision_cache
+    and part_collision_tol from the params dir), so that its spawns on the physics path load them instead of
+    cutting them in the spawn service (a bearing plate took over the 30 s a service call waits). Part id -> wall s."""
+    import trimesh
+
+    from sim.cell import load_mesh
+    from sim.collision import DEFAULT_CACHE, DecompositionParams, decompose, pieces_obj
+    from sim.params import CellParams
+
+    d = Path(getattr(args, "params_dir", None) or PARAMS_DIR)
+    f = d / "cell_sim.yaml"
+    cp = load(CellParams, "cell_sim", f) if f.is_file() else CellParams()
+    cache = cp.collision_cache or DEFAULT_CACHE
+    out = {}
+    for pid, mesh in mesh_files.items():
+        t0 = time.monotonic()
+        m = load_mesh(mesh)
+        dec = decompose(trimesh.Trimesh(np.asarray(m.vertices), np.asarray(m.faces), process=False),
+                        DecompositionParams(tol=cp.part_collision_tol), cache_dir=cache)
+        pieces_obj(dec, cache)
+        out[pid] = round(time.monotonic() - t0, 2)
+    return out
+
+
 def cell_physics_args(P: ScenarioParams) -> list[str]:
     """cell_sim's ROS arguments for the scenario's path: the physics path needs friction grasps and collision pieces
     (parameters read when the node starts)."""
@@ -360,6 +385,10 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
             order, dirs, info, fixing = _execution_plan(product, plan, [])
             report.plans["executed_initial"] = {"order": order, "directions": dirs, **info}
             report.fixing_plans["initial"] = fixing
+        if P.insertion == "skill":
+            with phase("collision", "the parts' convex collision pieces (cut once per mesh, cached)"):
+                cut = warm_collision_pieces(meshes, args)
+                progress.status(f"collision pieces of {len(cut)} parts in {sum(cut.values()):.1f} s")
         with phase("perception", "the tray detector"):
             detector = _Detector(job, report, progress, supervisor, phase, link, P)
             if job is None or job.done():

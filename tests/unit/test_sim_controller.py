@@ -16,10 +16,10 @@ from sim.commands import CommandServer
 from sim.controller import SkillController, insert_params_from_dict, result_from_dict, result_to_dict
 from sim.params import CellParams
 
-SPOT = np.array([0.45, 0.2, 0.0])  # bare table under the left arm (its top at z = 0)
+SPOT = np.array([0.45, 0.12, 0.0])  # bare table under the left arm (its top at z = 0), clear of the jig and tray
 FINGERTIPS = 0.0074  # m the open fingertips reach below the grasp frame (arcell.cell.executor.FINGERTIP_BELOW)
-# a guarded approach from 30 mm onto the table with open fingers, then a short search: contact, then the force
-# limit (the table does not give): a run with every phase of the loop, a second of sim time
+# a guarded approach from 30 mm onto the table with open fingers: contact, then the force limit (the table does not
+# give): 2.4 s of sim time
 PARAMS = InsertParams(search_radius=0.0006, timeout=5.0)
 
 
