@@ -137,6 +137,9 @@ def test_ros_port_reads_the_wrist_and_fingers_from_topics_and_runs_the_skill_in_
         # the contact gives at the force limit: 1 mm in-process)
         assert port.ee_pose("left")[2, 3] == pytest.approx(OPEN_FINGER_REACH, abs=0.002)
         assert port.sim_time() - t0 >= res.duration > 0.3  # it approached 2 cm at 10 mm/s at most
+        # the arm holds the skill's last target, below the table top: the table pushes the hand up. In world axes
+        # (the topic's hand frame has z down: RosPort turns it by the hand's pose)
+        assert port.wrench("left")[2] > p.contact_force
         assert link.cmd("skill_status")["state"] == "done"
     finally:
         link.close()
