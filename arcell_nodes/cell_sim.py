@@ -5,7 +5,9 @@ ground-truth body-id mask and a viewer stream (CompressedImage JPEG, scaled down
 wall-clock time while watched, for dashboards), part poses (PoseArray, order in the latched arcell.part_ids/1 String) on
 names.GT_PART_POSES (ground truth, for scoring only: no perception-free pose topic), the jig state and sim diagnostics. Takes JointTrajectory
 per arm, a Float64 stage yaw, SetBool grippers and jig vacuum, spawn/remove part (AddDiagnostics with
-arcell.spawn_part/1 / arcell.remove_part/1 JSON) and a Trigger reset.
+arcell.spawn_part/1 / arcell.remove_part/1 JSON) and a Trigger reset. /cell/command (sim.commands) also starts the
+arm controller's compliant insertion (sim.controller: run between this node's physics steps, lock-step) and takes a
+``capture`` request (a frame of one camera rendered at the next step, published on its topic as any frame).
 
 Physics runs in a timer paced to wall-clock time (or flat out with real_time=false). Cameras render in
 one worker process each (sim/render_worker.py) from a snapshot taken at the camera tick, so physics keeps
