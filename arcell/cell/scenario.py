@@ -171,10 +171,11 @@ def load_params(args) -> ScenarioParams:
     return P
 
 
-def warm_collision_pieces(mesh_files, args=None) -> dict[str, float]:
+def warm_collision_pieces(mesh_files, args=None, stop=lambda: False) -> dict[str, float]:
     """Cut each mesh's convex collision pieces (sim.collision) into the cache cell_sim reads (its collision_cache
     and part_collision_tol from the params dir), so that its spawns on the physics path load them instead of
-    cutting them in the spawn service (a bearing plate took over the 30 s a service call waits). Part id -> wall s."""
+    cutting them in the spawn service (a bearing plate took over the 30 s a service call waits). Part id -> wall s;
+    raises _Interrupted between two meshes once ``stop()`` is true (SIGINT to arcell up)."""
     import trimesh
 
     from sim.cell import load_mesh
@@ -187,6 +188,8 @@ def warm_collision_pieces(mesh_files, args=None) -> dict[str, float]:
     cache = cp.collision_cache or DEFAULT_CACHE
     out = {}
     for pid, mesh in mesh_files.items():
+        if stop():
+            raise _Interrupted(f"interrupted (SIGINT/SIGTERM) while cutting collision pieces, before {pid}")
         t0 = time.monotonic()
         m = load_mesh(mesh)
         dec = decompose(trimesh.Trimesh(np.asarray(m.vertices), np.asarray(m.faces), process=False),
@@ -387,7 +390,7 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
             report.fixing_plans["initial"] = fixing
         if P.insertion == "skill":
             with phase("collision", "the parts' convex collision pieces (cut once per mesh, cached)"):
-                cut = warm_collision_pieces(meshes, args)
+                cut = warm_collision_pieces(meshes, args, stop=lambda: _stopping(supervisor))
                 progress.status(f"collision pieces of {len(cut)} parts in {sum(cut.values()):.1f} s")
         with phase("perception", "the tray detector"):
             detector = _Detector(job, report, progress, supervisor, phase, link, P)
