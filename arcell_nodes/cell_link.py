@@ -257,7 +257,9 @@ class CellLink:
 
     def wait_sim(self, seconds: float, wall_timeout: float | None = None) -> None:
         t_end = self.sim_time() + seconds
-        limit = wall_timeout if wall_timeout is not None else 30.0 + 20.0 * seconds
+        # a cell at 1/100 of real time is a loaded machine, not a paused cell (at load 37 the physics path's
+        # flat-out cell ran under 1/60: 0.64 s of sim took over 43 s); the supervisor catches a hung node
+        limit = wall_timeout if wall_timeout is not None else 60.0 + 100.0 * seconds
         with self._clock_cv:
             if not self._clock_cv.wait_for(lambda: self._sim_t >= t_end, limit):
                 raise LinkError(f"sim time did not advance {seconds:.2f} s in {limit:.0f} s (is cell_sim paused?)")
