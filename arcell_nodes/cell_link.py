@@ -353,8 +353,13 @@ class RosPort:
 
     def move(self, arm, T, linear=False, speed=0.1):
         T = np.asarray(T, dtype=float)
-        path = self.link.cmd("plan_move", arm=arm, pose=T.tolist(), linear=bool(linear),
-                             speed=float(speed if linear else 1.0))
+        try:
+            path = self.link.cmd("plan_move", arm=arm, pose=T.tolist(), linear=bool(linear),
+                                 speed=float(speed if linear else 1.0))
+        except LinkError as exc:  # a target out of reach is a move that fails (as DirectPort's), not a lost cell
+            if "unreachable" not in str(exc):
+                raise
+            return False
         traj = Trajectory(tuple(path["names"]), np.asarray(path["positions"]), np.asarray(path["times"]))
         self.link.traj_pubs[arm].publish(trajectory_to_msg(traj, header("", 0)))
         self.link.wait_sim(float(path["duration"]))

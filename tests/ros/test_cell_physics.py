@@ -109,6 +109,9 @@ def test_ros_port_reads_the_wrist_and_fingers_from_topics_and_runs_the_skill_in_
         spot = np.array([0.45, 0.12, 0.0])  # bare table (top at z = 0) under the left arm, clear of the jig and tray
         down = np.diag([1.0, -1.0, -1.0, 1.0])
         down[:3, 3] = spot + [0.0, 0.0, 0.03]
+        far = down.copy()
+        far[:3, 3] = [2.0, 0.0, 0.5]
+        assert port.move("left", far) is False  # out of reach: a failed move, as in-process, not a LinkError
         assert port.move("left", down)
         above = down.copy()
         above[2, 3] += 0.01
