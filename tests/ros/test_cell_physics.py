@@ -73,10 +73,11 @@ def test_the_plate_is_put_on_the_jig_and_lowered_onto_the_motor_by_the_arms_over
         assert rec2.insertion == "seated" and rec2.seated_depth_mm >= 20.0, rec2.note
         kinds = {k.split(":", 1)[0] for k in rec2.shortcuts}
         assert not {"rebase", "placed", "pose_truth"} & kinds, rec2.shortcuts  # the arms did the rebase itself
-        # Not asserted: the step's success. In 2 of 3 runs here it was arm-built within 2 mm / 2 deg (0.03 mm /
-        # 0.38 deg, 0.12 mm / 1.06 deg); in the third the jig did not hold the motor after the seat and the step went
-        # on scripted (arm_hold, refix): the flat-out cell steps an uncounted number of physics steps between two
-        # commands, so runs differ (the jig's hold on the physics path is the executor's business, not this port's)
+        # Not asserted: the step's success. In 2 of 4 runs here it was arm-built within 2 mm / 2 deg (0.03 mm /
+        # 0.38 deg, 0.12 mm / 1.06 deg); in one the jig did not hold the motor after the seat and the step went on
+        # scripted (arm_hold, refix), in one the plate rested 25 deg tilted on the motor after the seat: the flat-out
+        # cell steps an uncounted number of physics steps between two commands, so runs differ (the seat's outcome
+        # after the skill is the executor's business, not this port's)
     finally:
         if locate is not None:
             locate.close()
