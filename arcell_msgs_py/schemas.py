@@ -152,9 +152,16 @@ CELL_COMMAND = register(
             "join": {"type": "boolean"},
             "stop": {"type": "boolean"},  # peak_contact: end the watch as it is read
             "mesh": {"type": "string", "minLength": 1},
+            "mass": {"type": "number", "exclusiveMinimum": 0},  # spawn: kg (the physics path gives parts their mass)
             "poses": {"type": "object", "additionalProperties": _MAT4},
             "eye": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},
             "target": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},
+            # skill_insert (sim.controller): the planned entry point and axis (world), the tip's offset below the
+            # end effector (m), arcell.cell.skills.InsertParams fields
+            "entry": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},
+            "axis": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},
+            "tip_offset": {"type": "number"},
+            "skill_params": {"type": "object", "additionalProperties": {"type": "number"}},
         },
         "additionalProperties": False,
     },

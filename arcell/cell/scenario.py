@@ -141,6 +141,12 @@ class ScenarioParams:
     idle_cell: bool = doc("while the scenario does not use the cell (bring-up, collection, training, report) it "
                           "runs at wall-clock pace with its cameras off: flat out it burns a core and fills the bag",
                           default=True)
+    insertion: str = doc("the executor's path (arcell.cell.executor.ExecParams.insertion): 'join' (the part joins "
+                         "the assembly with collisions off for the last part of the insertion and is fastened, the "
+                         "grasp a fixed constraint: every step scripted) or 'skill' (the physics path: friction "
+                         "grasps, parts colliding through convex pieces, the compliant skill in cell_sim's arm "
+                         "controller; cell_sim starts with grasp_model friction and part_collision pieces); "
+                         "`arcell up --physics` is 'skill'", default="join")
 
     def __post_init__(self):
         from arcell.learning.tray_adapt import METHODS
@@ -155,6 +161,8 @@ class ScenarioParams:
             raise ValueError(f"tray_layout must be 'pockets' or 'random', got {self.tray_layout!r}")
         if self.surprise_precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"surprise_precision must be auto, fp32 or bf16, got {self.surprise_precision!r}")
+        if self.insertion not in ("join", "skill"):
+            raise ValueError(f"insertion must be 'join' or 'skill', got {self.insertion!r}")
         if self.surprise_budget_s <= 0 or self.surprise_max_frames < 1 or not 0 < self.surprise_new_share <= 1:
             raise ValueError("surprise_budget_s > 0, surprise_max_frames >= 1 and 0 < surprise_new_share <= 1 "
                              "required")
@@ -163,7 +171,46 @@ class ScenarioParams:
 def load_params(args) -> ScenarioParams:
     d = Path(getattr(args, "params_dir", None) or PARAMS_DIR)
     f = d / "scenario.yaml"
-    return load(ScenarioParams, "scenario", f) if f.is_file() else ScenarioParams()
+    P = load(ScenarioParams, "scenario", f) if f.is_file() else ScenarioParams()
+    if getattr(args, "physics", False):  # arcell up --physics
+        P = dataclasses.replace(P, insertion="skill")
+    return P
+
+
+def warm_collision_pieces(mesh_files, args=None, stop=lambda: False) -> dict[str, float]:
+    """Cut each mesh's convex collision pieces (sim.collision) into the cache cell_sim reads (its collision_cache
+    and part_collision_tol from the params dir), so that its spawns on the physics path load them instead of
+    cutting them in the spawn service (a bearing plate took over the 30 s a service call waits). Part id -> wall s;
+    raises _Interrupted between two meshes once ``stop()`` is true (SIGINT to arcell up)."""
+    import trimesh
+
+    from sim.cell import load_mesh
+    from sim.collision import DEFAULT_CACHE, DecompositionParams, decompose, pieces_obj
+    from sim.params import CellParams
+
+    d = Path(getattr(args, "params_dir", None) or PARAMS_DIR)
+    f = d / "cell_sim.yaml"
+    cp = load(CellParams, "cell_sim", f) if f.is_file() else CellParams()
+    cache = cp.collision_cache or DEFAULT_CACHE
+    out = {}
+    for pid, mesh in mesh_files.items():
+        if stop():
+            raise _Interrupted(f"interrupted (SIGINT/SIGTERM) while cutting collision pieces, before {pid}")
+        t0 = time.monotonic()
+        m = load_mesh(mesh)
+        dec = decompose(trimesh.Trimesh(np.asarray(m.vertices), np.asarray(m.faces), process=False),
+                        DecompositionParams(tol=cp.part_collision_tol), cache_dir=cache)
+        pieces_obj(dec, cache)
+        out[pid] = round(time.monotonic() - t0, 2)
+    return out
+
+
+def cell_physics_args(P: ScenarioParams) -> list[str]:
+    """cell_sim's ROS arguments for the scenario's path: the physics path needs friction grasps and collision pieces
+    (parameters read when the node starts)."""
+    if P.insertion != "skill":
+        return []
+    return ["-p", "grasp_model:=friction", "-p", "part_collision:=pieces"]
 
 
 def spec_for(name: str) -> ScenarioSpec:
@@ -195,7 +242,7 @@ def prepare(name: str, specs, args):
         "recorder": ["-p", f"output:={run_dir / 'bag'}", "-p", f"topics:={_ros_list(P.record_topics)}"],
         "cell_sim": ["-p", f"camera_rate_hz:={0.0 if P.idle_cell else P.camera_rate_hz}",
                      "-p", f"real_time:={str(P.idle_cell or P.real_time).lower()}",
-                     "-p", f"clock_rate_hz:={P.clock_rate_hz}"],
+                     "-p", f"clock_rate_hz:={P.clock_rate_hz}", *cell_physics_args(P)],
     })
     return [dataclasses.replace(s, ros_args=(*s.ros_args, *extra.get(s.name, ()))) for s in specs]
 
@@ -347,6 +394,10 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
             order, dirs, info, fixing = _execution_plan(product, plan, [])
             report.plans["executed_initial"] = {"order": order, "directions": dirs, **info}
             report.fixing_plans["initial"] = fixing
+        if P.insertion == "skill":
+            with phase("collision", "the parts' convex collision pieces (cut once per mesh, cached)"):
+                cut = warm_collision_pieces(meshes, args, stop=lambda: _stopping(supervisor))
+                progress.status(f"collision pieces of {len(cut)} parts in {sum(cut.values()):.1f} s")
         with phase("perception", "the tray detector"):
             detector = _Detector(job, report, progress, supervisor, phase, link, P)
             if job is None or job.done():
@@ -357,7 +408,11 @@ def run(name: str, supervisor, args, link: GraphLink, port: CellPort) -> int:
         frames = _FrameGrabber(link, run_dir)
         ex_ref: list = []
         locator = _NodeLocator(link, detector.get, ex_ref, P, progress) if P.use_detector else None
-        ex = Executor(port, product, meshes, ExecParams(tray_layout=P.tray_layout), locate=locator, frame=frames.grab)
+        ex = Executor(port, product, meshes, ExecParams(insertion=P.insertion, tray_layout=P.tray_layout),
+                      locate=locator, frame=frames.grab)
+        report.notes.append(f"execution path: insertion={P.insertion}" + (
+            " (friction grasps, collision pieces, the compliant skill in cell_sim's arm controller)"
+            if P.insertion == "skill" else " (join + fasten, fixed grasps: every step scripted)"))
         ex_ref.append(ex)
         if getattr(args, "chaos", False):
             from arcell.supervision import Chaos
