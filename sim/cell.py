@@ -150,6 +150,7 @@ class Cell:
         c.setAdditionalSearchPath(pybullet_data.getDataPath())
         c.setGravity(0, 0, -9.81)
         c.setTimeStep(self.params.dt)
+        c.setPhysicsEngineParameter(numSolverIterations=int(self.params.solver_iterations))
         self._steps = 0
         self._parts: dict[str, _Part] = {}
         self._holds: dict[str, _Hold] = {}

@@ -21,6 +21,10 @@ class CellParams:
     """Everything that shapes the simulated cell. Lengths in metres, angles in rad, masses in kg."""
 
     physics_hz: int = doc("physics steps per simulated second", default=240)
+    solver_iterations: int = doc("most constraint-solver iterations a physics step (pybullet's default 50; it stops "
+                                 "sooner once converged). A light part squeezed by heavy fingers needs more: a 2.35 g "
+                                 "pair of bolts between 0.1 kg fingers at 40 N, 240 Hz, let the pads sink 1.7 mm "
+                                 "into it at 50 and hold it at 1000", default=50)
     real_time: bool = doc("node: pace the simulation to wall-clock time (false: as fast as possible)", default=True)
     camera_rate_hz: float = doc("rendered frames per camera per simulated second", default=10.0)
     joint_state_rate_hz: float = doc("node: JointState publish rate (sim time)", default=50.0)
@@ -118,6 +122,8 @@ class CellParams:
     def __post_init__(self) -> None:
         if self.physics_hz < 30 or self.physics_hz > 2000:
             raise ValueError(f"physics_hz must be in [30, 2000], got {self.physics_hz}")
+        if not 1 <= self.solver_iterations <= 10000:
+            raise ValueError(f"solver_iterations must be in [1, 10000], got {self.solver_iterations}")
         for name in ("camera_rate_hz", "joint_state_rate_hz", "wrench_rate_hz", "part_pose_rate_hz", "clock_rate_hz"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= self.physics_hz):

@@ -292,6 +292,8 @@ def test_params_are_validated():
         CellParams(renderer="vulkan")
     with pytest.raises(ValueError, match="physics_hz"):
         CellParams(physics_hz=5)
+    with pytest.raises(ValueError, match="solver_iterations"):
+        CellParams(solver_iterations=0)
     with pytest.raises(ValueError, match="arm_home"):
         CellParams(arm_home=[0.0] * 6)
     with pytest.raises(ValueError, match="camera_rate_hz"):
@@ -431,5 +433,41 @@ def test_a_friction_grasp_lifts_a_thin_steel_pin_and_reads_its_diameter(diameter
         assert c.grasped_part("right") == "pin"
         assert c.part_pose("pin")[2, 3] - z0 == pytest.approx(0.06, abs=0.003)  # lifted with the hand
         assert diameter - 0.001 < width < diameter + 0.001, width
+    finally:
+        c.close()
+
+
+def test_a_light_part_squeezed_on_a_low_strip_keeps_the_pads_out_with_more_solver_iterations():
+    # motor_plate_bolts' bolts: two M3 bolts (5.5 mm heads 3 mm tall, 3 mm shanks 11 mm long) 24 mm apart, one
+    # 2.35 g steel part, held in a tray holder and squeezed at 40 N across both heads (29.5 mm) with 1.5 mm of
+    # the heads between the pads, 240 Hz. A 2.35 g part between two 0.1 kg fingers is a stiff problem for the
+    # iterative contact solver: at pybullet's 50 iterations the pads sank 1.7 mm into the heads, slid over them
+    # and closed to 0 (measured); the cell's solver_iterations lets it converge (1000: 29.4 mm)
+    import pybullet as p
+
+    heads = [trimesh.creation.cylinder(radius=0.00275, height=0.003, sections=32) for _ in range(2)]
+    shanks = [trimesh.creation.cylinder(radius=0.0015, height=0.011, sections=32) for _ in range(2)]
+    for k, x in enumerate((-0.012, 0.012)):
+        heads[k].apply_translation([x, 0.0, 0.0015])
+        shanks[k].apply_translation([x, 0.0, -0.0055])
+    bolts = trimesh.util.concatenate(heads + shanks)
+    c = Cell(CellParams(renderer="tiny", grasp_model="friction", part_collision="pieces", solver_iterations=1000))
+    try:
+        T = _up(c.tray_slot_pose(0), 0.02 + 0.011)
+        c.spawn_part("bolts", bolts, T, mass=0.00235)
+        pos, quat = c.client.getBasePositionAndOrientation(c.body_id("bolts"))
+        c.client.createConstraint(c.body_id("bolts"), -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos,
+                                  childFrameOrientation=quat)
+        grasp = np.diag([1.0, -1.0, -1.0, 1.0])
+        grasp[:3, :3] = grasp[:3, :3] @ trimesh.transformations.rotation_matrix(np.pi / 2, [0, 0, 1])[:3, :3]
+        from arcell.cell.executor import FINGERTIP_BELOW
+        grasp[:3, 3] = T[:3, 3] + [0.0, 0.0, 0.003 - 0.0015 + FINGERTIP_BELOW]  # the tips 1.5 mm below the tops
+        assert abs(grasp[:3, 1] @ [1.0, 0.0, 0.0]) > 0.999  # closing along the bolts' line
+        assert c.move_arm_to("right", _up(grasp, 0.06))
+        assert c.move_arm_linear("right", grasp, speed=0.05, tol=0.002)
+        c.set_gripper("right", True)
+        c.step(240)
+        assert 0.0295 - 0.001 < c.gripper_width("right") < 0.0295 + 0.001, c.gripper_width("right")
+        assert c.grasped_part("right") == "bolts"
     finally:
         c.close()
