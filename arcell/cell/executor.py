@@ -150,7 +150,12 @@ FINGER_REACH, FINGER_HALF_WIDTH = 0.012, 0.011
 FINGERTIP_BELOW = 0.0074  # m: the fingertips reach this far past the grasp frame along its z: the friction grasp's
 # box pads (sim.robot.FINGER_BOXES: their lower face 54 mm down the finger, 58.4 mm below the hand, the grasp frame
 # 105 mm; the URDF's finger meshes, with their 1 mm margin and round ends, reached 11.2 mm)
-MIN_GRASP_DEPTH = 0.003  # m of the part between the pads above the fingertips, at the least (flat box pads)
+MIN_GRASP_DEPTH = 0.003  # m of the part between the pads above the fingertips, at the least (flat box pads). Not
+# the friction's need (40 N x 1.2 x 2 pads hold 96 N, far above a small part's weight and the skill's 12 N) but the
+# turn: a strip of the part between the flat pads is a line contact on a round section, with little to resist a turn
+# about the squeeze axis. motor_plate_bolts' bolts held across their two 3 mm heads (the motor's shaft between them)
+# on 1.5 mm, and on the whole 3 mm, turned 1.7 deg in the fingers on the way to the seat and 70-86 deg under the push
+# (solver_iterations 1000, 40 and 70 N, at 1.5-4 N of search and seat force too)
 PAD_ABOVE = 0.018 - FINGERTIP_BELOW  # m: the 18 mm pads reach this far above the grasp frame
 MAX_GRASP_DEPTH = 0.040  # m below the part's top, at most: the hand's palm, about 46 mm above the grasp frame, stays
 # clear of it (a motor grasped by its body under a 20 mm shaft: 30.6 mm)
@@ -679,11 +684,12 @@ class Executor:
         stroke, as deep (m below the part's top) as lets the fingertips stay ``finger_clearance`` above the
         mates beside them at the seat (no join lets them pass through). Sets the closing axis; returns the
         depth, or None and why when no grasp keeps MIN_GRASP_DEPTH of the part between the fingers."""
-        best, why = None, ""
+        best, why, closest = None, "", -np.inf
         for axis in (0, 1):  # the axis that keeps more of the part between the pads (the narrower on a tie)
-            depth, why_here = self._grasp_depth_on(part_id, target, axis)
+            depth, why_here, stands = self._grasp_check(part_id, target, axis)
             if depth is None:
-                why = why or why_here
+                if stands > closest:  # the report names the axis that came nearest (the part highest over its mates)
+                    why, closest = why_here, stands
             elif best is None or depth > best[0] + 1e-9:
                 best = (depth, axis)
         if best is None:
@@ -692,10 +698,16 @@ class Executor:
         return best[0], ""
 
     def _grasp_depth_on(self, part_id: str, target: np.ndarray, axis: int) -> tuple[float | None, str]:
+        """:meth:`_grasp_depth` for one closing axis: (depth, '') or (None, why)."""
+        return self._grasp_check(part_id, target, axis)[:2]
+
+    def _grasp_check(self, part_id: str, target: np.ndarray, axis: int) -> tuple[float | None, str, float]:
+        """(depth | None, why, how far the part's top stands above the mates beside the fingers, m: inf when none
+        are beside them, -inf when the hand cannot close across this axis)."""
         v = self._vertices(part_id, target)
         g = self._top_grasp(v, self.p.grasp_depth, axis)
         if not g.feasible:
-            return None, g.reason
+            return None, g.reason, -np.inf
         top = float(v[:, 2].max())
         # the pads on the part's widest section (a bolt's head, a motor's body under its shaft): the grasp frame
         # grasp_depth below the top, but no higher than lets the pads' full height lie on the section, no lower than
@@ -716,7 +728,7 @@ class Executor:
             if top_here is not None:
                 tops.append(top_here)
         if not tops:
-            return depth, ""
+            return depth, "", np.inf
         # the fingertips (FINGERTIP_BELOW past the grasp frame) above the mates beside them, with MIN_GRASP_DEPTH
         # of the part still between the pads: the frame may rise above the part's top (depth < 0)
         mates_top = max(tops)
@@ -724,8 +736,9 @@ class Executor:
         if lowest_tip > top - MIN_GRASP_DEPTH:
             return None, (f"no collision-free grasp: at the seat {part_id} stands {(top - mates_top) * 1000:.1f} mm "
                           f"above the mates beside the fingers, which need "
-                          f"{(MIN_GRASP_DEPTH + self.p.finger_clearance) * 1000:.1f} mm")
-        return min(depth, top - lowest_tip - FINGERTIP_BELOW), ""
+                          f"{(MIN_GRASP_DEPTH + self.p.finger_clearance) * 1000:.1f} mm (the pads on a lower strip "
+                          f"of it: it turns in them about the squeeze axis under the push)"), top - mates_top
+        return min(depth, top - lowest_tip - FINGERTIP_BELOW), "", top - mates_top
 
     def _grasp_measured(self, g: asm.Grasp, rec: StepRecord) -> bool:
         """The fingers closed on something no wider than the planned grasp (the measured opening)."""
@@ -742,16 +755,25 @@ class Executor:
         above), ``depth`` above the tip's seat; a part that sits on its mates gets min_entry_depth."""
         from scipy.spatial import ConvexHull
 
-        v = self._vertices(part_id, target)
-        tip = float(v[:, 2].min())
+        tip = float(self._vertices(part_id, target)[:, 2].min())
         depth = 0.0
         if self.state.members:
-            eq = ConvexHull(v[:, :2]).equations  # unit outward normals: offsets - 1 mm grow the outline by 1 mm
-            top = self._mates_top(eq[:, :2], eq[:, 2] - 0.001)
-            if top is not None:
-                depth = top - tip
+            # each connected piece's own outline: the hull of a pair of bolts would take in the motor's shaft that
+            # stands between them (20 mm above the plate they enter)
+            for piece in self._pieces(part_id):
+                v = piece @ target[:3, :3].T + target[:3, 3]
+                eq = ConvexHull(v[:, :2]).equations  # unit outward normals: offsets - 1 mm grow the outline by 1 mm
+                top = self._mates_top(eq[:, :2], eq[:, 2] - 0.001)
+                if top is not None:
+                    depth = max(depth, top - float(v[:, 2].min()))
         depth = max(depth, self.p.min_entry_depth)
         return depth, tip + depth
+
+    def _pieces(self, part_id: str) -> list[np.ndarray]:
+        """The part's connected pieces, each its vertices (n, 3) in the part frame (a pair of bolts: two)."""
+        mesh = self.product.part(part_id).mesh
+        pieces = [m.vertices for m in mesh.split(only_watertight=False) if len(m.vertices) >= 3]
+        return pieces or [mesh.vertices]
 
     def _place_by_arm(self, part_id: str, target: np.ndarray, rec: StepRecord) -> bool:
         """A base part onto the jig: down to its target with the estimated in-hand pose, vacuum on, and let go."""

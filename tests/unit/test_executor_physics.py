@@ -64,6 +64,19 @@ def test_entry_depth_is_the_travel_inside_the_mates_under_the_part():
     assert ex._entry("p3", _target(ex, "p3"))[0] == pytest.approx(0.046 - 0.030, abs=1e-6)
 
 
+def test_each_piece_of_a_part_meets_the_mates_under_its_own_outline():
+    # motor_plate_bolts (arcell.products.builtin): the plate's top 5 mm above the motor's, the two bolts' tips 6 mm
+    # below it, the motor's 3 mm shaft up to 20 mm between them (x = -12, +12 mm). The hull of the pair's outline
+    # takes in the shaft: an entry 26 mm up. Each bolt's own outline meets the plate: 11 mm of travel
+    ex = Executor(None, load_product("motor_plate_bolts"), {}, ExecParams(insertion="skill"))
+    ex.state.T_world_product = translation([0.5, 0.0, 0.1])
+    ex.state.members = ["motor", "plate"]
+    assert len(ex._pieces("bolts")) == 2 and len(ex._pieces("plate")) == 1
+    depth, entry = ex._entry("bolts", _target(ex, "bolts"))
+    assert depth == pytest.approx(0.011, abs=1e-6)
+    assert entry == pytest.approx(0.1 + 0.005, abs=1e-6)  # the plate's top
+
+
 def test_grasp_keeps_the_fingertips_above_the_mates_at_the_seat():
     # the bolt into p5 and p3, held across its 14 mm head: the fingertips stop finger_clearance above p3's top
     # (35 mm up) beside it, so the grasp frame (FINGERTIP_BELOW above the tips) rises over the head's top (46 mm)
