@@ -10,6 +10,8 @@ _execution_plan); the executor runs it with ``ExecParams(insertion="skill")`` ov
 aims at the pose the hand-eye look measured (arcell.cell.locator.PocketLocator: the camera arm's camera over
 the part's tray pocket, the part's mesh matched to its silhouette); a part the look does not find is not
 picked. ``--no-locator``: the picks take the presented tray pose instead (the ``tray_truth`` shortcut).
+``--solver-iterations N``: the physics solver's iterations a step (default SOLVER_ITERATIONS, 1000; pybullet's 50 is
+faster, and lets thin and light parts turn in the friction grasp).
 
 Prints per step: the part, method (arm / scripted), the skill's insertion outcome, the seated depth, the
 error at the end (mm / deg, the simulator's truth: scoring only), the peak contact force, the shortcuts
@@ -26,9 +28,14 @@ import tempfile
 import time
 from pathlib import Path
 
+# the physics solver's most iterations a step (sim.params.CellParams.solver_iterations). At pybullet's 50 the friction
+# grasps let light or thin parts sink into the pads and turn in them: motor_plate_bolts' plate ended 1.31 deg off
+# on the motor, a 2.35 g pair of bolts squeezed at 40 N slipped out of the fingers; at 1000: 0.40 deg, and the bolts held
+SOLVER_ITERATIONS = 1000
+
 
 def build(product_name: str, seed: int = 0, cache: str = "", locator: bool = True,
-          cell_feasible: bool = False) -> dict:
+          cell_feasible: bool = False, solver_iterations: int = SOLVER_ITERATIONS) -> dict:
     """Plan and build ``product_name`` on the physics path; the run's figures as a dict (see the module doc)."""
     from arcell.cell.executor import DirectPort, ExecParams, Executor
     from arcell.cell.locator import PocketLocator
@@ -49,7 +56,8 @@ def build(product_name: str, seed: int = 0, cache: str = "", locator: bool = Tru
     report = RunReport(product=product_name, started=time.strftime("%Y-%m-%dT%H:%M:%S"))
     locate = None
     cell = Cell(CellParams(grasp_model="friction", part_collision="pieces", collision_cache=cache,
-                           real_time=False, renderer="tiny", seed=seed))
+                           real_time=False, renderer="tiny", seed=seed,
+                           solver_iterations=solver_iterations))
     try:
         port, params = DirectPort(cell), ExecParams(insertion="skill", seed=seed)
         locate = PocketLocator(port, product, lift=params.lift, camera_arm=params.camera_arm) if locator else None
@@ -81,7 +89,7 @@ def build(product_name: str, seed: int = 0, cache: str = "", locator: bool = Tru
     summary = report.summary()
     # with --no-locator every pick is tray_truth: the steps the arms did under physics apart from that one
     summary["arm_built_but_tray_truth"] = sum(1 for s in steps if s["success"] and set(s["shortcuts"]) <= {"tray_truth"})
-    return {"product": product_name, "seed": seed, "order": order, "directions": dirs, "repair": info,
+    return {"product": product_name, "seed": seed, "solver_iterations": solver_iterations, "order": order, "directions": dirs, "repair": info,
             "summary": summary, "steps": steps, "wall_s": round(time.monotonic() - t0, 1)}
 
 
@@ -98,8 +106,11 @@ def main(argv=None) -> int:
     ap.add_argument("--no-locator", action="store_true", help="the picks take the presented tray pose (tray_truth)")
     ap.add_argument("--cell-feasible", action="store_true",
                     help="plan with the sequence planner's cell_feasible (a sequence the two-finger hands can do)")
+    ap.add_argument("--solver-iterations", type=int, default=SOLVER_ITERATIONS,
+                    help="the physics solver's most iterations a step (sim.params.CellParams.solver_iterations)")
     a = ap.parse_args(argv)
-    out = build(a.product, a.seed, a.cache, locator=not a.no_locator, cell_feasible=a.cell_feasible)
+    out = build(a.product, a.seed, a.cache, locator=not a.no_locator, cell_feasible=a.cell_feasible,
+                solver_iterations=a.solver_iterations)
     print(f"{a.product}: order {' '.join(out['order'])} (seed {a.seed})")
     print(f"{'#':>2} {'part':<14} {'method':<8} {'insertion':<10} {'depth':>6} {'mm':>6} {'deg':>6} {'peak N':>7}  "
           f"shortcuts / note")

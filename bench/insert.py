@@ -1,6 +1,7 @@
 """Compliant peg-in-hole insertion (arcell.cell.skills.insert) in the simulated cell, by physics only.
 
-`arcell bench insert [-- --trials N] [--clearances 0.2,0.5,1.0] [--seed S] [--jobs J] [--json FILE] [--cache DIR]`
+`arcell bench insert [-- --trials N] [--clearances 0.2,0.5,1.0] [--seed S] [--jobs J] [--json FILE] [--cache DIR]
+[--solver-iterations N]`
 
 Per trial (500 Hz physics): a 10 mm x 50 mm steel-like peg (20 g) is squeezed at 70 N by the left
 Panda hand's fingers (grasp_model 'friction': no constraint holds it; a fixture holds the peg while
@@ -71,7 +72,7 @@ def _rot(rx: float, ry: float) -> np.ndarray:
 
 
 def trial(clearance_mm: float, rng: np.random.Generator, cache: str, pos_err: float = 0.001,
-          tilt_err_deg: float = 2.0, params=None) -> dict:
+          tilt_err_deg: float = 2.0, params=None, solver_iterations: int = 50) -> dict:
     """One insertion; returns its outcome, the skill's result, the truth's verdict and timings."""
     import pybullet as p
 
@@ -83,7 +84,7 @@ def trial(clearance_mm: float, rng: np.random.Generator, cache: str, pos_err: fl
     bore_d = PEG_D + clearance_mm * 1e-3
     cell = Cell(CellParams(renderer="tiny", physics_hz=PHYSICS_HZ, grasp_model="friction", part_collision="pieces",
                            collision_cache=cache, real_time=False, gripper_force=GRIPPER_FORCE,
-                           part_friction=PART_FRICTION))
+                           part_friction=PART_FRICTION, solver_iterations=solver_iterations))
     try:
         cell.spawn_part("block", block_mesh(bore_d), translation(BLOCK_AT), mass=1.0)
         cell.anchor_part("block")
@@ -145,8 +146,9 @@ def score(cell, top: np.ndarray, bore_d: float) -> dict:
 
 
 def _run(job: tuple) -> dict:
-    clearance, seed, i, cache = job
-    return trial(clearance, np.random.default_rng([seed, int(round(clearance * 1000)) + 10_000, i]), cache)
+    clearance, seed, i, cache, iterations = job
+    return trial(clearance, np.random.default_rng([seed, int(round(clearance * 1000)) + 10_000, i]), cache,
+                 solver_iterations=iterations)
 
 
 def main(argv=None) -> int:
@@ -157,6 +159,8 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=1, help="trials run in this many processes at once")
     ap.add_argument("--json", default=None, help="write the summary here")
     ap.add_argument("--cache", default=None, help="collision cache folder (default: a temporary one)")
+    ap.add_argument("--solver-iterations", type=int, default=50,
+                    help="the physics solver's most iterations a step (sim.params.CellParams.solver_iterations)")
     a = ap.parse_args(argv)
     clearances = [float(x) for x in a.clearances.split(",") if x.strip()]
     out: dict = {"clearance_mm": {}}
@@ -168,7 +172,7 @@ def main(argv=None) -> int:
             from sim.collision import DecompositionParams, decompose
 
             decompose(block_mesh(PEG_D + c * 1e-3), DecompositionParams(), cache_dir=cache)
-        jobs = [(c, a.seed, i, cache) for c in clearances for i in range(a.trials)]
+        jobs = [(c, a.seed, i, cache, a.solver_iterations) for c in clearances for i in range(a.trials)]
         if a.jobs > 1:
             import importlib
             import multiprocessing as mp
@@ -201,6 +205,7 @@ def main(argv=None) -> int:
                 "skill_said_seated_truth_not": sum(bool(r.get("skill_success")) and not r["success"] for r in rows)}
     out["real_time_factor"] = skill_sim / skill_wall if skill_wall > 0 else None
     out["physics_hz"] = PHYSICS_HZ
+    out["solver_iterations"] = a.solver_iterations
     out["wall_s"] = time.perf_counter() - w0
     for c, s in out["clearance_mm"].items():
         print(f"clearance {c} mm: {s['success_rate'] * 100:.0f} % of {s['trials']}, mean {s['mean_time_s'] or float('nan'):.2f} s, "
