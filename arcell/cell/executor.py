@@ -753,7 +753,7 @@ class Executor:
         """(depth, z of the planned entry) of the insertion along world -z: the entry is where the part's tip
         meets the highest mate under its footprint (parts of the assembly within 1 mm of its outline seen from
         above), ``depth`` above the tip's seat; a part that sits on its mates gets min_entry_depth."""
-        from scipy.spatial import ConvexHull
+        from scipy.spatial import ConvexHull, QhullError
 
         tip = float(self._vertices(part_id, target)[:, 2].min())
         depth = 0.0
@@ -762,7 +762,10 @@ class Executor:
             # stands between them (20 mm above the plate they enter)
             for piece in self._pieces(part_id):
                 v = piece @ target[:3, :3].T + target[:3, 3]
-                eq = ConvexHull(v[:, :2]).equations  # unit outward normals: offsets - 1 mm grow the outline by 1 mm
+                try:
+                    eq = ConvexHull(v[:, :2]).equations  # unit outward normals: offsets - 1 mm grow it by 1 mm
+                except QhullError:  # a piece seen edge-on from above (no area): its neighbours' outlines count
+                    continue
                 top = self._mates_top(eq[:, :2], eq[:, 2] - 0.001)
                 if top is not None:
                     depth = max(depth, top - float(v[:, 2].min()))
