@@ -37,6 +37,8 @@ from typing import Protocol
 import numpy as np
 
 from arcell.cell import assembly as asm
+from arcell.cell import clearance
+from arcell.cell.clearance import FINGER_HALF_WIDTH
 from arcell.cell.report import StepRecord
 from arcell.products.model import Product
 
@@ -144,9 +146,6 @@ class ExecParams:
                 raise ValueError(f"{name} must be a finite number > 0, got {v}")
 
 
-# the Franka finger pads beside a grasped part (grasp frame): how far they reach past the part along the
-# closing axis (y) and across it (x), for the grasp's clearance above the mates at the seat
-FINGER_REACH, FINGER_HALF_WIDTH = 0.012, 0.011
 FINGERTIP_BELOW = 0.0074  # m: the fingertips reach this far past the grasp frame along its z: the friction grasp's
 # box pads (sim.robot.FINGER_BOXES: their lower face 54 mm down the finger, 58.4 mm below the hand, the grasp frame
 # 105 mm; the URDF's finger meshes, with their 1 mm margin and round ends, reached 11.2 mm)
@@ -646,22 +645,10 @@ class Executor:
     def _mates_top(self, normals: np.ndarray, offsets: np.ndarray) -> float | None:
         """The highest point (world z) of the assembly's parts, as believed (_member_poses), inside the vertical
         prism {xy: normals (k, 2) @ xy + offsets (k,) <= 0} (unit normals), or None when none reaches into it.
-        The meshes are cut by the prism's sides, so a face crossing it counts where it has no vertex."""
-        import trimesh
-
-        best = None
-        for m, T in self._member_poses().items():
-            mesh = self.product.part(m).mesh.copy()
-            mesh.apply_transform(T)
-            for n, off in zip(normals, offsets):
-                if not len(mesh.faces):
-                    break
-                n3 = np.array([n[0], n[1], 0.0])
-                mesh = trimesh.intersections.slice_mesh_plane(mesh, -n3, -off * n3)
-            if mesh is not None and len(mesh.faces):
-                top = float(mesh.vertices[:, 2].max())
-                best = top if best is None else max(best, top)
-        return best
+        The meshes are cut by the prism's sides, so a face crossing it counts where it has no vertex
+        (arcell.cell.clearance, the rule the sequence planner's cell model shares)."""
+        return clearance.mates_top((self.product.part(m).mesh.copy().apply_transform(T)
+                                    for m, T in self._member_poses().items()), normals, offsets)
 
     def _top_grasp(self, v: np.ndarray, depth: float, axis: int) -> asm.Grasp:
         """asm.top_grasp of world vertices (n, 3), closing across the narrower (axis 0) or, turned a quarter
@@ -705,16 +692,8 @@ class Executor:
         frame = max(float(section.min()), min(top - self.p.grasp_depth, float(section.max()) - PAD_ABOVE))
         depth = min(max(top - frame, MIN_GRASP_DEPTH), MAX_GRASP_DEPTH)
         # the fingers' prisms at the seat: from 1 mm inside the part's width to FINGER_REACH past it, each side
-        c, gx, gy = g.T_world_ee[:3, 3], g.T_world_ee[:2, 0], g.T_world_ee[:2, 1]
-        tops = []
-        for side in (1.0, -1.0):
-            y = side * gy
-            normals = np.array([-y, y, gx, -gx])
-            offsets = np.array([y @ c[:2] + g.width / 2 - 0.001, -(y @ c[:2]) - g.width / 2 - FINGER_REACH,
-                                -(gx @ c[:2]) - FINGER_HALF_WIDTH, gx @ c[:2] - FINGER_HALF_WIDTH])
-            top_here = self._mates_top(normals, offsets)
-            if top_here is not None:
-                tops.append(top_here)
+        prisms = clearance.finger_prisms(g.T_world_ee[:2, 3], g.T_world_ee[:2, 0], g.T_world_ee[:2, 1], g.width)
+        tops = [t for t in (self._mates_top(n, off) for n, off in prisms) if t is not None]
         if not tops:
             return depth, ""
         # the fingertips (FINGERTIP_BELOW past the grasp frame) above the mates beside them, with MIN_GRASP_DEPTH

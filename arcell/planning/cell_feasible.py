@@ -9,7 +9,7 @@ lowered onto it. What one hand grasping from above cannot do, and the executor t
 - ``tilt``: a re-fix or new base that tips the sub-assembly (the fixing plan's up axis changes: a quarter or a half
   turn about a horizontal axis); one hand turns it about the vertical only;
 - ``grasp``: no top-down grasp of the part at its seat whose fingers clear the parts placed before it (§3.7.6, by the
-  executor's rule: the fingertips ``finger_clearance`` above the mates beside the pads with ``MIN_GRASP_DEPTH`` of
+  executor's rule, arcell.cell.clearance: the fingertips ``finger_clearance`` above the mates beside the pads with ``MIN_GRASP_DEPTH`` of
   the part between them, across either extent of the part's footprint within the stroke); at a new base, no grasp
   of the sub-assembly's base part clear of its other parts and of the new base, or a new base wider than the stroke;
   the first part wider than the stroke;
@@ -109,7 +109,7 @@ class CellModel:
         import trimesh
 
         from arcell.cell import assembly as asm
-        from arcell.cell.executor import FINGER_HALF_WIDTH, FINGER_REACH
+        from arcell.cell import clearance
         from arcell.fixing.planner import rotation_up
 
         R = rotation_up(up)
@@ -125,12 +125,7 @@ class CellModel:
             out.append(ax)
             if width > asm.GRIPPER_MAX_OPENING:
                 continue
-            c, gx, gy = T[:2, 3], T[:2, 0], T[:2, 1]
-            for side in (1.0, -1.0):
-                y = side * gy
-                normals = np.array([-y, y, gx, -gx])
-                offsets = np.array([y @ c + width / 2 - 0.001, -(y @ c) - width / 2 - FINGER_REACH,
-                                    -(gx @ c) - FINGER_HALF_WIDTH, gx @ c - FINGER_HALF_WIDTH])
+            for normals, offsets in clearance.finger_prisms(T[:2, 3], T[:2, 0], T[:2, 1], width):
                 for j, other in enumerate(self.ids):
                     if j == i:
                         continue
@@ -139,7 +134,7 @@ class CellModel:
                         continue  # every vertex outside one side of the prism: the part is wholly outside
                     if other not in meshes:
                         meshes[other] = trimesh.Trimesh(w, self.faces[other], process=False)
-                    top = _top_inside(meshes[other], normals, offsets)
+                    top = clearance.top_inside(meshes[other], normals, offsets)
                     if top is not None:
                         ax.tops[j] = max(top, ax.tops.get(j, -np.inf))
         self._axes[key] = out
@@ -271,21 +266,6 @@ def _quiet(name: str):
         yield
     finally:
         logger.setLevel(level)
-
-
-def _top_inside(mesh, normals: np.ndarray, offsets: np.ndarray) -> float | None:
-    """The highest z of ``mesh`` inside the vertical prism {xy: normals (k, 2) @ xy + offsets (k,) <= 0}, or None.
-    The mesh is cut by the prism's sides, so a face crossing it counts where it has no vertex."""
-    import trimesh
-
-    for n, off in zip(normals, offsets):
-        if mesh is None or not len(mesh.faces):
-            return None
-        n3 = np.array([n[0], n[1], 0.0])
-        mesh = trimesh.intersections.slice_mesh_plane(mesh, -n3, -off * n3)
-    if mesh is None or not len(mesh.faces):
-        return None
-    return float(mesh.vertices[:, 2].max())
 
 
 __all__ = ["BELOW_TOL", "CellModel", "StepIssue"]
