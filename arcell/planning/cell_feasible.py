@@ -17,6 +17,16 @@ lowered onto it. What one hand grasping from above cannot do, and the executor t
 - ``down``: the part does not move down in its posture (Algorithm 1 could not serve its planned direction);
 - ``below``: the part reaches more than ``below_tol`` below the assembly, into the bed (an arm must hold the
   assembly up: a fixed constraint);
+- ``hold``: the jig does not hold the sub-assembly under the step's insertion (dissertation §4.6.3-4.6.4, the
+  simulator's holding model ``sim.jig``: the membrane wraps the parts' lowest ``jig_conform_depth``, their
+  footprint's area, levers and embedded walls resist; a head-down bolt on its 14 mm head is not held). The load is
+  the insertion skill's seat force (arcell.cell.skills.InsertParams ``seat_force``; a new base: the executor's
+  ``REBASE_SEAT_FORCE``) along the insertion, plus the friction it can bring across it (``part_friction`` times
+  that force, the worst of 16 horizontal directions: the part sliding on a rim or a chamfer during the search),
+  applied where the part first meets its mates: above the middle of its footprint, at the highest point of the
+  mates under it (the executor's planned entry); at a new base, on the new base's top above its middle. The
+  members held are those that touch the bed (their lowest point within ``below_tol`` of the assembly's), taken as
+  one body with their footprint, mass and centre of gravity (the parts above press on them through the mates);
 - ``unplanned``: a step after Algorithm 1 stopped (no free direction).
 
 The grasp test is pairwise: a placed part blocks a grasp axis when its highest point inside the finger pads' prisms
@@ -45,7 +55,7 @@ class StepIssue:
 
     index: int
     part: str
-    kind: str  # tilt, grasp, new, down, below, unplanned
+    kind: str  # tilt, grasp, new, down, below, hold, unplanned
     detail: str
 
     def to_dict(self) -> dict:
@@ -72,8 +82,13 @@ class CellModel:
 
     def __init__(self, ids: Sequence[str], C, M, props, vertices: dict[str, np.ndarray], faces: dict[str, np.ndarray],
                  natural_up: str | None = "+z", keep_posture: bool = True, finger_clearance: float | None = None,
-                 below_tol: float = BELOW_TOL):
-        from arcell.cell.executor import ExecParams
+                 below_tol: float = BELOW_TOL, hold: bool = True, jig=None):
+        """``hold``: judge the jig's hold under each insertion (the ``hold`` issue); ``jig``: the sim.params.CellParams
+        whose jig and friction it is judged with (None: the defaults)."""
+        from arcell.cell.executor import REBASE_SEAT_FORCE, ExecParams
+        from arcell.cell.skills import InsertParams
+        from sim.jig import HoldLimits
+        from sim.params import CellParams
 
         self.ids = tuple(ids)
         self.index = {p: k for k, p in enumerate(self.ids)}
@@ -84,6 +99,14 @@ class CellModel:
         self.below_tol = below_tol
         self._axes: dict[tuple[int, str], list[_Axis]] = {}
         self._costs: dict[bytes, int] = {}
+        jig = jig if jig is not None else CellParams()
+        self.hold = hold
+        self.conform_depth, self.limits = jig.jig_conform_depth, HoldLimits.from_params(jig)
+        self.contact_friction = jig.part_friction
+        self.seat_force, self.rebase_force = InsertParams().seat_force, REBASE_SEAT_FORCE
+        self._beds: dict[tuple[frozenset, str], object] = {}  # (bed parts, up) -> sim.jig.Footprint
+        self._entry_tops: dict[tuple[int, int, str], float | None] = {}
+        self._holds: dict[tuple, tuple[bool, str]] = {}
 
     @classmethod
     def from_product(cls, product, relations, **kw) -> CellModel:
@@ -162,6 +185,91 @@ class CellModel:
                    f"{(MIN_GRASP_DEPTH + self.finger_clearance) * 1000:.1f} mm")
         return False, why
 
+    # ------------------------------------------------------------------ the jig's hold
+    def _posture_mesh(self, pid: str, up: str):
+        import trimesh
+
+        from arcell.fixing.planner import rotation_up
+
+        return trimesh.Trimesh(self.vertices[pid] @ rotation_up(up).T, self.faces[pid], process=False)
+
+    def _bed(self, members: Sequence[str], up: str):
+        """The sim.jig.Footprint of the members in the bed in posture ``up`` (the posture frame: product frame turned
+        by rotation_up(up)): those that touch it, their lowest point within ``below_tol`` of the assembly's (a plate
+        1 mm above a head-down bolt's 5 mm head is not in the bed, though within the membrane's conform depth)."""
+        import trimesh
+
+        from sim.jig import footprint
+
+        k = direction_index(up)
+        low = min(self.props[m].lowest[k] for m in members)
+        bed = frozenset(m for m in members if self.props[m].lowest[k] <= low + self.below_tol)
+        key = (bed, up)
+        if key not in self._beds:
+            mesh = trimesh.util.concatenate([self._posture_mesh(m, up) for m in sorted(bed)])
+            self._beds[key] = footprint(mesh, self.conform_depth, cog=np.zeros(3))  # the cog is the caller's
+        return sorted(bed), self._beds[key]
+
+    def _entry_top(self, i: int, j: int, up: str) -> float | None:
+        """The highest point of part j inside the vertical prism of part i's footprint grown 1 mm (posture ``up``),
+        or None: where i's tip meets j on the way down (the executor's Executor._entry)."""
+        key = (i, j, up)
+        if key not in self._entry_tops:
+            from scipy.spatial import ConvexHull
+
+            from arcell.cell import clearance
+            from arcell.fixing.planner import rotation_up
+
+            R = rotation_up(up)
+            eq = ConvexHull((self.vertices[self.ids[i]] @ R.T)[:, :2]).equations
+            w = self.vertices[self.ids[j]] @ R.T
+            if np.any((w[:, :2] @ eq[:, :2].T + eq[:, 2] - 0.001).min(axis=0) > 0):
+                self._entry_tops[key] = None  # wholly outside one side of the prism
+            else:
+                self._entry_tops[key] = clearance.top_inside(self._posture_mesh(self.ids[j], up), eq[:, :2],
+                                                             eq[:, 2] - 0.001)
+        return self._entry_tops[key]
+
+    def held(self, part: str, up: str, members: Sequence[str], new_base: bool = False) -> tuple[bool, str]:
+        """Whether the jig holds ``members`` (on it in posture ``up``) while ``part`` is inserted from above, or, with
+        ``new_base``, the new base ``part`` alone on the bed while ``members`` are lowered onto it; (held, why not).
+        The load and where it acts: the module doc (``hold``). The sub-assembly is one body on the parts in the bed:
+        its whole mass and centre of gravity, their footprint (sim.jig.judge)."""
+        from arcell.fixing.planner import rotation_up
+        from sim.jig import directions, judge
+
+        key = (part, up, frozenset(members), new_base)
+        if key in self._holds:
+            return self._holds[key]
+        R = rotation_up(up)
+        held_parts = [part] if new_base else list(members)
+        bed, fp = self._bed(held_parts, up)
+        mass = sum(self.props[m].mass for m in held_parts)
+        cog = sum(self.props[m].mass * self.props[m].com for m in held_parts) / mass @ R.T
+        fp = type(fp)(fp.hull, fp.area, fp.centroid, cog, fp.z_bottom, fp.depth)
+        v = self.vertices[part] @ R.T
+        xy = (v[:, :2].min(axis=0) + v[:, :2].max(axis=0)) / 2
+        if new_base:
+            force, z = self.rebase_force, float(v[:, 2].max())
+        else:
+            force = self.seat_force
+            tops = [t for t in (self._entry_top(self.index[part], self.index[m], up) for m in members)
+                    if t is not None]
+            z = max(tops) if tops else float(v[:, 2].min())
+        across = self.contact_friction * force
+        verdicts = [judge(fp, mass, np.array([[across * u[0], across * u[1], -force]]), np.array([[xy[0], xy[1], z]]),
+                          self.limits) for u in directions()]
+        worst = max(verdicts, key=lambda vd: vd.ratio)
+        ok = all(vd.held for vd in verdicts)
+        load = "the sub-assembly lowered onto it" if new_base else f"the insertion of {part}"
+        why = "" if ok else (
+            f"the jig does not hold {' '.join(bed)} ({fp.area * 1e4:.1f} cm2 in the bed) under "
+            f"{load}: {force:.0f} N down and "
+            f"{across:.1f} N across {(z - fp.z_bottom) * 1000:.0f} mm above the bed "
+            f"({worst.mode}, {worst.ratio:.1f} x the limit)")
+        self._holds[key] = (ok, why)
+        return ok, why
+
     def _below(self, part: str, up: str, members: Sequence[str]) -> float:
         """How far (m) ``part`` reaches below the lowest point of ``members`` in posture ``up``."""
         k = direction_index(up)
@@ -218,6 +326,10 @@ class CellModel:
                 ok, why = self.grasp_free(carry, s.up, [*members[1:], part])
                 if not ok:
                     found.append(("grasp", f"no grasp of {carry} carrying the sub-assembly: {why}"))
+                if self.hold:
+                    ok, why = self.held(part, s.up, members, new_base=True)
+                    if not ok:
+                        found.append(("hold", why))
                 members = [part, *members]
                 bases.append(part)
             else:
@@ -229,6 +341,10 @@ class CellModel:
                 below = self._below(part, s.up, members)
                 if below > self.below_tol:
                     found.append(("below", f"{part} reaches {below * 1000:.0f} mm below the assembly into the bed"))
+                elif self.hold:  # below: an arm holds the assembly up anyway
+                    ok, why = self.held(part, s.up, members)
+                    if not ok:
+                        found.append(("hold", why))
                 members.append(part)
             up = s.up
             out += [StepIssue(k, part, kind, detail) for kind, detail in found]
