@@ -20,7 +20,6 @@ the poses at ``rate_hz``; :func:`restore` rebuilds a freshly built Cell from the
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import math
@@ -32,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from arcell.cache import mesh_content_key
 from sim.cell import Cell
 from sim.names import ARMS
 
@@ -141,7 +141,7 @@ class SceneStateFile:
             spec = cell.part_specs()[pid]
             v = np.ascontiguousarray(spec["vertices"], dtype=np.float64)
             f = np.ascontiguousarray(spec["faces"], dtype=np.int64)
-            name = f"{hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()[:16]}.npz"
+            name = f"{mesh_content_key(trimesh.Trimesh(vertices=v, faces=f, process=False))}.npz"
             folder = mesh_dir(self.path)
             if not (folder / name).exists():
                 folder.mkdir(parents=True, exist_ok=True)
